@@ -1,0 +1,1 @@
+"""The ``refpose`` command line (click). One thin module per subcommand."""

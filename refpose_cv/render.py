@@ -1,0 +1,322 @@
+"""Off-screen rendering with moderngl on the EGL back-end (no display needed).
+
+One :class:`Renderer` owns one GL context; it is reused for many renders and
+closed explicitly (``close()`` or ``with Renderer() as r:``). The conversion from
+an OpenCV camera (``K``, ``cam_from_obj``) to OpenGL clip space happens in
+exactly one function, :func:`gl_clip_from_cv_cam`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .errors import RenderError
+from .geometry import validate_K
+from .mesh import Mesh
+
+__all__ = ["Renderer", "RenderOutput", "Light", "gl_clip_from_cv_cam"]
+
+_VERTEX_SHADER = """
+#version 330
+uniform mat4 clip_from_cam;
+uniform mat4 cam_from_obj;
+in vec3 in_pos;
+in vec3 in_normal;
+in vec3 in_color;
+in vec2 in_uv;
+out vec3 v_obj;
+out vec3 v_cam;
+out vec3 v_normal_cam;
+out vec3 v_color;
+out vec2 v_uv;
+void main() {
+    vec4 p_cam = cam_from_obj * vec4(in_pos, 1.0);
+    v_obj = in_pos;
+    v_cam = p_cam.xyz;
+    v_normal_cam = mat3(cam_from_obj) * in_normal;
+    v_color = in_color;
+    v_uv = in_uv;
+    gl_Position = clip_from_cam * p_cam;
+}
+"""
+
+_FRAGMENT_SHADER = """
+#version 330
+uniform sampler2D tex;
+uniform bool use_texture;
+uniform vec3 light_dir_cam;   // direction the light travels, camera frame
+uniform float ambient;
+uniform float diffuse;
+uniform float specular;
+in vec3 v_obj;
+in vec3 v_cam;
+in vec3 v_normal_cam;
+in vec3 v_color;
+in vec2 v_uv;
+layout(location = 0) out vec4 out_color;
+layout(location = 1) out vec4 out_geom;
+void main() {
+    vec3 base = use_texture ? texture(tex, v_uv).rgb : v_color;
+    vec3 n = normalize(v_normal_cam);
+    vec3 view = normalize(-v_cam);
+    if (dot(n, view) < 0.0) n = -n;   // two-sided lighting
+    vec3 l = normalize(-light_dir_cam);
+    float lambert = max(dot(n, l), 0.0);
+    vec3 h = normalize(l + view);
+    float spec = pow(max(dot(n, h), 0.0), 32.0);
+    vec3 c = base * (ambient + diffuse * lambert) + specular * spec;
+    out_color = vec4(clamp(c, 0.0, 1.0), 1.0);
+    out_geom = vec4(v_obj, v_cam.z);
+}
+"""
+
+
+@dataclass(frozen=True)
+class Light:
+    """A directional light plus ambient term.
+
+    direction_cam : (3,) direction the light travels, camera frame (default: from the camera).
+    ambient, diffuse, specular : intensities in [0, 1].
+    """
+
+    direction_cam: tuple = (0.0, 0.0, 1.0)
+    ambient: float = 0.45
+    diffuse: float = 0.6
+    specular: float = 0.1
+
+
+@dataclass
+class RenderOutput:
+    """What one render produces, all at (H, W).
+
+    rgb : uint8 (H, W, 3) BGR (OpenCV order), black background.
+    geometry : float32 (H, W, 3), object coordinates in mm (0 outside the mask).
+    depth : float32 (H, W), z in the camera frame in mm (0 outside the mask).
+    mask : bool (H, W).
+    """
+
+    rgb: np.ndarray
+    geometry: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+
+
+def gl_clip_from_cv_cam(K: np.ndarray, width: int, height: int, near: float, far: float) -> np.ndarray:
+    """The one OpenCV -> OpenGL conversion: clip-space matrix for points in the OpenCV camera frame.
+
+    Points stay in OpenCV's camera frame (x right, y down, z forward, mm). The matrix maps
+    pixel ``(u, v)`` (centres at integers) to window coordinates ``(u + 0.5, v + 0.5)``, so that
+    row ``v`` of the framebuffer read back by moderngl (bottom row first) is image row ``v``:
+    no flip on read-back. Depth: ``z = near`` -> NDC -1, ``z = far`` -> +1.
+
+    Returns a (4, 4) float64 matrix to be applied to column vectors.
+    """
+    fx, s, cx = K[0]
+    fy, cy = K[1, 1], K[1, 2]
+    P = np.zeros((4, 4))
+    P[0, 0] = 2.0 * fx / width
+    P[0, 1] = 2.0 * s / width
+    P[0, 2] = 2.0 * (cx + 0.5) / width - 1.0
+    P[1, 1] = 2.0 * fy / height
+    P[1, 2] = 2.0 * (cy + 0.5) / height - 1.0
+    P[2, 2] = (far + near) / (far - near)
+    P[2, 3] = -2.0 * far * near / (far - near)
+    P[3, 2] = 1.0
+    return P
+
+
+class _GpuMesh:
+    """Buffers of one mesh on one context."""
+
+    def __init__(self, ctx, prog, mesh: Mesh):
+        v = mesh.vertices
+        n = mesh.normals
+        c = mesh.vertex_colors if mesh.vertex_colors is not None else np.full_like(v, 0.7)
+        uv = mesh.uv if mesh.is_textured else np.zeros((len(v), 2), np.float32)
+        data = np.hstack([v, n, c, uv]).astype("f4")
+        self.vbo = ctx.buffer(data.tobytes())
+        self.ibo = ctx.buffer(mesh.faces.astype("i4").tobytes())
+        self.vao = ctx.vertex_array(
+            prog, [(self.vbo, "3f 3f 3f 2f", "in_pos", "in_normal", "in_color", "in_uv")], self.ibo
+        )
+        self.texture = None
+        if mesh.is_textured:
+            tex = np.ascontiguousarray(mesh.texture[::-1])  # GL's v axis points up
+            self.texture = ctx.texture((tex.shape[1], tex.shape[0]), 3, tex.tobytes())
+            self.texture.build_mipmaps()
+        self.depth_range = (max(1.0, 0.0), 0.0)
+
+    def release(self):
+        for obj in (self.vao, self.vbo, self.ibo, self.texture):
+            if obj is not None:
+                obj.release()
+
+
+class Renderer:
+    """Headless renderer of meshes at OpenCV poses.
+
+    Parameters
+    ----------
+    backend : str
+        moderngl back-end, ``"egl"`` (default, no display) or ``None`` for the platform default.
+
+    Use one per thread; call :meth:`close` (or use ``with``) to free the GL context.
+    """
+
+    def __init__(self, *, backend: Optional[str] = "egl"):
+        import moderngl
+
+        try:
+            kwargs = {"standalone": True}
+            if backend:
+                kwargs["backend"] = backend
+            self._ctx = moderngl.create_context(**kwargs)
+        except Exception as exc:
+            raise RenderError(
+                f"could not create an off-screen OpenGL context (backend={backend!r}): {exc}. "
+                "On Debian/Ubuntu install: apt-get install libegl1 libgl1-mesa-dri libgbm1"
+            ) from exc
+        self._prog = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        self._meshes: dict = {}
+        self._fbos: dict = {}
+
+    # -- resources -------------------------------------------------------------------
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        """Release every GL object and the context. Safe to call twice."""
+        if self._ctx is None:
+            return
+        for gm in self._meshes.values():
+            gm.release()
+        for fbo, attachments in self._fbos.values():
+            fbo.release()
+            for a in attachments:
+                a.release()
+        self._prog.release()
+        self._ctx.release()
+        self._ctx = None
+        self._meshes.clear()
+        self._fbos.clear()
+
+    @property
+    def closed(self) -> bool:
+        return self._ctx is None
+
+    def _gpu_mesh(self, mesh: Mesh) -> _GpuMesh:
+        key = (mesh.content_hash, id(mesh)) if not mesh.content_hash else mesh.content_hash
+        gm = self._meshes.get(key)
+        if gm is None:
+            if len(self._meshes) > 64:  # keep GPU memory bounded on long batches
+                for old in list(self._meshes.values()):
+                    old.release()
+                self._meshes.clear()
+            gm = _GpuMesh(self._ctx, self._prog, mesh)
+            self._meshes[key] = gm
+        return gm
+
+    def _fbo(self, width: int, height: int):
+        fb = self._fbos.get((width, height))
+        if fb is None:
+            color = self._ctx.renderbuffer((width, height), 4)
+            geom = self._ctx.renderbuffer((width, height), 4, dtype="f4")
+            depth = self._ctx.depth_renderbuffer((width, height))
+            fbo = self._ctx.framebuffer(color_attachments=[color, geom], depth_attachment=depth)
+            fb = (fbo, (color, geom, depth))
+            self._fbos[(width, height)] = fb
+        return fb[0]
+
+    # -- rendering -------------------------------------------------------------------
+    def render(
+        self,
+        mesh: Mesh,
+        cam_from_obj: np.ndarray,
+        K: np.ndarray,
+        size: tuple,
+        *,
+        light: Light = Light(),
+        color: bool = True,
+    ) -> RenderOutput:
+        """Render one pose.
+
+        Parameters
+        ----------
+        mesh : Mesh (mm).
+        cam_from_obj : (4, 4) float, mm.
+        K : (3, 3) float.
+        size : (height, width) in pixels.
+        light : Light, optional.
+        color : bool, read back the shaded image too (False saves time when only G/depth/mask are needed;
+            ``rgb`` is then None).
+        """
+        return self.render_many(mesh, [cam_from_obj], K, size, light=light, color=color)[0]
+
+    def render_many(
+        self,
+        mesh: Mesh,
+        cam_from_obj_list: Sequence[np.ndarray],
+        K,
+        size: tuple,
+        *,
+        light: Light = Light(),
+        color: bool = True,
+    ) -> list:
+        """Render many poses of one mesh with one camera; returns a list of :class:`RenderOutput`.
+
+        ``K`` is one (3, 3) matrix or a sequence of them, one per pose.
+        """
+        if self._ctx is None:
+            raise RenderError("renderer: used after close()")
+        height, width = int(size[0]), int(size[1])
+        if height <= 0 or width <= 0:
+            raise RenderError(f"size: expected positive (height, width), got {size}")
+        Ks = [validate_K(k) for k in K] if np.ndim(K) == 3 else None
+        K0 = validate_K(K) if Ks is None else None
+        gm = self._gpu_mesh(mesh)
+        fbo = self._fbo(width, height)
+        ctx = self._ctx
+        fbo.use()
+        ctx.viewport = (0, 0, width, height)
+        import moderngl
+
+        ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: the clip matrix mirrors y, meshes are not always closed
+        prog = self._prog
+        prog["use_texture"].value = gm.texture is not None
+        if gm.texture is not None:
+            gm.texture.use(0)
+            prog["tex"].value = 0
+        d = np.asarray(light.direction_cam, dtype=np.float64)
+        prog["light_dir_cam"].value = tuple((d / max(np.linalg.norm(d), 1e-9)).tolist())
+        prog["ambient"].value = float(light.ambient)
+        prog["diffuse"].value = float(light.diffuse)
+        prog["specular"].value = float(light.specular)
+        radius = 0.5 * mesh.diameter + 1e-3
+        out = []
+        for i, pose in enumerate(cam_from_obj_list):
+            pose = np.asarray(pose, dtype=np.float64)
+            Ki = K0 if Ks is None else Ks[i]
+            # Near/far planes from the object's bounding sphere keep depth precision high.
+            zc = float((pose[:3, :3] @ mesh.center + pose[:3, 3])[2])
+            near = max(1.0, zc - 2.0 * radius)
+            far = max(near + 10.0, zc + 2.0 * radius)
+            prog["clip_from_cam"].write(gl_clip_from_cv_cam(Ki, width, height, near, far).T.astype("f4").tobytes())
+            prog["cam_from_obj"].write(pose.T.astype("f4").tobytes())
+            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            gm.vao.render()
+            geom = np.frombuffer(fbo.read(components=4, attachment=1, dtype="f4"), dtype=np.float32)
+            geom = geom.reshape(height, width, 4)
+            depth = np.ascontiguousarray(geom[..., 3])
+            mask = depth > 0
+            rgb = None
+            if color:
+                rgba = np.frombuffer(fbo.read(components=3, attachment=0), dtype=np.uint8)
+                rgb = np.ascontiguousarray(rgba.reshape(height, width, 3)[..., ::-1])
+            out.append(RenderOutput(rgb=rgb, geometry=np.ascontiguousarray(geom[..., :3]), depth=depth, mask=mask))
+        return out
