@@ -1,0 +1,161 @@
+"""Coarse pose: ranked template candidates -> hypotheses -> DIS warping of G -> medoid -> PnP (P0).
+
+Paper Sec. 3: the k selected templates' geometry G_S is carried onto the query by optical
+flow, the k candidate maps are fused by a per-pixel medoid into G_q, and PnP/RANSAC on
+(pixel, G_q) gives the initial pose P0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from .flow import FlowEstimator, warp_geometry
+from .geometry import make_pose, rotation_about_z
+from .mesh import Mesh
+from .photometric import local_normalize, to_gray
+from .pnp import PnPResult, correspondences_from_map, solve_pnp
+from .render import Renderer
+from .selection.base import rotate_about_center
+from .templates import TemplateBank
+from .voting import medoid_vote
+
+__all__ = ["Candidate", "rank_candidates", "group_hypotheses", "coarse_pose", "CoarseResult"]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A template seen under one in-plane angle.
+
+    template : index into the bank.
+    angle : in-plane angle (radians) by which the query crop is rotated to match the template.
+    score : selector score (higher is better).
+    R : (3, 3) float64, the rotation of ``cam_from_obj`` this candidate implies for the query.
+    """
+
+    template: int
+    angle: float
+    score: float
+    R: np.ndarray
+
+
+def rank_candidates(scores: np.ndarray, angles: np.ndarray, bank: TemplateBank, *, limit: int = 400) -> list:
+    """The ``limit`` best (angle, template) pairs of a (A, N) score table, best first.
+
+    A query crop rotated on screen by ``angle`` (camera rotation Rz(-angle)) that matches
+    template ``n`` implies ``R_query = Rz(angle) @ R_n``.
+    """
+    flat = scores.ravel()
+    limit = min(limit, flat.size)
+    top = np.argpartition(-flat, limit - 1)[:limit]
+    top = top[np.argsort(-flat[top])]
+    n_t = scores.shape[1]
+    out = []
+    for i in top:
+        a, n = divmod(int(i), n_t)
+        R = rotation_about_z(angles[a]) @ bank.cam_from_obj[n, :3, :3]
+        out.append(Candidate(n, float(angles[a]), float(flat[i]), R))
+    return out
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def group_hypotheses(candidates: list, *, hypotheses: int, k: int, separation_deg: float, neighbour_deg: float) -> list:
+    """Split ranked candidates into up to ``hypotheses`` groups of at most ``k``.
+
+    Seeds are picked greedily in score order, each at least ``separation_deg`` from earlier seeds
+    (non-maximum suppression in rotation space). Each group holds its seed and the next best
+    candidates within ``neighbour_deg`` of it, from distinct templates: the top-k of that hypothesis.
+    """
+    seeds: list = []
+    for c in candidates:
+        if all(_angle_deg(c.R, s.R) >= separation_deg for s in seeds):
+            seeds.append(c)
+            if len(seeds) == hypotheses:
+                break
+    groups = []
+    for s in seeds:
+        group, used = [s], {s.template}
+        for c in candidates:
+            if len(group) == k:
+                break
+            if c.template not in used and _angle_deg(c.R, s.R) < neighbour_deg:
+                group.append(c)
+                used.add(c.template)
+        groups.append(group)
+    return groups
+
+
+@dataclass
+class CoarseResult:
+    """P0 of one hypothesis.
+
+    pnp : PnPResult (``cam_from_obj`` (4, 4) mm or None).
+    geometry : (S, S, 3) float32 mm, voted G_q on the query crop.
+    mask : (S, S) bool, where G_q is defined.
+    """
+
+    pnp: PnPResult
+    geometry: np.ndarray
+    mask: np.ndarray
+
+
+def _warp_candidate(q_norm, q_mask, cand: Candidate, bank, mesh, renderer, flow: FlowEstimator):
+    """G of one candidate template carried onto the (unrotated) query crop; returns (G, valid)."""
+    tpl = bank.render(renderer, mesh, cand.template)
+    t_norm = local_normalize(to_gray(tpl.rgb))
+    q_rot = rotate_about_center(q_norm, cand.angle)
+    f, ok = flow.flow_checked(q_rot, t_norm)
+    g_rot, valid_rot = warp_geometry(tpl.geometry, tpl.mask, f, ok)
+    # Back to the crop's own pixel grid (nearest: 3D points are never blended).
+    g = rotate_about_center(g_rot, -cand.angle, interpolation=cv2.INTER_NEAREST)
+    valid = rotate_about_center(valid_rot, -cand.angle, interpolation=cv2.INTER_NEAREST)
+    if q_mask is not None:
+        valid &= q_mask
+    return g, valid
+
+
+def coarse_pose(
+    query_rgb: np.ndarray,
+    query_mask: Optional[np.ndarray],
+    K_crop: np.ndarray,
+    group: list,
+    bank: TemplateBank,
+    mesh: Mesh,
+    renderer: Renderer,
+    flow: FlowEstimator,
+    *,
+    reproj_px: float,
+    max_points: int,
+    rng,
+) -> CoarseResult:
+    """P0 from one group of k candidates.
+
+    Parameters
+    ----------
+    query_rgb : (S, S, 3) uint8 BGR query crop; query_mask : (S, S) bool or None.
+    K_crop : (3, 3) camera of the crop.
+    group : list of :class:`Candidate` (the hypothesis' top-k).
+    """
+    q_norm = local_normalize(to_gray(query_rgb))
+    gs, vs = zip(*[_warp_candidate(q_norm, query_mask, c, bank, mesh, renderer, flow) for c in group])
+    g, m = medoid_vote(np.stack(gs), np.stack(vs))
+    img_pts, obj_pts = correspondences_from_map(g, m, max_points=max_points, rng=rng)
+    pnp = solve_pnp(img_pts, obj_pts, K_crop, reproj_px=reproj_px, rng=rng)
+    return CoarseResult(pnp, g, m)
+
+
+def pose_from_candidate(cand: Candidate, bank: TemplateBank, mesh: Mesh, K_crop: np.ndarray) -> np.ndarray:
+    """A rough ``cam_from_obj`` from a candidate alone (rotation of the candidate, the template's
+    distance rescaled to the crop's focal length); a fallback when PnP fails."""
+    pose = bank.cam_from_obj[cand.template]
+    distance = float((pose[:3, :3] @ mesh.center + pose[:3, 3])[2])
+    z = distance * K_crop[0, 0] / bank.K[cand.template][0, 0]
+    ray = np.linalg.solve(K_crop, [(bank.size - 1) / 2.0, (bank.size - 1) / 2.0, 1.0])
+    return make_pose(cand.R, ray * z - cand.R @ mesh.center)

@@ -1,0 +1,76 @@
+"""Configuration of the pose estimator: one frozen dataclass, a docstring per field."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Literal
+
+from .errors import InputError
+
+__all__ = ["EstimatorConfig"]
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Parameters of :class:`~refpose_cv.PoseEstimator`. Paper symbols in brackets."""
+
+    n_templates: int = 128
+    """[N] templates per object (paper ablation: 64 -> 33.9, 128 -> 38.1, 256 -> 38.3 AR)."""
+    k: int = 4
+    """[k] templates warped and voted per hypothesis (paper: 1 -> 31.5, 2 -> 35.2, 4 -> 38.1, 8 -> 36.2)."""
+    n_inplane: int = 36
+    """In-plane angles searched per template (10 degree steps by default); DIS flow does not survive large in-plane rotations."""
+    hypotheses: int = 4
+    """Coarse hypotheses refined and compared by render-and-compare; the best is kept."""
+    refine_iterations: int = 5
+    """[M] render-and-compare refinement iterations (stops early once converged)."""
+    hypothesis_iterations: int = 2
+    """Refinement iterations every hypothesis gets before they are compared; the winner gets the rest of M."""
+    crop_size: int = 256
+    """Side of the query and template crops in pixels (paper: 256)."""
+    crop_enlarge: float = 1.4
+    """Crop side / detection box side."""
+    refine_enlarge: float = 1.25
+    """Crop side / projected-silhouette box side during refinement."""
+    selector: Literal["classical", "onnx"] = "classical"
+    """Template selector: the classical score or the learned ONNX classifier."""
+    flow_preset: Literal["ultrafast", "fast", "medium"] = "medium"
+    """DIS optical-flow preset."""
+    fb_threshold_px: float = 2.0
+    """Forward-backward consistency threshold of the flow, crop pixels."""
+    pnp_reproj_px: float = 3.0
+    """RANSAC inlier threshold of PnP, crop pixels."""
+    max_pnp_points: int = 1500
+    """Correspondences sampled for each PnP."""
+    hypothesis_separation_deg: float = 25.0
+    """Minimum rotation between two hypotheses' seed candidates."""
+    neighbour_deg: float = 40.0
+    """Candidates within this rotation of a hypothesis' seed may join its k templates."""
+    converge_deg: float = 0.1
+    """Refinement stops when the rotation update is below this (and the translation update below converge_rel)."""
+    converge_rel: float = 0.001
+    """Translation update relative to the object's distance below which refinement stops."""
+    seed: int = 0
+    """Seed of the random sampling inside RANSAC and point subsampling (results are repeatable)."""
+
+    def __post_init__(self):
+        positive = ["n_templates", "k", "n_inplane", "hypotheses", "crop_size", "max_pnp_points"]
+        for name in positive:
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"{name}: expected a positive integer, got {getattr(self, name)!r}")
+        if self.refine_iterations < 0 or self.hypothesis_iterations < 0:
+            raise InputError("refine_iterations / hypothesis_iterations: expected >= 0")
+        if self.crop_enlarge < 1.0 or self.refine_enlarge < 1.0:
+            raise InputError("crop_enlarge / refine_enlarge: expected >= 1")
+        if self.selector not in ("classical", "onnx"):
+            raise InputError(f"selector: expected 'classical' or 'onnx', got {self.selector!r}")
+        if self.flow_preset not in ("ultrafast", "fast", "medium"):
+            raise InputError(f"flow_preset: expected ultrafast|fast|medium, got {self.flow_preset!r}")
+
+    def with_(self, **changes) -> "EstimatorConfig":
+        """A copy with some fields changed (unknown names raise)."""
+        names = {f.name for f in fields(self)}
+        unknown = set(changes) - names
+        if unknown:
+            raise InputError(f"unknown configuration fields: {sorted(unknown)}")
+        return replace(self, **changes)

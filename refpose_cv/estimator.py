@@ -1,0 +1,274 @@
+"""The public entry point: :class:`PoseEstimator` and its :class:`PoseResult`.
+
+Typical use from an OpenCV program::
+
+    from refpose_cv import PoseEstimator
+    with PoseEstimator("obj.ply") as est:
+        res = est.estimate(cv2.imread("frame.png"), K, bbox=[x, y, w, h])
+        if res.success:
+            cv2.drawFrameAxes(frame, K, None, res.rvec, res.tvec, 50)
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Union
+
+import cv2
+import numpy as np
+
+from .coarse import coarse_pose, group_hypotheses, pose_from_candidate, rank_candidates
+from .config import EstimatorConfig
+from .crop import bbox_from_mask, crop_image, make_crop, validate_bbox
+from .errors import DetectionError, ImageError, InputError, InputTypeError
+from .flow import FlowEstimator
+from .geometry import rvec_tvec_from_pose, validate_K
+from .mesh import Mesh, load_mesh
+from .refine import RefineState, refine_classical
+from .render import Renderer
+from .selection import QueryCrop, inplane_angles, make_selector
+from .templates import TemplateBank, build_template_bank
+
+__all__ = ["PoseEstimator", "PoseResult", "validate_image"]
+
+log = logging.getLogger(__name__)
+
+MeshLike = Union[Mesh, str, os.PathLike]
+
+
+@dataclass
+class PoseResult:
+    """The estimate for one object in one image.
+
+    success : bool; when False, ``reason`` says why and the pose fields are None.
+    R : (3, 3) float64, rotation of ``cam_from_obj`` (OpenCV camera frame).
+    t : (3,) float64, translation in mm.
+    rvec, tvec : (3, 1) float64, OpenCV's Rodrigues vector and translation (mm).
+    cam_from_obj : (4, 4) float64.
+    score : float in [0, 1], render-and-compare agreement (higher is better).
+    timings : dict stage -> seconds (templates, selection, warping_pnp, refinement, total).
+    obj_id : the object's id or label.
+    coarse_cam_from_obj : (4, 4) float64, the winning hypothesis' P0 before refinement.
+    """
+
+    success: bool
+    reason: str = ""
+    R: Optional[np.ndarray] = None
+    t: Optional[np.ndarray] = None
+    rvec: Optional[np.ndarray] = None
+    tvec: Optional[np.ndarray] = None
+    cam_from_obj: Optional[np.ndarray] = None
+    score: float = 0.0
+    timings: dict = field(default_factory=dict)
+    obj_id: object = None
+    coarse_cam_from_obj: Optional[np.ndarray] = None
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (lists of floats, mm)."""
+        d = {"obj_id": self.obj_id, "success": self.success, "reason": self.reason, "score": self.score,
+             "timings_s": {k: round(v, 5) for k, v in self.timings.items()}}
+        if self.success:
+            d.update(R=self.R.tolist(), t_mm=self.t.tolist(), rvec=self.rvec.ravel().tolist(),
+                     tvec_mm=self.tvec.ravel().tolist())
+        return d
+
+
+def validate_image(image, *, name: str = "image") -> np.ndarray:
+    """Return a uint8 (H, W, 3) BGR image; gray (H, W) is expanded, BGRA dropped to BGR."""
+    if not isinstance(image, np.ndarray):
+        raise InputTypeError(f"{name}: expected a numpy array (as cv2.imread returns), got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ImageError(f"{name}: expected dtype uint8 (BGR, 0..255), got {image.dtype}")
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    elif image.ndim == 3 and image.shape[2] == 4:
+        image = np.ascontiguousarray(image[..., :3])
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ImageError(f"{name}: expected shape (H, W, 3) BGR or (H, W) gray, got {image.shape}")
+    if image.shape[0] < 16 or image.shape[1] < 16:
+        raise ImageError(f"{name}: image of {image.shape[1]}x{image.shape[0]} px is too small")
+    return image
+
+
+class PoseEstimator:
+    """RefPose pipeline for one or several meshes.
+
+    Parameters
+    ----------
+    meshes : a Mesh, a mesh path, or a dict ``obj_id -> Mesh | path``.
+    config : EstimatorConfig.
+    cache_dir : template cache folder (default: the user's cache dir); ``use_cache=False`` disables it.
+    mesh_units : units of mesh files given by path ("mm" default, "cm", "m").
+    renderer : an existing Renderer to share; otherwise one is created and owned.
+    """
+
+    def __init__(self, meshes, *, config: EstimatorConfig = EstimatorConfig(), cache_dir=None,
+                 use_cache: bool = True, mesh_units: str = "mm", renderer: Optional[Renderer] = None):
+        if not isinstance(config, EstimatorConfig):
+            raise InputTypeError(f"config: expected EstimatorConfig, got {type(config).__name__}")
+        self.config = config
+        if isinstance(meshes, dict):
+            items = dict(meshes)
+        else:
+            items = {None: meshes}
+        if not items:
+            raise InputError("meshes: expected at least one mesh")
+        self._mesh_sources = items
+        self._mesh_units = mesh_units
+        self._meshes: dict = {}
+        self._banks: dict = {}
+        self._cache_dir = cache_dir
+        self._use_cache = use_cache
+        self._own_renderer = renderer is None
+        self._renderer = renderer or Renderer()
+        self._selector = make_selector(config.selector)
+        self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
+
+    @classmethod
+    def from_bop_models(cls, models_dir, **kwargs) -> "PoseEstimator":
+        """All ``obj_XXXXXX.ply`` of a BOP ``models`` folder, keyed by integer obj_id (loaded lazily)."""
+        models_dir = Path(models_dir)
+        paths = sorted(models_dir.glob("obj_*.ply"))
+        if not paths:
+            raise InputError(f"models_dir: no obj_XXXXXX.ply files in {models_dir}")
+        return cls({int(p.stem.split("_")[1]): p for p in paths}, **kwargs)
+
+    # -- resources -----------------------------------------------------------------------
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        """Free the GL context (when owned)."""
+        if self._own_renderer and self._renderer is not None:
+            self._renderer.close()
+        self._renderer = None
+
+    @property
+    def object_ids(self) -> list:
+        return list(self._mesh_sources)
+
+    def mesh(self, obj_id=None) -> Mesh:
+        """The mesh of ``obj_id`` (loaded on first use)."""
+        key = self._resolve_id(obj_id)
+        m = self._meshes.get(key)
+        if m is None:
+            src = self._mesh_sources[key]
+            m = src if isinstance(src, Mesh) else load_mesh(src, units=self._mesh_units, argname=f"mesh of obj_id {key}")
+            self._meshes[key] = m
+        return m
+
+    def _resolve_id(self, obj_id):
+        if obj_id in self._mesh_sources:
+            return obj_id
+        if obj_id is None and len(self._mesh_sources) == 1:
+            return next(iter(self._mesh_sources))
+        if obj_id is not None and str(obj_id).isdigit() and int(obj_id) in self._mesh_sources:
+            return int(obj_id)
+        raise InputError(f"obj_id: {obj_id!r} is not one of the estimator's objects {list(self._mesh_sources)}")
+
+    def template_bank(self, obj_id=None) -> TemplateBank:
+        """The template bank of ``obj_id``, built (or read from the cache) on first use."""
+        key = self._resolve_id(obj_id)
+        bank = self._banks.get(key)
+        if bank is None:
+            c = self.config
+            bank = build_template_bank(self.mesh(key), self._renderer, self._selector, n_templates=c.n_templates,
+                                       size=c.crop_size, enlarge=c.crop_enlarge, cache_dir=self._cache_dir,
+                                       use_cache=self._use_cache)
+            self._banks[key] = bank
+        return bank
+
+    # -- estimation ------------------------------------------------------------------------
+    def estimate(self, image_bgr: np.ndarray, K, *, bbox=None, mask=None, obj_id=None) -> PoseResult:
+        """Estimate the 6D pose of one object.
+
+        Parameters
+        ----------
+        image_bgr : (H, W, 3) uint8 BGR (or (H, W) gray), as ``cv2.imread`` returns.
+        K : (3, 3) camera matrix of the image.
+        bbox : [x, y, w, h] detection box in pixels (BOP convention); derived from ``mask`` if omitted.
+        mask : (H, W) bool/uint8 visible mask of the object (optional, improves selection and scoring).
+        obj_id : which object (needed when the estimator holds several).
+
+        Returns
+        -------
+        PoseResult; on failure ``success`` is False and ``reason`` says why. Bad input raises
+        a ValueError/TypeError subclass naming the argument.
+        """
+        if self._renderer is None:
+            raise InputError("PoseEstimator: used after close()")
+        t_start = time.perf_counter()
+        image = validate_image(image_bgr, name="image_bgr")
+        H, W = image.shape[:2]
+        K = validate_K(K, image_size=(H, W))
+        if mask is not None:
+            mask = np.asarray(mask)
+            if mask.shape != (H, W):
+                raise DetectionError(f"mask: expected shape {(H, W)} like the image, got {mask.shape}")
+            mask = mask.astype(bool)
+            if not mask.any():
+                raise DetectionError("mask: the mask is empty")
+        if bbox is None:
+            if mask is None:
+                raise DetectionError("bbox: give a detection box [x, y, w, h] or a mask")
+            bbox = bbox_from_mask(mask)
+        bbox = validate_bbox(bbox, (H, W))
+        key = self._resolve_id(obj_id)
+        mesh = self.mesh(key)
+        timings = {}
+
+        t0 = time.perf_counter()
+        bank = self.template_bank(key)
+        timings["templates"] = time.perf_counter() - t0
+
+        c = self.config
+        rng = np.random.default_rng(c.seed)
+        crop = make_crop(bbox, K, size=c.crop_size, enlarge=c.crop_enlarge)
+        q_rgb = crop_image(image, crop)
+        q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST)
+
+        t0 = time.perf_counter()
+        angles = inplane_angles(c.n_inplane)
+        scores = self._selector.score(QueryCrop(q_rgb, q_mask), bank.features, angles)
+        ranked = rank_candidates(scores, angles, bank)
+        groups = group_hypotheses(ranked, hypotheses=c.hypotheses, k=c.k, separation_deg=c.hypothesis_separation_deg,
+                                  neighbour_deg=c.neighbour_deg)
+        timings["selection"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        starts = []
+        for group in groups:
+            co = coarse_pose(q_rgb, q_mask, crop.K, group, bank, mesh, self._renderer, self._flow,
+                             reproj_px=c.pnp_reproj_px, max_points=c.max_pnp_points, rng=rng)
+            pose0 = co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, crop.K)
+            starts.append(pose0)
+        timings["warping_pnp"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        refine_kw = dict(size=c.crop_size, enlarge=c.refine_enlarge, reproj_px=c.pnp_reproj_px,
+                         max_points=c.max_pnp_points, converge_deg=c.converge_deg, converge_rel=c.converge_rel, rng=rng)
+        # Every hypothesis gets a few iterations; the best by render-and-compare gets the rest of M.
+        first = min(c.hypothesis_iterations, c.refine_iterations) if len(starts) > 1 else c.refine_iterations
+        states = [refine_classical(image, K, mask, RefineState(p), mesh, self._renderer, self._flow,
+                                   iterations=first, **refine_kw) for p in starts]
+        best_i = int(np.argmax([s.agreement for s in states]))
+        best = states[best_i]
+        rest = c.refine_iterations - best.iterations
+        if rest > 0 and not best.converged:
+            best = refine_classical(image, K, mask, best, mesh, self._renderer, self._flow, iterations=rest, **refine_kw)
+        timings["refinement"] = time.perf_counter() - t0
+        timings["total"] = time.perf_counter() - t_start
+
+        pose = best.cam_from_obj
+        if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
+            return PoseResult(False, "no hypothesis gave a valid pose", timings=timings, obj_id=key)
+        rvec, tvec = rvec_tvec_from_pose(pose)
+        return PoseResult(True, "", pose[:3, :3].copy(), pose[:3, 3].copy(), rvec, tvec, pose, float(best.agreement),
+                          timings, key, starts[best_i])

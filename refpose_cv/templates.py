@@ -1,0 +1,167 @@
+"""The template bank: N viewpoints of one mesh, rendered once and cached on disk.
+
+Paper (Sec. 3, templates): N pre-rendered templates; N = 128 is the best trade-off
+(64 -> 33.9 AR, 128 -> 38.1, 256 -> 38.3). Each template is a square crop of the render
+around the object's silhouette, framed exactly as query crops are framed around their
+detection, so that template and query are at the same scale. In-plane rotation is not in
+the bank: the selector searches it explicitly on the query side.
+
+What is cached is what selection needs (template poses, crop cameras and the selector's
+features, a few MB). RGB and geometry G of the k selected templates are re-rendered on
+demand (a few ms each), which keeps the cache small.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from .crop import make_crop
+from .geometry import project_points
+from .mesh import Mesh
+from .render import Light, Renderer, RenderOutput
+from .viewpoints import template_poses
+
+__all__ = ["TemplateBank", "build_template_bank", "default_cache_dir", "TEMPLATE_LIGHT"]
+
+log = logging.getLogger(__name__)
+
+_CACHE_VERSION = 3
+TEMPLATE_LIGHT = Light(direction_cam=(0.3, 0.5, 1.0), ambient=0.5, diffuse=0.55, specular=0.05)
+
+
+def default_cache_dir() -> Path:
+    """The user's cache folder for template banks (``$XDG_CACHE_HOME/refpose-cv`` or ``~/.cache/refpose-cv``)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "refpose-cv" / "templates"
+
+
+@dataclass
+class TemplateBank:
+    """N templates of one mesh.
+
+    cam_from_obj : (N, 4, 4) float64, template poses (mm).
+    K : (N, 3, 3) float64, each template crop's camera.
+    size : int, crop side S in pixels.
+    features : dict of arrays from the selector (its ``template_features``).
+    selector : str, the selector those features belong to.
+    mesh_hash : str, the mesh's content hash.
+    build_seconds : float, time spent rendering and featurising (0 when loaded from cache).
+    """
+
+    cam_from_obj: np.ndarray
+    K: np.ndarray
+    size: int
+    features: dict
+    selector: str
+    mesh_hash: str
+    build_seconds: float = 0.0
+    from_cache: bool = False
+    _renders: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n(self) -> int:
+        """Number of templates N."""
+        return len(self.cam_from_obj)
+
+    def render(self, renderer: Renderer, mesh: Mesh, index: int) -> RenderOutput:
+        """RGB, G, depth and mask of template ``index`` (re-rendered on demand, memoised)."""
+        out = self._renders.get(index)
+        if out is None:
+            out = renderer.render(mesh, self.cam_from_obj[index], self.K[index], (self.size, self.size), light=TEMPLATE_LIGHT)
+            if len(self._renders) > 256:
+                self._renders.clear()
+            self._renders[index] = out
+        return out
+
+
+def _cache_key(mesh: Mesh, n: int, size: int, enlarge: float, selector_name: str, selector_params: str) -> str:
+    text = json.dumps([_CACHE_VERSION, mesh.content_hash, n, size, enlarge, selector_name, selector_params])
+    return hashlib.sha1(text.encode()).hexdigest()[:20]
+
+
+def _template_crops(mesh: Mesh, poses: np.ndarray, *, size: int, enlarge: float) -> np.ndarray:
+    """Per-template crop cameras (N, 3, 3), framing each silhouette as a query crop frames its box."""
+    f0 = 1000.0
+    K0 = np.array([[f0, 0.0, 0.0], [0.0, f0, 0.0], [0.0, 0.0, 1.0]])
+    Ks = np.empty((len(poses), 3, 3))
+    pts = mesh.vertices.astype(np.float64)
+    if len(pts) > 20000:
+        pts = pts[:: len(pts) // 20000 + 1]
+    for i, pose in enumerate(poses):
+        uv = project_points(pts, pose, K0)
+        lo, hi = uv.min(0), uv.max(0)
+        bbox = [lo[0], lo[1], hi[0] - lo[0] + 1.0, hi[1] - lo[1] + 1.0]
+        Ks[i] = make_crop(bbox, K0, size=size, enlarge=enlarge).K
+    return Ks
+
+
+def build_template_bank(
+    mesh: Mesh,
+    renderer: Renderer,
+    selector,
+    *,
+    n_templates: int = 128,
+    size: int = 256,
+    enlarge: float = 1.4,
+    cache_dir: Optional[os.PathLike] = None,
+    use_cache: bool = True,
+) -> TemplateBank:
+    """Render and featurise N templates of ``mesh``, or load them from the cache.
+
+    Parameters
+    ----------
+    mesh : Mesh (mm).
+    renderer : Renderer, reused.
+    selector : a :class:`~refpose_cv.selection.TemplateSelector`; its features are cached.
+    n_templates : N (paper: 128).
+    size : crop side S in pixels (paper: 256).
+    enlarge : crop side / silhouette box side; must match the query crops.
+    cache_dir : folder of the cache; :func:`default_cache_dir` when None.
+    use_cache : read and write the cache.
+    """
+    params = json.dumps(getattr(selector, "cache_params", lambda: {})(), sort_keys=True)
+    key = _cache_key(mesh, n_templates, size, enlarge, selector.name, params)
+    folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = folder / f"{mesh.name}-{key}.npz"
+    if use_cache and path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                feats = {k[5:]: z[k] for k in z.files if k.startswith("feat_")}
+                return TemplateBank(z["cam_from_obj"], z["K"], size, feats, selector.name, mesh.content_hash,
+                                    from_cache=True)
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("template cache %s unreadable (%s); rebuilding", path, exc)
+    t0 = time.perf_counter()
+    distance = 3.0 * mesh.diameter
+    poses = template_poses(n_templates, mesh.center, distance)
+    Ks = _template_crops(mesh, poses, size=size, enlarge=enlarge)
+    renders = renderer.render_many(mesh, list(poses), Ks, (size, size), light=TEMPLATE_LIGHT)
+    rgbs = np.stack([r.rgb for r in renders])
+    masks = np.stack([r.mask for r in renders])
+    feats = selector.template_features(rgbs, masks)
+    bank = TemplateBank(poses, Ks, size, feats, selector.name, mesh.content_hash,
+                        build_seconds=time.perf_counter() - t0)
+    if use_cache:
+        _save_atomic(path, bank)
+    return bank
+
+
+def _save_atomic(path: Path, bank: TemplateBank) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, cam_from_obj=bank.cam_from_obj, K=bank.K, **{f"feat_{k}": v for k, v in bank.features.items()})
+        os.replace(tmp, path)
+    except OSError as exc:  # a read-only cache must not stop estimation
+        log.warning("could not write template cache %s: %s", path, exc)

@@ -1,0 +1,41 @@
+"""Per-pixel medoid voting over the k candidate geometry maps (paper Sec. 3, voting).
+
+The paper reports that the medoid beats the mean (38.1 vs 36.0 AR): a wrong template gives
+a wrong 3D point, and the medoid discards it where the mean would average it in.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["medoid_vote"]
+
+
+def medoid_vote(candidates: np.ndarray, valid: np.ndarray, *, min_votes: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel medoid of k candidate 3D points.
+
+    Parameters
+    ----------
+    candidates : (k, H, W, 3) float32, mm, candidate geometry maps G_q^1..G_q^k.
+    valid : (k, H, W) bool, where each candidate is defined.
+    min_votes : a pixel is kept when at least this many candidates are valid there.
+
+    Returns
+    -------
+    (G (H, W, 3) float32 mm, mask (H, W) bool): for each pixel the valid candidate with the
+    smallest summed distance to the other valid candidates.
+    """
+    c = np.asarray(candidates, dtype=np.float32)
+    v = np.asarray(valid, dtype=bool)
+    if c.ndim != 4 or c.shape[-1] != 3 or v.shape != c.shape[:3]:
+        raise ValueError(f"candidates: expected (k, H, W, 3) with valid (k, H, W); got {c.shape} and {v.shape}")
+    k = c.shape[0]
+    # Pairwise distances between candidates, (k, k, H, W); invalid partners contribute nothing.
+    d = np.linalg.norm(c[:, None] - c[None, :], axis=-1)
+    cost = (d * v[None, :]).sum(axis=1)
+    cost = np.where(v, cost, np.inf)
+    best = np.argmin(cost, axis=0)
+    g = np.take_along_axis(c, best[None, ..., None].repeat(3, -1), axis=0)[0]
+    votes = v.sum(axis=0)
+    mask = votes >= max(1, min_votes)
+    return np.where(mask[..., None], g, 0.0).astype(np.float32), mask
