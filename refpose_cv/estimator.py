@@ -221,10 +221,10 @@ class PoseEstimator:
             bbox = bbox_from_mask(mask)
         bbox = validate_bbox(bbox, (H, W))
         key = self._resolve_id(obj_id)
-        mesh = self.mesh(key)
         timings = {}
 
         t0 = time.perf_counter()
+        mesh = self.mesh(key)  # loading and template building happen once per object
         bank = self.template_bank(key)
         timings["templates"] = time.perf_counter() - t0
 

@@ -56,8 +56,7 @@ in vec3 v_cam;
 in vec3 v_normal_cam;
 in vec3 v_color;
 in vec2 v_uv;
-layout(location = 0) out vec4 out_color;
-layout(location = 1) out vec4 out_geom;
+layout(location = 0) out vec4 out_geom;
 void main() {
     vec3 base = use_texture ? texture(tex, v_uv).rgb : v_color;
     vec3 n = normalize(v_normal_cam);
@@ -68,8 +67,10 @@ void main() {
     vec3 h = normalize(l + view);
     float spec = pow(max(dot(n, h), 0.0), 32.0);
     vec3 c = base * (ambient + diffuse * lambert) + specular * spec;
-    out_color = vec4(clamp(c, 0.0, 1.0), 1.0);
-    out_geom = vec4(v_obj, v_cam.z);
+    // One float32 target holds everything: object coordinates and the colour packed as an
+    // integer r + 256 g + 65536 b (< 2^24, exact in float32). One read-back per render.
+    vec3 q = floor(clamp(c, 0.0, 1.0) * 255.0 + 0.5);
+    out_geom = vec4(v_obj, q.r + 256.0 * q.g + 65536.0 * q.b);
 }
 """
 
@@ -147,7 +148,6 @@ class _GpuMesh:
             tex = np.ascontiguousarray(mesh.texture[::-1])  # GL's v axis points up
             self.texture = ctx.texture((tex.shape[1], tex.shape[0]), 3, tex.tobytes())
             self.texture.build_mipmaps()
-        self.depth_range = (max(1.0, 0.0), 0.0)
 
     def release(self):
         for obj in (self.vao, self.vbo, self.ibo, self.texture):
@@ -225,11 +225,10 @@ class Renderer:
     def _fbo(self, width: int, height: int):
         fb = self._fbos.get((width, height))
         if fb is None:
-            color = self._ctx.renderbuffer((width, height), 4)
             geom = self._ctx.renderbuffer((width, height), 4, dtype="f4")
             depth = self._ctx.depth_renderbuffer((width, height))
-            fbo = self._ctx.framebuffer(color_attachments=[color, geom], depth_attachment=depth)
-            fb = (fbo, (color, geom, depth))
+            fbo = self._ctx.framebuffer(color_attachments=[geom], depth_attachment=depth)
+            fb = (fbo, (geom, depth))
             self._fbos[(width, height)] = fb
         return fb[0]
 
@@ -308,15 +307,20 @@ class Renderer:
             far = max(near + 10.0, zc + 2.0 * radius)
             prog["clip_from_cam"].write(gl_clip_from_cv_cam(Ki, width, height, near, far).T.astype("f4").tobytes())
             prog["cam_from_obj"].write(pose.T.astype("f4").tobytes())
-            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            fbo.clear(0.0, 0.0, 0.0, -1.0, depth=1.0)
             gm.vao.render()
-            geom = np.frombuffer(fbo.read(components=4, attachment=1, dtype="f4"), dtype=np.float32)
-            geom = geom.reshape(height, width, 4)
-            depth = np.ascontiguousarray(geom[..., 3])
-            mask = depth > 0
+            buf = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32).reshape(height, width, 4)
+            mask = buf[..., 3] >= 0.0
+            geometry = np.where(mask[..., None], buf[..., :3], 0.0).astype(np.float32)
+            # Depth is z of the camera-frame point: cheaper to recompute than to read back.
+            r2, t2 = pose[2, :3].astype(np.float32), np.float32(pose[2, 3])
+            depth = np.where(mask, geometry @ r2 + t2, 0.0).astype(np.float32)
             rgb = None
             if color:
-                rgba = np.frombuffer(fbo.read(components=3, attachment=0), dtype=np.uint8)
-                rgb = np.ascontiguousarray(rgba.reshape(height, width, 3)[..., ::-1])
-            out.append(RenderOutput(rgb=rgb, geometry=np.ascontiguousarray(geom[..., :3]), depth=depth, mask=mask))
+                packed = np.where(mask, buf[..., 3], 0.0).astype(np.int32)
+                rgb = np.empty((height, width, 3), np.uint8)
+                rgb[..., 2] = packed & 255
+                rgb[..., 1] = (packed >> 8) & 255
+                rgb[..., 0] = (packed >> 16) & 255
+            out.append(RenderOutput(rgb=rgb, geometry=geometry, depth=depth, mask=mask))
         return out

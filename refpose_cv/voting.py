@@ -29,13 +29,16 @@ def medoid_vote(candidates: np.ndarray, valid: np.ndarray, *, min_votes: int = 1
     v = np.asarray(valid, dtype=bool)
     if c.ndim != 4 or c.shape[-1] != 3 or v.shape != c.shape[:3]:
         raise ValueError(f"candidates: expected (k, H, W, 3) with valid (k, H, W); got {c.shape} and {v.shape}")
-    k = c.shape[0]
-    # Pairwise distances between candidates, (k, k, H, W); invalid partners contribute nothing.
-    d = np.linalg.norm(c[:, None] - c[None, :], axis=-1)
-    cost = (d * v[None, :]).sum(axis=1)
-    cost = np.where(v, cost, np.inf)
-    best = np.argmin(cost, axis=0)
-    g = np.take_along_axis(c, best[None, ..., None].repeat(3, -1), axis=0)[0]
     votes = v.sum(axis=0)
     mask = votes >= max(1, min_votes)
-    return np.where(mask[..., None], g, 0.0).astype(np.float32), mask
+    out = np.zeros(c.shape[1:], np.float32)
+    if not mask.any():
+        return out, mask
+    # Work on the voting pixels only: (k, P, 3) candidates, (k, k, P) pairwise distances.
+    cp = c[:, mask]
+    vp = v[:, mask]
+    d = np.sqrt(((cp[:, None] - cp[None, :]) ** 2).sum(-1))
+    cost = np.where(vp, (d * vp[None, :]).sum(axis=1), np.inf)
+    best = np.argmin(cost, axis=0)
+    out[mask] = cp[best, np.arange(cp.shape[1])]
+    return out, mask
