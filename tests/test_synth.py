@@ -278,6 +278,26 @@ def test_test_targets_match_visibility(dataset):
     assert got == expected and summary.n_targets == sum(expected.values())
 
 
+def test_reads_back_with_the_project_bop_reader(dataset):
+    from refpose_cv.bop import read_bop_dataset
+    from refpose_cv.bop.dataset import read_targets, targets_from_gt
+
+    root, objects, summary = dataset
+    ds = read_bop_dataset(root, "test")
+    assert (ds.camera.width, ds.camera.height) == (SIZE[1], SIZE[0])
+    assert sorted(ds.models_info) == list(range(1, len(objects) + 1))
+    assert ds.models_info[2].is_symmetric and not ds.models_info[1].is_symmetric
+    n = 0
+    for scene in ds.iter_scenes():
+        for im_id, im in scene.images.items():
+            assert im.load_rgb().shape == SIZE + (3,)
+            for g in im.gt:
+                assert im.load_mask_visib(g.gt_id).shape == SIZE
+                n += 1
+    assert n == summary.n_instances
+    assert read_targets(root / "test_targets_bop19.json") == targets_from_gt(ds)
+
+
 # -- determinism ---------------------------------------------------------------------------------------
 
 

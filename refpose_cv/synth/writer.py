@@ -23,9 +23,7 @@ Boxes are ``[x, y, w, h]`` ints with ``w = x_max - x_min`` (the BOP toolkit's ``
 
 from __future__ import annotations
 
-import json
 import logging
-import os
 import shutil
 from pathlib import Path
 from typing import Optional, Sequence
@@ -33,13 +31,13 @@ from typing import Optional, Sequence
 import cv2
 import numpy as np
 
+from ..atomic import write_json_atomic
 from ..errors import DatasetError, InputError
 from ..mesh import Mesh
 from .sources import SynthObject
 
 __all__ = [
     "BopWriter",
-    "write_json_atomic",
     "write_ply",
     "models_info_entry",
     "depth_to_png",
@@ -47,16 +45,6 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
-
-
-def write_json_atomic(path, obj) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file and ``os.replace``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
 
 
 def write_ply(path, mesh: Mesh, *, texture_file: Optional[str] = None) -> None:
