@@ -14,6 +14,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .contour import contour_correspondences, query_edges
 from .crop import Crop, crop_image, make_crop
 from .flow import FlowEstimator, warp_geometry
 from .geometry import project_points, rotation_angle_deg
@@ -84,6 +85,7 @@ def refine_classical(
     max_points: int,
     converge_deg: float,
     converge_rel: float,
+    contour_weight: float = 0.5,
     rng,
 ) -> RefineState:
     """Run up to ``iterations`` updates on ``state`` and measure the agreement at the end.
@@ -120,6 +122,14 @@ def refine_classical(
         if q_mask is not None:
             valid &= q_mask
         img_pts, obj_pts = correspondences_from_map(g, valid, max_points=max_points, rng=rng)
+        if contour_weight > 0:
+            # Silhouette correspondences constrain textureless objects, where flow has little to follow.
+            e, dirs = query_edges(q, q_mask)
+            c_img, c_obj = contour_correspondences(ref.mask, ref.geometry, e, dirs)
+            reps = int(np.ceil(contour_weight * max(len(img_pts), 1) / max(len(c_img), 1)))
+            if len(c_img):
+                img_pts = np.vstack([img_pts] + [c_img] * max(reps, 1))
+                obj_pts = np.vstack([obj_pts] + [c_obj] * max(reps, 1))
         res = solve_pnp(img_pts, obj_pts, crop.K, reproj_px=reproj_px, initial=pose, rng=rng)
         if not res.success:
             stop = True

@@ -1,0 +1,123 @@
+"""Detections for BOP targets: ground-truth boxes/masks, or a CNOS / BOP default-detections JSON."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..errors import DatasetError
+
+__all__ = ["Detection2D", "read_cnos_detections", "rle_to_mask", "gt_detections"]
+
+
+@dataclass(frozen=True)
+class Detection2D:
+    """A detection in one image.
+
+    obj_id : int; bbox : (4,) float64 [x, y, w, h] px; score : float;
+    mask : (H, W) bool or None; rle : the undecoded segmentation (decoded on demand) or None.
+    """
+
+    obj_id: int
+    bbox: np.ndarray
+    score: float = 1.0
+    mask: Optional[np.ndarray] = None
+    rle: Optional[dict] = None
+
+    def get_mask(self) -> Optional[np.ndarray]:
+        if self.mask is not None:
+            return self.mask
+        if self.rle is not None:
+            return rle_to_mask(self.rle)
+        return None
+
+
+def _decode_coco_string(s: str) -> list:
+    """Counts of COCO's compressed RLE string (LEB128-like, 5 bits a char, delta-coded after the 3rd)."""
+    counts, i = [], 0
+    while i < len(s):
+        x, k, more = 0, 0, True
+        while more:
+            c = ord(s[i]) - 48
+            x |= (c & 0x1F) << (5 * k)
+            more = bool(c & 0x20)
+            i += 1
+            k += 1
+            if not more and (c & 0x10):
+                x |= -1 << (5 * k)
+        if len(counts) > 2:
+            x += counts[-2]
+        counts.append(x)
+    return counts
+
+
+def rle_to_mask(rle: dict) -> np.ndarray:
+    """Decode a COCO RLE (``{"size": [h, w], "counts": list or str}``, column-major) to bool (h, w)."""
+    try:
+        h, w = (int(v) for v in rle["size"])
+        counts = rle["counts"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DatasetError(f"segmentation: expected an RLE dict with 'size' and 'counts', got {rle!r:.80}") from exc
+    if isinstance(counts, (bytes, str)):
+        counts = _decode_coco_string(counts.decode() if isinstance(counts, bytes) else counts)
+    flat = np.zeros(h * w, dtype=bool)
+    pos, val = 0, False
+    for c in counts:
+        if val:
+            flat[pos : pos + c] = True
+        pos += c
+        val = not val
+    if pos != h * w:
+        raise DatasetError(f"segmentation: RLE counts sum to {pos}, expected {h * w} for size {h}x{w}")
+    return flat.reshape(w, h).T
+
+
+def read_cnos_detections(path) -> dict:
+    """Detections of a CNOS / BOP default-detections JSON, grouped by (scene_id, im_id), best score first.
+
+    Each entry: ``scene_id, image_id, category_id (obj_id), bbox [x, y, w, h], score, segmentation`` (RLE, optional).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"detections: file not found: {path}")
+    try:
+        entries = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"detections: {path} is not valid JSON: {exc}") from exc
+    if not isinstance(entries, list):
+        raise DatasetError(f"detections: {path} must hold a list of detections")
+    out: dict = {}
+    for i, e in enumerate(entries):
+        try:
+            key = (int(e["scene_id"]), int(e["image_id"]))
+            det = Detection2D(int(e["category_id"]), np.asarray(e["bbox"], dtype=np.float64).reshape(4),
+                              float(e.get("score", 1.0)), None, e.get("segmentation"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DatasetError(f"detections[{i}] in {path}: needs scene_id, image_id, category_id, bbox [x,y,w,h]") from exc
+        out.setdefault(key, []).append(det)
+    for dets in out.values():
+        dets.sort(key=lambda d: -d.score)
+    return out
+
+
+def gt_detections(image, obj_id: int, count: int) -> list:
+    """The ``count`` most visible GT instances of ``obj_id`` in a :class:`~refpose_cv.bop.dataset.BopImage`,
+    as detections with box ``bbox_visib`` and the ``mask_visib`` mask (when the files exist)."""
+    inst = [g for g in image.gt if g.obj_id == obj_id]
+    inst.sort(key=lambda g: -(g.visib_fract if g.visib_fract is not None else 1.0))
+    out = []
+    for g in inst[:count]:
+        mask = None
+        if image.mask_visib_dir is not None and image.mask_visib_path(g.gt_id).is_file():
+            mask = image.load_mask_visib(g.gt_id)
+        if mask is not None and not mask.any():
+            continue  # fully occluded: nothing to estimate from
+        bbox = g.bbox_visib if g.bbox_visib is not None and g.bbox_visib[2] > 0 else None
+        if bbox is None and mask is None:
+            continue
+        out.append(Detection2D(obj_id, None if bbox is None else np.asarray(bbox, dtype=np.float64), 1.0, mask))
+    return out

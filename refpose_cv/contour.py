@@ -1,0 +1,92 @@
+"""Silhouette correspondences for refinement: the rendered contour matched to query edges.
+
+Optical flow has little to follow inside a textureless object; its outline is what remains.
+For points on the reference silhouette (whose 3D point is known from G_r), the nearest query
+edge along the silhouette normal with a compatible orientation gives a 2D target (the
+classical moving-edges search of model-based trackers). With a query mask, the mask's own
+boundary is the edge map.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import cv2
+import numpy as np
+
+__all__ = ["query_edges", "contour_correspondences"]
+
+
+def query_edges(gray_u8: np.ndarray, mask: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
+    """Edge map (S, S) bool and unit gradient directions (S, S, 2) float32 of the query crop.
+
+    With a mask the edges are the mask's boundary; otherwise Canny edges of the image.
+    """
+    if mask is not None:
+        m = mask.astype(np.uint8)
+        edges = (m ^ cv2.erode(m, np.ones((3, 3), np.uint8))).astype(bool)
+        src = cv2.GaussianBlur(m.astype(np.float32), (0, 0), 1.5)
+    else:
+        src = cv2.GaussianBlur(gray_u8, (0, 0), 1.2)
+        edges = cv2.Canny(src, 30, 80, L2gradient=True) > 0
+        src = src.astype(np.float32)
+    gx = cv2.Sobel(src, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(src, cv2.CV_32F, 0, 1, ksize=3)
+    n = np.sqrt(gx * gx + gy * gy) + 1e-9
+    return edges, np.stack([gx / n, gy / n], axis=-1)
+
+
+def contour_correspondences(
+    ref_mask: np.ndarray,
+    ref_geometry: np.ndarray,
+    edges: np.ndarray,
+    edge_dirs: np.ndarray,
+    *,
+    search_px: int = 12,
+    step: int = 2,
+    min_cos: float = 0.8,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Match the reference silhouette to query edges along its normals.
+
+    Parameters
+    ----------
+    ref_mask : (S, S) bool reference silhouette; ref_geometry : (S, S, 3) float32 mm, its G.
+    edges : (S, S) bool query edges; edge_dirs : (S, S, 2) float32 unit gradient directions.
+    search_px : half-length of the search along the normal, pixels.
+    step : keep every ``step``-th contour pixel.
+    min_cos : |cos| between the silhouette normal and the edge's gradient for a compatible edge.
+
+    Returns
+    -------
+    (image_points (n, 2) float64 px, object_points (n, 3) float64 mm).
+    """
+    m = ref_mask.astype(np.uint8)
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return np.zeros((0, 2)), np.zeros((0, 3))
+    pts = np.concatenate([c.reshape(-1, 2) for c in contours])[::step]  # (n, 2) u, v inside the mask
+    blur = cv2.GaussianBlur(m.astype(np.float32), (0, 0), 2.0)
+    gx = cv2.Sobel(blur, cv2.CV_32F, 1, 0, ksize=3)[pts[:, 1], pts[:, 0]]
+    gy = cv2.Sobel(blur, cv2.CV_32F, 0, 1, ksize=3)[pts[:, 1], pts[:, 0]]
+    norm = np.sqrt(gx * gx + gy * gy)
+    keep = norm > 1e-6
+    pts, normal = pts[keep], -np.stack([gx[keep], gy[keep]], 1) / norm[keep, None]  # outward normal
+    if len(pts) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3))
+    offsets = np.arange(-search_px, search_px + 1)
+    order = np.argsort(np.abs(offsets), kind="stable")  # nearest first
+    offsets = offsets[order]
+    s = edges.shape[0]
+    cand = pts[:, None, :] + offsets[None, :, None] * normal[:, None, :]  # (n, L, 2)
+    ui = np.clip(np.rint(cand[..., 0]).astype(int), 0, s - 1)
+    vi = np.clip(np.rint(cand[..., 1]).astype(int), 0, s - 1)
+    inside = (cand[..., 0] >= 0) & (cand[..., 0] < s) & (cand[..., 1] >= 0) & (cand[..., 1] < s)
+    dirs = edge_dirs[vi, ui]  # (n, L, 2)
+    compatible = np.abs((dirs * normal[:, None, :]).sum(-1)) >= min_cos
+    hit = edges[vi, ui] & inside & compatible
+    has = hit.any(axis=1)
+    first = np.argmax(hit, axis=1)
+    idx = np.nonzero(has)[0]
+    target = cand[idx, first[idx]]
+    obj = ref_geometry[pts[idx, 1], pts[idx, 0]].astype(np.float64)
+    return target.astype(np.float64), obj
