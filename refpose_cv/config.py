@@ -35,11 +35,15 @@ class EstimatorConfig:
     selector: Literal["classical", "onnx"] = "classical"
     """Template selector: the classical score or the learned ONNX classifier."""
     flow_preset: Literal["ultrafast", "fast", "medium"] = "medium"
-    """DIS optical-flow preset."""
+    """DIS optical-flow preset of the final refinement."""
+    hypothesis_flow_preset: Literal["ultrafast", "fast", "medium"] = "fast"
+    """DIS preset while warping templates and refining the competing hypotheses (cheaper)."""
     fb_threshold_px: float = 2.0
     """Forward-backward consistency threshold of the flow, crop pixels."""
     pnp_reproj_px: float = 3.0
     """RANSAC inlier threshold of PnP, crop pixels."""
+    contour_weight: float = 1.0
+    """Silhouette correspondences in refinement, as a share of the flow correspondences (0 disables)."""
     max_pnp_points: int = 1500
     """Correspondences sampled for each PnP."""
     hypothesis_separation_deg: float = 25.0
@@ -64,8 +68,9 @@ class EstimatorConfig:
             raise InputError("crop_enlarge / refine_enlarge: expected >= 1")
         if self.selector not in ("classical", "onnx"):
             raise InputError(f"selector: expected 'classical' or 'onnx', got {self.selector!r}")
-        if self.flow_preset not in ("ultrafast", "fast", "medium"):
-            raise InputError(f"flow_preset: expected ultrafast|fast|medium, got {self.flow_preset!r}")
+        for name in ("flow_preset", "hypothesis_flow_preset"):
+            if getattr(self, name) not in ("ultrafast", "fast", "medium"):
+                raise InputError(f"{name}: expected ultrafast|fast|medium, got {getattr(self, name)!r}")
 
     def with_(self, **changes) -> "EstimatorConfig":
         """A copy with some fields changed (unknown names raise)."""

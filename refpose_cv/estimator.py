@@ -127,6 +127,7 @@ class PoseEstimator:
         self._renderer = renderer or Renderer()
         self._selector = make_selector(config.selector)
         self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
+        self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=config.fb_threshold_px)
 
     @classmethod
     def from_bop_models(cls, models_dir, **kwargs) -> "PoseEstimator":
@@ -245,7 +246,7 @@ class PoseEstimator:
         t0 = time.perf_counter()
         starts = []
         for group in groups:
-            co = coarse_pose(q_rgb, q_mask, crop.K, group, bank, mesh, self._renderer, self._flow,
+            co = coarse_pose(q_rgb, q_mask, crop.K, group, bank, mesh, self._renderer, self._flow_fast,
                              reproj_px=c.pnp_reproj_px, max_points=c.max_pnp_points, rng=rng)
             pose0 = co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, crop.K)
             starts.append(pose0)
@@ -253,10 +254,12 @@ class PoseEstimator:
 
         t0 = time.perf_counter()
         refine_kw = dict(size=c.crop_size, enlarge=c.refine_enlarge, reproj_px=c.pnp_reproj_px,
-                         max_points=c.max_pnp_points, converge_deg=c.converge_deg, converge_rel=c.converge_rel, rng=rng)
+                         max_points=c.max_pnp_points, converge_deg=c.converge_deg, converge_rel=c.converge_rel,
+                         contour_weight=c.contour_weight, rng=rng)
         # Every hypothesis gets a few iterations; the best by render-and-compare gets the rest of M.
         first = min(c.hypothesis_iterations, c.refine_iterations) if len(starts) > 1 else c.refine_iterations
-        states = [refine_classical(image, K, mask, RefineState(p), mesh, self._renderer, self._flow,
+        flow = self._flow_fast if len(starts) > 1 else self._flow
+        states = [refine_classical(image, K, mask, RefineState(p), mesh, self._renderer, flow,
                                    iterations=first, **refine_kw) for p in starts]
         best_i = int(np.argmax([s.agreement for s in states]))
         best = states[best_i]

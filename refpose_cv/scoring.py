@@ -32,6 +32,7 @@ def render_compare_score(
     query_mask: Optional[np.ndarray] = None,
     *,
     sigma_px: float = 2.0,
+    w_appearance: float = 1.0,
 ) -> float:
     """Score in [0, 1] (1: every rendered edge sits on a query edge of the same orientation).
 
@@ -42,6 +43,7 @@ def render_compare_score(
     render_mask : (S, S) bool silhouette of the render.
     query_mask : (S, S) bool visible mask of the query, optional.
     sigma_px : tolerance of the edge distance, pixels.
+    w_appearance : weight of the intensity correlation inside the silhouette.
     """
     if not render_mask.any():
         return 0.0
@@ -63,6 +65,18 @@ def render_compare_score(
     # Orientation agreement up to sign (dark-on-bright vs bright-on-dark both count).
     align = np.abs(np.cos(o_near - o_r[ry, rx]))
     score = float(np.mean(np.exp(-0.5 * (d / sigma_px) ** 2) * align))
+    if w_appearance > 0:
+        # Appearance inside the silhouette separates poses whose outlines coincide (symmetric shapes, textured faces).
+        inner = cv2.erode(render_mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        if query_mask is not None:
+            inner &= query_mask
+        if inner.sum() > 50:
+            a = query_gray[inner].astype(np.float32)
+            b = render_gray[inner].astype(np.float32)
+            a -= a.mean()
+            b -= b.mean()
+            ncc = float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum() + 1e-6))
+            score = (score + w_appearance * max(ncc, 0.0)) / (1.0 + w_appearance)
     if query_mask is not None:
         inter = float((query_mask & render_mask).sum())
         union = float((query_mask | render_mask).sum())
