@@ -107,7 +107,7 @@ def validate_K(K, *, name: str = "K", image_size: tuple[int, int] | None = None)
         raise CameraError(f"{name}: last row must be (0, 0, 1), got {K[2].tolist()}")
     if image_size is not None:
         h, w = image_size
-        if not (-w <= K[0, 2] <= 2 * w and -h <= K[1, 2] <= 2 * h):
+        if not (-0.25 * w <= K[0, 2] <= 1.25 * w and -0.25 * h <= K[1, 2] <= 1.25 * h):
             raise CameraError(
                 f"{name}: principal point ({K[0, 2]:g}, {K[1, 2]:g}) is far outside the {w}x{h} image; "
                 "is K given for another resolution?"
