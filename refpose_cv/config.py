@@ -42,8 +42,14 @@ class EstimatorConfig:
     """Forward-backward consistency threshold of the flow, crop pixels."""
     pnp_reproj_px: float = 3.0
     """RANSAC inlier threshold of PnP, crop pixels."""
-    contour_weight: float = 1.0
-    """Silhouette correspondences in refinement, as a share of the flow correspondences (0 disables)."""
+    contour_weight: float = 5.0
+    """Silhouette correspondences in refinement, as a multiple of the flow correspondences, when the
+    query's mask is known (its boundary is then reliable; 0 disables)."""
+    contour_weight_box: float = 1.0
+    """The same when only a box is known (the silhouette is then sought among the query's edges)."""
+    reference_background: Literal["auto", "query", "mean", "black"] = "auto"
+    """What the rendered reference is pasted on before flow (see refine._reference_on_background);
+    "auto": the query's mean colour with a mask, the query itself with a box only."""
     max_pnp_points: int = 1500
     """Correspondences sampled for each PnP."""
     hypothesis_separation_deg: float = 25.0

@@ -255,7 +255,9 @@ class PoseEstimator:
         t0 = time.perf_counter()
         refine_kw = dict(size=c.crop_size, enlarge=c.refine_enlarge, reproj_px=c.pnp_reproj_px,
                          max_points=c.max_pnp_points, converge_deg=c.converge_deg, converge_rel=c.converge_rel,
-                         contour_weight=c.contour_weight, rng=rng)
+                         contour_weight=c.contour_weight if mask is not None else c.contour_weight_box,
+                         background=c.reference_background if c.reference_background != "auto"
+                         else ("mean" if mask is not None else "query"), rng=rng)
         # Every hypothesis gets a few iterations; the best by render-and-compare gets the rest of M.
         first = min(c.hypothesis_iterations, c.refine_iterations) if len(starts) > 1 else c.refine_iterations
         flow = self._flow_fast if len(starts) > 1 else self._flow

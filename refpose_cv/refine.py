@@ -69,6 +69,24 @@ def _textured(gray_u8: np.ndarray, mask: np.ndarray, *, keep: float = 0.5) -> np
     return mask & (ev >= thr)
 
 
+def _reference_on_background(ref_rgb, ref_mask, query_rgb, background: str) -> np.ndarray:
+    """The rendered reference over a background, so that its rim shows contrast like the query's.
+
+    ``"query"``: the query crop itself (same clutter at the rim, but flow near the rim then prefers
+    zero motion); ``"mean"``: the query's mean colour around the object (rim contrast without
+    texture to lock onto); ``"black"``: the renderer's own background.
+    """
+    if background == "black":
+        return ref_rgb
+    if background == "mean":
+        ring = cv2.dilate(ref_mask.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool) & ~ref_mask
+        fill = query_rgb[ring].mean(axis=0) if ring.any() else query_rgb.reshape(-1, 3).mean(axis=0)
+        bg = np.broadcast_to(fill.astype(np.uint8), query_rgb.shape)
+    else:
+        bg = query_rgb
+    return np.where(ref_mask[..., None], ref_rgb, bg)
+
+
 def refine_classical(
     image_bgr: np.ndarray,
     K: np.ndarray,
@@ -86,6 +104,7 @@ def refine_classical(
     converge_deg: float,
     converge_rel: float,
     contour_weight: float = 0.5,
+    background: str = "query",
     rng,
 ) -> RefineState:
     """Run up to ``iterations`` updates on ``state`` and measure the agreement at the end.
@@ -112,9 +131,7 @@ def refine_classical(
             # The last pass only measures how well the render at the final pose explains the query.
             agreement = render_compare_score(q, local_normalize(to_gray(ref.rgb)), ref.mask, q_mask)
             break
-        # The reference is pasted over the query's own background: the silhouette then shows the
-        # same kind of contrast in both images and flow near the rim stays meaningful.
-        r = local_normalize(to_gray(np.where(ref.mask[..., None], ref.rgb, q_rgb)))
+        r = local_normalize(to_gray(_reference_on_background(ref.rgb, ref.mask, q_rgb, background)))
         f, ok = flow.flow_checked(q, r)
         # Pixels on the rim and in flat regions carry unreliable flow: keep the inner, textured ones.
         inner = cv2.erode(ref.mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
