@@ -17,8 +17,10 @@ invariant, so this peer
 * takes the pose from the best match: the template's rotation, corrected for the object being off
   the optical axis, and the translation along the ray through the matched object centre, at the
   distance ``d * f_query / (f_template * s)`` (``s`` = matched size / template size);
-* optionally refines the match's 2D offset and scale (LINE-2D reports positions on a 5 px grid) by
-  chamfer alignment of the winning template's 63 features to the query's edges.
+* refines (``refine``) the match's 2D offset and scale, which LINE-2D reports on a 5 px grid and from a
+  discrete set, by chamfer alignment of the winning template's 63 features to the query's edges (the
+  mask's outline, else Canny edges), then of the whole contour of the mesh rendered at the estimate
+  (true perspective); the rotation is the template's throughout.
 
 Frames and units follow :mod:`refpose_cv.geometry`: ``cam_from_obj``, mm, OpenCV camera.
 """
@@ -26,11 +28,10 @@ Frames and units follow :mod:`refpose_cv.geometry`: ``cam_from_obj``, mm, OpenCV
 from __future__ import annotations
 
 import logging
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Union
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -44,14 +45,14 @@ from ..render import Renderer
 from ..templates import TEMPLATE_LIGHT
 from ..viewpoints import template_poses
 
-__all__ = ["Line2DConfig", "Line2DTemplates", "Line2DEstimator", "build_line2d_templates"]
+__all__ = ["Line2DConfig", "Line2DTemplates", "Line2DEstimator", "build_line2d_templates", "pose_from_match"]
 
 log = logging.getLogger(__name__)
 
-MeshLike = Union[Mesh, str, os.PathLike]
-
-# LINE-2D's image sizes must be divisible by T at every pyramid level (T = 5 at full, 8 at half
-# resolution), else OpenCV crashes; and a match at full resolution needs 8 * T = 40 px of border.
+# Query images for LINE-2D's match() must be multiples of 160 px on a side (T = 5 at full and 8 at half
+# resolution, and an even number of T-cells at half resolution): other sizes crash OpenCV (segmentation
+# fault, seen with opencv-contrib 5.1 at 240 and 400 px). A match at full resolution needs 8 * T = 40 px
+# of border around the template.
 _SIZE_MULTIPLE = 160
 _BORDER_PX = 40
 
@@ -74,7 +75,7 @@ class Line2DConfig:
     """Side of the square query region matched (a multiple of 80, at least template_px + 2 * 40 + 16)."""
     scales: tuple = (0.9, 1.0, 1.15, 1.3)
     """Factors g: the query is matched with the box's longest side at template_px / g."""
-    thresholds: tuple = (90.0, 80.0, 65.0, 50.0)
+    thresholds: tuple = (90.0, 80.0, 65.0, 50.0, 35.0)
     """LINE-2D similarity thresholds, percent, tried in turn until one gives a match at some scale (a high
     threshold first prunes LINE-2D's candidates early, which is faster and, on clutter, more selective)."""
     use_mask: bool = True
@@ -85,6 +86,8 @@ class Line2DConfig:
     """Offsets searched by the refinement, +- pixels of the query region."""
     refine_scale: float = 0.08
     """Relative scale change searched by the refinement, +-."""
+    render_refine_iterations: int = 2
+    """Then align the contour of the mesh rendered at the estimate (full contour, true perspective) this many times."""
     chamfer_cap_px: float = 6.0
     """Distances to the nearest query edge are capped here (robust chamfer)."""
 
@@ -125,7 +128,7 @@ class Line2DTemplates:
     box : (T, 4) int, LINE-2D's feature box [x, y, w, h] of each template in its image (a match's x, y
         is where this box's top-left lands in the query).
     features : list of (F, 2) float64, each template's full-resolution features relative to its box.
-    distance : float, mm; the templates' camera distance to the object centre (3 diameters).
+    distance : float, mm; the templates' camera distance to the object centre (``distance_diameters`` x diameter).
     build_seconds : float.
     """
 
@@ -316,6 +319,29 @@ def _refine_offset(dist: np.ndarray, pts: np.ndarray, center: np.ndarray, *, shi
     return shift, scale
 
 
+def _render_refine(renderer: Renderer, mesh: Mesh, pose: np.ndarray, crop: Crop, dist: np.ndarray, *,
+                   shift_px: int, rel_scale: float, cap: float, max_points: int = 400) -> np.ndarray:
+    """One chamfer alignment of the contour of ``mesh`` rendered at ``pose`` (4, 4) in the crop to the query's
+    edge distance map ``dist``: a 2D shift of the object's centre and a scale (1 / distance); the rotation
+    follows the ray through the centre. Returns the updated ``cam_from_obj``."""
+    size = crop.size
+    out = renderer.render(mesh, pose, crop.K, (size, size), color=False)
+    m8 = out.mask.astype(np.uint8)
+    ys, xs = np.nonzero(m8 - cv2.erode(m8, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT))
+    if len(xs) < 8:
+        return pose
+    pts = np.stack([xs, ys], 1).astype(np.float64)[:: max(1, len(xs) // max_points)]
+    X = pose[:3, :3] @ mesh.center + pose[:3, 3]
+    uvw = crop.K @ X
+    center = uvw[:2] / uvw[2]
+    shift, scale = _refine_offset(dist, pts, center, shift_px=shift_px, rel_scale=rel_scale, cap=cap)
+    ray_old = X / np.linalg.norm(X)
+    ray = np.linalg.solve(crop.K, np.array([center[0] + shift[0], center[1] + shift[1], 1.0]))
+    ray /= np.linalg.norm(ray)
+    R = _ray_rotation(ray) @ _ray_rotation(ray_old).T @ pose[:3, :3]
+    return make_pose(R, np.linalg.norm(X) / scale * ray - R @ mesh.center)
+
+
 class Line2DEstimator:
     """LINE-2D (OpenCV contrib ``cv2.linemod``) pose estimator with :class:`~refpose_cv.PoseEstimator`'s interface.
 
@@ -480,6 +506,7 @@ class Line2DEstimator:
         scale = 1.0
 
         t0 = time.perf_counter()
+        unrefined = pose_from_match(tpl, tid, center, 1.0, crop.K, mesh.center)
         if c.refine:
             dist = _query_edges(region, rmask)
             if np.isfinite(dist).any():
@@ -487,10 +514,14 @@ class Line2DEstimator:
                                                  rel_scale=c.refine_scale, cap=c.chamfer_cap_px)
                 center = center + shift
         pose = pose_from_match(tpl, tid, center, scale, crop.K, mesh.center)
+        if c.refine and c.render_refine_iterations and np.isfinite(dist).any():
+            for it in range(c.render_refine_iterations):
+                pose = _render_refine(self._renderer, mesh, pose, crop, dist, shift_px=2 if it else c.refine_shift_px,
+                                      rel_scale=c.refine_scale / (2 if it else 1), cap=c.chamfer_cap_px)
         timings["refinement"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
         if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
             return PoseResult(False, "LINE-2D: the match gave no valid pose", timings=timings, obj_id=key)
         rvec, tvec = rvec_tvec_from_pose(pose)
         return PoseResult(True, "", pose[:3, :3].copy(), pose[:3, 3].copy(), rvec, tvec, pose,
-                          float(match.similarity) / 100.0, timings, key, pose.copy())
+                          float(match.similarity) / 100.0, timings, key, unrefined)

@@ -1,0 +1,612 @@
+"""The benchmark behind ``refpose bench``: RefPose variants against the LINE-2D peer on one synthetic BOP set.
+
+What it does, in order:
+
+1. Makes (or reuses) a synthetic BOP dataset with :mod:`refpose_cv.synth` from meshes the pipeline was not
+   tuned on: pybullet_data's everyday objects and its ``random_urdfs`` shapes numbered 500 and above (only
+   when pybullet is installed), plus procedural shapes; one fixed seed.
+2. Runs :func:`~refpose_cv.bop.run.run_bop_estimation` once per variant, each in a fresh Python process so
+   that its peak resident memory (``ru_maxrss``) is the variant's own, all on the same targets with
+   ground-truth detections (``bbox_visib`` and ``mask_visib``). Each variant gets an empty template cache,
+   so template building is paid, and timed, by every variant alike.
+3. Scores each results CSV with :func:`~refpose_cv.bop.evaluate.evaluate_bop19` (AR, AR_VSD, AR_MSSD,
+   AR_MSPD) and draws a montage of its best and worst cases (estimate and ground-truth contours).
+4. Writes one table, ``bench.md`` and ``bench.json``, beside the variants' folders.
+
+Seconds per object are means over the successful estimates of each stage reported in
+:attr:`~refpose_cv.estimator.PoseResult.timings` (``templates`` includes the first-use build, amortised).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Literal, Optional, Sequence
+
+import numpy as np
+
+from .errors import DatasetError, InputError, RefPoseError
+
+__all__ = [
+    "BenchError",
+    "BenchVariant",
+    "BenchDatasetSpec",
+    "VariantResult",
+    "BenchReport",
+    "available_variants",
+    "make_bench_dataset",
+    "run_benchmark",
+    "TABLE_COLUMNS",
+    "STAGES",
+    "DEFAULT_VARIANTS",
+    "QUICK_VARIANTS",
+]
+
+log = logging.getLogger(__name__)
+
+STAGES = ("templates", "selection", "warping_pnp", "refinement", "total")
+TABLE_COLUMNS = ("variant", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", *(f"{s} s/obj" for s in STAGES), "peak RSS MiB")
+DEFAULT_VARIANTS = ("classical-h4-m5", "classical-h1-m5", "classical-h4-m0", "classical-h1-m0", "onnx-h4-m5", "line2d")
+QUICK_VARIANTS = ("classical-h1-m0", "line2d")
+_DATASET_INFO = "bench_dataset.json"
+
+
+class BenchError(RefPoseError, RuntimeError):
+    """A benchmark variant's worker process failed (the message holds the end of its log)."""
+
+
+@dataclass(frozen=True)
+class BenchVariant:
+    """One estimator configuration of the benchmark."""
+
+    name: str
+    """Short name, the table's first column."""
+    kind: Literal["refpose", "line2d"]
+    """``refpose``: :class:`~refpose_cv.PoseEstimator`; ``line2d``: :class:`~refpose_cv.peers.Line2DEstimator`."""
+    params: tuple = ()
+    """(field, value) pairs of the configuration (EstimatorConfig or Line2DConfig) that differ from the defaults."""
+    description: str = ""
+
+    def config(self, **overrides):
+        """The estimator configuration, with ``overrides`` (e.g. ``n_templates``) applied last."""
+        changes = dict(self.params, **overrides)
+        if self.kind == "line2d":
+            from .peers import Line2DConfig
+
+            return Line2DConfig(**changes)
+        from .config import EstimatorConfig
+
+        return EstimatorConfig().with_(**changes)
+
+
+def _onnx_model_available() -> bool:
+    try:
+        from models_onnx import model_path
+    except ImportError:
+        return False
+    return model_path("template_classifier.onnx").is_file()
+
+
+def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
+    """Variants by name: the classical selector with 1 or 4 hypotheses and M = 0 or 5 refinement iterations,
+    the ONNX selector (default settings; only when ``models_onnx/template_classifier.onnx`` exists, or when
+    ``include_onnx`` is True), and the LINE-2D peer."""
+    out = {}
+    for h in (4, 1):
+        for m in (5, 0):
+            name = f"classical-h{h}-m{m}"
+            default = " (the default)" if (h, m) == (4, 5) else ""
+            hyp = "hypothesis" if h == 1 else "hypotheses"
+            out[name] = BenchVariant(name, "refpose", (("selector", "classical"), ("hypotheses", h),
+                                                       ("refine_iterations", m)),
+                                     f"RefPose, classical selector, {h} {hyp}, M={m}{default}")
+    if include_onnx or (include_onnx is None and _onnx_model_available()):
+        out["onnx-h4-m5"] = BenchVariant("onnx-h4-m5", "refpose", (("selector", "onnx"), ("hypotheses", 4),
+                                                                    ("refine_iterations", 5)),
+                                         "RefPose, ONNX template classifier, 4 hypotheses, M=5")
+    out["line2d"] = BenchVariant("line2d", "line2d", (), "LINE-2D peer (cv2.linemod.getDefaultLINE): N views x "
+                                                         "in-plane steps (default 128 x 30), 4 scales, mask; "
+                                                         "contour-chamfer refinement of offset and scale")
+    return out
+
+
+# -- the dataset ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BenchDatasetSpec:
+    """The synthetic dataset the benchmark makes."""
+
+    images: int = 50
+    """Images (one scene folder)."""
+    objects: int = 6
+    """Objects: a third procedural, the rest pybullet_data meshes (half everyday objects, half random_urdfs
+    numbered >= 500); all procedural when pybullet is not installed."""
+    objects_per_image: int = 3
+    seed: int = 50
+    width: int = 640
+    height: int = 480
+    pybullet: bool = True
+    """Use pybullet_data meshes when pybullet is installed."""
+    min_random_urdf: int = 500
+    """Lowest ``random_urdfs`` number drawn (the lower ones may have been looked at during development)."""
+
+    def __post_init__(self):
+        for name in ("images", "objects", "objects_per_image"):
+            if int(getattr(self, name)) < 1:
+                raise InputError(f"{name}: expected a positive integer, got {getattr(self, name)!r}")
+
+
+def _bench_objects(spec: BenchDatasetSpec, rng) -> tuple:
+    """(SynthObjects, their source names) for ``spec``."""
+    from .synth import load_mesh_objects, procedural_objects, pybullet_mesh_paths
+    from .synth.sources import PYBULLET_OBJECTS
+
+    pyb_rng, proc_rng = rng.spawn(2)
+    paths = []
+    if spec.pybullet:
+        try:
+            every = pybullet_mesh_paths("objects")
+            shapes = [p for p in pybullet_mesh_paths("random_urdfs")
+                      if os.path.basename(os.path.dirname(p)).isdigit()
+                      and int(os.path.basename(os.path.dirname(p))) >= spec.min_random_urdf]
+        except InputError as exc:
+            log.warning("bench dataset: %s; procedural objects only", exc)
+            every, shapes = [], []
+        n_pyb = spec.objects - spec.objects // 3 if (every or shapes) else 0
+        n_every = min(len(every), n_pyb // 2)
+        n_shapes = min(len(shapes), n_pyb - n_every)
+        paths = [every[i] for i in pyb_rng.permutation(len(every))[:n_every]]
+        paths += [shapes[i] for i in pyb_rng.permutation(len(shapes))[:n_shapes]]
+    objects = load_mesh_objects(paths, units="m", diameter_range=(60.0, 250.0), rng=pyb_rng,
+                                argname="pybullet") if paths else []
+    names = []
+    for p in paths:
+        rel = next((e for e in PYBULLET_OBJECTS if p.endswith(e)), None)
+        names.append(f"pybullet:{rel}" if rel else f"pybullet:random_urdfs/{os.path.basename(p)}")
+    n_proc = spec.objects - len(objects)
+    procs = procedural_objects(n_proc, proc_rng, diameter_range=(60.0, 250.0))
+    names += [o.source or f"procedural:{o.mesh.name}" for o in procs]
+    return objects + procs, names
+
+
+def make_bench_dataset(out_dir, spec: BenchDatasetSpec = BenchDatasetSpec(), *, overwrite: bool = False) -> dict:
+    """Generate the benchmark's synthetic BOP dataset in ``out_dir`` (or keep the one already there, if it
+    was made with the same ``spec``); returns its description (spec, object sources, counts).
+
+    Parameters
+    ----------
+    out_dir : folder of the dataset (``camera.json``, ``models/``, ``test/000000/``).
+    spec : BenchDatasetSpec.
+    overwrite : regenerate even when a dataset of the same spec is there.
+    """
+    from .atomic import write_json_atomic
+    from .synth import SynthConfig, generate_dataset
+
+    out_dir = Path(out_dir)
+    info_path = out_dir / _DATASET_INFO
+    if info_path.is_file() and not overwrite:
+        try:
+            info = json.loads(info_path.read_text())
+            if info.get("spec") == asdict(spec):
+                log.info("bench: reusing the dataset in %s", out_dir)
+                return info
+        except ValueError:
+            pass
+    rng = np.random.default_rng(spec.seed)
+    obj_rng, gen_rng = rng.spawn(2)
+    objects, names = _bench_objects(spec, obj_rng)
+    config = SynthConfig(width=spec.width, height=spec.height, n_scenes=1, images_per_scene=spec.images,
+                         objects_per_image=min(spec.objects_per_image, len(objects)))
+    summary = generate_dataset(out_dir, objects, config, gen_rng, overwrite=True)
+    info = {"spec": asdict(spec), "objects": {str(i + 1): n for i, n in enumerate(names)},
+            "n_images": summary.n_images, "n_instances": summary.n_instances, "n_targets": summary.n_targets,
+            "seconds": summary.seconds}
+    write_json_atomic(info_path, info)
+    return info
+
+
+# -- one variant, in its own process ------------------------------------------------------------------------
+def _peak_rss_mib() -> float:
+    import resource
+
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return rss / 2**20 if sys.platform == "darwin" else rss / 1024.0  # bytes on macOS, KiB on Linux
+
+
+def _worker(spec_path: str) -> int:
+    """Body of the variant process: estimate every target, write ``run.json`` beside the CSV."""
+    import functools
+
+    from .atomic import write_json_atomic
+    from .bop.run import run_bop_estimation
+
+    spec = json.loads(Path(spec_path).read_text())
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    variant = BenchVariant(spec["name"], spec["kind"], tuple(tuple(p) for p in spec["params"]))
+    config = variant.config(**spec["overrides"])
+    if variant.kind == "line2d":
+        from .peers import Line2DEstimator as Estimator
+    else:
+        from .estimator import PoseEstimator as Estimator
+    factory = functools.partial(Estimator.from_bop_models, config=config, cache_dir=spec["cache_dir"])
+    t0 = time.perf_counter()
+    report = run_bop_estimation(spec["dataset"], spec["csv"], estimator_factory=factory,
+                                max_images=spec["max_images"], progress=False)
+    write_json_atomic(Path(spec["csv"]).with_name("run.json"), {
+        "wall_s": time.perf_counter() - t0, "peak_rss_mib": _peak_rss_mib(), "n_images": report.n_images,
+        "n_targets": report.n_targets, "n_estimates": len(report.estimates), "failures": report.failures,
+        "stage_seconds_per_object": report.stage_means(), "per_object_timings": report.timings,
+        "config": asdict(config)})
+    return 0
+
+
+def _run_variant_process(variant: BenchVariant, dataset_dir: Path, folder: Path, *, max_images, overrides: dict) -> dict:
+    folder.mkdir(parents=True, exist_ok=True)
+    cache = folder / "template_cache"
+    shutil.rmtree(cache, ignore_errors=True)  # every variant builds its templates, and is timed doing it
+    spec = {"name": variant.name, "kind": variant.kind, "params": [list(p) for p in variant.params],
+            "overrides": overrides, "dataset": str(dataset_dir), "csv": str(folder / "results.csv"),
+            "cache_dir": str(cache), "max_images": max_images}
+    spec_path = folder / "spec.json"
+    spec_path.write_text(json.dumps(spec, indent=2))
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[1])  # so the worker imports this very checkout
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    log_path = folder / "worker.log"
+    with open(log_path, "w") as fh:
+        proc = subprocess.run([sys.executable, "-m", "refpose_cv.bench", "--worker", str(spec_path)],
+                              stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=root)
+    shutil.rmtree(cache, ignore_errors=True)
+    if proc.returncode != 0:
+        tail = log_path.read_text(errors="replace")[-2000:]
+        raise BenchError(f"variant {variant.name}: worker exited with {proc.returncode}; end of {log_path}:\n{tail}")
+    return json.loads((folder / "run.json").read_text())
+
+
+# -- scoring and pictures -------------------------------------------------------------------------------------
+@dataclass
+class VariantResult:
+    """What one variant scored and cost.
+
+    scores : dict of :meth:`~refpose_cv.bop.evaluate.Bop19Scores.to_dict`.
+    stage_seconds : dict stage -> mean seconds per object.
+    peak_rss_mib : float, the variant process's peak resident memory, MiB.
+    """
+
+    variant: BenchVariant
+    scores: dict
+    stage_seconds: dict
+    peak_rss_mib: float
+    wall_s: float
+    n_estimates: int
+    n_failures: int
+    folder: str
+    montage: Optional[str] = None
+    config: dict = field(default_factory=dict)
+    build_s_per_object: Optional[float] = None
+    """Template time summed over the estimates, divided by the number of objects: about one build each."""
+
+    def row(self) -> dict:
+        """The table row, keyed by :data:`TABLE_COLUMNS`."""
+        s = self.scores
+        r = {"variant": self.variant.name, "AR": s["AR"], "AR_VSD": s["AR_VSD"], "AR_MSSD": s["AR_MSSD"],
+             "AR_MSPD": s["AR_MSPD"]}
+        for st in STAGES:
+            r[f"{st} s/obj"] = self.stage_seconds.get(st)
+        r["peak RSS MiB"] = self.peak_rss_mib
+        return r
+
+
+def _selected_targets(ds, max_images: Optional[int]) -> tuple:
+    """The targets of the images ``run_bop_estimation`` estimates (its first ``max_images`` in sorted order)."""
+    from .bop.dataset import targets_from_gt
+
+    targets = ds.load_targets() if ds.targets_path.is_file() else targets_from_gt(ds)
+    keys = sorted({(t.scene_id, t.im_id) for t in targets})
+    if max_images is not None:
+        keys = keys[:max_images]
+    keep = set(keys)
+    return tuple(t for t in targets if (t.scene_id, t.im_id) in keep)
+
+
+def _case_errors(ds, estimates, targets, *, n_points: int = 1000) -> list:
+    """One case per target GT instance: (MSSD / diameter or inf, scene_id, im_id, obj_id, gt, estimate or None),
+    the estimate being the target's best-scored estimate closest to that instance."""
+    from .bop.pose_error import mssd
+    from .bop.symmetry import get_symmetry_transformations
+    from .mesh import load_mesh
+
+    by_target: dict = {}
+    for e in estimates:
+        by_target.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(e)
+    pts, syms, cases, scenes = {}, {}, [], {}
+    rng = np.random.default_rng(0)
+    for t in targets:
+        if t.scene_id not in scenes:
+            scenes.clear()
+            scenes[t.scene_id] = ds.load_scene(t.scene_id)
+        im = scenes[t.scene_id].images[t.im_id]
+        if t.obj_id not in pts:
+            v = load_mesh(ds.model_path(t.obj_id, for_eval=True)).vertices.astype(np.float64)
+            pts[t.obj_id] = v[rng.choice(len(v), min(n_points, len(v)), replace=False)]
+            syms[t.obj_id] = get_symmetry_transformations(ds.models_info[t.obj_id], 0.05)
+        diameter = ds.models_info[t.obj_id].diameter
+        gts = sorted([g for g in im.gt if g.obj_id == t.obj_id], key=lambda g: -(g.visib_fract or 0.0))
+        ests = sorted(by_target.get((t.scene_id, t.im_id, t.obj_id), []), key=lambda e: -e.score)[: t.inst_count]
+        for g in gts[: t.inst_count]:
+            errs = [mssd(e.R, e.t, g.R, g.t, pts[t.obj_id], syms[t.obj_id]) / diameter for e in ests]
+            k = int(np.argmin(errs)) if errs else -1
+            cases.append((errs[k] if errs else np.inf, t.scene_id, t.im_id, t.obj_id, g, ests[k] if errs else None))
+    return cases
+
+
+def _tile(ds, renderer, case, meshes: dict, scenes: dict) -> np.ndarray:
+    """The image around one case with its estimated (green) and ground-truth (blue) contours."""
+    from .geometry import make_pose
+    from .mesh import load_mesh
+    from .viz import overlay
+
+    err, scene_id, im_id, obj_id, g, est = case
+    if scene_id not in scenes:
+        scenes.clear()
+        scenes[scene_id] = ds.load_scene(scene_id)
+    im = scenes[scene_id].images[im_id]
+    if obj_id not in meshes:
+        meshes[obj_id] = load_mesh(ds.model_path(obj_id))
+    image = im.load_rgb()
+    est_pose = None if est is None else make_pose(est.R, est.t)
+    pic = overlay(image, renderer, [(meshes[obj_id], est_pose, g.cam_from_obj)], im.K)
+    box = g.bbox_obj if g.bbox_obj is not None and g.bbox_obj[2] > 0 else (0, 0, image.shape[1], image.shape[0])
+    x, y, w, h = box
+    side = int(max(96, 1.8 * max(w, h)))
+    cx, cy = x + w / 2.0, y + h / 2.0
+    x0 = int(np.clip(cx - side / 2, 0, max(0, image.shape[1] - side)))
+    y0 = int(np.clip(cy - side / 2, 0, max(0, image.shape[0] - side)))
+    return pic[y0 : y0 + side, x0 : x0 + side]
+
+
+def _montage(ds, renderer, cases: list, path: Path, *, n: int) -> Optional[str]:
+    """Best ``n`` cases (first row) and worst ``n`` (second row) as one PNG."""
+    from .atomic import write_image_atomic
+    from .viz import montage
+
+    if not cases:
+        return None
+    order = sorted(range(len(cases)), key=lambda i: (cases[i][0], i))
+    best = order[: min(n, (len(order) + 1) // 2)]
+    worst = [i for i in order[::-1] if i not in best][:n]
+    meshes, scenes, tiles, captions = {}, {}, [], []
+    for label, idx in (("best", best), ("worst", worst)):
+        for i in idx:
+            c = cases[i]
+            tiles.append(_tile(ds, renderer, c, meshes, scenes))
+            what = "no estimate" if c[5] is None else f"MSSD {c[0]:.2f} d"
+            captions.append(f"{label}: s{c[1]} im{c[2]} obj{c[3]} {what}")
+        while len(tiles) % n:
+            tiles.append(np.zeros((32, 32, 3), np.uint8))
+            captions.append("")
+    write_image_atomic(path, montage(tiles, columns=n, tile_width=240, captions=captions))
+    return str(path)
+
+
+# -- the report ---------------------------------------------------------------------------------------------
+def _fmt(v, digits: int) -> str:
+    if v is None:
+        return "n/a"
+    return f"{v:.{digits}f}"
+
+
+@dataclass
+class BenchReport:
+    """All variants of one benchmark run."""
+
+    results: list
+    dataset: dict
+    date: str
+    machine: str
+    command: str
+    out_dir: str
+    code: str = ""
+    errors: dict = field(default_factory=dict)
+    load_average: tuple = ()
+    """1-minute load average of the machine at the start and the end of the run (other work slows timings)."""
+
+    def table_rows(self) -> list:
+        return [r.row() for r in self.results]
+
+    def to_markdown(self) -> str:
+        """The table with its date, machine, command and dataset, as markdown."""
+        head = "| " + " | ".join(TABLE_COLUMNS) + " |"
+        sep = "|" + "|".join(["---"] + ["---:"] * (len(TABLE_COLUMNS) - 1)) + "|"
+        lines = [head, sep]
+        for row in self.table_rows():
+            cells = [row["variant"]] + [_fmt(row[c], 3) for c in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD")]
+            cells += [_fmt(row[f"{s} s/obj"], 3) for s in STAGES] + [_fmt(row["peak RSS MiB"], 0)]
+            lines.append("| " + " | ".join(cells) + " |")
+        d = self.dataset
+        objs = ", ".join(f"{k}: {v}" for k, v in d.get("objects", {}).items()) or "see the dataset's models/"
+        notes = [
+            f"Date: {self.date}. Machine: {self.machine}. Code: {self.code}."
+            + (f" Load average (1 min) at start / end: {self.load_average[0]:.1f} / {self.load_average[1]:.1f}."
+               if len(self.load_average) == 2 else ""),
+            f"Command: `{self.command}`" if self.command else None,
+            f"Dataset: {d.get('path')} ({d.get('n_images_evaluated')} images, {d.get('n_targets_evaluated')} "
+            f"targets; objects {objs}); ground-truth detections (bbox_visib + mask_visib).",
+            "AR = mean(AR_VSD, AR_MSSD, AR_MSPD) (BOP19). Seconds per object are means over the successful "
+            "estimates of each stage; 'templates' includes the first-use template build (amortised) with an "
+            "empty cache for every variant; 'n/a' = a stage the method does not have. Peak RSS: ru_maxrss of "
+            "the variant's own process.",
+            "",
+            "| variant | what | estimates | failures | template build s/object | wall s |",
+            "|---|---|---:|---:|---:|---:|",
+        ]
+        for r in self.results:
+            notes.append(f"| {r.variant.name} | {r.variant.description} | {r.n_estimates} | {r.n_failures} | "
+                         f"{_fmt(r.build_s_per_object, 2)} | {r.wall_s:.0f} |")
+        for name, err in self.errors.items():
+            notes.append(f"\nVariant {name} failed and is not in the table: {err.splitlines()[0]}")
+        return "\n".join(lines) + "\n\n" + "\n".join(n for n in notes if n is not None) + "\n"
+
+    def to_dict(self) -> dict:
+        return {
+            "date": self.date, "machine": self.machine, "code": self.code, "command": self.command,
+            "dataset": self.dataset, "errors": self.errors, "load_average": list(self.load_average),
+            "columns": list(TABLE_COLUMNS), "rows": self.table_rows(),
+            "variants": [{"name": r.variant.name, "kind": r.variant.kind, "description": r.variant.description,
+                          "config": r.config, "scores": r.scores, "stage_seconds_per_object": r.stage_seconds,
+                          "peak_rss_mib": r.peak_rss_mib, "wall_s": r.wall_s, "n_estimates": r.n_estimates,
+                          "n_failures": r.n_failures, "build_s_per_object": r.build_s_per_object,
+                          "folder": r.folder, "montage": r.montage}
+                         for r in self.results],
+        }
+
+
+def machine_description() -> str:
+    """E.g. ``"2-core CPU (Intel(R) Xeon(R) ...), Linux x86_64, no GPU used"``."""
+    model = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            model = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), model)
+    except OSError:
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return (f"{cores}-core CPU{f' ({model})' if model else ''}, {platform.system()} {platform.machine()}, "
+            "no GPU used (rendering: moderngl EGL)")
+
+
+def _load_average() -> Optional[float]:
+    try:
+        return float(os.getloadavg()[0])
+    except (AttributeError, OSError):
+        return None
+
+
+def code_version() -> str:
+    """``git describe``-like text of the checkout this module runs from (commit, and whether it has changes)."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown (not a git checkout)"
+    if not commit:
+        return "unknown (not a git checkout)"
+    return f"commit {commit}" + (" with uncommitted changes to tracked files" if dirty else "")
+
+
+def run_benchmark(
+    out_dir,
+    *,
+    dataset_dir=None,
+    spec: BenchDatasetSpec = BenchDatasetSpec(),
+    variants: Optional[Sequence[str]] = None,
+    max_images: Optional[int] = None,
+    n_templates: Optional[int] = None,
+    inplane_step_deg: Optional[float] = None,
+    montage_cases: int = 4,
+    command: str = "",
+    on_variant: Optional[Callable[[VariantResult], None]] = None,
+) -> BenchReport:
+    """Run the benchmark and write ``bench.md``, ``bench.json`` and one folder per variant into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : output folder.
+    dataset_dir : a BOP dataset to reuse; None makes the synthetic one of ``spec`` in ``out_dir/dataset``.
+    spec : BenchDatasetSpec of the dataset made.
+    variants : names from :func:`available_variants`; default :data:`DEFAULT_VARIANTS` (those available).
+    max_images : estimate only the first images (sorted by scene, image); the evaluation uses the same ones.
+    n_templates : override N of every variant (RefPose and LINE-2D alike).
+    inplane_step_deg : override the LINE-2D peer's in-plane step.
+    montage_cases : best and worst cases drawn per variant.
+    command : the command line, recorded in the report.
+    on_variant : called with each :class:`VariantResult` as it is done.
+
+    Returns
+    -------
+    BenchReport; a variant whose process fails is left out of the table and named in ``errors``.
+    """
+    from .atomic import write_json_atomic, write_text_atomic
+    from .bop.dataset import read_bop_dataset
+    from .bop.evaluate import evaluate_bop19
+    from .bop.results import read_bop_results
+    from .render import Renderer
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    load_start = _load_average()
+    known = available_variants()
+    if variants is None:
+        names = [v for v in DEFAULT_VARIANTS if v in known]
+    else:
+        names = list(dict.fromkeys(variants))
+        unknown = [v for v in names if v not in known]
+        if unknown:
+            raise InputError(f"variants: unknown {unknown}; available: {sorted(known)} (onnx-h4-m5 needs "
+                             "models_onnx/template_classifier.onnx)")
+    if dataset_dir is None:
+        dataset_dir = out_dir / "dataset"
+        info = make_bench_dataset(dataset_dir, spec)
+    else:
+        dataset_dir = Path(dataset_dir)
+        info_path = dataset_dir / _DATASET_INFO
+        info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    ds = read_bop_dataset(dataset_dir)
+    targets = _selected_targets(ds, max_images)
+    if not targets:
+        raise DatasetError(f"dataset {dataset_dir}: no targets to estimate")
+    info = dict(info, path=str(dataset_dir), n_images_evaluated=len({(t.scene_id, t.im_id) for t in targets}),
+                n_targets_evaluated=sum(t.inst_count for t in targets))
+
+    results, errors = [], {}
+    with Renderer() as renderer:
+        for name in names:
+            v = known[name]
+            overrides = {}
+            if n_templates is not None:
+                overrides["n_templates"] = int(n_templates)
+            if inplane_step_deg is not None and v.kind == "line2d":
+                overrides["inplane_step_deg"] = float(inplane_step_deg)
+            folder = out_dir / name
+            log.info("bench: running %s", name)
+            try:
+                run = _run_variant_process(v, dataset_dir, folder, max_images=max_images, overrides=overrides)
+            except BenchError as exc:  # one broken variant must not lose the others' results
+                log.error("%s", exc)
+                errors[name] = str(exc)
+                continue
+            estimates = read_bop_results(folder / "results.csv") if (folder / "results.csv").is_file() else []
+            scores = evaluate_bop19(ds, estimates, targets=targets, renderer=renderer, progress=False)
+            write_json_atomic(folder / "scores.json", scores.to_dict())
+            cases = _case_errors(ds, estimates, targets)
+            picture = _montage(ds, renderer, cases, folder / "montage.png", n=montage_cases)
+            n_objects = len({t.obj_id for t in targets})
+            build = sum(t.get("templates", 0.0) for t in run["per_object_timings"]) / max(n_objects, 1)
+            res = VariantResult(v, scores.to_dict(), run["stage_seconds_per_object"], run["peak_rss_mib"],
+                                run["wall_s"], run["n_estimates"], len(run["failures"]), str(folder), picture,
+                                run.get("config", {}), build)
+            results.append(res)
+            if on_variant is not None:
+                on_variant(res)
+    report = BenchReport(results, info, datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+                         machine_description(), command, str(out_dir), code_version(), errors,
+                         tuple(x for x in (load_start, _load_average()) if x is not None))
+    write_text_atomic(out_dir / "bench.md", report.to_markdown())
+    write_json_atomic(out_dir / "bench.json", report.to_dict())
+    return report
+
+
+if __name__ == "__main__":  # the variant worker: python -m refpose_cv.bench --worker SPEC.json
+    if len(sys.argv) != 3 or sys.argv[1] != "--worker":
+        sys.exit("usage: python -m refpose_cv.bench --worker SPEC.json (run by refpose bench)")
+    sys.exit(_worker(sys.argv[2]))
