@@ -23,19 +23,22 @@ def renderer():
 
 
 def textured_box(size=(80.0, 50.0, 30.0), *, seed=0):
-    """An asymmetric box (mm) with random per-vertex colours on subdivided faces."""
+    """An asymmetric box (mm): its shape has symmetries, its colours do not (the pose is unique)."""
     import trimesh
 
     box = trimesh.creation.box(extents=size)
     box = box.subdivide().subdivide().subdivide()
     rng = np.random.default_rng(seed)
-    # Smooth colour blobs so optical flow has texture to follow.
     v = np.asarray(box.vertices)
+    # Smooth colour blobs at random places, a gradient along x and phase-shifted stripes: no
+    # rotation of the box maps the colouring onto itself.
     centres = rng.uniform(-40, 40, (12, 3))
     cols = rng.uniform(0.1, 1.0, (12, 3))
     w = np.exp(-((v[:, None, :] - centres[None]) ** 2).sum(-1) / (2 * 15.0**2))
-    c = (w @ cols) / np.maximum(w.sum(1, keepdims=True), 1e-6)
-    c = 0.5 * c + 0.5 * (np.sin(v[:, :1] / 6.0) * np.cos(v[:, 1:2] / 5.0) > 0) * rng.uniform(0.3, 1.0, 3)
+    blobs = (w @ cols) / np.maximum(w.sum(1, keepdims=True), 1e-6)
+    ramp = ((v[:, 0:1] - v[:, 0].min()) / np.ptp(v[:, 0])) * np.array([[0.9, 0.2, -0.5]])
+    stripes = (np.sin(v[:, :1] / 6.0 + 1.3) * np.cos(v[:, 1:2] / 5.0 + 0.4) > 0.3) * 0.35
+    c = 0.5 * blobs + 0.4 * ramp + stripes + 0.1
     return mesh_from_arrays(v, box.faces, vertex_colors=np.clip(c, 0, 1), name="box")
 
 
