@@ -194,6 +194,7 @@ class Renderer:
         """Release every GL object and the context. Safe to call twice."""
         if self._ctx is None:
             return
+        self._ctx.__enter__()  # make this context current before releasing its objects
         for gm in self._meshes.values():
             gm.release()
         for fbo, attachments in self._fbos.values():
@@ -273,6 +274,11 @@ class Renderer:
         """
         if self._ctx is None:
             raise RenderError("renderer: used after close()")
+        # Several renderers may live in one process: make this one's context current first.
+        with self._ctx:
+            return self._render_many(mesh, cam_from_obj_list, K, size, light=light, color=color)
+
+    def _render_many(self, mesh, cam_from_obj_list, K, size, *, light, color) -> list:
         height, width = int(size[0]), int(size[1])
         if height <= 0 or width <= 0:
             raise RenderError(f"size: expected positive (height, width), got {size}")

@@ -102,3 +102,18 @@ def test_mesh_units(tmp_path):
         load_mesh(path)
     m = load_mesh(path, units="m")
     assert m.diameter == pytest.approx(np.linalg.norm([100, 50, 20]), rel=1e-5)
+
+
+def test_two_renderers_in_one_process(renderer, box_mesh):
+    """A second GL context must not disturb the first (each renderer makes its own context current)."""
+    from refpose_cv.render import Renderer
+
+    T = _pose(7)
+    K = np.array([[300.0, 0, 63.5], [0, 300.0, 63.5], [0, 0, 1]])
+    before = renderer.render(box_mesh, T, K, (128, 128))
+    with Renderer() as other:
+        mid = other.render(box_mesh, T, K, (128, 128))
+        after = renderer.render(box_mesh, T, K, (128, 128))
+    last = renderer.render(box_mesh, T, K, (128, 128))
+    for o in (mid, after, last):
+        assert np.array_equal(o.mask, before.mask) and np.array_equal(o.rgb, before.rgb)
