@@ -71,9 +71,9 @@ def demo(out_dir, max_images, selector, hypotheses, refine_iterations, n_templat
             seconds = sum(r["seconds"] for r in rows if r["im_id"] == im_id)
             estimates += [PoseEstimate.from_pose(scene_id, im_id, o, s, T, seconds) for o, s, T in per_image]
             write_image_atomic(out / "overlays" / f"{scene_id:06d}_{im_id:06d}.png",
-                               overlay(rgb, est._renderer, items, image.K, labels=captions))
+                               overlay(rgb, est.renderer, items, image.K, labels=captions))
         write_bop_results(out / "results.csv", estimates)
-        scores = evaluate_bop19(ds, estimates, renderer=est._renderer, progress=False)
+        scores = evaluate_bop19(ds, estimates, renderer=est.renderer, progress=False)
     n = len(rows)
     ok = sum(1 for r in rows if r["re_deg"] < 5 and r["te_rel"] < 0.05)
     write_json_atomic(out / "scores.json", {**scores.to_dict(), "per_object": rows})

@@ -81,7 +81,7 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
                     click.echo(f"{job.image_path.name} {det.label}: failed ({d.get('reason')})", err=True)
             rec["seconds"] = time.perf_counter() - t0
             if not no_overlay:
-                ov = overlay(image, est._renderer, items, job.K, labels=captions)
+                ov = overlay(image, est.renderer, items, job.K, labels=captions)
                 path = out / "overlays" / f"{job.image_path.stem}.png"
                 write_image_atomic(path, ov)
                 rec["overlay"] = str(path)

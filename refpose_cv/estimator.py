@@ -152,6 +152,11 @@ class PoseEstimator:
         self._renderer = None
 
     @property
+    def renderer(self) -> Renderer:
+        """The estimator's renderer (for overlays and evaluation in the same GL context)."""
+        return self._renderer
+
+    @property
     def object_ids(self) -> list:
         return list(self._mesh_sources)
 

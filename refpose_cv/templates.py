@@ -36,6 +36,7 @@ __all__ = ["TemplateBank", "build_template_bank", "default_cache_dir", "TEMPLATE
 log = logging.getLogger(__name__)
 
 _CACHE_VERSION = 3
+_RENDER_MEMO = 24  # template renders kept per bank (about 1 MB each)
 TEMPLATE_LIGHT = Light(direction_cam=(0.3, 0.5, 1.0), ambient=0.5, diffuse=0.55, specular=0.05)
 
 
@@ -75,12 +76,12 @@ class TemplateBank:
 
     def render(self, renderer: Renderer, mesh: Mesh, index: int) -> RenderOutput:
         """RGB, G, depth and mask of template ``index`` (re-rendered on demand, memoised)."""
-        out = self._renders.get(index)
+        out = self._renders.pop(index, None)
         if out is None:
             out = renderer.render(mesh, self.cam_from_obj[index], self.K[index], (self.size, self.size), light=TEMPLATE_LIGHT)
-            if len(self._renders) > 256:
-                self._renders.clear()
-            self._renders[index] = out
+            if len(self._renders) >= _RENDER_MEMO:
+                self._renders.pop(next(iter(self._renders)))  # least recently used
+        self._renders[index] = out
         return out
 
 
