@@ -94,6 +94,25 @@ def validate_image(image, *, name: str = "image") -> np.ndarray:
     return image
 
 
+def _validate_query(image_bgr, K, bbox, mask) -> tuple:
+    """Checked (image (H, W, 3) uint8, K (3, 3), bbox (4,), mask (H, W) bool or None); errors name the argument."""
+    image = validate_image(image_bgr, name="image_bgr")
+    H, W = image.shape[:2]
+    K = validate_K(K, image_size=(H, W))
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != (H, W):
+            raise DetectionError(f"mask: expected shape {(H, W)} like the image, got {mask.shape}")
+        mask = mask.astype(bool)
+        if not mask.any():
+            raise DetectionError("mask: the mask is empty")
+    if bbox is None:
+        if mask is None:
+            raise DetectionError("bbox: give a detection box [x, y, w, h] or a mask")
+        bbox = bbox_from_mask(mask)
+    return image, K, validate_bbox(bbox, (H, W)), mask
+
+
 class PoseEstimator:
     """RefPose pipeline for one or several meshes.
 
@@ -191,6 +210,29 @@ class PoseEstimator:
             self._banks[key] = bank
         return bank
 
+    def _refine_hypotheses(self, image, K, mask, mesh, starts: list, rng) -> tuple:
+        """Refine every hypothesis a little, keep the best by render-and-compare, finish it (M in all).
+
+        Returns (index of the winning start, its RefineState).
+        """
+        c = self.config
+        kw = dict(size=c.crop_size, enlarge=c.refine_enlarge, reproj_px=c.pnp_reproj_px,
+                  max_points=c.max_pnp_points, converge_deg=c.converge_deg, converge_rel=c.converge_rel,
+                  contour_weight=c.contour_weight if mask is not None else c.contour_weight_box,
+                  background=c.reference_background if c.reference_background != "auto"
+                  else ("mean" if mask is not None else "query"), rng=rng)
+        several = len(starts) > 1
+        first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
+        flow = self._flow_fast if several else self._flow
+        states = [refine_classical(image, K, mask, RefineState(p), mesh, self._renderer, flow, iterations=first, **kw)
+                  for p in starts]
+        best_i = int(np.argmax([s.agreement for s in states]))
+        best = states[best_i]
+        rest = c.refine_iterations - best.iterations
+        if rest > 0 and not best.converged:
+            best = refine_classical(image, K, mask, best, mesh, self._renderer, self._flow, iterations=rest, **kw)
+        return best_i, best
+
     # -- estimation ------------------------------------------------------------------------
     def estimate(self, image_bgr: np.ndarray, K, *, bbox=None, mask=None, obj_id=None) -> PoseResult:
         """Estimate the 6D pose of one object.
@@ -211,21 +253,7 @@ class PoseEstimator:
         if self._renderer is None:
             raise InputError("PoseEstimator: used after close()")
         t_start = time.perf_counter()
-        image = validate_image(image_bgr, name="image_bgr")
-        H, W = image.shape[:2]
-        K = validate_K(K, image_size=(H, W))
-        if mask is not None:
-            mask = np.asarray(mask)
-            if mask.shape != (H, W):
-                raise DetectionError(f"mask: expected shape {(H, W)} like the image, got {mask.shape}")
-            mask = mask.astype(bool)
-            if not mask.any():
-                raise DetectionError("mask: the mask is empty")
-        if bbox is None:
-            if mask is None:
-                raise DetectionError("bbox: give a detection box [x, y, w, h] or a mask")
-            bbox = bbox_from_mask(mask)
-        bbox = validate_bbox(bbox, (H, W))
+        image, K, bbox, mask = _validate_query(image_bgr, K, bbox, mask)
         key = self._resolve_id(obj_id)
         timings = {}
 
@@ -258,21 +286,7 @@ class PoseEstimator:
         timings["warping_pnp"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        refine_kw = dict(size=c.crop_size, enlarge=c.refine_enlarge, reproj_px=c.pnp_reproj_px,
-                         max_points=c.max_pnp_points, converge_deg=c.converge_deg, converge_rel=c.converge_rel,
-                         contour_weight=c.contour_weight if mask is not None else c.contour_weight_box,
-                         background=c.reference_background if c.reference_background != "auto"
-                         else ("mean" if mask is not None else "query"), rng=rng)
-        # Every hypothesis gets a few iterations; the best by render-and-compare gets the rest of M.
-        first = min(c.hypothesis_iterations, c.refine_iterations) if len(starts) > 1 else c.refine_iterations
-        flow = self._flow_fast if len(starts) > 1 else self._flow
-        states = [refine_classical(image, K, mask, RefineState(p), mesh, self._renderer, flow,
-                                   iterations=first, **refine_kw) for p in starts]
-        best_i = int(np.argmax([s.agreement for s in states]))
-        best = states[best_i]
-        rest = c.refine_iterations - best.iterations
-        if rest > 0 and not best.converged:
-            best = refine_classical(image, K, mask, best, mesh, self._renderer, self._flow, iterations=rest, **refine_kw)
+        best_i, best = self._refine_hypotheses(image, K, mask, mesh, starts, rng)
         timings["refinement"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
 
