@@ -93,6 +93,8 @@ class OnnxSelector:
     top_p : (angle, template) pairs of the classical score that the network rescores (P).
     intra_op_num_threads : onnxruntime threads (2: the project's CPU budget).
     classical : the pruning selector (default :class:`ClassicalSelector` with its defaults).
+    classical_weight : weight of the classical score (standardised over the top P) added to the
+        network's logit; 0 ranks the top P by the network alone.
 
     The onnxruntime session is created here and freed by :meth:`close` (or ``with``).
     """
@@ -100,7 +102,7 @@ class OnnxSelector:
     name = "onnx"
 
     def __init__(self, model_path=None, *, top_p: int = 96, intra_op_num_threads: int = 2,
-                 classical: Optional[ClassicalSelector] = None):
+                 classical: Optional[ClassicalSelector] = None, classical_weight: float = 0.0):
         path = Path(model_path) if model_path is not None else default_model_path()
         if not path.is_file():
             raise ModelNotFoundError(
@@ -123,6 +125,7 @@ class OnnxSelector:
         self.input_size = int(meta.get("input_size", 64))
         self.model_path = path
         self.top_p = int(top_p)
+        self.classical_weight = float(classical_weight)
         self.classical = classical if classical is not None else ClassicalSelector()
         self._digest = _file_digest(path)
 
@@ -194,6 +197,9 @@ class OnnxSelector:
         logits = self._run({"query_images": q_imgs.astype(np.float32), "template_features": tfeat,
                             "pair_query": q_of_pair.astype(np.int64), "pair_template": t_idx.astype(np.int64)})[0]
         logits = np.asarray(logits, np.float32).reshape(-1)
+        if self.classical_weight:
+            b = base.ravel()[top]
+            logits = logits + self.classical_weight * (b - b.mean()) / max(float(b.std()), 1e-6)
         # Pairs outside the top P keep the classical order, below every rescored pair.
         rest = base - base.max() + (logits.min() - 1.0)
         out = rest.astype(np.float32)

@@ -1,0 +1,67 @@
+"""``refpose train``: train the learned networks (needs the ``train`` extra: torch, pybullet, onnx)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import click
+
+from .options import fail_on_input_error
+
+
+@click.group("train")
+def train() -> None:
+    """Train the networks shipped in models_onnx/ (extra 'train')."""
+
+
+@train.command("classifier")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Run folder: pairs.npz, checkpoint.pt, best.pt, template_classifier.onnx, summary.json.")
+@click.option("--pairs", type=click.IntRange(min=10), default=None,
+              help="Approximate number of labelled (query, template) pairs [default: 13000].")
+@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Training epochs [default: 6].")
+@click.option("--smoke", is_flag=True, help="Tiny data (2 procedural objects, 16 templates) and 1 epoch: seconds.")
+@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt (same options).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Processes rendering and labelling pairs.")
+@click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True, help="Torch CPU threads.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/template_classifier.onnx.")
+@fail_on_input_error
+def classifier(out_dir, pairs, epochs, smoke, resume, seed, workers, threads, device, install):
+    """Generate labelled pairs, train the template classifier, export OUT/template_classifier.onnx."""
+    try:
+        from refpose_cv.training.export import export_onnx
+        from refpose_cv.training.recipe import ClassifierRecipe, prepare_pairs, smoke_recipe
+        from refpose_cv.training.train import train_classifier
+    except ModuleNotFoundError as exc:
+        raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
+    import dataclasses
+
+    recipe = smoke_recipe(seed) if smoke else ClassifierRecipe(seed=seed)
+    changes = {k: v for k, v in dict(pairs=pairs, epochs=epochs).items() if v is not None}
+    recipe = dataclasses.replace(recipe, **changes)
+    t0 = time.perf_counter()
+    pairs_path = prepare_pairs(out_dir, recipe, workers=workers,
+                               progress=lambda d, n, s: click.echo(f"pairs: object {d}/{n} ({s:.1f} s)", err=True))
+    t_data = time.perf_counter() - t0
+    summary = train_classifier(pairs_path, out_dir, recipe, resume=resume, threads=threads,
+                               device=None if device == "auto" else device,
+                               on_epoch=lambda e, r: click.echo(
+                                   f"epoch {e}: train loss {r['train_loss']:.4f}, val AUC {r['val']['auc']:.3f}", err=True))
+    onnx_path = export_onnx(out_dir / "best.pt", out_dir / "template_classifier.onnx",
+                            input_size=recipe.pair.input_size,
+                            metadata={"recipe": recipe.to_json(), "hardware": summary["hardware"],
+                                      "train_seconds": f"{summary['seconds']:.0f}"})
+    summary.update(data_seconds=t_data, recipe=json.loads(recipe.to_json()), onnx=str(onnx_path))
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    if install:
+        from models_onnx import model_path
+
+        shutil.copyfile(onnx_path, model_path("template_classifier.onnx"))
+    click.echo(f"trained on {summary['n_train_pairs']} pairs in {summary['seconds']:.0f} s ({summary['hardware']}), "
+               f"data {t_data:.0f} s, best val AUC {summary['best_val_auc']:.3f} -> {onnx_path}")
