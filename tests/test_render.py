@@ -117,3 +117,25 @@ def test_two_renderers_in_one_process(renderer, box_mesh):
     last = renderer.render(box_mesh, T, K, (128, 128))
     for o in (mid, after, last):
         assert np.array_equal(o.mask, before.mask) and np.array_equal(o.rgb, before.rgb)
+
+
+def test_obj_and_glb_with_texture(tmp_path, renderer):
+    """OBJ+MTL+texture and GLB load with their texture and render it."""
+    import trimesh
+    from PIL import Image
+
+    box = trimesh.creation.box(extents=(60.0, 40.0, 20.0))
+    rng = np.random.default_rng(0)
+    tex = (rng.random((64, 64, 3)) * 255).astype(np.uint8)
+    uv = rng.random((len(box.vertices), 2))
+    box.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(tex))
+    for name in ("box.obj", "box.glb"):
+        path = tmp_path / name
+        box.export(path)
+        mesh = load_mesh(path)
+        assert len(mesh.faces) == 12
+        assert mesh.is_textured or mesh.vertex_colors is not None, name
+        assert mesh.diameter == pytest.approx(np.linalg.norm([60, 40, 20]), rel=1e-4)
+        out = renderer.render(mesh, make_pose(np.eye(3), [0, 0, 300.0]),
+                              np.array([[300.0, 0, 63.5], [0, 300.0, 63.5], [0, 0, 1]]), (128, 128))
+        assert out.mask.sum() > 500 and out.rgb[out.mask].std() > 5, name
