@@ -37,3 +37,7 @@ def _register() -> None:
 
 
 _register()
+
+
+if __name__ == "__main__":
+    cli(prog_name="refpose")

@@ -1,4 +1,8 @@
-"""Atomic file writes: write a temporary file beside the target, then rename it into place."""
+"""Atomic file writes: a temporary file beside the target, flushed to disk, then renamed into place.
+
+Readers see the old file or the new one, never a partial one; an existing file keeps its
+permissions, a new one gets those a plain ``open()`` would give it.
+"""
 
 from __future__ import annotations
 
@@ -10,22 +14,37 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["write_text_atomic", "write_json_atomic", "write_image_atomic"]
+__all__ = ["write_bytes_atomic", "write_text_atomic", "write_json_atomic", "write_image_atomic"]
 
 
-def write_text_atomic(path, text: str) -> None:
-    """Write ``text`` to ``path`` so that readers see either the old or the new file, never a partial one."""
-    path = Path(path)
+def write_bytes_atomic(path, data: bytes) -> Path:
+    """Atomically write ``data`` to ``path`` (parent folders are created)."""
+    path = Path(os.fspath(path))
     path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists():
+        mode = path.stat().st_mode & 0o777
+    else:
+        umask = os.umask(0)
+        os.umask(umask)
+        mode = 0o666 & ~umask
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, mode)  # mkstemp creates 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    return path
+
+
+def write_text_atomic(path, text: str) -> Path:
+    """Atomically write UTF-8 ``text`` (``\\n`` line ends)."""
+    return write_bytes_atomic(path, text.encode("utf-8"))
 
 
 def _default(o):
@@ -38,19 +57,15 @@ def _default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def write_json_atomic(path, data, *, indent: int = 2) -> None:
+def write_json_atomic(path, data, *, indent: int = 2) -> Path:
     """Atomically write ``data`` as JSON (numpy arrays and scalars converted)."""
-    write_text_atomic(path, json.dumps(data, indent=indent, default=_default) + "\n")
+    return write_text_atomic(path, json.dumps(data, indent=indent, default=_default) + "\n")
 
 
-def write_image_atomic(path, image: np.ndarray) -> None:
-    """Atomically write an image; the format follows the extension of ``path``."""
+def write_image_atomic(path, image: np.ndarray) -> Path:
+    """Atomically write an image; the format follows the extension of ``path`` (PNG by default)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     ok, buf = cv2.imencode(path.suffix or ".png", image)
     if not ok:
         raise OSError(f"could not encode image for {path}")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(buf.tobytes())
-    os.replace(tmp, path)
+    return write_bytes_atomic(path, buf.tobytes())

@@ -17,7 +17,6 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Optional
 
 import numpy as np
 
+from .atomic import write_bytes_atomic
 from .crop import make_crop
 from .geometry import project_points
 from .mesh import Mesh
@@ -158,11 +158,11 @@ def build_template_bank(
 
 
 def _save_atomic(path: Path, bank: TemplateBank) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, cam_from_obj=bank.cam_from_obj, K=bank.K, **{f"feat_{k}": v for k, v in bank.features.items()})
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, cam_from_obj=bank.cam_from_obj, K=bank.K, **{f"feat_{k}": v for k, v in bank.features.items()})
-        os.replace(tmp, path)
+        write_bytes_atomic(path, buf.getvalue())
     except OSError as exc:  # a read-only cache must not stop estimation
         log.warning("could not write template cache %s: %s", path, exc)

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
+from ..atomic import write_text_atomic as _write_text_atomic
 from ..errors import InputError
 
 __all__ = [
@@ -219,27 +219,8 @@ def write_bop_results(path, estimates: Iterable[PoseEstimate], *, check_times: b
 
 
 def write_text_atomic(path, text: str) -> Path:
-    """Write ``text`` (UTF-8) to ``path`` atomically: a temporary file in the same folder, then ``os.replace``.
-
-    Readers never see a half-written file; an existing file keeps its permissions.
-    """
+    """Write ``text`` atomically into an existing folder (see :mod:`refpose_cv.atomic`)."""
     path = Path(os.fspath(path))
-    folder = path.parent
-    if not folder.is_dir():
-        raise ResultsError(f"output folder does not exist: {folder}")
-    mode = (path.stat().st_mode & 0o777) if path.exists() else 0o644
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
+    if not path.parent.is_dir():
+        raise ResultsError(f"output folder does not exist: {path.parent}")
+    return _write_text_atomic(path, text)
