@@ -1,12 +1,10 @@
-"""Classical template score: oriented chamfer, silhouette and appearance, on sparse template points.
+"""Classical template score: silhouette, edge orientation and masked appearance correlation.
 
-Each template is reduced once to a few hundred points at half resolution: edge points with
-their gradient direction, points inside the silhouette with their contrast-normalised
-intensity, and points just outside it. A candidate (in-plane angle, template) is scored by
-mapping those points onto the query with the candidate's rotation and reading, at the mapped
-positions, the query's distance to the nearest edge (and that edge's direction), its mask and
-its intensity. Every one of the A x N candidates (A = 36 angles, N = 128 templates) is scored
-exactly this way with a few vectorised look-ups: no image is rotated per candidate.
+Each crop is reduced to a low-resolution descriptor (R x R cells): the soft silhouette, the
+doubled-angle gradient orientation (contrast-sign invariant, so a dark object on a bright
+background matches a rendered one on black), and local-contrast-normalised intensity. All
+(angle, template) scores are then a handful of matrix products, so A = 36 in-plane angles
+times N = 128 templates cost a few milliseconds.
 """
 
 from __future__ import annotations
@@ -17,190 +15,109 @@ import cv2
 import numpy as np
 
 from ..photometric import local_normalize, to_gray
-from .base import QueryCrop
+from .base import QueryCrop, rotate_about_center
 
-__all__ = ["ClassicalSelector", "edge_features"]
+__all__ = ["ClassicalSelector", "crop_descriptor"]
 
 
-def edge_features(gray_u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Canny edges (H, W) bool and doubled-angle gradient directions (H, W, 2) float32 (sign-invariant)."""
-    g = cv2.GaussianBlur(gray_u8, (0, 0), 1.0)
-    edges = cv2.Canny(g, 40, 100, L2gradient=True) > 0
+def crop_descriptor(rgb: np.ndarray, mask: np.ndarray | None, *, cells: int) -> dict:
+    """Low-resolution descriptor of one crop.
+
+    Parameters
+    ----------
+    rgb : (S, S, 3) uint8 BGR.
+    mask : (S, S) bool or None.
+    cells : R, descriptor resolution.
+
+    Returns
+    -------
+    dict with ``mask`` (R*R,), ``edge`` (2*R*R,), ``gray`` (R*R,), float32.
+    """
+    work = 4 * cells  # gradients at 4x the descriptor resolution, then pooled
+    g = cv2.resize(to_gray(rgb), (work, work), interpolation=cv2.INTER_AREA)
+    g = cv2.GaussianBlur(g, (0, 0), 1.0)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-    ang = 2.0 * np.arctan2(gy, gx)
-    return edges, np.stack([np.cos(ang), np.sin(ang)], axis=-1).astype(np.float32)
-
-
-def _sample(idx: np.ndarray, n: int, rng) -> np.ndarray:
-    if len(idx) <= n:
-        return idx
-    return idx[np.sort(rng.choice(len(idx), size=n, replace=False))]
+    mag = np.sqrt(gx * gx + gy * gy) + 1e-6
+    # Doubled angle: opposite gradient signs (object darker or brighter than background) agree.
+    c2 = (gx * gx - gy * gy) / mag
+    s2 = 2.0 * gx * gy / mag
+    strength = np.tanh(mag / 0.08) / mag
+    e = np.stack([c2 * strength, s2 * strength], axis=-1)
+    e = cv2.resize(e, (cells, cells), interpolation=cv2.INTER_AREA)
+    m = np.zeros((cells, cells), np.float32) if mask is None else cv2.resize(
+        mask.astype(np.float32), (cells, cells), interpolation=cv2.INTER_AREA)
+    a = local_normalize(cv2.resize(to_gray(rgb), (work, work), interpolation=cv2.INTER_AREA), sigma=3.0)
+    a = cv2.resize(a.astype(np.float32) / 128.0 - 1.0, (cells, cells), interpolation=cv2.INTER_AREA)
+    return {"mask": m.ravel(), "edge": e.reshape(-1), "gray": a.ravel()}
 
 
 @dataclass
 class ClassicalSelector:
-    """Classical template selector (oriented chamfer + silhouette + appearance).
+    """Classical template selector.
 
-    work_size : resolution (pixels) at which crops are compared.
-    n_edge, n_inside, n_outside : points kept per template.
-    sigma_px : edge-distance tolerance at ``work_size``.
-    w_edge, w_mask, w_gray : weights of the chamfer term, the silhouette term (only when the
-        query has a mask) and the intensity correlation inside the silhouette.
-    refine_top : candidates re-scored over small shifts and scales (0 disables the second stage).
+    cells : descriptor resolution R.
+    w_edge, w_mask, w_gray : weights of the edge-orientation correlation, the silhouette IoU (used
+        only when the query has a mask) and the masked intensity correlation.
     """
 
-    work_size: int = 128
-    n_edge: int = 128
-    n_inside: int = 96
-    n_outside: int = 64
-    sigma_px: float = 2.0
+    cells: int = 32
     w_edge: float = 1.0
     w_mask: float = 1.0
     w_gray: float = 0.5
-    refine_top: int = 100
     name: str = "classical"
 
     def cache_params(self) -> dict:
         """What the cached template features depend on."""
-        return {"work": self.work_size, "n": [self.n_edge, self.n_inside, self.n_outside], "version": 3}
-
-    # -- templates -----------------------------------------------------------------------
-    def _prepare(self, rgb: np.ndarray) -> np.ndarray:
-        g = cv2.resize(to_gray(rgb), (self.work_size, self.work_size), interpolation=cv2.INTER_AREA)
-        return local_normalize(g, sigma=3.0)
+        return {"cells": self.cells, "version": 4}
 
     def template_features(self, rgbs: np.ndarray, masks: np.ndarray) -> dict:
-        rng = np.random.default_rng(0)
-        s = self.work_size
-        n = len(rgbs)
-        edge_pts = np.zeros((n, self.n_edge, 2), np.float32)
-        edge_dir = np.zeros((n, self.n_edge, 2), np.float32)
-        edge_w = np.zeros((n, self.n_edge), np.float32)
-        in_pts = np.zeros((n, self.n_inside, 2), np.float32)
-        in_val = np.zeros((n, self.n_inside), np.float32)
-        in_w = np.zeros((n, self.n_inside), np.float32)
-        out_pts = np.zeros((n, self.n_outside, 2), np.float32)
-        out_w = np.zeros((n, self.n_outside), np.float32)
-        for i, (rgb, mask) in enumerate(zip(rgbs, masks)):
-            gray = self._prepare(rgb)
-            m = cv2.resize(mask.astype(np.uint8), (s, s), interpolation=cv2.INTER_NEAREST)
-            edges, dirs = edge_features(gray)
-            edges &= cv2.dilate(m, np.ones((3, 3), np.uint8)).astype(bool)
-            ev, eu = np.nonzero(edges)
-            sel = _sample(np.arange(len(eu)), self.n_edge, rng)
-            k = len(sel)
-            edge_pts[i, :k] = np.stack([eu[sel], ev[sel]], 1)
-            edge_dir[i, :k] = dirs[ev[sel], eu[sel]]
-            edge_w[i, :k] = 1.0
-            inner = cv2.erode(m, np.ones((5, 5), np.uint8)).astype(bool)
-            iv, iu = np.nonzero(inner)
-            sel = _sample(np.arange(len(iu)), self.n_inside, rng)
-            k = len(sel)
-            in_pts[i, :k] = np.stack([iu[sel], iv[sel]], 1)
-            vals = gray[iv[sel], iu[sel]].astype(np.float32)
-            in_val[i, :k] = vals - vals.mean() if k else vals
-            in_w[i, :k] = 1.0
-            ring = cv2.dilate(m, np.ones((9, 9), np.uint8)).astype(bool) & ~cv2.dilate(m, np.ones((3, 3), np.uint8)).astype(bool)
-            ov, ou = np.nonzero(ring)
-            sel = _sample(np.arange(len(ou)), self.n_outside, rng)
-            k = len(sel)
-            out_pts[i, :k] = np.stack([ou[sel], ov[sel]], 1)
-            out_w[i, :k] = 1.0
-        return {"cls_edge_pts": edge_pts, "cls_edge_dir": edge_dir, "cls_edge_w": edge_w,
-                "cls_in_pts": in_pts, "cls_in_val": in_val, "cls_in_w": in_w,
-                "cls_out_pts": out_pts, "cls_out_w": out_w}
-
-    # -- queries ---------------------------------------------------------------------------
-    def _query_maps(self, query: QueryCrop) -> dict:
-        """Per-query look-up tables at ``work_size``: edge distance, nearest edge direction, intensity, mask."""
-        s = self.work_size
-        gray = self._prepare(query.rgb)
-        edges, dirs = edge_features(gray)
-        qm = None
-        if query.mask is not None:
-            qm = cv2.resize(query.mask.astype(np.uint8), (s, s), interpolation=cv2.INTER_NEAREST)
-            # Edges far outside the object's mask are clutter.
-            edges &= cv2.dilate(qm, np.ones((5, 5), np.uint8)).astype(bool)
-        dist, labels = cv2.distanceTransformWithLabels((~edges).astype(np.uint8), cv2.DIST_L2, 5,
-                                                       labelType=cv2.DIST_LABEL_PIXEL)
-        ev, eu = np.nonzero(edges)
-        near_dir = np.zeros((labels.max() + 1, 2), np.float32)
-        if len(eu):
-            near_dir[labels[ev, eu]] = dirs[ev, eu]
-        return {"dist": dist, "near_dir": near_dir[labels], "gray": gray.astype(np.float32),
-                "mask": None if qm is None else qm.astype(np.float32)}
-
-    def _map(self, pts, angle, shift, scale):
-        """Template points (C, P, 2) -> integer query positions (C, P) and an inside mask.
-
-        Candidate (angle a, template n) means rotate_about_center(query, a) ~ template n, so a
-        template point x sits at query position R(-a) (x - c) / scale + c + shift (screen rotation).
-        """
-        s = self.work_size
-        c = (s - 1) / 2.0
-        ca, sa = np.cos(angle)[:, None], np.sin(angle)[:, None]
-        x, y = (pts[..., 0] - c) / scale[:, None], (pts[..., 1] - c) / scale[:, None]
-        # getRotationMatrix2D(angle) maps (x, y) -> (cos x + sin y, -sin x + cos y); its inverse:
-        u = ca * x - sa * y + c + shift[:, 0:1]
-        v = sa * x + ca * y + c + shift[:, 1:2]
-        ui, vi = np.rint(u).astype(np.int32), np.rint(v).astype(np.int32)
-        inside = (ui >= 0) & (ui < s) & (vi >= 0) & (vi < s)
-        return np.clip(ui, 0, s - 1), np.clip(vi, 0, s - 1), inside
-
-    def _score_candidates(self, qmaps: dict, f: dict, tpl: np.ndarray, angle: np.ndarray,
-                          shift: np.ndarray, scale: np.ndarray) -> np.ndarray:
-        """Scores (C,) of C candidates (template index, in-plane angle, shift px, scale)."""
-        # Oriented chamfer: template edge points against the query's edge distance map.
-        ui, vi, inside = self._map(f["cls_edge_pts"][tpl], angle, shift, scale)
-        w = f["cls_edge_w"][tpl] * inside
-        d = qmaps["dist"][vi, ui]
-        nd = qmaps["near_dir"][vi, ui]
-        # Template edge directions, mapped onto the query, turn by +angle (array axes): +2 angle doubled.
-        c2, s2 = np.cos(2 * angle)[:, None], np.sin(2 * angle)[:, None]
-        td = f["cls_edge_dir"][tpl]
-        tdx = c2 * td[..., 0] - s2 * td[..., 1]
-        tdy = s2 * td[..., 0] + c2 * td[..., 1]
-        align = np.clip(nd[..., 0] * tdx + nd[..., 1] * tdy, 0.0, 1.0)
-        chamfer = (np.exp(-0.5 * (d / self.sigma_px) ** 2) * align * w).sum(-1)
-        score = self.w_edge * chamfer / np.maximum(f["cls_edge_w"][tpl].sum(-1), 1.0)
-        # Appearance: correlation of contrast-normalised intensity inside the silhouette.
-        ui, vi, inside = self._map(f["cls_in_pts"][tpl], angle, shift, scale)
-        w = f["cls_in_w"][tpl] * inside
-        q = qmaps["gray"][vi, ui] * w
-        q = q - (q.sum(-1) / np.maximum(w.sum(-1), 1.0))[:, None] * w
-        t = f["cls_in_val"][tpl] * w
-        score = score + self.w_gray * (q * t).sum(-1) / np.sqrt((q * q).sum(-1) * (t * t).sum(-1) + 1e-6)
-        if qmaps["mask"] is not None:
-            qm = qmaps["mask"]
-            fill = (qm[vi, ui] * w).sum(-1) / np.maximum(w.sum(-1), 1.0)
-            ui, vi, inside = self._map(f["cls_out_pts"][tpl], angle, shift, scale)
-            w = f["cls_out_w"][tpl]
-            spill = (qm[vi, ui] * inside * w).sum(-1) / np.maximum(w.sum(-1), 1.0)
-            # The query's mask outside the silhouette counts against the template.
-            score = score + self.w_mask * 0.5 * (fill + 1.0 - spill)
-        return score
+        descs = [crop_descriptor(r, m, cells=self.cells) for r, m in zip(rgbs, masks)]
+        m = np.stack([d["mask"] for d in descs])
+        # Edges are compared inside a slightly dilated silhouette: query clutter elsewhere does not count.
+        R = self.cells
+        kernel = np.ones((3, 3), np.uint8)
+        support = np.stack([cv2.dilate((d["mask"].reshape(R, R) > 0.05).astype(np.uint8), kernel).ravel()
+                            for d in descs]).astype(np.float32)
+        e = np.stack([d["edge"] for d in descs]) * np.repeat(support, 2, axis=1)
+        g = np.stack([d["gray"] for d in descs]) * (m > 0.5)
+        return {
+            "cls_mask": m.astype(np.float32),
+            "cls_support": support,
+            "cls_edge": e.astype(np.float32),
+            "cls_gray": g.astype(np.float32),
+            "cls_inside": (m > 0.5).astype(np.float32),
+        }
 
     def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
-        qmaps = self._query_maps(query)
-        n_t = features["cls_edge_pts"].shape[0]
-        a_idx, t_idx = np.meshgrid(np.arange(len(angles)), np.arange(n_t), indexing="ij")
-        a_idx, t_idx = a_idx.ravel(), t_idx.ravel()
-        zeros = np.zeros((len(a_idx), 2))
-        ones = np.ones(len(a_idx))
-        coarse = self._score_candidates(qmaps, features, t_idx, angles[a_idx], zeros, ones)
-        scores = coarse.reshape(len(angles), n_t)
-        if self.refine_top <= 0:
-            return scores.astype(np.float32)
-        # Second stage: the best candidates may be framed slightly differently from the query
-        # (occluded or loose boxes); search a few shifts and scales and keep each one's best.
-        top = np.argsort(-coarse)[: self.refine_top]
-        offs = [(dx, dy, sc) for dx in (-3, 0, 3) for dy in (-3, 0, 3) for sc in (0.92, 1.0, 1.08)]
-        best = np.full(len(top), -np.inf)
-        for dx, dy, sc in offs:
-            sh = np.tile([dx, dy], (len(top), 1)).astype(np.float64)
-            v = self._score_candidates(qmaps, features, t_idx[top], angles[a_idx[top]], sh, np.full(len(top), sc))
-            best = np.maximum(best, v)
-        out = scores - 10.0  # candidates outside the refined set rank below every refined one
-        out.ravel()[top] = best
-        return out.astype(np.float32)
+        qs = []
+        for a in angles:
+            rgb = rotate_about_center(query.rgb, a)
+            mask = None if query.mask is None else rotate_about_center(query.mask, a, interpolation=cv2.INTER_NEAREST)
+            qs.append(crop_descriptor(rgb, mask, cells=self.cells))
+        qe = np.stack([q["edge"] for q in qs])  # (A, 2P)
+        qg = np.stack([q["gray"] for q in qs])  # (A, P)
+        te, ts = features["cls_edge"], features["cls_support"]
+        # Edge correlation, normalised by the query's edge energy inside the template's support.
+        num = qe @ te.T
+        qe2 = (qe.reshape(len(qs), -1, 2) ** 2).sum(-1)  # (A, P)
+        den = np.sqrt(np.maximum(qe2 @ ts.T, 1e-6) * np.maximum((te**2).sum(1), 1e-6)[None])
+        score = self.w_edge * num / den
+        # Intensity correlation inside the template's silhouette (NCC from sums).
+        ti, tg = features["cls_inside"], features["cls_gray"]
+        n = np.maximum(ti.sum(1), 1.0)[None]
+        sq = qg @ ti.T
+        sqq = (qg**2) @ ti.T
+        sqt = qg @ tg.T
+        st = tg.sum(1)[None]
+        stt = (tg**2).sum(1)[None]
+        cov = sqt - sq * st / n
+        var = np.maximum(sqq - sq**2 / n, 1e-6) * np.maximum(stt - st**2 / n, 1e-6)
+        score = score + self.w_gray * cov / np.sqrt(var)
+        if query.mask is not None:
+            qm = np.stack([q["mask"] for q in qs])
+            tm = features["cls_mask"]
+            inter = qm @ tm.T
+            union = qm.sum(1)[:, None] + tm.sum(1)[None] - inter
+            score = score + self.w_mask * inter / np.maximum(union, 1e-6)
+        return score.astype(np.float32)
