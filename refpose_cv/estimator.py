@@ -15,7 +15,6 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Optional, Union
 
 import cv2
@@ -27,7 +26,8 @@ from .crop import bbox_from_mask, crop_image, make_crop, validate_bbox
 from .errors import DetectionError, ImageError, InputError, InputTypeError
 from .flow import FlowEstimator
 from .geometry import rvec_tvec_from_pose, validate_K
-from .mesh import Mesh, load_mesh
+from .objects import ObjectCatalog, bop_model_paths
+from .mesh import Mesh
 from .refine import RefineState, refine_classical
 from .render import Renderer
 from .selection import QueryCrop, inplane_angles, make_selector
@@ -130,15 +130,7 @@ class PoseEstimator:
         if not isinstance(config, EstimatorConfig):
             raise InputTypeError(f"config: expected EstimatorConfig, got {type(config).__name__}")
         self.config = config
-        if isinstance(meshes, dict):
-            items = dict(meshes)
-        else:
-            items = {None: meshes}
-        if not items:
-            raise InputError("meshes: expected at least one mesh")
-        self._mesh_sources = items
-        self._mesh_units = mesh_units
-        self._meshes: dict = {}
+        self._objects = ObjectCatalog(meshes, units=mesh_units)
         self._banks: dict = {}
         self._cache_dir = cache_dir
         self._use_cache = use_cache
@@ -151,11 +143,7 @@ class PoseEstimator:
     @classmethod
     def from_bop_models(cls, models_dir, **kwargs) -> "PoseEstimator":
         """All ``obj_XXXXXX.ply`` of a BOP ``models`` folder, keyed by integer obj_id (loaded lazily)."""
-        models_dir = Path(models_dir)
-        paths = sorted(models_dir.glob("obj_*.ply"))
-        if not paths:
-            raise InputError(f"models_dir: no obj_XXXXXX.ply files in {models_dir}")
-        return cls({int(p.stem.split("_")[1]): p for p in paths}, **kwargs)
+        return cls(bop_model_paths(models_dir), **kwargs)
 
     # -- resources -----------------------------------------------------------------------
     def __enter__(self):
@@ -177,26 +165,14 @@ class PoseEstimator:
 
     @property
     def object_ids(self) -> list:
-        return list(self._mesh_sources)
+        return self._objects.ids
 
     def mesh(self, obj_id=None) -> Mesh:
         """The mesh of ``obj_id`` (loaded on first use)."""
-        key = self._resolve_id(obj_id)
-        m = self._meshes.get(key)
-        if m is None:
-            src = self._mesh_sources[key]
-            m = src if isinstance(src, Mesh) else load_mesh(src, units=self._mesh_units, argname=f"mesh of obj_id {key}")
-            self._meshes[key] = m
-        return m
+        return self._objects.mesh(obj_id)
 
     def _resolve_id(self, obj_id):
-        if obj_id in self._mesh_sources:
-            return obj_id
-        if obj_id is None and len(self._mesh_sources) == 1:
-            return next(iter(self._mesh_sources))
-        if obj_id is not None and str(obj_id).isdigit() and int(obj_id) in self._mesh_sources:
-            return int(obj_id)
-        raise InputError(f"obj_id: {obj_id!r} is not one of the estimator's objects {list(self._mesh_sources)}")
+        return self._objects.resolve(obj_id)
 
     def template_bank(self, obj_id=None) -> TemplateBank:
         """The template bank of ``obj_id``, built (or read from the cache) on first use."""

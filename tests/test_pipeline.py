@@ -7,7 +7,6 @@ from refpose_cv import EstimatorConfig, PoseEstimator
 from refpose_cv.crop import bbox_from_mask
 from refpose_cv.errors import CameraError, DetectionError, ImageError, InputError, InputTypeError, MeshError
 from refpose_cv.geometry import rotation_angle_deg
-from refpose_cv.mesh import mesh_from_arrays
 
 from conftest import synthetic_query, textured_box
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from refpose_cv.errors import MeshError
-from refpose_cv.geometry import make_pose, project_points, rvec_tvec_from_pose
+from refpose_cv.geometry import make_pose, rvec_tvec_from_pose
 from refpose_cv.mesh import load_mesh, mesh_from_arrays
 from refpose_cv.render import gl_clip_from_cv_cam
 

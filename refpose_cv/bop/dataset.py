@@ -30,6 +30,7 @@ from typing import Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 
+from ..geometry import make_pose
 from ..errors import DatasetError
 
 __all__ = [
@@ -135,10 +136,7 @@ class GtInstance:
     @property
     def cam_from_obj(self) -> np.ndarray:
         """(4, 4) float64, mm."""
-        T = np.eye(4)
-        T[:3, :3] = self.R
-        T[:3, 3] = self.t
-        return T
+        return make_pose(self.R, self.t)
 
 
 @dataclass(frozen=True, eq=False)

@@ -17,6 +17,7 @@ from typing import Iterable, Optional, Sequence
 import numpy as np
 
 from ..atomic import write_text_atomic as _write_text_atomic
+from ..geometry import make_pose
 from ..errors import InputError
 
 __all__ = [
@@ -89,10 +90,7 @@ class PoseEstimate:
     @property
     def cam_from_obj(self) -> np.ndarray:
         """(4, 4) float64, mm."""
-        T = np.eye(4)
-        T[:3, :3] = self.R
-        T[:3, 3] = self.t
-        return T
+        return make_pose(self.R, self.t)
 
 
 # -- reading -----------------------------------------------------------------------------

@@ -30,7 +30,6 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Optional
 
 import cv2
@@ -40,7 +39,8 @@ from ..crop import Crop, bbox_from_mask, crop_image, make_crop, validate_bbox
 from ..errors import DetectionError, InputError, InputTypeError
 from ..estimator import PoseResult, validate_image
 from ..geometry import make_pose, rotation_about_z, rvec_tvec_from_pose, validate_K
-from ..mesh import Mesh, load_mesh
+from ..objects import ObjectCatalog, bop_model_paths
+from ..mesh import Mesh
 from ..render import Renderer
 from ..templates import TEMPLATE_LIGHT
 from ..viewpoints import template_poses
@@ -360,12 +360,7 @@ class Line2DEstimator:
         if not isinstance(config, Line2DConfig):
             raise InputTypeError(f"config: expected Line2DConfig, got {type(config).__name__}")
         self.config = config
-        items = dict(meshes) if isinstance(meshes, dict) else {None: meshes}
-        if not items:
-            raise InputError("meshes: expected at least one mesh")
-        self._mesh_sources = items
-        self._mesh_units = mesh_units
-        self._meshes: dict = {}
+        self._objects = ObjectCatalog(meshes, units=mesh_units)
         self._templates: dict = {}
         self._own_renderer = renderer is None
         self._renderer = renderer or Renderer()
@@ -373,11 +368,7 @@ class Line2DEstimator:
     @classmethod
     def from_bop_models(cls, models_dir, **kwargs) -> "Line2DEstimator":
         """All ``obj_XXXXXX.ply`` of a BOP ``models`` folder, keyed by integer obj_id (loaded lazily)."""
-        models_dir = Path(models_dir)
-        paths = sorted(models_dir.glob("obj_*.ply"))
-        if not paths:
-            raise InputError(f"models_dir: no obj_XXXXXX.ply files in {models_dir}")
-        return cls({int(p.stem.split("_")[1]): p for p in paths}, **kwargs)
+        return cls(bop_model_paths(models_dir), **kwargs)
 
     def __enter__(self):
         return self
@@ -394,26 +385,14 @@ class Line2DEstimator:
 
     @property
     def object_ids(self) -> list:
-        return list(self._mesh_sources)
+        return self._objects.ids
 
     def _resolve_id(self, obj_id):
-        if obj_id in self._mesh_sources:
-            return obj_id
-        if obj_id is None and len(self._mesh_sources) == 1:
-            return next(iter(self._mesh_sources))
-        if obj_id is not None and str(obj_id).isdigit() and int(obj_id) in self._mesh_sources:
-            return int(obj_id)
-        raise InputError(f"obj_id: {obj_id!r} is not one of the estimator's objects {list(self._mesh_sources)}")
+        return self._objects.resolve(obj_id)
 
     def mesh(self, obj_id=None) -> Mesh:
         """The mesh of ``obj_id`` (loaded on first use)."""
-        key = self._resolve_id(obj_id)
-        m = self._meshes.get(key)
-        if m is None:
-            src = self._mesh_sources[key]
-            m = src if isinstance(src, Mesh) else load_mesh(src, units=self._mesh_units, argname=f"mesh of obj_id {key}")
-            self._meshes[key] = m
-        return m
+        return self._objects.mesh(obj_id)
 
     def template_bank(self, obj_id=None) -> Line2DTemplates:
         """The LINE-2D templates of ``obj_id``, built on first use."""

@@ -1,0 +1,61 @@
+"""The objects an estimator knows: meshes keyed by object id, loaded on first use."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .errors import InputError
+from .mesh import Mesh, load_mesh
+
+__all__ = ["ObjectCatalog", "bop_model_paths"]
+
+
+def bop_model_paths(models_dir) -> dict:
+    """``obj_id -> path`` of every ``obj_XXXXXX.ply`` in a BOP ``models`` folder."""
+    models_dir = Path(models_dir)
+    paths = sorted(models_dir.glob("obj_*.ply"))
+    if not paths:
+        raise InputError(f"models_dir: no obj_XXXXXX.ply files in {models_dir}")
+    return {int(p.stem.split("_")[1]): p for p in paths}
+
+
+class ObjectCatalog:
+    """Meshes by object id.
+
+    Parameters
+    ----------
+    meshes : a Mesh, a mesh path, or a dict ``obj_id -> Mesh | path`` (one object: its id is None).
+    units : units of mesh files given by path ("mm", "cm" or "m").
+    """
+
+    def __init__(self, meshes, *, units: str = "mm"):
+        items = dict(meshes) if isinstance(meshes, dict) else {None: meshes}
+        if not items:
+            raise InputError("meshes: expected at least one mesh")
+        self._sources = items
+        self._units = units
+        self._loaded: dict = {}
+
+    @property
+    def ids(self) -> list:
+        return list(self._sources)
+
+    def resolve(self, obj_id):
+        """The catalogue key of ``obj_id`` (``None`` is fine with one object; "7" finds 7)."""
+        if obj_id in self._sources:
+            return obj_id
+        if obj_id is None and len(self._sources) == 1:
+            return next(iter(self._sources))
+        if obj_id is not None and str(obj_id).isdigit() and int(obj_id) in self._sources:
+            return int(obj_id)
+        raise InputError(f"obj_id: {obj_id!r} is not one of the estimator's objects {list(self._sources)}")
+
+    def mesh(self, obj_id=None) -> Mesh:
+        """The mesh of ``obj_id`` (read from disk on first use)."""
+        key = self.resolve(obj_id)
+        m = self._loaded.get(key)
+        if m is None:
+            src = self._sources[key]
+            m = src if isinstance(src, Mesh) else load_mesh(src, units=self._units, argname=f"mesh of obj_id {key}")
+            self._loaded[key] = m
+        return m
