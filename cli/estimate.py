@@ -28,7 +28,8 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
 
     FOLDER is MegaPose's example layout (image_rgb.png, camera_data.json, inputs/object_data.json,
     meshes/) or the generic one (images/, camera.json, detections.json, meshes/). Writes
-    OUT/poses.json and OUT/overlays/IMAGE.png (estimated contours in green).
+    OUT/poses.json and OUT/overlays/IMAGE.png (estimated contours in green). Failures are recorded
+    there and the rest goes on; the exit status is 1 only when no pose at all was found.
     """
     from tqdm import tqdm
 
@@ -90,6 +91,8 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
     write_json_atomic(out / "poses.json", {"results": records})
     click.echo(f"{n_ok} poses, {n_fail} failures; wrote {out / 'poses.json'}"
                + ("" if no_overlay else f" and overlays in {out / 'overlays'}"))
+    if n_ok == 0 and n_fail > 0:
+        raise click.exceptions.Exit(1)  # nothing succeeded: let scripts notice
 
 
 def _fmt(v) -> str:

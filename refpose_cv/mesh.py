@@ -14,6 +14,7 @@ from .errors import MeshError
 __all__ = ["Mesh", "load_mesh", "mesh_from_arrays", "UNIT_SCALE_TO_MM"]
 
 UNIT_SCALE_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+_MAX_DIAMETER_MM = 50_000.0  # larger "objects" almost always mean a units mistake
 Units = Literal["mm", "cm", "m"]
 
 
@@ -239,7 +240,7 @@ def load_mesh(path, *, units: Units = "mm", name: Optional[str] = None, argname:
     ------
     MeshError
         Missing or unreadable file, no faces, degenerate geometry, or a size that
-        suggests the wrong ``units`` (diameter under 1 mm once converted).
+        suggests the wrong ``units`` (diameter under 1 mm or over 50 m once converted).
     """
     import trimesh
 
@@ -282,6 +283,12 @@ def load_mesh(path, *, units: Units = "mm", name: Optional[str] = None, argname:
             offset += len(g.vertices)
         mesh = mesh_from_arrays(np.concatenate(vs) * scale, np.concatenate(fs), vertex_colors=np.concatenate(cs),
                                 name=label, argname=argname)
+    if mesh.diameter > _MAX_DIAMETER_MM:
+        raise MeshError(
+            f"{argname}: the mesh is {mesh.diameter / 1000.0:.4g} m across once read as {units!r}; "
+            f"objects over {_MAX_DIAMETER_MM / 1000:g} m are not expected: is the file in millimetres? "
+            "pass units='mm' (CLI: --mesh-units mm)"
+        )
     if mesh.diameter < 1.0:
         raise MeshError(
             f"{argname}: the mesh is {mesh.diameter:.4g} mm across once read as {units!r}; "

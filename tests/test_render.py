@@ -102,6 +102,10 @@ def test_mesh_units(tmp_path):
         load_mesh(path)
     m = load_mesh(path, units="m")
     assert m.diameter == pytest.approx(np.linalg.norm([100, 50, 20]), rel=1e-5)
+    big = tmp_path / "big.ply"
+    trimesh.creation.box(extents=(100.0, 50.0, 20.0)).export(big)  # millimetres read as metres
+    with pytest.raises(MeshError, match="units='mm'"):
+        load_mesh(big, units="m")
 
 
 def test_two_renderers_in_one_process(renderer, box_mesh):
