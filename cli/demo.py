@@ -82,5 +82,6 @@ def demo(out_dir, max_images, selector, hypotheses, refine_iterations, n_templat
                f"{np.median([r['re_deg'] for r in rows]):.2f} deg, median translation error "
                f"{np.median([r['te_mm'] for r in rows]):.1f} mm")
     click.echo("mean seconds per object: " + ", ".join(f"{k} {v / max(n, 1):.3f}" for k, v in stage_sum.items()))
-    click.echo(f"AR: {scores.ar:.4f}  (VSD {scores.ar_vsd}, MSSD {scores.ar_mssd:.4f}, MSPD {scores.ar_mspd:.4f})")
+    vsd = "n/a" if scores.ar_vsd is None else f"{scores.ar_vsd:.4f}"
+    click.echo(f"AR: {scores.ar:.4f}  (VSD {vsd}, MSSD {scores.ar_mssd:.4f}, MSPD {scores.ar_mspd:.4f})")
     click.echo(f"overlays in {out / 'overlays'}, results in {out / 'results.csv'}, scores in {out / 'scores.json'}")
