@@ -26,7 +26,7 @@ from .crop import bbox_from_mask, crop_image, make_crop, validate_bbox
 from .errors import DetectionError, ImageError, InputError, InputTypeError
 from .flow import FlowEstimator
 from .geometry import rvec_tvec_from_pose, validate_K
-from .objects import ObjectCatalog, bop_model_paths
+from .objects import CatalogEstimator
 from .mesh import Mesh
 from .refine import RefineState, refine_classical
 from .render import Renderer
@@ -113,7 +113,7 @@ def _validate_query(image_bgr, K, bbox, mask) -> tuple:
     return image, K, validate_bbox(bbox, (H, W)), mask
 
 
-class PoseEstimator:
+class PoseEstimator(CatalogEstimator):
     """RefPose pipeline for one or several meshes.
 
     Parameters
@@ -130,49 +130,13 @@ class PoseEstimator:
         if not isinstance(config, EstimatorConfig):
             raise InputTypeError(f"config: expected EstimatorConfig, got {type(config).__name__}")
         self.config = config
-        self._objects = ObjectCatalog(meshes, units=mesh_units)
+        self._init_catalog(meshes, mesh_units=mesh_units, renderer=renderer)
         self._banks: dict = {}
         self._cache_dir = cache_dir
         self._use_cache = use_cache
-        self._own_renderer = renderer is None
-        self._renderer = renderer or Renderer()
         self._selector = make_selector(config.selector)
         self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=config.fb_threshold_px)
-
-    @classmethod
-    def from_bop_models(cls, models_dir, **kwargs) -> "PoseEstimator":
-        """All ``obj_XXXXXX.ply`` of a BOP ``models`` folder, keyed by integer obj_id (loaded lazily)."""
-        return cls(bop_model_paths(models_dir), **kwargs)
-
-    # -- resources -----------------------------------------------------------------------
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def close(self) -> None:
-        """Free the GL context (when owned)."""
-        if self._own_renderer and self._renderer is not None:
-            self._renderer.close()
-        self._renderer = None
-
-    @property
-    def renderer(self) -> Renderer:
-        """The estimator's renderer (for overlays and evaluation in the same GL context)."""
-        return self._renderer
-
-    @property
-    def object_ids(self) -> list:
-        return self._objects.ids
-
-    def mesh(self, obj_id=None) -> Mesh:
-        """The mesh of ``obj_id`` (loaded on first use)."""
-        return self._objects.mesh(obj_id)
-
-    def _resolve_id(self, obj_id):
-        return self._objects.resolve(obj_id)
 
     def template_bank(self, obj_id=None) -> TemplateBank:
         """The template bank of ``obj_id``, built (or read from the cache) on first use."""

@@ -7,7 +7,7 @@ from pathlib import Path
 from .errors import InputError
 from .mesh import Mesh, load_mesh
 
-__all__ = ["ObjectCatalog", "bop_model_paths"]
+__all__ = ["ObjectCatalog", "CatalogEstimator", "bop_model_paths"]
 
 
 def bop_model_paths(models_dir) -> dict:
@@ -59,3 +59,51 @@ class ObjectCatalog:
             m = src if isinstance(src, Mesh) else load_mesh(src, units=self._units, argname=f"mesh of obj_id {key}")
             self._loaded[key] = m
         return m
+
+
+class CatalogEstimator:
+    """What every estimator of this project shares: its objects and its renderer.
+
+    Subclasses call :meth:`_init_catalog` from their constructor and may extend :meth:`close`.
+    Usable as a context manager; ``close()`` frees the GL context when the estimator owns it.
+    """
+
+    def _init_catalog(self, meshes, *, mesh_units: str, renderer) -> None:
+        from .render import Renderer
+
+        self._objects = ObjectCatalog(meshes, units=mesh_units)
+        self._own_renderer = renderer is None
+        self._renderer = renderer or Renderer()
+
+    @classmethod
+    def from_bop_models(cls, models_dir, **kwargs):
+        """All ``obj_XXXXXX.ply`` of a BOP ``models`` folder, keyed by integer obj_id (loaded lazily)."""
+        return cls(bop_model_paths(models_dir), **kwargs)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        """Free the GL context (when owned). Safe to call twice."""
+        if self._own_renderer and self._renderer is not None:
+            self._renderer.close()
+        self._renderer = None
+
+    @property
+    def renderer(self):
+        """The estimator's :class:`~refpose_cv.render.Renderer` (for overlays and evaluation in the same GL context)."""
+        return self._renderer
+
+    @property
+    def object_ids(self) -> list:
+        return self._objects.ids
+
+    def mesh(self, obj_id=None) -> Mesh:
+        """The mesh of ``obj_id`` (loaded on first use)."""
+        return self._objects.mesh(obj_id)
+
+    def _resolve_id(self, obj_id):
+        return self._objects.resolve(obj_id)

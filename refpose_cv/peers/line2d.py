@@ -39,7 +39,7 @@ from ..crop import Crop, bbox_from_mask, crop_image, make_crop, validate_bbox
 from ..errors import DetectionError, InputError, InputTypeError
 from ..estimator import PoseResult, validate_image
 from ..geometry import make_pose, rotation_about_z, rvec_tvec_from_pose, validate_K
-from ..objects import ObjectCatalog, bop_model_paths
+from ..objects import CatalogEstimator
 from ..mesh import Mesh
 from ..render import Renderer
 from ..templates import TEMPLATE_LIGHT
@@ -342,7 +342,7 @@ def _render_refine(renderer: Renderer, mesh: Mesh, pose: np.ndarray, crop: Crop,
     return make_pose(R, np.linalg.norm(X) / scale * ray - R @ mesh.center)
 
 
-class Line2DEstimator:
+class Line2DEstimator(CatalogEstimator):
     """LINE-2D (OpenCV contrib ``cv2.linemod``) pose estimator with :class:`~refpose_cv.PoseEstimator`'s interface.
 
     Parameters
@@ -360,39 +360,13 @@ class Line2DEstimator:
         if not isinstance(config, Line2DConfig):
             raise InputTypeError(f"config: expected Line2DConfig, got {type(config).__name__}")
         self.config = config
-        self._objects = ObjectCatalog(meshes, units=mesh_units)
+        self._init_catalog(meshes, mesh_units=mesh_units, renderer=renderer)
         self._templates: dict = {}
-        self._own_renderer = renderer is None
-        self._renderer = renderer or Renderer()
-
-    @classmethod
-    def from_bop_models(cls, models_dir, **kwargs) -> "Line2DEstimator":
-        """All ``obj_XXXXXX.ply`` of a BOP ``models`` folder, keyed by integer obj_id (loaded lazily)."""
-        return cls(bop_model_paths(models_dir), **kwargs)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def close(self) -> None:
         """Free the GL context (when owned) and the templates."""
-        if self._own_renderer and self._renderer is not None:
-            self._renderer.close()
-        self._renderer = None
+        super().close()
         self._templates.clear()
-
-    @property
-    def object_ids(self) -> list:
-        return self._objects.ids
-
-    def _resolve_id(self, obj_id):
-        return self._objects.resolve(obj_id)
-
-    def mesh(self, obj_id=None) -> Mesh:
-        """The mesh of ``obj_id`` (loaded on first use)."""
-        return self._objects.mesh(obj_id)
 
     def template_bank(self, obj_id=None) -> Line2DTemplates:
         """The LINE-2D templates of ``obj_id``, built on first use."""
