@@ -33,7 +33,7 @@ from .render import Renderer
 from .selection import QueryCrop, inplane_angles, make_selector
 from .templates import TemplateBank, build_template_bank
 
-__all__ = ["PoseEstimator", "PoseResult", "validate_image"]
+__all__ = ["PoseEstimator", "PoseResult", "validate_image", "validate_query"]
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +94,7 @@ def validate_image(image, *, name: str = "image") -> np.ndarray:
     return image
 
 
-def _validate_query(image_bgr, K, bbox, mask) -> tuple:
+def validate_query(image_bgr, K, bbox, mask) -> tuple:
     """Checked (image (H, W, 3) uint8, K (3, 3), bbox (4,), mask (H, W) bool or None); errors name the argument."""
     image = validate_image(image_bgr, name="image_bgr")
     H, W = image.shape[:2]
@@ -193,7 +193,7 @@ class PoseEstimator(CatalogEstimator):
         if self._renderer is None:
             raise InputError("PoseEstimator: used after close()")
         t_start = time.perf_counter()
-        image, K, bbox, mask = _validate_query(image_bgr, K, bbox, mask)
+        image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key = self._resolve_id(obj_id)
         timings = {}
 

@@ -35,10 +35,10 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from ..crop import Crop, bbox_from_mask, crop_image, make_crop, validate_bbox
-from ..errors import DetectionError, InputError, InputTypeError
-from ..estimator import PoseResult, validate_image
-from ..geometry import make_pose, rotation_about_z, rvec_tvec_from_pose, validate_K
+from ..crop import Crop, crop_image, make_crop
+from ..errors import InputError, InputTypeError
+from ..estimator import PoseResult, validate_query
+from ..geometry import make_pose, rotation_about_z, rvec_tvec_from_pose
 from ..objects import CatalogEstimator
 from ..mesh import Mesh
 from ..render import Renderer
@@ -378,23 +378,6 @@ class Line2DEstimator(CatalogEstimator):
         return tpl
 
     # -- estimation ------------------------------------------------------------------------
-    def _check_inputs(self, image_bgr, K, bbox, mask):
-        image = validate_image(image_bgr, name="image_bgr")
-        H, W = image.shape[:2]
-        K = validate_K(K, image_size=(H, W))
-        if mask is not None:
-            mask = np.asarray(mask)
-            if mask.shape != (H, W):
-                raise DetectionError(f"mask: expected shape {(H, W)} like the image, got {mask.shape}")
-            mask = mask.astype(bool)
-            if not mask.any():
-                raise DetectionError("mask: the mask is empty")
-        if bbox is None:
-            if mask is None:
-                raise DetectionError("bbox: give a detection box [x, y, w, h] or a mask")
-            bbox = bbox_from_mask(mask)
-        return image, K, validate_bbox(bbox, (H, W)), mask
-
     def _query(self, image, mask, bbox, K, g: float) -> tuple:
         """The query region for scale factor g: (crop, region (R, R, 3) uint8, region mask or None)."""
         c = self.config
@@ -426,7 +409,7 @@ class Line2DEstimator(CatalogEstimator):
         if self._renderer is None:
             raise InputError("Line2DEstimator: used after close()")
         t_start = time.perf_counter()
-        image, K, bbox, mask = self._check_inputs(image_bgr, K, bbox, mask)
+        image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key = self._resolve_id(obj_id)
         timings = {}
         t0 = time.perf_counter()
