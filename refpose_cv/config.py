@@ -2,12 +2,40 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields, replace
 from typing import Literal
 
+import numpy as np
+
 from .errors import InputError
 
-__all__ = ["EstimatorConfig"]
+__all__ = ["EstimatorConfig", "MAX_CROP_SIZE"]
+
+MAX_CROP_SIZE = 4096
+"""Largest crop side (px). Crops are rendered into GL renderbuffers; 4096 is within the
+minimum renderbuffer/texture size OpenGL 3.3 drivers provide in practice (llvmpipe: 16384),
+and a larger crop is a typo rather than a wish for more detail."""
+
+_LOWER_BOUNDS = {
+    "n_templates": 1, "k": 1, "n_inplane": 1, "hypotheses": 1, "crop_size": 16, "max_pnp_points": 6,
+    "refine_iterations": 0, "hypothesis_iterations": 0, "crop_enlarge": 1.0, "refine_enlarge": 1.0,
+    "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
+    "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0,
+}
+"""Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
+
+
+def _check_int(name: str, value) -> None:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise InputError(f"{name}: expected an integer, got {value!r} ({type(value).__name__})")
+
+
+def _check_float(name: str, value) -> None:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise InputError(f"{name}: expected a number, got {value!r} ({type(value).__name__})")
+    if not math.isfinite(float(value)):
+        raise InputError(f"{name}: expected a finite number, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -64,19 +92,28 @@ class EstimatorConfig:
     """Seed of the random sampling inside RANSAC and point subsampling (results are repeatable)."""
 
     def __post_init__(self):
-        positive = ["n_templates", "k", "n_inplane", "hypotheses", "crop_size", "max_pnp_points"]
-        for name in positive:
-            if int(getattr(self, name)) < 1:
-                raise InputError(f"{name}: expected a positive integer, got {getattr(self, name)!r}")
-        if self.refine_iterations < 0 or self.hypothesis_iterations < 0:
-            raise InputError("refine_iterations / hypothesis_iterations: expected >= 0")
-        if self.crop_enlarge < 1.0 or self.refine_enlarge < 1.0:
-            raise InputError("crop_enlarge / refine_enlarge: expected >= 1")
+        """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type == "int":
+                _check_int(f.name, value)
+            elif f.type == "float":
+                _check_float(f.name, value)
+        for name, low in _LOWER_BOUNDS.items():
+            if getattr(self, name) < low:
+                raise InputError(f"{name}: expected >= {low:g}, got {getattr(self, name)!r}")
+        for name in ("fb_threshold_px", "pnp_reproj_px"):
+            if getattr(self, name) <= 0:
+                raise InputError(f"{name}: expected a positive number of pixels, got {getattr(self, name)!r}")
+        if self.crop_size > MAX_CROP_SIZE:
+            raise InputError(f"crop_size: {self.crop_size} px is above the off-screen render limit of {MAX_CROP_SIZE} px")
         if self.selector not in ("classical", "onnx"):
             raise InputError(f"selector: expected 'classical' or 'onnx', got {self.selector!r}")
         for name in ("flow_preset", "hypothesis_flow_preset"):
             if getattr(self, name) not in ("ultrafast", "fast", "medium"):
                 raise InputError(f"{name}: expected ultrafast|fast|medium, got {getattr(self, name)!r}")
+        if self.reference_background not in ("auto", "query", "mean", "black"):
+            raise InputError(f"reference_background: expected auto|query|mean|black, got {self.reference_background!r}")
 
     def with_(self, **changes) -> "EstimatorConfig":
         """A copy with some fields changed (unknown names raise)."""

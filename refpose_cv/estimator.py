@@ -27,6 +27,7 @@ from .errors import DetectionError, ImageError, InputError, InputTypeError
 from .flow import FlowEstimator
 from .geometry import rvec_tvec_from_pose, validate_K
 from .objects import CatalogEstimator
+from .plausibility import pose_implausibility
 from .mesh import Mesh
 from .refine import RefineState, refine_classical
 from .render import Renderer
@@ -94,23 +95,64 @@ def validate_image(image, *, name: str = "image") -> np.ndarray:
     return image
 
 
+MAX_BOX_TO_IMAGE = 4.0
+"""A detection box wider than this many image widths (or taller than this many heights) is rejected:
+an object that large around the image is a box in another image's pixels or in the wrong format."""
+
+
+def _validate_mask(mask, image_size: tuple) -> np.ndarray:
+    """(H, W) bool of a bool/integer/float mask; NaN or a non-numeric mask raises, naming ``mask``."""
+    try:
+        mask = np.asarray(mask)
+    except (TypeError, ValueError) as exc:
+        raise InputTypeError(f"mask: expected an (H, W) bool/uint8 array, got {type(mask).__name__}") from exc
+    if mask.dtype.kind not in "biuf":
+        raise InputTypeError(f"mask: expected an (H, W) bool, integer or float array, got dtype {mask.dtype}")
+    if mask.shape != tuple(image_size):
+        raise DetectionError(f"mask: expected shape {tuple(image_size)} like the image, got {mask.shape}")
+    if mask.dtype.kind == "f" and not np.all(np.isfinite(mask)):
+        raise DetectionError("mask: contains NaN or infinite values; expected 0/1 (or bool)")
+    mask = mask.astype(bool)
+    if not mask.any():
+        raise DetectionError("mask: the mask is empty")
+    return mask
+
+
+def _check_box_against(bbox: np.ndarray, image_size: tuple, mask) -> None:
+    """Reject a box far larger than the image, and a mask with no pixel inside its box."""
+    H, W = image_size
+    x, y, w, h = bbox
+    if w > MAX_BOX_TO_IMAGE * W or h > MAX_BOX_TO_IMAGE * H:
+        raise DetectionError(
+            f"bbox: the box is {w:g} x {h:g} px, over {MAX_BOX_TO_IMAGE:g} x the {W}x{H} image; "
+            "expected [x, y, w, h] in this image's pixels"
+        )
+    if mask is not None:
+        x0, y0 = max(int(np.floor(x)), 0), max(int(np.floor(y)), 0)
+        x1, y1 = min(int(np.ceil(x + w)), W), min(int(np.ceil(y + h)), H)
+        if x1 <= x0 or y1 <= y0 or not mask[y0:y1, x0:x1].any():
+            raise DetectionError(f"mask: no pixel of the mask lies inside bbox [{x:g}, {y:g}, {w:g}, {h:g}]")
+
+
 def validate_query(image_bgr, K, bbox, mask) -> tuple:
-    """Checked (image (H, W, 3) uint8, K (3, 3), bbox (4,), mask (H, W) bool or None); errors name the argument."""
+    """Checked (image (H, W, 3) uint8, K (3, 3), bbox (4,), mask (H, W) bool or None); errors name the argument.
+
+    Besides shapes and types: K's focal lengths must be plausible for the image (see
+    :func:`~refpose_cv.geometry.validate_K`), the box at most ``MAX_BOX_TO_IMAGE`` times the image in
+    each side, a float mask free of NaN, and a mask given with a box must have pixels inside it.
+    """
     image = validate_image(image_bgr, name="image_bgr")
     H, W = image.shape[:2]
     K = validate_K(K, image_size=(H, W))
     if mask is not None:
-        mask = np.asarray(mask)
-        if mask.shape != (H, W):
-            raise DetectionError(f"mask: expected shape {(H, W)} like the image, got {mask.shape}")
-        mask = mask.astype(bool)
-        if not mask.any():
-            raise DetectionError("mask: the mask is empty")
+        mask = _validate_mask(mask, (H, W))
     if bbox is None:
         if mask is None:
             raise DetectionError("bbox: give a detection box [x, y, w, h] or a mask")
         bbox = bbox_from_mask(mask)
-    return image, K, validate_bbox(bbox, (H, W)), mask
+    bbox = validate_bbox(bbox, (H, W))
+    _check_box_against(bbox, (H, W), mask)
+    return image, K, bbox, mask
 
 
 class PoseEstimator(CatalogEstimator):
@@ -231,8 +273,9 @@ class PoseEstimator(CatalogEstimator):
         timings["total"] = time.perf_counter() - t_start
 
         pose = best.cam_from_obj
-        if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
-            return PoseResult(False, "no hypothesis gave a valid pose", timings=timings, obj_id=key)
+        reason = pose_implausibility(pose, K, bbox, mesh, self._renderer)
+        if reason:
+            return PoseResult(False, reason, timings=timings, obj_id=key)
         rvec, tvec = rvec_tvec_from_pose(pose)
         return PoseResult(True, "", pose[:3, :3].copy(), pose[:3, 3].copy(), rvec, tvec, pose, float(best.agreement),
                           timings, key, starts[best_i])

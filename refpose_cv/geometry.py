@@ -33,7 +33,11 @@ __all__ = [
     "rotation_angle_deg",
     "look_at_cam_from_obj",
     "rotation_about_z",
+    "FOCAL_RANGE",
 ]
+
+FOCAL_RANGE = (1e-3, 1e7)
+"""Plausible focal lengths (fx, fy), as multiples of the image's larger side in pixels."""
 
 
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -87,7 +91,9 @@ def validate_K(K, *, name: str = "K", image_size: tuple[int, int] | None = None)
 
     Raises :class:`CameraError` when ``K`` is not 3x3, not finite, has a
     non-positive focal length, a last row other than (0, 0, 1), or (when
-    ``image_size`` = (height, width) is given) a principal point far outside the image.
+    ``image_size`` = (height, width) is given) a principal point far outside the image
+    or a focal length outside ``FOCAL_RANGE`` times the image's larger side
+    ([1e-3, 1e7]: a K in metres, or in pixels of another image, lands outside).
     """
     if K is None:
         raise CameraError(f"{name}: expected a 3x3 camera matrix, got None")
@@ -107,6 +113,12 @@ def validate_K(K, *, name: str = "K", image_size: tuple[int, int] | None = None)
         raise CameraError(f"{name}: last row must be (0, 0, 1), got {K[2].tolist()}")
     if image_size is not None:
         h, w = image_size
+        lo, hi = FOCAL_RANGE[0] * max(h, w), FOCAL_RANGE[1] * max(h, w)
+        if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi):
+            raise CameraError(
+                f"{name}: focal lengths fx={K[0, 0]:g}, fy={K[1, 1]:g} px are implausible for a {w}x{h} image "
+                f"(expected within [{lo:g}, {hi:g}] px, {FOCAL_RANGE[0]:g} to {FOCAL_RANGE[1]:g} x the image side)"
+            )
         if not (-0.25 * w <= K[0, 2] <= 1.25 * w and -0.25 * h <= K[1, 2] <= 1.25 * h):
             raise CameraError(
                 f"{name}: principal point ({K[0, 2]:g}, {K[1, 2]:g}) is far outside the {w}x{h} image; "

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from .errors import DatasetError, ImageError
+from .imagefile import read_image_file
 
 __all__ = ["Detection", "ImageJob", "read_folder", "read_image", "find_mesh", "read_json"]
 
@@ -63,14 +64,11 @@ def read_json(path: Path, *, what: str):
 
 
 def read_image(path, *, name: str = "image") -> np.ndarray:
-    """uint8 BGR (H, W, 3) image; :class:`ImageError` for a missing or unreadable file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ImageError(f"{name}: file not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ImageError(f"{name}: could not decode {path} as an image (png/jpg/...)")
-    return img
+    """uint8 BGR (H, W, 3) image; :class:`ImageError` for a missing, empty, damaged or undecodable file.
+
+    A truncated or corrupt PNG/JPEG is reported as damaged (see :mod:`refpose_cv.imagefile`).
+    """
+    return read_image_file(path, name=name)
 
 
 def _bbox_from_entry(entry: dict, where: str) -> np.ndarray:

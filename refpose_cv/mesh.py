@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Literal, Optional
 
@@ -11,7 +13,12 @@ import numpy as np
 
 from .errors import MeshError
 
-__all__ = ["Mesh", "load_mesh", "mesh_from_arrays", "UNIT_SCALE_TO_MM"]
+__all__ = ["Mesh", "load_mesh", "mesh_from_arrays", "check_mesh_path", "MESH_EXTENSIONS", "UNIT_SCALE_TO_MM"]
+
+log = logging.getLogger(__name__)
+
+MESH_EXTENSIONS = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
+"""File extensions load_mesh reads (case-insensitive)."""
 
 UNIT_SCALE_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 _MAX_DIAMETER_MM = 50_000.0  # larger "objects" almost always mean a units mistake
@@ -83,20 +90,180 @@ class Mesh:
         return np.einsum("nk,nkd->nd", w, tri[idx])
 
 
-def _diameter(vertices: np.ndarray) -> float:
-    """Max pairwise distance, computed on the convex hull's vertices when possible."""
-    pts = np.unique(vertices.astype(np.float64), axis=0)
-    if len(pts) > 64:
-        try:
-            import trimesh
+_DIAMETER_ALL_PAIRS_MAX = 2048
+"""Up to this many vertices the diameter is the maximum over all pairs."""
+_DIAMETER_PAIR_BUDGET = 5e7
+"""Candidate pairs the exact band search may test before the bounded estimate is returned instead."""
+_DIAMETER_SUBDIVISIONS = 5
+"""Geodesic sphere of the search directions: 5121 directions, covering radius 1.37 deg."""
+_DIRECTION_GROUP = 32
+"""Directions (ordered by latitude, then longitude) whose bands are tested together."""
+_CALL_COST_PAIRS = 20_000
+"""The overhead of one block call, in pairs (chooses between grouped and separate tests)."""
+_BLOCK_ELEMENTS = 1 << 21
+"""Elements (float64) of one block of projections or distances: 16 MB, whatever the mesh size."""
 
-            pts = trimesh.convex.convex_hull(pts).vertices
-        except Exception:  # degenerate (flat) point sets: fall back to all points
-            pass
+
+def _directions(subdivisions: int) -> tuple:
+    """Unit directions of a geodesic icosphere, one per antipodal pair, and their covering radius.
+
+    Returns (U (n, 3) float64, theta): every unit vector d has a direction u in U with
+    angle(d, u) <= theta or angle(-d, u) <= theta (radians; the largest circumradius of the
+    sphere's triangles, computed, not assumed).
+    """
+    import trimesh
+
+    ico = trimesh.creation.icosphere(subdivisions=subdivisions)
+    V = np.array(ico.vertices, dtype=np.float64)  # a plain array: trimesh's tracked arrays are slow
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    A, B, C = (V[np.asarray(ico.faces)[:, k]] for k in range(3))
+    centre = np.cross(B - A, C - A)
+    centre /= np.linalg.norm(centre, axis=1, keepdims=True)
+    theta = float(np.arccos(np.clip(np.abs(np.sum(centre * A, axis=1)).min(), -1.0, 1.0)))
+    # The icosphere is symmetric under x -> -x: keep one direction of each pair.
+    key = np.where(np.abs(V[:, 0]) > 1e-9, V[:, 0], np.where(np.abs(V[:, 1]) > 1e-9, V[:, 1], V[:, 2]))
+    U = V[key > 0]
+    # Latitude rings of ~2 deg, then longitude: consecutive directions are neighbours.
+    ring = np.round(np.degrees(np.arccos(np.clip(U[:, 2], -1.0, 1.0))) / 2.0)
+    return U[np.lexsort((np.arctan2(U[:, 1], U[:, 0]), ring))], theta
+
+
+def _row_blocks(n_rows: int, n_cols: int):
+    step = max(1, _BLOCK_ELEMENTS // max(n_cols, 1))
+    for i in range(0, n_rows, step):
+        yield slice(i, min(i + step, n_rows))
+
+
+def _max_distance(P: np.ndarray, Q: np.ndarray) -> float:
+    """max |p - q| over P (n, 3) x Q (m, 3), float64, in blocks of bounded size."""
+    qq = np.einsum("ij,ij->i", Q, Q)
     best = 0.0
-    for i in range(0, len(pts), 1024):
-        d = np.linalg.norm(pts[i : i + 1024, None, :] - pts[None, :, :], axis=2)
-        best = max(best, float(d.max()))
+    for rows in _row_blocks(len(P), len(Q)):
+        p = P[rows]
+        d2 = np.einsum("ij,ij->i", p, p)[:, None] + qq[None, :] - 2.0 * (p @ Q.T)
+        i, j = np.unravel_index(int(np.argmax(d2)), d2.shape)
+        best = max(best, float(np.linalg.norm(p[i] - Q[j])))  # the winner recomputed exactly
+    return best
+
+
+class _Cells:
+    """Vertices sorted into a grid of at most 24^3 cells (~2000 on a closed surface), with each cell's box.
+
+    A cell's box bounds the projection of its vertices on any direction, so a search over
+    directions looks inside a cell only where the box says it can matter.
+    """
+
+    def __init__(self, pts: np.ndarray):
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        side = int(np.clip(np.ceil(np.sqrt(len(pts) / 100.0)), 1, 24))  # surfaces: ~3 side^2 cells
+        size = np.maximum((hi - lo) / side, 1e-12)
+        ijk = np.minimum(((pts - lo) / size).astype(np.int64), side - 1)
+        key = (ijk[:, 0] * side + ijk[:, 1]) * side + ijk[:, 2]
+        self.order = np.argsort(key, kind="stable")
+        self.pts = pts[self.order]
+        k = key[self.order]
+        self.starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+        self.ends = np.r_[self.starts[1:], len(k)]
+        self.lo = np.minimum.reduceat(self.pts, self.starts, axis=0)
+        self.hi = np.maximum.reduceat(self.pts, self.starts, axis=0)
+
+    def support_blocks(self, U: np.ndarray):
+        """(cell slice, upper (cells, dirs) bound of max p.u, lower bound of min p.u) in blocks.
+
+        Bounds from each cell's box as a ball: centre . u +- half-diagonal.
+        """
+        centre, radius = 0.5 * (self.lo + self.hi), 0.5 * np.linalg.norm(self.hi - self.lo, axis=1)
+        for rows in _row_blocks(len(self.starts), len(U)):
+            proj = centre[rows] @ U.T
+            r = radius[rows, None]
+            yield rows, proj + r, proj - r
+
+
+def _extremes(cells: _Cells, U: np.ndarray) -> tuple:
+    """Per direction u: min and max of p . u over the vertices, and the (sorted) vertices attaining them."""
+    first = cells.pts[cells.starts]  # any vertex gives a bound the true extremes cannot be worse than
+    hi, lo = np.full(len(U), -np.inf), np.full(len(U), np.inf)
+    for rows in _row_blocks(len(first), len(U)):
+        proj = first[rows] @ U.T
+        hi, lo = np.maximum(hi, proj.max(axis=0)), np.minimum(lo, proj.min(axis=0))
+    hi_i, lo_i = np.zeros(len(U), np.int64), np.zeros(len(U), np.int64)
+    for rows, up, down in cells.support_blocks(U):
+        for c in range(rows.start, rows.stop):
+            d_hi, d_lo = np.flatnonzero(up[c - rows.start] >= hi), np.flatnonzero(down[c - rows.start] <= lo)
+            if len(d_hi) == 0 and len(d_lo) == 0:
+                continue
+            p = cells.pts[cells.starts[c]:cells.ends[c]]
+            for dirs, best, best_i, sign in ((d_hi, hi, hi_i, 1.0), (d_lo, lo, lo_i, -1.0)):
+                if len(dirs):
+                    proj = sign * (p @ U[dirs].T)
+                    j = proj.argmax(axis=0)
+                    v = proj[j, np.arange(len(dirs))]
+                    better = v >= sign * best[dirs]
+                    best[dirs[better]] = sign * v[better]
+                    best_i[dirs[better]] = cells.starts[c] + j[better]
+    return lo, hi, lo_i, hi_i
+
+
+def _bands(cells: _Cells, U: np.ndarray, top_above: np.ndarray, bottom_below: np.ndarray) -> tuple:
+    """Per direction, the (sorted) vertices projecting above ``top_above`` and below ``bottom_below``."""
+    found = {1.0: ([], []), -1.0: ([], [])}
+    for rows, up, down in cells.support_blocks(U):
+        for c in range(rows.start, rows.stop):
+            p = None
+            for sign, bound, limit in ((1.0, up, top_above), (-1.0, down, bottom_below)):
+                dirs = np.flatnonzero(sign * bound[c - rows.start] > sign * limit)
+                if len(dirs):
+                    p = cells.pts[cells.starts[c]:cells.ends[c]] if p is None else p
+                    r, k = np.nonzero(sign * (p @ U[dirs].T) > sign * limit[dirs])
+                    found[sign][0].append(dirs[k])
+                    found[sign][1].append(r + cells.starts[c])
+    out = []
+    for sign in (1.0, -1.0):
+        d = np.concatenate(found[sign][0]) if found[sign][0] else np.zeros(0, np.int64)
+        r = np.concatenate(found[sign][1]) if found[sign][1] else np.zeros(0, np.int64)
+        order = np.argsort(d, kind="stable")
+        d, r = d[order], r[order]
+        bounds = np.searchsorted(d, np.arange(len(U) + 1))
+        out.append([r[bounds[k]:bounds[k + 1]] for k in range(len(U))])
+    return out[0], out[1]
+
+
+def _diameter(vertices: np.ndarray) -> float:
+    """Largest distance between two vertices (mm), in memory bounded by ``_BLOCK_ELEMENTS``, not O(V^2).
+
+    Exact on the meshes met in practice; on a worst case (every vertex on a sphere) within
+    0.03 % below the true value. Widths along the 5121 directions U of a geodesic sphere
+    (covering radius theta = 1.37 deg) give a lower bound L, the distance of each direction's two
+    extreme vertices, and L >= cos(theta) D = 0.99971 D. A longer pair (a, b) has a direction u in U
+    within theta of a - b, so (a - b) . u > L cos(theta): a lies in the top band
+    {p . u > min_u + L cos(theta)} and b in the bottom band of that u. Only the top x bottom pairs of
+    these bands are tested, which makes the result exact; when they number more than
+    ``_DIAMETER_PAIR_BUDGET`` (all vertices on a sphere: every direction has a band), L is returned.
+    Vertices are visited through a grid of cells whose boxes bound their projections.
+    """
+    pts = np.asarray(vertices, dtype=np.float64)
+    pts = pts - pts.mean(axis=0)  # distances are unchanged; the |p|^2 expansion stays precise
+    if len(pts) <= _DIAMETER_ALL_PAIRS_MAX:
+        return _max_distance(pts, pts)
+    U, theta = _directions(_DIAMETER_SUBDIVISIONS)
+    cells = _Cells(pts)
+    lo, hi, lo_i, hi_i = _extremes(cells, U)
+    L = float(np.linalg.norm(cells.pts[hi_i] - cells.pts[lo_i], axis=1).max())
+    reach = L * np.cos(theta) * (1.0 - 1e-9)  # a hair lower: rounding never drops the true pair
+    active = np.flatnonzero(hi - lo > reach)
+    tops, bottoms = _bands(cells, U[active], lo[active] + reach, hi[active] - reach)
+    if sum(len(t) * len(b) for t, b in zip(tops, bottoms)) > _DIAMETER_PAIR_BUDGET:
+        return L
+    best = L
+    for g in range(0, len(tops), _DIRECTION_GROUP):
+        # Neighbouring directions share band vertices: one block for the group when that is cheaper.
+        ts, bs = tops[g:g + _DIRECTION_GROUP], bottoms[g:g + _DIRECTION_GROUP]
+        t, b = np.unique(np.concatenate(ts)), np.unique(np.concatenate(bs))
+        if len(t) * len(b) <= sum(len(x) * len(y) + _CALL_COST_PAIRS for x, y in zip(ts, bs)):
+            ts, bs = [t], [b]
+        for x, y in zip(ts, bs):
+            if len(x) and len(y):
+                best = max(best, _max_distance(cells.pts[x], cells.pts[y]))
     return best
 
 
@@ -223,6 +390,53 @@ def _colors_from_visual(visual, n_vertices: int):
     return None
 
 
+def check_mesh_path(path, *, argname: str = "mesh") -> str:
+    """The path as str if it names an existing file with a supported extension; :class:`MeshError` otherwise."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise MeshError(f"{argname}: mesh file not found: {path}")
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in MESH_EXTENSIONS:
+        raise MeshError(
+            f"{argname}: unsupported mesh file extension {ext or '(none)'!r} of {path}; "
+            f"supported: {', '.join(MESH_EXTENSIONS)}"
+        )
+    return path
+
+
+def _referenced_files(path: str) -> list:
+    """(kind, referenced path) pairs an OBJ (mtllib, and the MTL's map_* textures) or a PLY (TextureFile) names."""
+    folder = os.path.dirname(path)
+    ext = os.path.splitext(path)[1].lower()
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 20).decode("utf-8", errors="replace")  # references sit in the header
+    except OSError:
+        return []
+    refs = []
+    if ext == ".obj":
+        for name in re.findall(r"^[ \t]*mtllib[ \t]+(.+?)[ \t]*$", head, flags=re.M):
+            mtl = os.path.join(folder, name)
+            refs.append(("material library", mtl))
+            if os.path.isfile(mtl):
+                with open(mtl, "rb") as fh:
+                    text = fh.read(1 << 20).decode("utf-8", errors="replace")
+                for tex in re.findall(r"^[ \t]*map_\w+[ \t]+(?:-\S+[ \t]+\S+[ \t]+)*(.+?)[ \t]*$", text, flags=re.M):
+                    refs.append(("texture", os.path.join(os.path.dirname(mtl), tex)))
+    elif ext == ".ply" and head.startswith("ply"):
+        header = head.split("end_header", 1)[0]
+        for name in re.findall(r"^comment[ \t]+TextureFile[ \t]+(.+?)[ \t]*$", header, flags=re.M):
+            refs.append(("texture", os.path.join(folder, name)))
+    return refs
+
+
+def _warn_missing_references(path: str) -> None:
+    """Log a warning for each material library or texture the mesh file names but that does not exist."""
+    for kind, ref in _referenced_files(path):
+        if not os.path.isfile(ref):
+            log.warning("mesh %s: its %s %s is missing; the mesh is rendered without it", path, kind, ref)
+
+
 def load_mesh(path, *, units: Units = "mm", name: Optional[str] = None, argname: str = "mesh") -> Mesh:
     """Load a mesh file and convert it to millimetres.
 
@@ -246,9 +460,8 @@ def load_mesh(path, *, units: Units = "mm", name: Optional[str] = None, argname:
 
     if units not in UNIT_SCALE_TO_MM:
         raise MeshError(f"units: expected one of {sorted(UNIT_SCALE_TO_MM)}, got {units!r}")
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise MeshError(f"{argname}: mesh file not found: {path}")
+    path = check_mesh_path(path, argname=argname)
+    _warn_missing_references(path)
     try:
         loaded = trimesh.load(path, process=False)
     except Exception as exc:  # trimesh raises many kinds of errors on bad files

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
-from .errors import InputError
-from .mesh import Mesh, load_mesh
+from .errors import InputError, InputTypeError
+from .mesh import Mesh, check_mesh_path, load_mesh
 
 __all__ = ["ObjectCatalog", "CatalogEstimator", "bop_model_paths"]
 
@@ -19,20 +20,45 @@ def bop_model_paths(models_dir) -> dict:
     return {int(p.stem.split("_")[1]): p for p in paths}
 
 
+def _check_source(src, argname: str):
+    """A Mesh, or the path of an existing mesh file with a supported extension; raises naming ``argname``."""
+    if isinstance(src, Mesh):
+        return src
+    if not isinstance(src, (str, os.PathLike)):
+        raise InputTypeError(
+            f"{argname}: expected a Mesh or a mesh file path (str or os.PathLike), got {type(src).__name__}"
+        )
+    check_mesh_path(src, argname=argname)
+    return src
+
+
 class ObjectCatalog:
     """Meshes by object id.
 
     Parameters
     ----------
-    meshes : a Mesh, a mesh path, or a dict ``obj_id -> Mesh | path`` (one object: its id is None).
+    meshes : a Mesh, a mesh path (str or os.PathLike), or a dict ``obj_id -> Mesh | path``
+        (one object: its id is None). Lists and tuples are refused with a :class:`InputTypeError`
+        rather than numbered silently: pass ``dict(enumerate(paths, 1))`` to number them 1..n.
+        Paths are checked (the file exists, its extension is supported) here; the files are read
+        on first use.
     units : units of mesh files given by path ("mm", "cm" or "m").
     """
 
     def __init__(self, meshes, *, units: str = "mm"):
+        if isinstance(meshes, (list, tuple)):
+            raise InputTypeError(
+                f"meshes: got a {type(meshes).__name__} of {len(meshes)}; pass a dict obj_id -> Mesh | path "
+                "(for ids 1..n: dict(enumerate(paths, 1))), or a single Mesh or path"
+            )
+        if meshes is None or not isinstance(meshes, (dict, Mesh, str, os.PathLike)):
+            raise InputTypeError(
+                f"meshes: expected a Mesh, a mesh file path or a dict obj_id -> Mesh | path, got {type(meshes).__name__}"
+            )
         items = dict(meshes) if isinstance(meshes, dict) else {None: meshes}
         if not items:
-            raise InputError("meshes: expected at least one mesh")
-        self._sources = items
+            raise InputError("meshes: expected at least one mesh, got an empty dict")
+        self._sources = {k: _check_source(v, "meshes" if k is None else f"meshes[{k!r}]") for k, v in items.items()}
         self._units = units
         self._loaded: dict = {}
 

@@ -8,6 +8,8 @@ exactly one function, :func:`gl_clip_from_cv_cam`.
 
 from __future__ import annotations
 
+import threading
+import weakref
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
@@ -155,6 +157,22 @@ class _GpuMesh:
                 obj.release()
 
 
+def _release_gl(ctx, prog, meshes: dict, fbos: dict, lock) -> None:
+    """Free a renderer's GL objects and its context, from whichever thread runs it (close or finaliser)."""
+    with lock:
+        with ctx:  # current on this thread while its objects are deleted
+            for gm in meshes.values():
+                gm.release()
+            for fbo, attachments in fbos.values():
+                fbo.release()
+                for a in attachments:
+                    a.release()
+            prog.release()
+        meshes.clear()
+        fbos.clear()
+        ctx.release()  # not current on any thread now, so EGL destroys it at once
+
+
 class Renderer:
     """Headless renderer of meshes at OpenCV poses.
 
@@ -163,7 +181,15 @@ class Renderer:
     backend : str
         moderngl back-end, ``"egl"`` (default, no display) or ``None`` for the platform default.
 
-    Use one per thread; call :meth:`close` (or use ``with``) to free the GL context.
+    Threads: a renderer may be used from any thread, one call at a time. Each call takes the
+    renderer's lock and makes its GL context current on the calling thread for the duration of the
+    call only (an EGL context can be current on one thread at a time; between calls it is current on
+    none). Calls from several threads therefore run one after the other; for parallel rendering,
+    build one renderer (one estimator) per thread.
+
+    Lifetime: call :meth:`close` (or use ``with``) to free the GL context. A renderer dropped without
+    ``close()`` is freed by a finaliser when it is garbage-collected (not at interpreter exit, when
+    the process's memory goes anyway).
     """
 
     def __init__(self, *, backend: Optional[str] = "egl"):
@@ -182,6 +208,13 @@ class Renderer:
         self._prog = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
         self._meshes: dict = {}
         self._fbos: dict = {}
+        self._lock = threading.RLock()
+        # A new standalone context is current on the creating thread; release it there so that any
+        # thread can make it current later (each call does, under the lock).
+        self._ctx.__exit__(None, None, None)
+        self._finalizer = weakref.finalize(self, _release_gl, self._ctx, self._prog, self._meshes, self._fbos,
+                                           self._lock)
+        self._finalizer.atexit = False
 
     # -- resources -------------------------------------------------------------------
     def __enter__(self):
@@ -191,21 +224,12 @@ class Renderer:
         self.close()
 
     def close(self) -> None:
-        """Release every GL object and the context. Safe to call twice."""
-        if self._ctx is None:
-            return
-        self._ctx.__enter__()  # make this context current before releasing its objects
-        for gm in self._meshes.values():
-            gm.release()
-        for fbo, attachments in self._fbos.values():
-            fbo.release()
-            for a in attachments:
-                a.release()
-        self._prog.release()
-        self._ctx.release()
-        self._ctx = None
-        self._meshes.clear()
-        self._fbos.clear()
+        """Release every GL object and the context. Safe to call twice, from any thread."""
+        with self._lock:
+            if self._ctx is None:
+                return
+            self._finalizer()  # runs _release_gl once; later calls (and garbage collection) do nothing
+            self._ctx = None
 
     @property
     def closed(self) -> bool:
@@ -272,11 +296,12 @@ class Renderer:
 
         ``K`` is one (3, 3) matrix or a sequence of them, one per pose.
         """
-        if self._ctx is None:
-            raise RenderError("renderer: used after close()")
-        # Several renderers may live in one process: make this one's context current first.
-        with self._ctx:
-            return self._render_many(mesh, cam_from_obj_list, K, size, light=light, color=color)
+        with self._lock:
+            if self._ctx is None:
+                raise RenderError("renderer: used after close()")
+            # Current on this thread for this call only (see the class docstring on threads).
+            with self._ctx:
+                return self._render_many(mesh, cam_from_obj_list, K, size, light=light, color=color)
 
     def _render_many(self, mesh, cam_from_obj_list, K, size, *, light, color) -> list:
         height, width = int(size[0]), int(size[1])

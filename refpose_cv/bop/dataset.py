@@ -171,28 +171,28 @@ class BopImage:
         return self.depth_path is not None
 
     def load_rgb(self) -> np.ndarray:
-        """The image as uint8 BGR (H, W, 3) (grey images are replicated to three channels)."""
-        import cv2
+        """The image as uint8 BGR (H, W, 3) (grey images are replicated to three channels).
+
+        A missing, truncated or corrupt file raises :class:`~refpose_cv.errors.ImageError` naming it.
+        """
+        from ..imagefile import read_image_file
 
         if self.rgb_path is None:
             raise DatasetError(f"scene {self.scene_id} image {self.im_id}: no rgb/ or gray/ image file")
-        im = cv2.imread(str(self.rgb_path), cv2.IMREAD_COLOR)
-        if im is None:
-            raise DatasetError(f"could not read image {self.rgb_path}")
-        return im
+        return read_image_file(self.rgb_path, name=f"scene {self.scene_id} image {self.im_id}")
 
     def load_depth(self) -> np.ndarray:
         """Depth in mm, float32 (H, W), 0 = no data (the stored values times ``depth_scale``)."""
         import cv2
+
+        from ..imagefile import read_image_file
 
         if self.depth_path is None:
             raise DatasetError(
                 f"scene {self.scene_id} image {self.im_id}: no depth image (depth/{self.im_id:06d}.png); "
                 "the dataset is RGB-only"
             )
-        raw = cv2.imread(str(self.depth_path), cv2.IMREAD_ANYDEPTH)
-        if raw is None:
-            raise DatasetError(f"could not read depth image {self.depth_path}")
+        raw = read_image_file(self.depth_path, name=f"scene {self.scene_id} depth {self.im_id}", flags=cv2.IMREAD_ANYDEPTH)
         # float32 product, as the BOP toolkit computes it (load as float32, then scale in place).
         return raw.astype(np.float32) * np.float32(self.depth_scale)
 

@@ -38,6 +38,7 @@ import numpy as np
 from ..crop import Crop, crop_image, make_crop
 from ..errors import InputError, InputTypeError
 from ..estimator import PoseResult, validate_query
+from ..plausibility import pose_implausibility
 from ..geometry import make_pose, rotation_about_z, rvec_tvec_from_pose
 from ..objects import CatalogEstimator
 from ..mesh import Mesh
@@ -456,8 +457,9 @@ class Line2DEstimator(CatalogEstimator):
                                       rel_scale=c.refine_scale / (2 if it else 1), cap=c.chamfer_cap_px)
         timings["refinement"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
-        if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
-            return PoseResult(False, "LINE-2D: the match gave no valid pose", timings=timings, obj_id=key)
+        reason = pose_implausibility(pose, K, bbox, mesh, self._renderer)
+        if reason:
+            return PoseResult(False, f"LINE-2D: {reason}", timings=timings, obj_id=key)
         rvec, tvec = rvec_tvec_from_pose(pose)
         return PoseResult(True, "", pose[:3, :3].copy(), pose[:3, 3].copy(), rvec, tvec, pose,
                           float(match.similarity) / 100.0, timings, key, unrefined)
