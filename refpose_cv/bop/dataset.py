@@ -343,20 +343,31 @@ def _int_key(key: str, where: str) -> int:
 
 
 # -- dataset-level files -------------------------------------------------------------------
+def _scalar(entry, key: str, where: str, *, integer: bool = False) -> float:
+    """A finite number field (a positive integer when ``integer``); DatasetError naming file and field."""
+    value = _field(entry, key, where)
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+    if ok and integer:
+        ok = float(value).is_integer() and value > 0
+    if not ok:
+        kind = "a positive integer" if integer else "a finite number"
+        raise DatasetError(f"{where}: field {key!r} must be {kind}, got {value!r:.40}")
+    return int(value) if integer else float(value)
+
+
 def _read_camera(path: Path) -> CameraInfo:
     c = _load_json(path, "camera file")
     where = str(path)
-    K = np.array([
-        [float(_field(c, "fx", where)), 0.0, float(_field(c, "cx", where))],
-        [0.0, float(_field(c, "fy", where)), float(_field(c, "cy", where))],
-        [0.0, 0.0, 1.0],
-    ])
+    fx, fy, cx, cy = (_scalar(c, k, where) for k in ("fx", "fy", "cx", "cy"))
+    if fx <= 0 or fy <= 0:
+        raise DatasetError(f"{where}: focal lengths fx, fy must be positive, got {fx:g}, {fy:g}")
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     K.setflags(write=False)
     return CameraInfo(
-        width=int(_field(c, "width", where)),
-        height=int(_field(c, "height", where)),
+        width=_scalar(c, "width", where, integer=True),
+        height=_scalar(c, "height", where, integer=True),
         K=K,
-        depth_scale=float(c.get("depth_scale", 1.0)),
+        depth_scale=_scalar(c, "depth_scale", where) if "depth_scale" in c else 1.0,
     )
 
 
@@ -463,7 +474,7 @@ def _read_gt(path: Path, im_key: str, entries, infos) -> tuple:
         bb_v, bb_o = info.get("bbox_visib"), info.get("bbox_obj")
         gts.append(GtInstance(
             gt_id=gt_id,
-            obj_id=int(_field(e, "obj_id", w)),
+            obj_id=_scalar(e, "obj_id", w, integer=True),
             R=_frozen_array(_numbers(_field(e, "cam_R_m2c", w), 9, f"{w} cam_R_m2c"), shape=(3, 3)),
             t=_frozen_array(_numbers(_field(e, "cam_t_m2c", w), 3, f"{w} cam_t_m2c")),
             visib_fract=None if visib is None else float(visib),
@@ -485,6 +496,9 @@ def _read_scene(ds: BopDataset, scene_id: int) -> BopScene:
     gt_path, info_path = sdir / "scene_gt.json", sdir / "scene_gt_info.json"
     scene_gt = _load_json(gt_path, "ground-truth file") if gt_path.is_file() else None
     scene_info = _load_json(info_path, "ground-truth info file") if info_path.is_file() else None
+    for path, content in ((gt_path, scene_gt), (info_path, scene_info)):
+        if content is not None and not isinstance(content, Mapping):
+            raise DatasetError(f"{path}: expected an object mapping image ids to lists of instances")
     rgb = _index_files(sdir / "rgb", _IMAGE_EXTS) or _index_files(sdir / "gray", _IMAGE_EXTS)
     depth = _index_files(sdir / "depth", _DEPTH_EXTS)
     mask_dir = sdir / "mask_visib"
