@@ -21,6 +21,7 @@ def templates(mesh, cache_dir, mesh_units, n_templates, selector, preview):
     """Render the N templates of MESH and store them in the cache (used by later runs)."""
     import time
 
+    from refpose_cv.config import TemplateParams
     from refpose_cv.mesh import load_mesh
     from refpose_cv.render import Renderer
     from refpose_cv.selection import make_selector
@@ -30,7 +31,8 @@ def templates(mesh, cache_dir, mesh_units, n_templates, selector, preview):
     m = load_mesh(mesh, units=mesh_units, argname="MESH")
     t_load = time.perf_counter() - t0
     with Renderer() as r:
-        bank = build_template_bank(m, r, make_selector(selector), n_templates=n_templates, cache_dir=cache_dir)
+        bank = build_template_bank(m, r, make_selector(selector), TemplateParams(n_templates=n_templates),
+                                   cache_dir=cache_dir)
         if preview:
             from refpose_cv.atomic import write_image_atomic
             from refpose_cv.viz import montage

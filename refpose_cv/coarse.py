@@ -8,13 +8,13 @@ flow, the k candidate maps are fused by a per-pixel medoid into G_q, and PnP/RAN
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
-
 import cv2
 import numpy as np
 
+from .config import CoarseParams
+from .crop import ImageQuery
 from .flow import FlowEstimator, warp_geometry
-from .geometry import make_pose, rotation_about_z
+from .geometry import make_pose, rotation_about_z, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import local_normalize, to_gray
 from .pnp import PnPResult, correspondences_from_map, solve_pnp
@@ -42,7 +42,7 @@ class Candidate:
     R: np.ndarray
 
 
-def rank_candidates(scores: np.ndarray, angles: np.ndarray, bank: TemplateBank, *, limit: int = 400) -> list:
+def rank_candidates(scores: np.ndarray, angles: np.ndarray, bank: TemplateBank, *, limit: int) -> list:
     """The ``limit`` best (angle, template) pairs of a (A, N) score table, best first.
 
     A query crop rotated on screen by ``angle`` (camera rotation Rz(-angle)) that matches
@@ -61,11 +61,6 @@ def rank_candidates(scores: np.ndarray, angles: np.ndarray, bank: TemplateBank, 
     return out
 
 
-def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def group_hypotheses(candidates: list, *, hypotheses: int, k: int, separation_deg: float, neighbour_deg: float) -> list:
     """Split ranked candidates into up to ``hypotheses`` groups of at most ``k``.
 
@@ -75,7 +70,7 @@ def group_hypotheses(candidates: list, *, hypotheses: int, k: int, separation_de
     """
     seeds: list = []
     for c in candidates:
-        if all(_angle_deg(c.R, s.R) >= separation_deg for s in seeds):
+        if all(rotation_angle_deg(c.R, s.R) >= separation_deg for s in seeds):
             seeds.append(c)
             if len(seeds) == hypotheses:
                 break
@@ -85,24 +80,22 @@ def group_hypotheses(candidates: list, *, hypotheses: int, k: int, separation_de
         for c in candidates:
             if len(group) == k:
                 break
-            if c.template not in used and _angle_deg(c.R, s.R) < neighbour_deg:
+            if c.template not in used and rotation_angle_deg(c.R, s.R) < neighbour_deg:
                 group.append(c)
                 used.add(c.template)
         groups.append(group)
     return groups
 
 
-@dataclass
+@dataclass(frozen=True)
 class CoarseResult:
     """P0 of one hypothesis.
 
     pnp : PnPResult (``cam_from_obj`` (4, 4) mm or None).
-    geometry : (S, S, 3) float32 mm, voted G_q on the query crop.
-    mask : (S, S) bool, where G_q is defined.
+    mask : (S, S) bool, where the voted G_q is defined on the query crop.
     """
 
     pnp: PnPResult
-    geometry: np.ndarray
     mask: np.ndarray
 
 
@@ -122,33 +115,33 @@ def _warp_candidate(q_norm, q_mask, cand: Candidate, bank, mesh, renderer, flow:
 
 
 def coarse_pose(
-    query_rgb: np.ndarray,
-    query_mask: Optional[np.ndarray],
-    K_crop: np.ndarray,
+    query: ImageQuery,
     group: list,
     bank: TemplateBank,
     mesh: Mesh,
     renderer: Renderer,
     flow: FlowEstimator,
+    params: CoarseParams,
     *,
-    reproj_px: float,
-    max_points: int,
     rng,
 ) -> CoarseResult:
     """P0 from one group of k candidates.
 
     Parameters
     ----------
-    query_rgb : (S, S, 3) uint8 BGR query crop; query_mask : (S, S) bool or None.
-    K_crop : (3, 3) camera of the crop.
+    query : the query crop: image (S, S, 3) uint8 BGR, the crop's camera K (3, 3), mask (S, S) bool or None.
     group : list of :class:`Candidate` (the hypothesis' top-k).
+    bank, mesh, renderer : the templates, their mesh (mm) and the renderer that re-renders them.
+    flow : DIS flow from the rotated query to each template.
+    params : :class:`~refpose_cv.config.CoarseParams` (``reproj_px``, ``max_points`` are used here).
+    rng : numpy Generator of the point sampling and RANSAC.
     """
-    q_norm = local_normalize(to_gray(query_rgb))
-    gs, vs = zip(*[_warp_candidate(q_norm, query_mask, c, bank, mesh, renderer, flow) for c in group])
+    q_norm = local_normalize(to_gray(query.image))
+    gs, vs = zip(*[_warp_candidate(q_norm, query.mask, c, bank, mesh, renderer, flow) for c in group])
     g, m = medoid_vote(np.stack(gs), np.stack(vs))
-    img_pts, obj_pts = correspondences_from_map(g, m, max_points=max_points, rng=rng)
-    pnp = solve_pnp(img_pts, obj_pts, K_crop, reproj_px=reproj_px, rng=rng)
-    return CoarseResult(pnp, g, m)
+    img_pts, obj_pts = correspondences_from_map(g, m, max_points=params.max_points, rng=rng)
+    pnp = solve_pnp(img_pts, obj_pts, query.K, reproj_px=params.reproj_px, rng=rng)
+    return CoarseResult(pnp, m)
 
 
 def pose_from_candidate(cand: Candidate, bank: TemplateBank, mesh: Mesh, K_crop: np.ndarray) -> np.ndarray:

@@ -7,7 +7,7 @@ from typing import Literal
 
 from .errors import InputError
 
-__all__ = ["EstimatorConfig"]
+__all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams"]
 
 
 @dataclass(frozen=True)
@@ -30,6 +30,9 @@ class EstimatorConfig:
     """Side of the query and template crops in pixels (paper: 256)."""
     crop_enlarge: float = 1.4
     """Crop side / detection box side."""
+    template_distance: float = 3.0
+    """Camera distance of the template renders, in object diameters (the templates are cropped and rescaled
+    to ``crop_size``, so it changes only their perspective)."""
     refine_enlarge: float = 1.25
     """Crop side / projected-silhouette box side during refinement."""
     selector: Literal["classical", "onnx"] = "classical"
@@ -56,6 +59,8 @@ class EstimatorConfig:
     """Minimum rotation between two hypotheses' seed candidates."""
     neighbour_deg: float = 40.0
     """Candidates within this rotation of a hypothesis' seed may join its k templates."""
+    candidate_limit: int = 400
+    """Best (in-plane angle, template) pairs of the selector's score table from which hypotheses are grouped."""
     converge_deg: float = 0.1
     """Refinement stops when the rotation update is below this (and the translation update below converge_rel)."""
     converge_rel: float = 0.001
@@ -85,3 +90,101 @@ class EstimatorConfig:
         if unknown:
             raise InputError(f"unknown configuration fields: {sorted(unknown)}")
         return replace(self, **changes)
+
+    def template_params(self) -> "TemplateParams":
+        """The parameters of the template bank (the one place they are derived)."""
+        return TemplateParams(n_templates=self.n_templates, size=self.crop_size, enlarge=self.crop_enlarge,
+                              distance_diameters=self.template_distance)
+
+    def coarse_params(self) -> "CoarseParams":
+        """The parameters of selection grouping and of the coarse stage (the one place they are derived)."""
+        return CoarseParams(n_inplane=self.n_inplane, candidate_limit=self.candidate_limit,
+                            hypotheses=self.hypotheses, k=self.k, separation_deg=self.hypothesis_separation_deg,
+                            neighbour_deg=self.neighbour_deg, reproj_px=self.pnp_reproj_px,
+                            max_points=self.max_pnp_points)
+
+    def refine_params(self, *, with_mask: bool) -> "RefineParams":
+        """The parameters of refinement, for a query with a known mask (``with_mask``) or a box only."""
+        background = self.reference_background
+        if background == "auto":
+            background = "mean" if with_mask else "query"
+        return RefineParams(size=self.crop_size, enlarge=self.refine_enlarge, reproj_px=self.pnp_reproj_px,
+                            max_points=self.max_pnp_points, converge_deg=self.converge_deg,
+                            converge_rel=self.converge_rel,
+                            contour_weight=self.contour_weight if with_mask else self.contour_weight_box,
+                            background=background)
+
+
+@dataclass(frozen=True)
+class TemplateParams:
+    """Parameters of a template bank (:func:`refpose_cv.templates.build_template_bank`); all are in its cache key.
+
+    Derived from :class:`EstimatorConfig` by :meth:`EstimatorConfig.template_params`; the defaults are the
+    configuration's.
+    """
+
+    n_templates: int = EstimatorConfig.n_templates
+    """[N] templates (viewpoints)."""
+    size: int = EstimatorConfig.crop_size
+    """Side S of the template crops, pixels; must match the query crops."""
+    enlarge: float = EstimatorConfig.crop_enlarge
+    """Crop side / silhouette box side; must match the query crops."""
+    distance_diameters: float = EstimatorConfig.template_distance
+    """Camera distance of the renders, in object diameters."""
+
+    def __post_init__(self):
+        if int(self.n_templates) < 1 or int(self.size) < 1:
+            raise InputError(f"n_templates, size: expected positive integers, got {self.n_templates!r}, {self.size!r}")
+        if not float(self.enlarge) >= 1.0 or not float(self.distance_diameters) > 0.5:
+            raise InputError(f"enlarge >= 1 and distance_diameters > 0.5 expected, got {self.enlarge!r}, "
+                             f"{self.distance_diameters!r}")
+
+
+@dataclass(frozen=True)
+class CoarseParams:
+    """Parameters of hypothesis grouping and of the coarse stage (:func:`refpose_cv.coarse.coarse_pose`).
+
+    Derived from :class:`EstimatorConfig` by :meth:`EstimatorConfig.coarse_params`; see the fields there.
+    """
+
+    n_inplane: int
+    """In-plane angles searched per template."""
+    candidate_limit: int
+    """Best (angle, template) pairs hypotheses are grouped from."""
+    hypotheses: int
+    """Coarse hypotheses (groups of candidates)."""
+    k: int
+    """[k] candidates warped and voted per hypothesis."""
+    separation_deg: float
+    """Minimum rotation between two hypotheses' seeds, degrees."""
+    neighbour_deg: float
+    """Candidates within this rotation of a seed may join its group, degrees."""
+    reproj_px: float
+    """RANSAC inlier threshold of PnP, crop pixels."""
+    max_points: int
+    """Correspondences sampled for PnP."""
+
+
+@dataclass(frozen=True)
+class RefineParams:
+    """Parameters of classical refinement (:func:`refpose_cv.refine.refine_classical`).
+
+    Derived from :class:`EstimatorConfig` by :meth:`EstimatorConfig.refine_params`; see the fields there.
+    """
+
+    size: int
+    """Side of the refinement crops, pixels."""
+    enlarge: float
+    """Crop side / projected-silhouette box side."""
+    reproj_px: float
+    """RANSAC inlier threshold of PnP, crop pixels."""
+    max_points: int
+    """Flow correspondences sampled for each PnP."""
+    converge_deg: float
+    """Stop when the rotation update is below this, degrees (and the translation update below converge_rel)."""
+    converge_rel: float
+    """Translation update relative to the object's distance below which refinement stops."""
+    contour_weight: float
+    """Silhouette correspondences as a multiple of the flow correspondences (0 disables)."""
+    background: Literal["query", "mean", "black"]
+    """What the rendered reference is pasted on before flow (``"auto"`` resolved already)."""

@@ -14,6 +14,8 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .constants import CONTOUR_CANNY_THRESHOLDS
+
 __all__ = ["query_edges", "contour_correspondences"]
 
 
@@ -28,7 +30,7 @@ def query_edges(gray_u8: np.ndarray, mask: Optional[np.ndarray] = None) -> tuple
         src = cv2.GaussianBlur(m.astype(np.float32), (0, 0), 1.5)
     else:
         src = cv2.GaussianBlur(gray_u8, (0, 0), 1.2)
-        edges = cv2.Canny(src, 30, 80, L2gradient=True) > 0
+        edges = cv2.Canny(src, *CONTOUR_CANNY_THRESHOLDS, L2gradient=True) > 0
         src = src.astype(np.float32)
     gx = cv2.Sobel(src, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(src, cv2.CV_32F, 0, 1, ksize=3)

@@ -8,13 +8,14 @@ change with the crop.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import cv2
 import numpy as np
 
 from .errors import DetectionError, InputTypeError
 
-__all__ = ["Crop", "make_crop", "bbox_from_mask", "validate_bbox", "crop_image"]
+__all__ = ["Crop", "ImageQuery", "make_crop", "bbox_from_mask", "validate_bbox", "crop_image"]
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,23 @@ class Crop:
         A = self.crop_from_image
         uv = np.asarray(uv_image, dtype=np.float64)
         return uv @ A[:2, :2].T + A[:2, 2]
+
+
+@dataclass(frozen=True)
+class ImageQuery:
+    """What a stage sees of the query: an image, its camera and, when known, the object's visible mask.
+
+    The same triple describes the full image (refinement) and a query crop with the crop's own camera
+    (the coarse stage). Built from checked inputs; it does no checking itself.
+
+    image : (H, W, 3) uint8 BGR.
+    K : (3, 3) float64, the camera matrix of ``image``.
+    mask : (H, W) bool visible mask of the object, or None when only a box is known.
+    """
+
+    image: np.ndarray
+    K: np.ndarray
+    mask: Optional[np.ndarray] = None
 
 
 def validate_bbox(bbox, image_size: tuple, *, name: str = "bbox") -> np.ndarray:

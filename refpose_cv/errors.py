@@ -2,7 +2,10 @@
 
 Every error a user can trigger with bad input is a subclass of :class:`ValueError`
 or :class:`TypeError`, and its message names the offending argument, what was
-expected and what was given.
+expected and what was given. Two errors concern the use of objects rather than input:
+:class:`ClosedError` (a ``ValueError``, as Python's own "I/O operation on closed file")
+and :class:`FailedEstimateError` (an ``AttributeError``: the pose attributes of a failed
+estimate do not exist, so ``getattr(res, "R", None)`` and ``hasattr`` behave as expected).
 """
 
 __all__ = [
@@ -15,6 +18,8 @@ __all__ = [
     "ImageError",
     "DatasetError",
     "RenderError",
+    "ClosedError",
+    "FailedEstimateError",
 ]
 
 
@@ -52,3 +57,14 @@ class DatasetError(InputError):
 
 class RenderError(RefPoseError, RuntimeError):
     """The off-screen renderer could not be created or failed."""
+
+
+class ClosedError(InputError):
+    """A renderer, estimator or ONNX session was used after its ``close()``."""
+
+
+class FailedEstimateError(RefPoseError, AttributeError):
+    """A pose attribute (``R``, ``t``, ``rvec``, ``tvec``, ``cam_from_obj``) of a failed estimate was read.
+
+    The message names the failure's reason. Test ``result.success`` (or ``bool(result)``) first.
+    """

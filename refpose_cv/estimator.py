@@ -12,22 +12,21 @@ Typical use from an OpenCV program::
 from __future__ import annotations
 
 import logging
-import os
 import time
-from dataclasses import dataclass, field
-from typing import Optional, Union
+from typing import Optional
 
 import cv2
 import numpy as np
 
 from .coarse import coarse_pose, group_hypotheses, pose_from_candidate, rank_candidates
-from .config import EstimatorConfig
-from .crop import bbox_from_mask, crop_image, make_crop, validate_bbox
-from .errors import DetectionError, ImageError, InputError, InputTypeError
+from .config import CoarseParams, EstimatorConfig
+from .crop import Crop, ImageQuery, bbox_from_mask, crop_image, make_crop, validate_bbox
+from .errors import ClosedError, DetectionError, ImageError, InputTypeError
 from .flow import FlowEstimator
-from .geometry import rvec_tvec_from_pose, validate_K
+from .geometry import validate_K
 from .objects import CatalogEstimator
 from .mesh import Mesh
+from .pose_result import PoseResult
 from .refine import RefineState, refine_classical
 from .render import Renderer
 from .selection import QueryCrop, inplane_angles, make_selector
@@ -36,45 +35,6 @@ from .templates import TemplateBank, build_template_bank
 __all__ = ["PoseEstimator", "PoseResult", "validate_image", "validate_query"]
 
 log = logging.getLogger(__name__)
-
-MeshLike = Union[Mesh, str, os.PathLike]
-
-
-@dataclass
-class PoseResult:
-    """The estimate for one object in one image.
-
-    success : bool; when False, ``reason`` says why and the pose fields are None.
-    R : (3, 3) float64, rotation of ``cam_from_obj`` (OpenCV camera frame).
-    t : (3,) float64, translation in mm.
-    rvec, tvec : (3, 1) float64, OpenCV's Rodrigues vector and translation (mm).
-    cam_from_obj : (4, 4) float64.
-    score : float in [0, 1], render-and-compare agreement (higher is better).
-    timings : dict stage -> seconds (templates, selection, warping_pnp, refinement, total).
-    obj_id : the object's id or label.
-    coarse_cam_from_obj : (4, 4) float64, the winning hypothesis' P0 before refinement.
-    """
-
-    success: bool
-    reason: str = ""
-    R: Optional[np.ndarray] = None
-    t: Optional[np.ndarray] = None
-    rvec: Optional[np.ndarray] = None
-    tvec: Optional[np.ndarray] = None
-    cam_from_obj: Optional[np.ndarray] = None
-    score: float = 0.0
-    timings: dict = field(default_factory=dict)
-    obj_id: object = None
-    coarse_cam_from_obj: Optional[np.ndarray] = None
-
-    def to_dict(self) -> dict:
-        """JSON-ready dict (lists of floats, mm)."""
-        d = {"obj_id": self.obj_id, "success": self.success, "reason": self.reason, "score": self.score,
-             "timings_s": {k: round(v, 5) for k, v in self.timings.items()}}
-        if self.success:
-            d.update(R=self.R.tolist(), t_mm=self.t.tolist(), rvec=self.rvec.ravel().tolist(),
-                     tvec_mm=self.tvec.ravel().tolist())
-        return d
 
 
 def validate_image(image, *, name: str = "image") -> np.ndarray:
@@ -143,34 +103,45 @@ class PoseEstimator(CatalogEstimator):
         key = self._resolve_id(obj_id)
         bank = self._banks.get(key)
         if bank is None:
-            c = self.config
-            bank = build_template_bank(self.mesh(key), self._renderer, self._selector, n_templates=c.n_templates,
-                                       size=c.crop_size, enlarge=c.crop_enlarge, cache_dir=self._cache_dir,
-                                       use_cache=self._use_cache)
+            bank = build_template_bank(self.mesh(key), self._renderer, self._selector, self.config.template_params(),
+                                       cache_dir=self._cache_dir, use_cache=self._use_cache)
             self._banks[key] = bank
         return bank
 
-    def _refine_hypotheses(self, image, K, mask, mesh, starts: list, rng) -> tuple:
+    def _select(self, q_crop: ImageQuery, bank: TemplateBank, params: CoarseParams) -> list:
+        """Groups of candidates (one per hypothesis, at most k each) for the query crop, best first."""
+        angles = inplane_angles(params.n_inplane)
+        scores = self._selector.score(QueryCrop(q_crop.image, q_crop.mask), bank.features, angles)
+        ranked = rank_candidates(scores, angles, bank, limit=params.candidate_limit)
+        return group_hypotheses(ranked, hypotheses=params.hypotheses, k=params.k,
+                                separation_deg=params.separation_deg, neighbour_deg=params.neighbour_deg)
+
+    def _coarse_starts(self, q_crop: ImageQuery, groups: list, bank: TemplateBank, mesh: Mesh,
+                       params: CoarseParams, rng) -> list:
+        """P0 (4, 4) of every hypothesis; where PnP fails, the seed candidate's rough pose."""
+        starts = []
+        for group in groups:
+            co = coarse_pose(q_crop, group, bank, mesh, self._renderer, self._flow_fast, params, rng=rng)
+            starts.append(co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, q_crop.K))
+        return starts
+
+    def _refine_hypotheses(self, query: ImageQuery, mesh: Mesh, starts: list, rng) -> tuple:
         """Refine every hypothesis a little, keep the best by render-and-compare, finish it (M in all).
 
         Returns (index of the winning start, its RefineState).
         """
         c = self.config
-        kw = dict(size=c.crop_size, enlarge=c.refine_enlarge, reproj_px=c.pnp_reproj_px,
-                  max_points=c.max_pnp_points, converge_deg=c.converge_deg, converge_rel=c.converge_rel,
-                  contour_weight=c.contour_weight if mask is not None else c.contour_weight_box,
-                  background=c.reference_background if c.reference_background != "auto"
-                  else ("mean" if mask is not None else "query"), rng=rng)
+        params = c.refine_params(with_mask=query.mask is not None)
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
         flow = self._flow_fast if several else self._flow
-        states = [refine_classical(image, K, mask, RefineState(p), mesh, self._renderer, flow, iterations=first, **kw)
+        states = [refine_classical(query, RefineState(p), mesh, self._renderer, flow, params, iterations=first, rng=rng)
                   for p in starts]
         best_i = int(np.argmax([s.agreement for s in states]))
         best = states[best_i]
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
-            best = refine_classical(image, K, mask, best, mesh, self._renderer, self._flow, iterations=rest, **kw)
+            best = refine_classical(query, best, mesh, self._renderer, self._flow, params, iterations=rest, rng=rng)
         return best_i, best
 
     # -- estimation ------------------------------------------------------------------------
@@ -187,11 +158,11 @@ class PoseEstimator(CatalogEstimator):
 
         Returns
         -------
-        PoseResult; on failure ``success`` is False and ``reason`` says why. Bad input raises
+        PoseResult; on failure it is falsy, ``success`` is False and ``reason`` says why. Bad input raises
         a ValueError/TypeError subclass naming the argument.
         """
         if self._renderer is None:
-            raise InputError("PoseEstimator: used after close()")
+            raise ClosedError("PoseEstimator: used after close()")
         t_start = time.perf_counter()
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key = self._resolve_id(obj_id)
@@ -203,36 +174,31 @@ class PoseEstimator(CatalogEstimator):
         timings["templates"] = time.perf_counter() - t0
 
         c = self.config
+        params = c.coarse_params()
         rng = np.random.default_rng(c.seed)
-        crop = make_crop(bbox, K, size=c.crop_size, enlarge=c.crop_enlarge)
-        q_rgb = crop_image(image, crop)
-        q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST)
+        q_crop = _query_crop(image, K, mask, make_crop(bbox, K, size=c.crop_size, enlarge=c.crop_enlarge))
 
         t0 = time.perf_counter()
-        angles = inplane_angles(c.n_inplane)
-        scores = self._selector.score(QueryCrop(q_rgb, q_mask), bank.features, angles)
-        ranked = rank_candidates(scores, angles, bank)
-        groups = group_hypotheses(ranked, hypotheses=c.hypotheses, k=c.k, separation_deg=c.hypothesis_separation_deg,
-                                  neighbour_deg=c.neighbour_deg)
+        groups = self._select(q_crop, bank, params)
         timings["selection"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        starts = []
-        for group in groups:
-            co = coarse_pose(q_rgb, q_mask, crop.K, group, bank, mesh, self._renderer, self._flow_fast,
-                             reproj_px=c.pnp_reproj_px, max_points=c.max_pnp_points, rng=rng)
-            pose0 = co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, crop.K)
-            starts.append(pose0)
+        starts = self._coarse_starts(q_crop, groups, bank, mesh, params, rng)
         timings["warping_pnp"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        best_i, best = self._refine_hypotheses(image, K, mask, mesh, starts, rng)
+        best_i, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, starts, rng)
         timings["refinement"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
 
         pose = best.cam_from_obj
         if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
-            return PoseResult(False, "no hypothesis gave a valid pose", timings=timings, obj_id=key)
-        rvec, tvec = rvec_tvec_from_pose(pose)
-        return PoseResult(True, "", pose[:3, :3].copy(), pose[:3, 3].copy(), rvec, tvec, pose, float(best.agreement),
-                          timings, key, starts[best_i])
+            return PoseResult.failure("no hypothesis gave a valid pose", timings=timings, obj_id=key)
+        return PoseResult.from_pose(pose, score=float(best.agreement), timings=timings, obj_id=key,
+                                    coarse_cam_from_obj=starts[best_i])
+
+
+def _query_crop(image: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], crop: Crop) -> ImageQuery:
+    """The query crop (S, S, 3) with its camera and its mask (nearest-neighbour, so it stays binary)."""
+    q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST)
+    return ImageQuery(crop_image(image, crop), crop.K, q_mask)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .errors import CameraError, InputError, InputTypeError
+from .errors import CameraError, InputTypeError
 
 __all__ = [
     "make_pose",
@@ -29,7 +29,6 @@ __all__ = [
     "rvec_tvec_from_pose",
     "project_points",
     "validate_K",
-    "validate_pose",
     "rotation_angle_deg",
     "look_at_cam_from_obj",
     "rotation_about_z",
@@ -113,22 +112,6 @@ def validate_K(K, *, name: str = "K", image_size: tuple[int, int] | None = None)
                 "is K given for another resolution?"
             )
     return K
-
-
-def validate_pose(pose, *, name: str = "cam_from_obj") -> np.ndarray:
-    """Check a rigid 4x4 (or 3x4) pose and return it as (4, 4) float64."""
-    try:
-        T = np.asarray(pose, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputTypeError(f"{name}: expected a 4x4 numeric pose, got {type(pose).__name__}") from exc
-    if T.shape == (3, 4):
-        T = np.vstack([T, [0.0, 0.0, 0.0, 1.0]])
-    if T.shape != (4, 4):
-        raise InputError(f"{name}: expected shape (4, 4), got {T.shape}")
-    R = T[:3, :3]
-    if not np.all(np.isfinite(T)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4):
-        raise InputError(f"{name}: the rotation block is not orthonormal")
-    return T
 
 
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:

@@ -70,18 +70,6 @@ class Mesh:
     def is_textured(self) -> bool:
         return self.uv is not None and self.texture is not None
 
-    def sample_points(self, n: int, *, rng=None) -> np.ndarray:
-        """``n`` points (n, 3) float64 mm sampled uniformly on the surface."""
-        rng = np.random.default_rng(rng)
-        v = self.vertices.astype(np.float64)
-        tri = v[self.faces]
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        idx = rng.choice(len(tri), size=n, p=area / area.sum())
-        r1, r2 = rng.random((2, n))
-        s = np.sqrt(r1)
-        w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-        return np.einsum("nk,nkd->nd", w, tri[idx])
-
 
 def _diameter(vertices: np.ndarray) -> float:
     """Max pairwise distance, computed on the convex hull's vertices when possible."""
@@ -223,6 +211,41 @@ def _colors_from_visual(visual, n_vertices: int):
     return None
 
 
+def _read_triangle_parts(path: str, argname: str) -> list:
+    """The non-empty ``trimesh.Trimesh`` parts of a mesh file (a scene is flattened); MeshError otherwise."""
+    import trimesh
+
+    if not os.path.isfile(path):
+        raise MeshError(f"{argname}: mesh file not found: {path}")
+    try:
+        loaded = trimesh.load(path, process=False)
+    except Exception as exc:  # trimesh raises many kinds of errors on bad files
+        raise MeshError(f"{argname}: could not read mesh {path}: {exc}") from exc
+    geoms = list(loaded.dump()) if isinstance(loaded, trimesh.Scene) else [loaded]
+    geoms = [g for g in geoms if isinstance(g, trimesh.Trimesh) and len(g.faces) > 0]
+    if not geoms:
+        raise MeshError(f"{argname}: {path} contains no triangle faces (a point cloud or empty file?)")
+    return geoms
+
+
+def _merge_parts(geoms: list, scale: float, *, name: str, argname: str) -> Mesh:
+    """One mesh of several parts, each with its own material baked to vertex colours (textures are dropped)."""
+    vs, fs, cs, offset = [], [], [], 0
+    for g in geoms:
+        try:
+            c = np.asarray(g.visual.to_color().vertex_colors)[:, :3] / 255.0
+        except Exception:
+            c = _colors_from_visual(g.visual, len(g.vertices))
+        if c is None or len(c) != len(g.vertices):
+            c = np.full((len(g.vertices), 3), 0.7)
+        vs.append(np.asarray(g.vertices))
+        fs.append(np.asarray(g.faces) + offset)
+        cs.append(c)
+        offset += len(g.vertices)
+    return mesh_from_arrays(np.concatenate(vs) * scale, np.concatenate(fs), vertex_colors=np.concatenate(cs),
+                            name=name, argname=argname)
+
+
 def load_mesh(path, *, units: Units = "mm", name: Optional[str] = None, argname: str = "mesh") -> Mesh:
     """Load a mesh file and convert it to millimetres.
 
@@ -242,21 +265,10 @@ def load_mesh(path, *, units: Units = "mm", name: Optional[str] = None, argname:
         Missing or unreadable file, no faces, degenerate geometry, or a size that
         suggests the wrong ``units`` (diameter under 1 mm or over 50 m once converted).
     """
-    import trimesh
-
     if units not in UNIT_SCALE_TO_MM:
         raise MeshError(f"units: expected one of {sorted(UNIT_SCALE_TO_MM)}, got {units!r}")
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise MeshError(f"{argname}: mesh file not found: {path}")
-    try:
-        loaded = trimesh.load(path, process=False)
-    except Exception as exc:  # trimesh raises many kinds of errors on bad files
-        raise MeshError(f"{argname}: could not read mesh {path}: {exc}") from exc
-    geoms = list(loaded.dump()) if isinstance(loaded, trimesh.Scene) else [loaded]
-    geoms = [g for g in geoms if isinstance(g, trimesh.Trimesh) and len(g.faces) > 0]
-    if not geoms:
-        raise MeshError(f"{argname}: {path} contains no triangle faces (a point cloud or empty file?)")
+    geoms = _read_triangle_parts(path, argname)
     label = name or os.path.splitext(os.path.basename(path))[0]
     scale = UNIT_SCALE_TO_MM[units]
     if len(geoms) == 1:
@@ -268,21 +280,7 @@ def load_mesh(path, *, units: Units = "mm", name: Optional[str] = None, argname:
             name=label, argname=argname,
         )
     else:
-        # Several parts with their own materials: bake each to vertex colours, concatenate.
-        vs, fs, cs, offset = [], [], [], 0
-        for g in geoms:
-            try:
-                c = np.asarray(g.visual.to_color().vertex_colors)[:, :3] / 255.0
-            except Exception:
-                c = _colors_from_visual(g.visual, len(g.vertices))
-            if c is None or len(c) != len(g.vertices):
-                c = np.full((len(g.vertices), 3), 0.7)
-            vs.append(np.asarray(g.vertices))
-            fs.append(np.asarray(g.faces) + offset)
-            cs.append(c)
-            offset += len(g.vertices)
-        mesh = mesh_from_arrays(np.concatenate(vs) * scale, np.concatenate(fs), vertex_colors=np.concatenate(cs),
-                                name=label, argname=argname)
+        mesh = _merge_parts(geoms, scale, name=label, argname=argname)
     if mesh.diameter > _MAX_DIAMETER_MM:
         raise MeshError(
             f"{argname}: the mesh is {mesh.diameter / 1000.0:.4g} m across once read as {units!r}; "

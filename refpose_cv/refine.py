@@ -8,27 +8,29 @@ once the update falls below the convergence thresholds.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional
 
 import cv2
 import numpy as np
 
+from .config import RefineParams
+from .constants import BACKGROUND_RING_PX, RIM_ERODE_PX
 from .contour import contour_correspondences, query_edges
-from .crop import Crop, crop_image, make_crop
+from .crop import Crop, ImageQuery, crop_image, make_crop
 from .flow import FlowEstimator, warp_geometry
 from .geometry import project_points, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import local_normalize, to_gray
 from .pnp import correspondences_from_map, solve_pnp
-from .render import Renderer
+from .render import Renderer, RenderOutput
 from .scoring import render_compare_score
 from .templates import TEMPLATE_LIGHT
 
 __all__ = ["RefineState", "refine_classical", "projected_bbox"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class RefineState:
     """Where a refinement stands.
 
@@ -36,14 +38,12 @@ class RefineState:
     iterations : updates applied so far.
     converged : the last update was below the thresholds.
     agreement : render-and-compare score in [0, 1] at ``cam_from_obj`` (:func:`~refpose_cv.scoring.render_compare_score`).
-    history : list of (4, 4) poses after each update.
     """
 
     cam_from_obj: np.ndarray
     iterations: int = 0
     converged: bool = False
     agreement: float = 0.0
-    history: list = field(default_factory=list)
 
 
 def projected_bbox(mesh: Mesh, cam_from_obj: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -53,10 +53,6 @@ def projected_bbox(mesh: Mesh, cam_from_obj: np.ndarray, K: np.ndarray) -> np.nd
     uv = project_points(corners, cam_from_obj, K)
     a, b = uv.min(0), uv.max(0)
     return np.array([a[0], a[1], max(b[0] - a[0], 2.0), max(b[1] - a[1], 2.0)])
-
-
-def _reference_crop(mesh, pose, K, size, enlarge) -> Crop:
-    return make_crop(projected_bbox(mesh, pose, K), K, size=size, enlarge=enlarge)
 
 
 def _textured(gray_u8: np.ndarray, mask: np.ndarray, *, keep: float = 0.5) -> np.ndarray:
@@ -79,7 +75,7 @@ def _reference_on_background(ref_rgb, ref_mask, query_rgb, background: str) -> n
     if background == "black":
         return ref_rgb
     if background == "mean":
-        ring = cv2.dilate(ref_mask.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool) & ~ref_mask
+        ring = cv2.dilate(ref_mask.astype(np.uint8), np.ones((BACKGROUND_RING_PX, BACKGROUND_RING_PX), np.uint8)).astype(bool) & ~ref_mask
         fill = query_rgb[ring].mean(axis=0) if ring.any() else query_rgb.reshape(-1, 3).mean(axis=0)
         bg = np.broadcast_to(fill.astype(np.uint8), query_rgb.shape)
     else:
@@ -87,75 +83,103 @@ def _reference_on_background(ref_rgb, ref_mask, query_rgb, background: str) -> n
     return np.where(ref_mask[..., None], ref_rgb, bg)
 
 
+@dataclass(frozen=True)
+class _View:
+    """The query and the reference render at one pose, on the crop around the pose's projection.
+
+    crop : the crop; rgb : (S, S, 3) uint8 query crop; norm : (S, S) uint8, its locally normalised gray;
+    mask : (S, S) bool query mask or None; ref : the render at the pose.
+    """
+
+    crop: Crop
+    rgb: np.ndarray
+    norm: np.ndarray
+    mask: Optional[np.ndarray]
+    ref: RenderOutput
+
+
+def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer, params: RefineParams) -> _View:
+    """Crop the query around the mesh projected at ``pose`` and render the reference there."""
+    crop = make_crop(projected_bbox(mesh, pose, query.K), query.K, size=params.size, enlarge=params.enlarge)
+    q_rgb = crop_image(query.image, crop)
+    q_mask = None if query.mask is None else crop_image(query.mask, crop, interpolation=cv2.INTER_NEAREST)
+    ref = renderer.render(mesh, pose, crop.K, (params.size, params.size), light=TEMPLATE_LIGHT)
+    return _View(crop, q_rgb, local_normalize(to_gray(q_rgb)), q_mask, ref)
+
+
+def _flow_correspondences(view: _View, flow: FlowEstimator, params: RefineParams, rng) -> tuple:
+    """(image points (n, 2) px, object points (n, 3) mm): G_r carried onto the query by flow query -> reference."""
+    ref = view.ref
+    r = local_normalize(to_gray(_reference_on_background(ref.rgb, ref.mask, view.rgb, params.background)))
+    f, ok = flow.flow_checked(view.norm, r)
+    # Pixels on the rim and in flat regions carry unreliable flow: keep the inner, textured ones.
+    inner = cv2.erode(ref.mask.astype(np.uint8), np.ones((RIM_ERODE_PX, RIM_ERODE_PX), np.uint8)).astype(bool)
+    g, valid = warp_geometry(ref.geometry, inner & _textured(r, inner), f, ok)
+    if view.mask is not None:
+        valid &= view.mask
+    return correspondences_from_map(g, valid, max_points=params.max_points, rng=rng)
+
+
+def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float) -> tuple:
+    """The flow correspondences plus silhouette ones, repeated to ``weight`` times their number.
+
+    Silhouette correspondences constrain textureless objects, where flow has little to follow.
+    """
+    e, dirs = query_edges(view.norm, view.mask)
+    c_img, c_obj = contour_correspondences(view.ref.mask, view.ref.geometry, e, dirs)
+    if not len(c_img):
+        return img_pts, obj_pts
+    reps = max(int(np.ceil(weight * max(len(img_pts), 1) / len(c_img))), 1)
+    return np.vstack([img_pts] + [c_img] * reps), np.vstack([obj_pts] + [c_obj] * reps)
+
+
+def _is_converged(pose: np.ndarray, new: np.ndarray, params: RefineParams) -> bool:
+    """Whether the update ``pose -> new`` is below both convergence thresholds."""
+    d_rot = rotation_angle_deg(pose[:3, :3], new[:3, :3])
+    d_t = np.linalg.norm(new[:3, 3] - pose[:3, 3]) / max(abs(pose[2, 3]), 1.0)
+    return bool(d_rot < params.converge_deg and d_t < params.converge_rel)
+
+
 def refine_classical(
-    image_bgr: np.ndarray,
-    K: np.ndarray,
-    mask: Optional[np.ndarray],
+    query: ImageQuery,
     state: RefineState,
     mesh: Mesh,
     renderer: Renderer,
     flow: FlowEstimator,
+    params: RefineParams,
     *,
     iterations: int,
-    size: int,
-    enlarge: float,
-    reproj_px: float,
-    max_points: int,
-    converge_deg: float,
-    converge_rel: float,
-    contour_weight: float = 0.5,
-    background: str = "query",
     rng,
 ) -> RefineState:
     """Run up to ``iterations`` updates on ``state`` and measure the agreement at the end.
 
     Parameters
     ----------
-    image_bgr : (H, W, 3) uint8 full image; K : (3, 3) its camera.
-    mask : (H, W) bool visible mask of the object or None.
-    state : the starting point (updated copy returned).
+    query : the full image (H, W, 3) uint8, its camera K (3, 3) and the object's (H, W) bool mask or None.
+    state : the starting point (a new state is returned).
+    mesh, renderer : the object (mm) and the renderer of the references.
+    flow : DIS flow of the updates.
+    params : :class:`~refpose_cv.config.RefineParams` (from :meth:`EstimatorConfig.refine_params`).
+    iterations : updates to try (the pass after them only measures).
+    rng : numpy Generator of the RANSAC and point sampling.
     """
     pose = state.cam_from_obj.copy()
-    history = list(state.history)
-    done = state.iterations
-    converged = False
-    agreement = state.agreement
-    stop = False
+    done, converged, stop, agreement = state.iterations, False, False, state.agreement
     for it in range(iterations + 1):
-        crop = _reference_crop(mesh, pose, K, size, enlarge)
-        q_rgb = crop_image(image_bgr, crop)
-        q = local_normalize(to_gray(q_rgb))
-        q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST)
-        ref = renderer.render(mesh, pose, crop.K, (size, size), light=TEMPLATE_LIGHT)
+        view = _view_at(query, pose, mesh, renderer, params)
         if it == iterations or converged or stop:
             # The last pass only measures how well the render at the final pose explains the query.
-            agreement = render_compare_score(q, local_normalize(to_gray(ref.rgb)), ref.mask, q_mask)
+            agreement = render_compare_score(view.norm, local_normalize(to_gray(view.ref.rgb)), view.ref.mask,
+                                             view.mask)
             break
-        r = local_normalize(to_gray(_reference_on_background(ref.rgb, ref.mask, q_rgb, background)))
-        f, ok = flow.flow_checked(q, r)
-        # Pixels on the rim and in flat regions carry unreliable flow: keep the inner, textured ones.
-        inner = cv2.erode(ref.mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-        g, valid = warp_geometry(ref.geometry, inner & _textured(r, inner), f, ok)
-        if q_mask is not None:
-            valid &= q_mask
-        img_pts, obj_pts = correspondences_from_map(g, valid, max_points=max_points, rng=rng)
-        if contour_weight > 0:
-            # Silhouette correspondences constrain textureless objects, where flow has little to follow.
-            e, dirs = query_edges(q, q_mask)
-            c_img, c_obj = contour_correspondences(ref.mask, ref.geometry, e, dirs)
-            reps = int(np.ceil(contour_weight * max(len(img_pts), 1) / max(len(c_img), 1)))
-            if len(c_img):
-                img_pts = np.vstack([img_pts] + [c_img] * max(reps, 1))
-                obj_pts = np.vstack([obj_pts] + [c_obj] * max(reps, 1))
-        res = solve_pnp(img_pts, obj_pts, crop.K, reproj_px=reproj_px, initial=pose, rng=rng)
+        img_pts, obj_pts = _flow_correspondences(view, flow, params, rng)
+        if params.contour_weight > 0:
+            img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight)
+        res = solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng)
         if not res.success:
             stop = True
             continue
-        new = res.cam_from_obj
-        d_rot = rotation_angle_deg(pose[:3, :3], new[:3, :3])
-        d_t = np.linalg.norm(new[:3, 3] - pose[:3, 3]) / max(abs(pose[2, 3]), 1.0)
-        pose = new
+        converged = _is_converged(pose, res.cam_from_obj, params)
+        pose = res.cam_from_obj
         done += 1
-        history.append(pose.copy())
-        converged = d_rot < converge_deg and d_t < converge_rel
-    return RefineState(pose, done, converged, agreement, history)
+    return RefineState(pose, done, converged, agreement)

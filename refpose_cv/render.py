@@ -8,16 +8,17 @@ exactly one function, :func:`gl_clip_from_cv_cam`.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
 
-from .errors import RenderError
+from .errors import ClosedError, RenderError
 from .geometry import validate_K
 from .mesh import Mesh
 
-__all__ = ["Renderer", "RenderOutput", "Light", "gl_clip_from_cv_cam"]
+__all__ = ["Renderer", "RenderOutput", "Light", "gl_clip_from_cv_cam", "shader_digest"]
 
 _VERTEX_SHADER = """
 #version 330
@@ -73,6 +74,11 @@ void main() {
     out_geom = vec4(v_obj, q.r + 256.0 * q.g + 65536.0 * q.b);
 }
 """
+
+
+def shader_digest() -> str:
+    """Hex digest of the shaders: how a render looks besides its inputs (template cache keys include it)."""
+    return hashlib.sha1((_VERTEX_SHADER + _FRAGMENT_SHADER).encode()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -194,14 +200,14 @@ class Renderer:
         """Release every GL object and the context. Safe to call twice."""
         if self._ctx is None:
             return
-        self._ctx.__enter__()  # make this context current before releasing its objects
-        for gm in self._meshes.values():
-            gm.release()
-        for fbo, attachments in self._fbos.values():
-            fbo.release()
-            for a in attachments:
-                a.release()
-        self._prog.release()
+        with self._ctx:  # this context is current while its objects are released, and is left afterwards
+            for gm in self._meshes.values():
+                gm.release()
+            for fbo, attachments in self._fbos.values():
+                fbo.release()
+                for a in attachments:
+                    a.release()
+            self._prog.release()
         self._ctx.release()
         self._ctx = None
         self._meshes.clear()
@@ -273,7 +279,7 @@ class Renderer:
         ``K`` is one (3, 3) matrix or a sequence of them, one per pose.
         """
         if self._ctx is None:
-            raise RenderError("renderer: used after close()")
+            raise ClosedError("renderer: used after close()")
         # Several renderers may live in one process: make this one's context current first.
         with self._ctx:
             return self._render_many(mesh, cam_from_obj_list, K, size, light=light, color=color)

@@ -13,13 +13,15 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .constants import SCORE_CANNY_THRESHOLDS
+
 __all__ = ["render_compare_score", "edge_map"]
 
 
 def edge_map(gray_u8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Canny edges (H, W) bool and gradient orientation (H, W) float32 radians of a uint8 image."""
     g = cv2.GaussianBlur(gray_u8, (0, 0), 1.0)
-    edges = cv2.Canny(g, 40, 100, L2gradient=True) > 0
+    edges = cv2.Canny(g, *SCORE_CANNY_THRESHOLDS, L2gradient=True) > 0
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     return edges, np.arctan2(gy, gx)

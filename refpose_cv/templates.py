@@ -18,24 +18,26 @@ import json
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
 from .atomic import write_bytes_atomic
+from .config import TemplateParams
+from .constants import TEMPLATE_CROP_FOCAL_PX, TEMPLATE_CROP_MAX_VERTICES
 from .crop import make_crop
+from .errors import InputTypeError
 from .geometry import project_points
 from .mesh import Mesh
-from .render import Light, Renderer, RenderOutput
+from .render import Light, Renderer, RenderOutput, shader_digest
 from .viewpoints import template_poses
 
-__all__ = ["TemplateBank", "build_template_bank", "default_cache_dir", "TEMPLATE_LIGHT"]
+__all__ = ["TemplateBank", "build_template_bank", "cache_key", "default_cache_dir", "TEMPLATE_LIGHT"]
 
 log = logging.getLogger(__name__)
 
-_CACHE_VERSION = 3
 _RENDER_MEMO = 24  # template renders kept per bank (about 1 MB each)
 TEMPLATE_LIGHT = Light(direction_cam=(0.3, 0.5, 1.0), ambient=0.5, diffuse=0.55, specular=0.05)
 
@@ -85,19 +87,38 @@ class TemplateBank:
         return out
 
 
-def _cache_key(mesh: Mesh, n: int, size: int, enlarge: float, selector_name: str, selector_params: str) -> str:
-    text = json.dumps([_CACHE_VERSION, mesh.content_hash, n, size, enlarge, selector_name, selector_params])
+def cache_key(mesh: Mesh, selector, params: TemplateParams) -> str:
+    """The cache key of a template bank: a hash of every value the cached poses, cameras and features depend on.
+
+    The mesh's content, the bank's parameters, the template light, the crop-framing constants, the
+    viewpoints themselves (unit distance), the shaders and the selector's name and ``cache_params()``
+    (its features' version). Changing any of them changes the key; nothing is bumped by hand.
+    """
+    viewpoints = template_poses(int(params.n_templates), np.zeros(3), 1.0)
+    inputs = {
+        "mesh": mesh.content_hash,
+        "params": asdict(params),
+        "light": asdict(TEMPLATE_LIGHT),
+        "crop_focal_px": float(TEMPLATE_CROP_FOCAL_PX),
+        "crop_max_vertices": int(TEMPLATE_CROP_MAX_VERTICES),
+        "viewpoints": hashlib.sha1(np.ascontiguousarray(viewpoints.round(9)).tobytes()).hexdigest(),
+        "shaders": shader_digest(),
+        "selector": selector.name,
+        "selector_params": getattr(selector, "cache_params", lambda: {})(),
+        "stored": ["cam_from_obj", "K", "feat_*"],
+    }
+    text = json.dumps(inputs, sort_keys=True, default=repr)
     return hashlib.sha1(text.encode()).hexdigest()[:20]
 
 
 def _template_crops(mesh: Mesh, poses: np.ndarray, *, size: int, enlarge: float) -> np.ndarray:
     """Per-template crop cameras (N, 3, 3), framing each silhouette as a query crop frames its box."""
-    f0 = 1000.0
+    f0 = TEMPLATE_CROP_FOCAL_PX
     K0 = np.array([[f0, 0.0, 0.0], [0.0, f0, 0.0], [0.0, 0.0, 1.0]])
     Ks = np.empty((len(poses), 3, 3))
     pts = mesh.vertices.astype(np.float64)
-    if len(pts) > 20000:
-        pts = pts[:: len(pts) // 20000 + 1]
+    if len(pts) > TEMPLATE_CROP_MAX_VERTICES:
+        pts = pts[:: len(pts) // TEMPLATE_CROP_MAX_VERTICES + 1]
     for i, pose in enumerate(poses):
         uv = project_points(pts, pose, K0)
         lo, hi = uv.min(0), uv.max(0)
@@ -110,10 +131,8 @@ def build_template_bank(
     mesh: Mesh,
     renderer: Renderer,
     selector,
+    params: TemplateParams = TemplateParams(),
     *,
-    n_templates: int = 128,
-    size: int = 256,
-    enlarge: float = 1.4,
     cache_dir: Optional[os.PathLike] = None,
     use_cache: bool = True,
 ) -> TemplateBank:
@@ -124,14 +143,15 @@ def build_template_bank(
     mesh : Mesh (mm).
     renderer : Renderer, reused.
     selector : a :class:`~refpose_cv.selection.TemplateSelector`; its features are cached.
-    n_templates : N (paper: 128).
-    size : crop side S in pixels (paper: 256).
-    enlarge : crop side / silhouette box side; must match the query crops.
+    params : :class:`~refpose_cv.config.TemplateParams`: N (paper: 128), crop side S (paper: 256), enlarge
+        (must match the query crops), camera distance in diameters; ``EstimatorConfig.template_params()``.
     cache_dir : folder of the cache; :func:`default_cache_dir` when None.
     use_cache : read and write the cache.
     """
-    params = json.dumps(getattr(selector, "cache_params", lambda: {})(), sort_keys=True)
-    key = _cache_key(mesh, n_templates, size, enlarge, selector.name, params)
+    if not isinstance(params, TemplateParams):
+        raise InputTypeError(f"params: expected TemplateParams, got {type(params).__name__}")
+    key = cache_key(mesh, selector, params)
+    size = int(params.size)
     folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = folder / f"{mesh.name}-{key}.npz"
     if use_cache and path.is_file():
@@ -143,9 +163,9 @@ def build_template_bank(
         except (OSError, ValueError, KeyError) as exc:
             log.warning("template cache %s unreadable (%s); rebuilding", path, exc)
     t0 = time.perf_counter()
-    distance = 3.0 * mesh.diameter
-    poses = template_poses(n_templates, mesh.center, distance)
-    Ks = _template_crops(mesh, poses, size=size, enlarge=enlarge)
+    distance = float(params.distance_diameters) * mesh.diameter
+    poses = template_poses(int(params.n_templates), mesh.center, distance)
+    Ks = _template_crops(mesh, poses, size=size, enlarge=params.enlarge)
     renders = renderer.render_many(mesh, list(poses), Ks, (size, size), light=TEMPLATE_LIGHT)
     rgbs = np.stack([r.rgb for r in renders])
     masks = np.stack([r.mask for r in renders])

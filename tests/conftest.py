@@ -1,18 +1,11 @@
-"""Shared fixtures: a renderer, procedural meshes, and a synthetic query with a known pose."""
+"""Shared fixtures: a renderer and a procedural mesh (the helpers behind them are in ``helpers.py``)."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import cv2
-import numpy as np
 import pytest
 
-from refpose_cv.geometry import make_pose
-from refpose_cv.mesh import mesh_from_arrays
+from helpers import textured_box
 from refpose_cv.render import Renderer
-
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
 @pytest.fixture(scope="session")
@@ -22,52 +15,6 @@ def renderer():
     r.close()
 
 
-def textured_box(size=(80.0, 50.0, 30.0), *, seed=0):
-    """An asymmetric box (mm): its shape has symmetries, its colours do not (the pose is unique)."""
-    import trimesh
-
-    box = trimesh.creation.box(extents=size)
-    box = box.subdivide().subdivide().subdivide()
-    rng = np.random.default_rng(seed)
-    v = np.asarray(box.vertices)
-    # Smooth colour blobs at random places, a gradient along x and phase-shifted stripes: no
-    # rotation of the box maps the colouring onto itself.
-    centres = rng.uniform(-40, 40, (12, 3))
-    cols = rng.uniform(0.1, 1.0, (12, 3))
-    w = np.exp(-((v[:, None, :] - centres[None]) ** 2).sum(-1) / (2 * 15.0**2))
-    blobs = (w @ cols) / np.maximum(w.sum(1, keepdims=True), 1e-6)
-    ramp = ((v[:, 0:1] - v[:, 0].min()) / np.ptp(v[:, 0])) * np.array([[0.9, 0.2, -0.5]])
-    stripes = (np.sin(v[:, :1] / 6.0 + 1.3) * np.cos(v[:, 1:2] / 5.0 + 0.4) > 0.3) * 0.35
-    c = 0.5 * blobs + 0.4 * ramp + stripes + 0.1
-    return mesh_from_arrays(v, box.faces, vertex_colors=np.clip(c, 0, 1), name="box")
-
-
 @pytest.fixture(scope="session")
 def box_mesh():
     return textured_box()
-
-
-def random_rotation(rng):
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def synthetic_query(renderer, mesh, rng, *, size=(480, 640), K=None):
-    """(image uint8 BGR, K, cam_from_obj, mask) of ``mesh`` at a random pose over a textured background."""
-    from skimage import data
-
-    K = np.array([[600.0, 0, 320.0], [0, 600.0, 240.0], [0, 0, 1]]) if K is None else K
-    R = random_rotation(rng)
-    t = np.array([rng.uniform(-50, 50), rng.uniform(-40, 40), rng.uniform(450, 650)])
-    T = make_pose(R, t)
-    o = renderer.render(mesh, T, K, size)
-    bg = cv2.resize(cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR), (size[1], size[0]))
-    img = np.where(o.mask[..., None], o.rgb, bg).astype(np.uint8)
-    img = np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
-    return img, K, T, o.mask

@@ -10,13 +10,14 @@ import pytest
 from click.testing import CliRunner
 
 from refpose_cv.crop import bbox_from_mask
-from refpose_cv.errors import CameraError, DetectionError, ImageError, InputError, InputTypeError
+from refpose_cv.errors import (CameraError, ClosedError, DetectionError, FailedEstimateError, ImageError, InputError,
+                               InputTypeError)
 from refpose_cv.geometry import make_pose, rotation_angle_deg
 from refpose_cv.mesh import mesh_from_arrays
 from refpose_cv.peers import Line2DConfig, Line2DEstimator
 from refpose_cv.peers.line2d import _ray_rotation
 
-from conftest import synthetic_query
+from helpers import synthetic_query
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -113,7 +114,9 @@ def test_line2d_box_only(line2d, renderer, lblock):
 def test_line2d_failure_is_a_value(line2d):
     """A blank image has no gradients: no template matches, and that is a result, not an exception."""
     res = line2d.estimate(np.zeros((480, 640, 3), np.uint8), K, bbox=[250, 180, 120, 100])
-    assert not res.success and "no template matched" in res.reason and res.R is None
+    assert not res.success and not res and "no template matched" in res.reason
+    with pytest.raises(FailedEstimateError, match="no template matched"):
+        res.R
     assert "total" in res.timings
 
 
@@ -135,7 +138,7 @@ def test_line2d_rejects_bad_input(renderer, lblock):
     with pytest.raises(InputError, match="obj_id"):
         est.estimate(img, K, bbox=[10, 10, 50, 50], obj_id=7)
     est.close()
-    with pytest.raises(InputError, match="close"):
+    with pytest.raises(ClosedError, match="close"):
         est.estimate(img, K, bbox=[10, 10, 50, 50], obj_id=1)
     with pytest.raises(InputTypeError, match="config"):
         Line2DEstimator(lblock, config={"n_templates": 8}, renderer=renderer)

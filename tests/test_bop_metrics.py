@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from refpose_cv.bop.pose_error import (
-    add, adi, depth_to_dist, mspd, mssd, re, sphere_projections_overlap, te, vsd, vsd_render,
+    add, adi, depth_to_dist, mspd, mssd, re, sphere_projections_overlap, te, VsdParams, vsd, vsd_render,
 )
 from refpose_cv.bop.symmetry import get_symmetry_transformations
-from refpose_cv.errors import InputError
+from refpose_cv.errors import InputError, InputTypeError
+from refpose_cv.geometry import make_pose
 
 VECTORS = Path(__file__).resolve().parents[1] / ".." / "shared" / "testvectors"
 needs_vectors = pytest.mark.skipif(
@@ -66,11 +67,9 @@ def test_pose_errors_match_bop_toolkit(pose_vectors, i):
 @pytest.mark.parametrize("i", range(4))
 def test_vsd_matches_bop_toolkit(i):
     z = np.load(VECTORS / "bop_vsd.npz")
-    got = vsd(
-        z[f"case{i}_depth_est"], z[f"case{i}_depth_gt"], z[f"case{i}_depth_test"], z["K"],
-        delta=float(z["delta"]), taus=z["taus"], normalized_by_diameter=True, diameter=float(z["diameter"]),
-        cost_type="step",
-    )
+    params = VsdParams(delta=float(z["delta"]), taus=z["taus"], normalized_by_diameter=True, cost_type="step")
+    got = vsd(z[f"case{i}_depth_est"], z[f"case{i}_depth_gt"], z[f"case{i}_depth_test"], z["K"], params,
+              diameter=float(z["diameter"]))
     assert got.shape == z[f"case{i}_vsd"].shape
     np.testing.assert_allclose(got, z[f"case{i}_vsd"], rtol=RTOL, atol=0)
 
@@ -150,26 +149,33 @@ def test_vsd_identical_and_disjoint():
     K = np.array([[100.0, 0, 20], [0, 100.0, 15], [0, 0, 1]])
     d = np.zeros((30, 40), np.float32)
     d[5:15, 5:15] = 500.0
-    taus = [0.05, 0.2]
-    np.testing.assert_array_equal(vsd(d, d, d, K, delta=15, taus=taus, diameter=100.0), [0.0, 0.0])
+    taus = VsdParams(delta=15, taus=[0.05, 0.2])
+    np.testing.assert_array_equal(vsd(d, d, d, K, taus, diameter=100.0), [0.0, 0.0])
     other = np.roll(d, 20, axis=1)
-    np.testing.assert_array_equal(vsd(other, d, d, K, delta=15, taus=taus, diameter=100.0), [1.0, 1.0])
+    np.testing.assert_array_equal(vsd(other, d, d, K, taus, diameter=100.0), [1.0, 1.0])
     empty = np.zeros_like(d)
-    np.testing.assert_array_equal(vsd(empty, empty, d, K, delta=15, taus=taus, diameter=100.0), [1.0, 1.0])
+    np.testing.assert_array_equal(vsd(empty, empty, d, K, taus, diameter=100.0), [1.0, 1.0])
     # A 10 mm offset in depth fails tau = 0.05 (5 mm) and passes tau = 0.2 (20 mm).
-    np.testing.assert_array_equal(vsd(d + 10 * (d > 0), d, np.zeros_like(d), K, delta=15, taus=taus, diameter=100.0),
+    np.testing.assert_array_equal(vsd(d + 10 * (d > 0), d, np.zeros_like(d), K, taus, diameter=100.0),
                                   [1.0, 0.0])
 
 
 def test_vsd_bad_input():
     K = np.eye(3)
     d = np.zeros((4, 4), np.float32)
+    params = VsdParams(delta=15, taus=[0.1])
     with pytest.raises(InputError, match="diameter"):
-        vsd(d, d, d, K, delta=15, taus=[0.1])
+        vsd(d, d, d, K, params)
     with pytest.raises(InputError, match="shape"):
-        vsd(d, d, np.zeros((3, 4)), K, delta=15, taus=[0.1], diameter=1.0)
+        vsd(d, d, np.zeros((3, 4)), K, params, diameter=1.0)
     with pytest.raises(InputError, match="cost_type"):
-        vsd(d, d, d, K, delta=15, taus=[0.1], diameter=1.0, cost_type="linear")
+        VsdParams(delta=15, taus=[0.1], cost_type="linear")
+    with pytest.raises(InputError, match="taus"):
+        VsdParams(delta=15, taus=[])
+    with pytest.raises(InputError, match="delta"):
+        VsdParams(delta=-1.0, taus=[0.1])
+    with pytest.raises(InputTypeError, match="params"):
+        vsd(d, d, d, K, {"delta": 15, "taus": [0.1]}, diameter=1.0)
 
 
 def test_depth_to_dist():
@@ -211,8 +217,9 @@ def test_vsd_render_of_gt_is_zero():
         pytest.skip(f"no off-screen renderer: {exc}")
     with renderer:
         depth = renderer.render(mesh, np.block([[R, t[:, None]], [0, 0, 0, 1]]), K, (120, 160), color=False).depth
-        e0 = vsd_render(R, t, R, t, depth, K, mesh, renderer, delta=15, taus=[0.05, 0.5])
-        e1 = vsd_render(R, t + [200.0, 0, 0], R, t, depth, K, mesh, renderer, delta=15, taus=[0.05, 0.5])
+        params = VsdParams(delta=15, taus=[0.05, 0.5])
+        e0 = vsd_render((R, t), (R, t), depth, K, mesh, renderer, params)
+        e1 = vsd_render(make_pose(R, t + [200.0, 0, 0]), make_pose(R, t), depth, K, mesh, renderer, params)
     np.testing.assert_array_equal(e0, [0.0, 0.0])
     np.testing.assert_array_equal(e1, [1.0, 1.0])
 

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from cli.main import cli
 
-from conftest import SHARED
+from helpers import SHARED
 
 BBQ = SHARED / "data/examples/barbecue-sauce"
 

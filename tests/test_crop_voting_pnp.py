@@ -8,7 +8,7 @@ from refpose_cv.geometry import make_pose, project_points
 from refpose_cv.pnp import solve_pnp
 from refpose_cv.voting import medoid_vote
 
-from conftest import random_rotation
+from helpers import random_rotation
 
 
 def test_crop_K_round_trip():

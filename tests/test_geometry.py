@@ -6,7 +6,7 @@ from refpose_cv.errors import CameraError, InputTypeError
 from refpose_cv.geometry import (invert_pose, make_pose, pose_from_rvec_tvec, project_points, rotation_angle_deg,
                                  rvec_tvec_from_pose, validate_K)
 
-from conftest import random_rotation
+from helpers import random_rotation
 
 
 def test_pose_inverse_and_rvec_round_trip():

@@ -8,7 +8,7 @@ from refpose_cv.crop import bbox_from_mask
 from refpose_cv.errors import CameraError, DetectionError, ImageError, InputError, InputTypeError, MeshError
 from refpose_cv.geometry import rotation_angle_deg
 
-from conftest import synthetic_query, textured_box
+from helpers import synthetic_query, textured_box
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ from refpose_cv.geometry import make_pose, rvec_tvec_from_pose
 from refpose_cv.mesh import load_mesh, mesh_from_arrays
 from refpose_cv.render import gl_clip_from_cv_cam
 
-from conftest import SHARED, random_rotation
+from helpers import SHARED, random_rotation
 
 
 def _pose(seed):

@@ -5,18 +5,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from refpose_cv.errors import InputError
+from refpose_cv.errors import ClosedError, InputError
 from refpose_cv.flow import FlowEstimator
 from refpose_cv.selection import QueryCrop, inplane_angles, make_selector
 from refpose_cv.selection.base import rotate_about_center
 from refpose_cv.selection.classical import ClassicalSelector
+from refpose_cv.config import TemplateParams
 from refpose_cv.templates import build_template_bank
 from refpose_cv.training.labels import gt_flow, label_pair, normalized_gray, rotated_query_geometry
 
 
 @pytest.fixture(scope="module")
 def classical_bank(renderer, box_mesh):
-    return build_template_bank(box_mesh, renderer, ClassicalSelector(), n_templates=16, use_cache=False)
+    return build_template_bank(box_mesh, renderer, ClassicalSelector(), TemplateParams(n_templates=16), use_cache=False)
 
 
 def _label(renderer, mesh, bank, n, angle):
@@ -53,7 +54,7 @@ def test_onnx_selector_missing_model_raises(tmp_path):
 
 
 def _score_with(selector, renderer, mesh):
-    bank = build_template_bank(mesh, renderer, selector, n_templates=16, use_cache=False)
+    bank = build_template_bank(mesh, renderer, selector, TemplateParams(n_templates=16), use_cache=False)
     q = bank.render(renderer, mesh, 2)
     angles = inplane_angles(12)
     s = selector.score(QueryCrop(q.rgb, q.mask), bank.features, angles)
@@ -78,7 +79,7 @@ def test_onnx_selector_close(renderer, box_mesh):
     sel = make_selector("onnx", top_p=8, intra_op_num_threads=1)
     sel.close()
     sel.close()
-    with pytest.raises(InputError, match="after close"):
+    with pytest.raises(ClosedError, match="after close"):
         _score_with(sel, renderer, box_mesh)
 
 

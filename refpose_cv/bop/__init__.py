@@ -25,6 +25,7 @@ _PUBLIC = {
     "mean_time_per_image": "results",
     # symmetry.py
     "get_symmetry_transformations": "symmetry",
+    "ContinuousSymmetry": "symmetry",
     # pose_error.py
     "mssd": "pose_error",
     "mspd": "pose_error",
@@ -34,6 +35,7 @@ _PUBLIC = {
     "te": "pose_error",
     "vsd": "pose_error",
     "vsd_render": "pose_error",
+    "VsdParams": "pose_error",
     # evaluate.py
     "Bop19Config": "evaluate",
     "Bop19Scores": "evaluate",

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..geometry import make_pose
 from ..errors import DatasetError
+from .symmetry import ContinuousSymmetry
 
 __all__ = [
     "CameraInfo",
@@ -77,14 +78,6 @@ class CameraInfo:
     height: int
     K: np.ndarray
     depth_scale: float = 1.0
-
-
-@dataclass(frozen=True, eq=False)
-class ContinuousSymmetry:
-    """Rotation by any angle about the line through ``offset`` (mm) along ``axis`` (object frame), both (3,)."""
-
-    axis: np.ndarray
-    offset: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -377,8 +370,8 @@ def _read_models_info(path: Path) -> Mapping[int, ModelInfo]:
         )
         cont = tuple(
             ContinuousSymmetry(
-                axis=_frozen_array(_numbers(_field(s, "axis", f"{where} symmetries_continuous[{k}]"), 3, where)),
-                offset=_frozen_array(_numbers(_field(s, "offset", f"{where} symmetries_continuous[{k}]"), 3, where)),
+                axis=tuple(_numbers(_field(s, "axis", f"{where} symmetries_continuous[{k}]"), 3, where)),
+                offset=tuple(_numbers(_field(s, "offset", f"{where} symmetries_continuous[{k}]"), 3, where)),
             )
             for k, s in enumerate(entry.get("symmetries_continuous", ()))
         )

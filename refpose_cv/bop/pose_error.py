@@ -16,11 +16,12 @@ Symmetries are the ``(R_sym, t_sym)`` pair returned by
 
 from __future__ import annotations
 
-from typing import Literal, Optional, Sequence
+from dataclasses import dataclass
+from typing import Literal, Optional
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, InputTypeError
 
 __all__ = [
     "mssd",
@@ -31,6 +32,7 @@ __all__ = [
     "te",
     "vsd",
     "vsd_render",
+    "VsdParams",
     "depth_to_dist",
     "sphere_projections_overlap",
 ]
@@ -277,22 +279,42 @@ def _vsd_from_dist(dist_est, dist_gt, dist_test, *, delta, taus, scale, cost_typ
     return (costs + comp_count) / float(union_count)
 
 
-def _vsd_args(K, delta, taus, normalized_by_diameter, diameter, cost_type):
-    if cost_type not in ("step", "tlinear"):
-        raise InputError(f"cost_type: expected 'step' or 'tlinear', got {cost_type!r}")
-    taus = np.asarray(taus, dtype=np.float64).reshape(-1)
-    if len(taus) == 0 or not np.all(taus > 0):
-        raise InputError(f"taus: expected positive misalignment tolerances, got {taus.tolist()}")
-    if not (np.isfinite(delta) and delta >= 0):
-        raise InputError(f"delta: expected a non-negative tolerance in mm, got {delta!r}")
-    scale = 1.0
-    if normalized_by_diameter:
+@dataclass(frozen=True)
+class VsdParams:
+    """The arguments of the Visible Surface Discrepancy that travel together (BOP toolkit's ``vsd`` keywords).
+
+    Checked on construction (:class:`~refpose_cv.errors.InputError` naming the field).
+    """
+
+    delta: float
+    """Tolerance of the visibility test, mm (BOP: 15 mm; 5 mm for ITODD)."""
+    taus: tuple
+    """Misalignment tolerances; fractions of the diameter if ``normalized_by_diameter``, else mm."""
+    normalized_by_diameter: bool = True
+    """Divide the pixel-wise distance differences by the object's diameter."""
+    cost_type: Literal["step", "tlinear"] = "step"
+    """Pixel matching cost: ``step`` (BOP since SIXD 2017) or truncated linear (ECCVW'16)."""
+
+    def __post_init__(self):
+        if self.cost_type not in ("step", "tlinear"):
+            raise InputError(f"cost_type: expected 'step' or 'tlinear', got {self.cost_type!r}")
+        taus = np.asarray(self.taus, dtype=np.float64).reshape(-1)
+        if len(taus) == 0 or not np.all(taus > 0):
+            raise InputError(f"taus: expected positive misalignment tolerances, got {taus.tolist()}")
+        if not (np.isfinite(self.delta) and self.delta >= 0):
+            raise InputError(f"delta: expected a non-negative tolerance in mm, got {self.delta!r}")
+        object.__setattr__(self, "taus", tuple(float(x) for x in taus))
+        object.__setattr__(self, "delta", float(self.delta))
+
+    def scale(self, diameter: Optional[float]) -> float:
+        """What the pixel distances are divided by: ``diameter`` (checked) or 1."""
+        if not self.normalized_by_diameter:
+            return 1.0
         if diameter is None or not (np.isfinite(diameter) and diameter > 0):
             raise InputError(
                 f"diameter: a positive diameter (mm) is needed with normalized_by_diameter, got {diameter!r}"
             )
-        scale = float(diameter)
-    return _K(K), float(delta), taus, scale
+        return float(diameter)
 
 
 def vsd(
@@ -300,12 +322,9 @@ def vsd(
     depth_gt: np.ndarray,
     depth_test: np.ndarray,
     K,
+    params: VsdParams,
     *,
-    delta: float,
-    taus: Sequence[float],
-    normalized_by_diameter: bool = True,
     diameter: Optional[float] = None,
-    cost_type: Literal["step", "tlinear"] = "step",
 ) -> np.ndarray:
     """Visible Surface Discrepancy from depth images, BOP19 visibility (missing test depth = visible).
 
@@ -316,58 +335,48 @@ def vsd(
     depth_test : ndarray of shape (H, W), mm, 0 = no data
         The depth image of the test scene.
     K : ndarray of shape (3, 3).
-    delta : float, mm
-        Tolerance of the visibility test (BOP: 15 mm; 5 mm for ITODD).
-    taus : sequence of float
-        Misalignment tolerances; fractions of ``diameter`` if ``normalized_by_diameter``, else mm.
-    normalized_by_diameter : bool
-        Divide the pixel-wise distance differences by ``diameter``.
+    params : VsdParams
+        delta (mm), taus, normalized_by_diameter, cost_type.
     diameter : float, mm, optional
-        Object diameter; needed with ``normalized_by_diameter``.
-    cost_type : {"step", "tlinear"}
-        Pixel matching cost: ``step`` (BOP since SIXD 2017) or truncated linear (ECCVW'16).
+        Object diameter; needed with ``params.normalized_by_diameter``.
 
     Returns
     -------
     ndarray of shape (len(taus),), float64 in [0, 1]: the error for each tau (1 when both masks are empty).
     """
-    K, delta, taus, scale = _vsd_args(K, delta, taus, normalized_by_diameter, diameter, cost_type)
+    if not isinstance(params, VsdParams):
+        raise InputTypeError(f"params: expected VsdParams, got {type(params).__name__}")
+    K, scale = _K(K), params.scale(diameter)
     shapes = {np.shape(depth_est), np.shape(depth_gt), np.shape(depth_test)}
     if len(shapes) != 1:
         raise InputError(f"depth_est, depth_gt, depth_test: expected one (H, W) shape, got {sorted(shapes)}")
     return _vsd_from_dist(
         depth_to_dist(depth_est, K), depth_to_dist(depth_gt, K), depth_to_dist(depth_test, K),
-        delta=delta, taus=taus, scale=scale, cost_type=cost_type,
+        delta=params.delta, taus=np.asarray(params.taus), scale=scale, cost_type=params.cost_type,
     )
 
 
 def vsd_render(
-    R_est,
-    t_est,
-    R_gt,
-    t_gt,
+    cam_from_obj_est,
+    cam_from_obj_gt,
     depth_test: np.ndarray,
     K,
     mesh,
     renderer,
+    params: VsdParams,
     *,
-    delta: float,
-    taus: Sequence[float],
-    normalized_by_diameter: bool = True,
     diameter: Optional[float] = None,
-    cost_type: Literal["step", "tlinear"] = "step",
 ) -> np.ndarray:
     """VSD of two poses: renders the model's depth at both with a :class:`refpose_cv.render.Renderer`.
 
     Parameters
     ----------
-    R_est, R_gt : ndarray of shape (3, 3).
-    t_est, t_gt : ndarray of shape (3,) or (3, 1), mm.
+    cam_from_obj_est, cam_from_obj_gt : ndarray of shape (4, 4), or a pair (R (3, 3), t (3,) mm).
     depth_test : ndarray of shape (H, W), mm, 0 = no data; the renders are made at this size.
     K : ndarray of shape (3, 3).
     mesh : :class:`refpose_cv.mesh.Mesh` (mm).
     renderer : :class:`refpose_cv.render.Renderer`.
-    delta, taus, normalized_by_diameter, cost_type : see :func:`vsd`.
+    params : VsdParams, see :func:`vsd`.
     diameter : float, mm, optional
         Defaults to ``mesh.diameter`` (BOP uses ``models_info.json``; pass that for agreement).
 
@@ -375,8 +384,6 @@ def vsd_render(
     -------
     ndarray of shape (len(taus),), float64.
     """
-    from ..geometry import make_pose
-
     depth_test = np.asarray(depth_test)
     if depth_test.ndim != 2:
         raise InputError(f"depth_test: expected an (H, W) depth image, got shape {depth_test.shape}")
@@ -384,12 +391,21 @@ def vsd_render(
         diameter = mesh.diameter
     size = depth_test.shape
     K = _K(K)
-    cam_from_obj_est = make_pose(_rotation(R_est, "R_est"), _translation(t_est, "t_est"))
-    cam_from_obj_gt = make_pose(_rotation(R_gt, "R_gt"), _translation(t_gt, "t_gt"))
-    depth_est = renderer.render(mesh, cam_from_obj_est, K, size, color=False).depth
-    depth_gt = renderer.render(mesh, cam_from_obj_gt, K, size, color=False).depth
-    return vsd(depth_est, depth_gt, depth_test, K, delta=delta, taus=taus,
-               normalized_by_diameter=normalized_by_diameter, diameter=diameter, cost_type=cost_type)
+    depth_est = renderer.render(mesh, _pose(cam_from_obj_est, "cam_from_obj_est"), K, size, color=False).depth
+    depth_gt = renderer.render(mesh, _pose(cam_from_obj_gt, "cam_from_obj_gt"), K, size, color=False).depth
+    return vsd(depth_est, depth_gt, depth_test, K, params, diameter=diameter)
+
+
+def _pose(pose, name: str) -> np.ndarray:
+    """(4, 4) float64 from a (4, 4) / (3, 4) matrix or an (R, t) pair."""
+    from ..geometry import make_pose
+
+    if isinstance(pose, (tuple, list)) and len(pose) == 2:
+        return make_pose(_rotation(pose[0], f"{name} R"), _translation(pose[1], f"{name} t"))
+    T = np.asarray(pose, dtype=np.float64)
+    if T.shape not in ((4, 4), (3, 4)):
+        raise InputError(f"{name}: expected a (4, 4) pose or an (R, t) pair, got shape {T.shape}")
+    return make_pose(_rotation(T[:3, :3], name), _translation(T[:3, 3], name))
 
 
 def sphere_projections_overlap(radius: float, t_a, t_b) -> bool:

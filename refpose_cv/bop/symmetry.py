@@ -17,13 +17,32 @@ in the toolkit's order (outer loop: identity then each discrete symmetry; inner 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
 
 from ..errors import DatasetError, InputError
 
-__all__ = ["get_symmetry_transformations", "rotations_about_axis"]
+__all__ = ["ContinuousSymmetry", "get_symmetry_transformations", "rotations_about_axis"]
+
+
+@dataclass(frozen=True)
+class ContinuousSymmetry:
+    """A continuous rotational symmetry, one entry of BOP's ``symmetries_continuous``: rotation by any angle
+    about the line through ``offset`` along ``axis``. Used by the BOP reader and the synthetic objects alike."""
+
+    axis: tuple = (0.0, 0.0, 1.0)
+    """Rotation axis (3,) in the object frame (BOP does not require unit length)."""
+    offset: tuple = (0.0, 0.0, 0.0)
+    """A point on the axis (3,), object frame, mm."""
+
+    def __post_init__(self):
+        for name in ("axis", "offset"):
+            value = tuple(float(x) for x in np.asarray(getattr(self, name), dtype=np.float64).reshape(-1))
+            if len(value) != 3:
+                raise InputError(f"{name}: expected 3 numbers, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, value)
 
 
 def rotations_about_axis(angles: np.ndarray, axis) -> np.ndarray:
@@ -86,7 +105,7 @@ def _continuous(model_info, max_sym_disc_step: float) -> tuple[np.ndarray, np.nd
         try:
             if isinstance(sym, Mapping):
                 axis, offset = sym["axis"], sym["offset"]
-            else:  # a ContinuousSymmetry of refpose_cv.bop.dataset
+            else:  # a ContinuousSymmetry
                 axis, offset = sym.axis, sym.offset
             offset = np.asarray(offset, dtype=np.float64).reshape(3)
         except (AttributeError, KeyError, TypeError, ValueError) as exc:

@@ -35,12 +35,14 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from ..constants import LINE2D_CANNY_THRESHOLDS
 from ..crop import Crop, crop_image, make_crop
-from ..errors import InputError, InputTypeError
-from ..estimator import PoseResult, validate_query
-from ..geometry import make_pose, rotation_about_z, rvec_tvec_from_pose
+from ..errors import ClosedError, InputError, InputTypeError
+from ..estimator import validate_query
+from ..geometry import make_pose, rotation_about_z
 from ..objects import CatalogEstimator
 from ..mesh import Mesh
+from ..pose_result import PoseResult
 from ..render import Renderer
 from ..templates import TEMPLATE_LIGHT
 from ..viewpoints import template_poses
@@ -55,6 +57,8 @@ log = logging.getLogger(__name__)
 # of border around the template.
 _SIZE_MULTIPLE = 160
 _BORDER_PX = 40
+# Contour pixels (at most, evenly subsampled) aligned per render-refinement step.
+_CONTOUR_POINTS = 400
 
 
 @dataclass(frozen=True)
@@ -277,7 +281,7 @@ def _query_edges(region: np.ndarray, mask: Optional[np.ndarray]) -> np.ndarray:
         edges = (m8 - cv2.erode(m8, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)) > 0
     else:
         gray = cv2.cvtColor(region, cv2.COLOR_BGR2GRAY)
-        edges = cv2.Canny(cv2.GaussianBlur(gray, (0, 0), 1.0), 40, 100, L2gradient=True) > 0
+        edges = cv2.Canny(cv2.GaussianBlur(gray, (0, 0), 1.0), *LINE2D_CANNY_THRESHOLDS, L2gradient=True) > 0
     if not edges.any():
         return np.full(region.shape[:2], np.inf, np.float32)
     return cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 3)
@@ -320,7 +324,7 @@ def _refine_offset(dist: np.ndarray, pts: np.ndarray, center: np.ndarray, *, shi
 
 
 def _render_refine(renderer: Renderer, mesh: Mesh, pose: np.ndarray, crop: Crop, dist: np.ndarray, *,
-                   shift_px: int, rel_scale: float, cap: float, max_points: int = 400) -> np.ndarray:
+                   shift_px: int, rel_scale: float, cap: float) -> np.ndarray:
     """One chamfer alignment of the contour of ``mesh`` rendered at ``pose`` (4, 4) in the crop to the query's
     edge distance map ``dist``: a 2D shift of the object's centre and a scale (1 / distance); the rotation
     follows the ray through the centre. Returns the updated ``cam_from_obj``."""
@@ -330,7 +334,7 @@ def _render_refine(renderer: Renderer, mesh: Mesh, pose: np.ndarray, crop: Crop,
     ys, xs = np.nonzero(m8 - cv2.erode(m8, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT))
     if len(xs) < 8:
         return pose
-    pts = np.stack([xs, ys], 1).astype(np.float64)[:: max(1, len(xs) // max_points)]
+    pts = np.stack([xs, ys], 1).astype(np.float64)[:: max(1, len(xs) // _CONTOUR_POINTS)]
     X = pose[:3, :3] @ mesh.center + pose[:3, 3]
     uvw = crop.K @ X
     center = uvw[:2] / uvw[2]
@@ -407,7 +411,7 @@ class Line2DEstimator(CatalogEstimator):
         ``success`` is False. Bad input raises a ValueError/TypeError subclass naming the argument.
         """
         if self._renderer is None:
-            raise InputError("Line2DEstimator: used after close()")
+            raise ClosedError("Line2DEstimator: used after close()")
         t_start = time.perf_counter()
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key = self._resolve_id(obj_id)
@@ -417,47 +421,58 @@ class Line2DEstimator(CatalogEstimator):
         tpl = self.template_bank(key)
         timings["templates"] = time.perf_counter() - t0
 
-        # Match at every scale factor; the best similarity over all of them wins.
         t0 = time.perf_counter()
-        c = self.config
-        queries = [self._query(image, mask, bbox, K, float(g)) for g in c.scales]
+        best = self._best_match(tpl, [self._query(image, mask, bbox, K, float(g)) for g in self.config.scales])
+        timings["selection"] = time.perf_counter() - t0
+        if best is None:
+            timings["refinement"] = 0.0
+            timings["total"] = time.perf_counter() - t_start
+            return PoseResult.failure(f"LINE-2D: no template matched above {min(self.config.thresholds):g} % "
+                                      "similarity", timings=timings, obj_id=key)
+
+        t0 = time.perf_counter()
+        pose, unrefined = self._pose_of_match(tpl, mesh, *best)
+        timings["refinement"] = time.perf_counter() - t0
+        timings["total"] = time.perf_counter() - t_start
+        if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
+            return PoseResult.failure("LINE-2D: the match gave no valid pose", timings=timings, obj_id=key)
+        return PoseResult.from_pose(pose, score=float(best[0].similarity) / 100.0, timings=timings, obj_id=key,
+                                    coarse_cam_from_obj=unrefined)
+
+    def _best_match(self, tpl: Line2DTemplates, queries: list):
+        """(match, crop, region, region mask) of the best similarity over all scale factors, or None.
+
+        The thresholds are tried in turn, highest first: a high one prunes LINE-2D's candidates early.
+        """
         best = None
-        for threshold in c.thresholds:
+        for threshold in self.config.thresholds:
             for crop, region, rmask in queries:
                 matches, _ = tpl.detector.match([region], float(threshold), [tpl.class_id])
                 if matches and (best is None or matches[0].similarity > best[0].similarity):
                     best = (matches[0], crop, region, rmask)
             if best is not None:
                 break
-        timings["selection"] = time.perf_counter() - t0
-        if best is None:
-            timings["refinement"] = 0.0
-            timings["total"] = time.perf_counter() - t_start
-            return PoseResult(False, f"LINE-2D: no template matched above {min(c.thresholds):g} % similarity",
-                              timings=timings, obj_id=key)
-        match, crop, region, rmask = best
+        return best
+
+    def _pose_of_match(self, tpl: Line2DTemplates, mesh: Mesh, match, crop: Crop, region, rmask) -> tuple:
+        """(refined ``cam_from_obj``, unrefined one), both (4, 4) mm, of a LINE-2D match."""
+        c = self.config
         tid = int(match.template_id)
         origin = np.array([match.x, match.y], dtype=np.float64)  # the template box's top-left in the region
         center = tpl.center_px[tid] - tpl.box[tid, :2] + origin
         scale = 1.0
-
-        t0 = time.perf_counter()
         unrefined = pose_from_match(tpl, tid, center, 1.0, crop.K, mesh.center)
-        if c.refine:
-            dist = _query_edges(region, rmask)
-            if np.isfinite(dist).any():
-                shift, scale = _refine_offset(dist, tpl.features[tid] + origin, center, shift_px=c.refine_shift_px,
-                                                 rel_scale=c.refine_scale, cap=c.chamfer_cap_px)
-                center = center + shift
-        pose = pose_from_match(tpl, tid, center, scale, crop.K, mesh.center)
-        if c.refine and c.render_refine_iterations and np.isfinite(dist).any():
-            for it in range(c.render_refine_iterations):
-                pose = _render_refine(self._renderer, mesh, pose, crop, dist, shift_px=2 if it else c.refine_shift_px,
-                                      rel_scale=c.refine_scale / (2 if it else 1), cap=c.chamfer_cap_px)
-        timings["refinement"] = time.perf_counter() - t0
-        timings["total"] = time.perf_counter() - t_start
-        if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
-            return PoseResult(False, "LINE-2D: the match gave no valid pose", timings=timings, obj_id=key)
-        rvec, tvec = rvec_tvec_from_pose(pose)
-        return PoseResult(True, "", pose[:3, :3].copy(), pose[:3, 3].copy(), rvec, tvec, pose,
-                          float(match.similarity) / 100.0, timings, key, unrefined)
+        if not c.refine:
+            return unrefined, unrefined
+        # LINE-2D reports offsets on a 5 px grid and scales from a discrete set: align its features first.
+        dist = _query_edges(region, rmask)
+        if not np.isfinite(dist).any():
+            return pose_from_match(tpl, tid, center, scale, crop.K, mesh.center), unrefined
+        shift, scale = _refine_offset(dist, tpl.features[tid] + origin, center, shift_px=c.refine_shift_px,
+                                      rel_scale=c.refine_scale, cap=c.chamfer_cap_px)
+        pose = pose_from_match(tpl, tid, center + shift, scale, crop.K, mesh.center)
+        # Then the whole contour of the mesh rendered at the estimate (true perspective).
+        for it in range(c.render_refine_iterations):
+            pose = _render_refine(self._renderer, mesh, pose, crop, dist, shift_px=2 if it else c.refine_shift_px,
+                                  rel_scale=c.refine_scale / (2 if it else 1), cap=c.chamfer_cap_px)
+        return pose, unrefined

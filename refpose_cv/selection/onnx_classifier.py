@@ -27,14 +27,13 @@ No torch here: only numpy, OpenCV and onnxruntime.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import Optional
 
 import cv2
 import numpy as np
 
-from ..errors import InputError
+from ..errors import ClosedError, InputError
 from ..photometric import local_normalize, to_gray
 from .base import QueryCrop, rotate_about_center
 from .classical import ClassicalSelector
@@ -142,7 +141,7 @@ class OnnxSelector:
 
     def _live_session(self):
         if self._session is None:
-            raise InputError("OnnxSelector: used after close()")
+            raise ClosedError("OnnxSelector: used after close()")
         return self._session
 
     def _run(self, feeds: dict) -> list:
@@ -205,8 +204,3 @@ class OnnxSelector:
         out = rest.astype(np.float32)
         out.ravel()[top] = logits
         return out
-
-    def describe(self) -> str:
-        """One line for logs: model file, P and the model's metadata."""
-        meta = {} if self._session is None else self._session.get_modelmeta().custom_metadata_map
-        return f"OnnxSelector({self.model_path.name}, top_p={self.top_p}, meta={json.dumps(meta, sort_keys=True)})"

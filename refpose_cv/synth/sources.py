@@ -18,6 +18,7 @@ from typing import Literal, Optional, Sequence
 
 import numpy as np
 
+from ..bop.symmetry import ContinuousSymmetry
 from ..errors import InputError, InputTypeError, MeshError
 from ..mesh import Mesh, Units, load_mesh, mesh_from_arrays
 
@@ -53,16 +54,6 @@ PYBULLET_OBJECTS = (
 )
 
 _MESH_EXTENSIONS = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
-
-
-@dataclass(frozen=True)
-class ContinuousSymmetry:
-    """A continuous rotational symmetry, one entry of BOP's ``symmetries_continuous``."""
-
-    axis: tuple = (0.0, 0.0, 1.0)
-    """Unit rotation axis (3,) in the object frame."""
-    offset: tuple = (0.0, 0.0, 0.0)
-    """A point on the axis (3,), object frame, mm."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -27,6 +27,7 @@ from typing import Literal, Optional, Sequence
 import cv2
 import numpy as np
 
+from ..config import TemplateParams
 from ..crop import bbox_from_mask, crop_image, make_crop
 from ..errors import InputError
 from ..flow import FlowEstimator
@@ -203,8 +204,8 @@ def make_object_pairs(obj: SynthObject, seed, config: PairConfig = PairConfig())
     S, s = config.crop_size, config.input_size
     out = {k: [] for k in ("query", "template", "angle", "label", "epe", "covisible", "rot_err", "rank")}
     with Renderer() as renderer:
-        bank = build_template_bank(obj.mesh, renderer, classical, n_templates=config.n_templates, size=S,
-                                   enlarge=config.crop_enlarge, use_cache=False)
+        bank = build_template_bank(obj.mesh, renderer, classical, TemplateParams(config.n_templates, S, config.crop_enlarge),
+                                   use_cache=False)
         tpl = renderer.render_many(obj.mesh, list(bank.cam_from_obj), bank.K, (S, S), light=TEMPLATE_LIGHT)
         t_norm = [normalized_gray(t.rgb) for t in tpl]
         templates = np.stack([network_input(t.rgb, 0.0, s) for t in tpl])

@@ -1,0 +1,51 @@
+"""Named constants of the pipeline, in one place.
+
+Tunable stage parameters live in :class:`~refpose_cv.config.EstimatorConfig` (and travel to the stages as
+:class:`~refpose_cv.config.CoarseParams` / :class:`~refpose_cv.config.RefineParams`). What is here are the
+fixed choices of the implementation that used to be literals in the code: image-processing thresholds, kernel
+sizes, and the defaults of the synthetic data. Several of them shape the cached templates;
+:func:`refpose_cv.templates.cache_key` hashes those by value, so changing one invalidates the cache.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "SCORE_CANNY_THRESHOLDS",
+    "CONTOUR_CANNY_THRESHOLDS",
+    "LINE2D_CANNY_THRESHOLDS",
+    "RIM_ERODE_PX",
+    "BACKGROUND_RING_PX",
+    "TEMPLATE_CROP_FOCAL_PX",
+    "TEMPLATE_CROP_MAX_VERTICES",
+    "SYNTH_DIAMETER_RANGE_MM",
+]
+
+SCORE_CANNY_THRESHOLDS = (40, 100)
+"""(low, high) hysteresis thresholds of Canny in the render-and-compare score (:mod:`refpose_cv.scoring`),
+on a uint8 image blurred with sigma 1 px."""
+
+CONTOUR_CANNY_THRESHOLDS = (30, 80)
+"""(low, high) Canny thresholds of the query edges sought by the silhouette correspondences when only a box is
+known (:func:`refpose_cv.contour.query_edges`, sigma 1.2 px blur): lower than the score's, since a missed
+outline costs more there than a spurious edge."""
+
+LINE2D_CANNY_THRESHOLDS = (40, 100)
+"""(low, high) Canny thresholds of the LINE-2D peer's chamfer refinement without a mask."""
+
+RIM_ERODE_PX = 5
+"""Side (px) of the square kernel eroding the rendered reference's mask in refinement: flow on the rim
+(within about 2 px of the silhouette) mixes object and background and is not used."""
+
+BACKGROUND_RING_PX = 15
+"""Side (px) of the square kernel dilating the reference's mask to find the ring of query pixels whose mean
+colour fills the reference's background (``reference_background="mean"``)."""
+
+TEMPLATE_CROP_FOCAL_PX = 1000.0
+"""Focal length (px) of the virtual camera at which template silhouettes are framed into their crops."""
+
+TEMPLATE_CROP_MAX_VERTICES = 20000
+"""Mesh vertices projected (at most, evenly subsampled) to frame each template crop."""
+
+SYNTH_DIAMETER_RANGE_MM = (60.0, 250.0)
+"""Default range (mm) of the diameters synthetic objects are rescaled to (training data, benchmark sets,
+``refpose synth``)."""
