@@ -51,6 +51,7 @@ def synth(out_dir, meshes, mesh_units, diameter_range, procedural, pybullet, pyb
     import numpy as np
     from tqdm import tqdm
 
+    from refpose_cv.constants import SYNTH_DIAMETER_RANGE_MM
     from refpose_cv.errors import DatasetError, RefPoseError
     from refpose_cv.synth import SynthConfig, generate_dataset, load_mesh_objects, procedural_objects, pybullet_objects
 
@@ -76,11 +77,11 @@ def synth(out_dir, meshes, mesh_units, diameter_range, procedural, pybullet, pyb
     if pybullet:
         try:
             objects += pybullet_objects(pybullet, pyb_rng, subset=pybullet_subset,
-                                        diameter_range=diameter_range or (60.0, 250.0))
+                                        diameter_range=diameter_range or SYNTH_DIAMETER_RANGE_MM)
         except RefPoseError as exc:
             raise click.BadParameter(str(exc), param_hint="'--pybullet'") from exc
     if procedural:
-        objects += procedural_objects(procedural, proc_rng, diameter_range=diameter_range or (60.0, 250.0))
+        objects += procedural_objects(procedural, proc_rng, diameter_range=diameter_range or SYNTH_DIAMETER_RANGE_MM)
 
     with tqdm(total=scenes * images, unit="img", desc="synth", leave=False) as bar:
         try:

@@ -34,6 +34,7 @@ from typing import Callable, Literal, Optional, Sequence
 
 import numpy as np
 
+from .constants import SYNTH_DIAMETER_RANGE_MM
 from .errors import DatasetError, InputError, RefPoseError
 
 __all__ = [
@@ -165,14 +166,14 @@ def _bench_objects(spec: BenchDatasetSpec, rng) -> tuple:
         n_shapes = min(len(shapes), n_pyb - n_every)
         paths = [every[i] for i in pyb_rng.permutation(len(every))[:n_every]]
         paths += [shapes[i] for i in pyb_rng.permutation(len(shapes))[:n_shapes]]
-    objects = load_mesh_objects(paths, units="m", diameter_range=(60.0, 250.0), rng=pyb_rng,
+    objects = load_mesh_objects(paths, units="m", diameter_range=SYNTH_DIAMETER_RANGE_MM, rng=pyb_rng,
                                 argname="pybullet") if paths else []
     names = []
     for p in paths:
         rel = next((e for e in PYBULLET_OBJECTS if p.endswith(e)), None)
         names.append(f"pybullet:{rel}" if rel else f"pybullet:random_urdfs/{os.path.basename(p)}")
     n_proc = spec.objects - len(objects)
-    procs = procedural_objects(n_proc, proc_rng, diameter_range=(60.0, 250.0))
+    procs = procedural_objects(n_proc, proc_rng, diameter_range=SYNTH_DIAMETER_RANGE_MM)
     names += [o.source or f"procedural:{o.mesh.name}" for o in procs]
     return objects + procs, names
 

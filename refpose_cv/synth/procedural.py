@@ -19,6 +19,7 @@ from typing import Literal, Optional, Sequence
 import cv2
 import numpy as np
 
+from ..constants import SYNTH_DIAMETER_RANGE_MM
 from ..errors import InputError
 from ..mesh import mesh_from_arrays
 from .backgrounds import procedural_texture, random_crop
@@ -310,11 +311,28 @@ def _texture_rgb(rng, size: int, photos: Sequence[np.ndarray]) -> np.ndarray:
     return np.ascontiguousarray(bgr[..., ::-1])
 
 
+def _checked_choice(rng, shape: Optional[str], diameter_range: tuple, appearance: str) -> tuple:
+    """(shape, min diameter, max diameter) after checking the arguments; a random shape when None.
+
+    The shape is drawn first, so that the stream of ``rng`` is the same whatever is checked.
+    """
+    if shape is None:
+        shape = SHAPES[int(rng.integers(len(SHAPES)))]
+    if shape not in _BUILDERS:
+        raise InputError(f"shape: expected one of {SHAPES}, got {shape!r}")
+    lo, hi = (float(x) for x in diameter_range)
+    if not 0 < lo <= hi:
+        raise InputError(f"diameter_range: expected 0 < min <= max (mm), got ({lo:g}, {hi:g})")
+    if appearance not in ("random", "texture", "uniform", "field"):
+        raise InputError(f"appearance: expected 'random', 'texture', 'uniform' or 'field', got {appearance!r}")
+    return shape, lo, hi
+
+
 def procedural_object(
     rng,
     *,
     shape: Optional[str] = None,
-    diameter_range: tuple = (60.0, 250.0),
+    diameter_range: tuple = SYNTH_DIAMETER_RANGE_MM,
     appearance: Appearance = "random",
     texture_size: int = 512,
     photos: Sequence[np.ndarray] = (),
@@ -342,15 +360,7 @@ def procedural_object(
         Mesh in mm, origin at its bounding-box centre; symmetries declared only for uniform colour.
     """
     rng = np.random.default_rng(rng)
-    if shape is None:
-        shape = SHAPES[int(rng.integers(len(SHAPES)))]
-    if shape not in _BUILDERS:
-        raise InputError(f"shape: expected one of {SHAPES}, got {shape!r}")
-    lo, hi = (float(x) for x in diameter_range)
-    if not 0 < lo <= hi:
-        raise InputError(f"diameter_range: expected 0 < min <= max (mm), got ({lo:g}, {hi:g})")
-    if appearance not in ("random", "texture", "uniform", "field"):
-        raise InputError(f"appearance: expected 'random', 'texture', 'uniform' or 'field', got {appearance!r}")
+    shape, lo, hi = _checked_choice(rng, shape, diameter_range, appearance)
     surface, kind = _BUILDERS[shape](rng)
     diameter = rng.uniform(lo, hi)
     if appearance == "random":

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
@@ -507,44 +508,69 @@ def generate_dataset(
     objects = _as_objects(objects)
     if not isinstance(config, SynthConfig):
         raise InputTypeError(f"config: expected a SynthConfig, got {type(config).__name__}")
-    rng = np.random.default_rng(rng)
     # Independent streams, so that e.g. adding distractors does not change the cameras.
-    cam_rng, pool_rng, image_rng = rng.spawn(3)
+    cam_rng, pool_rng, image_rng = np.random.default_rng(rng).spawn(3)
     writer = BopWriter(out_dir, split=config.split, depth_scale=config.depth_scale, overwrite=overwrite)
     photos = load_photos() if config.photo_background_prob > 0 else []
     if distractor_objects is None:
-        distractor_objects = []
-        if config.distractors > 0:
-            n_pool = min(12, max(4, 2 * config.distractors))
-            distractor_objects = procedural_objects(n_pool, pool_rng, diameter_range=(40.0, 200.0), texture_size=256,
-                                                    photos=photos)
+        distractor_objects = _distractor_pool(config, pool_rng, photos)
     writer.write_models(objects)
-    H, W = config.size
     K0 = sample_camera(config, cam_rng)
-    writer.write_camera(K0, (H, W))
-    total = config.n_scenes * config.images_per_scene
-    image_rngs = image_rng.spawn(total)
-    own = renderer is None
-    renderer = Renderer() if own else renderer
-    n_instances = done = 0
-    try:
-        for scene_id in range(config.n_scenes):
-            for im_id in range(config.images_per_scene):
-                K = sample_camera(config, cam_rng) if config.focal_per_image else K0
-                image = render_image(renderer, objects, config, image_rngs[done], K=K,
-                                     distractors=distractor_objects, photos=photos)
-                writer.add_image(scene_id, im_id, image)
-                n_instances += len(image.instances)
-                done += 1
-                if on_image is not None:
-                    on_image(done, total)
-            writer.finish_scene(scene_id)
+    writer.write_camera(K0, config.size)
+    run = _Run(objects, config, K0, list(distractor_objects), photos)
+    image_rngs = image_rng.spawn(config.n_scenes * config.images_per_scene)
+    with _given_or_own(renderer) as r:
+        done, n_instances = _write_images(writer, r, run, cam_rng, image_rngs, on_image)
         n_targets = writer.finish(min_visib_fract=config.min_visib_fract)
-    finally:
-        if own:
-            renderer.close()
     seconds = time.perf_counter() - t0
     _log.info("synth: %d images, %d instances of %d objects in %s (%.1f s, %.3f s/image)", done, n_instances,
               len(objects), writer.root, seconds, seconds / max(done, 1))
     return SynthSummary(out_dir=str(writer.root), n_objects=len(objects), n_images=done, n_instances=n_instances,
                         n_targets=n_targets, seconds=seconds)
+
+
+@contextmanager
+def _given_or_own(renderer: Optional[Renderer]):
+    """The given renderer (left open), or a new one closed at the end."""
+    if renderer is not None:
+        yield renderer
+        return
+    with Renderer() as own:
+        yield own
+
+
+@dataclass(frozen=True)
+class _Run:
+    """What every image of one :func:`generate_dataset` run shares."""
+
+    objects: list
+    config: SynthConfig
+    K0: np.ndarray
+    distractors: list
+    photos: list
+
+
+def _distractor_pool(config: SynthConfig, rng, photos) -> list:
+    """The default occluders: ``min(12, max(4, 2 * config.distractors))`` procedural shapes (none without distractors)."""
+    if config.distractors <= 0:
+        return []
+    n_pool = min(12, max(4, 2 * config.distractors))
+    return procedural_objects(n_pool, rng, diameter_range=(40.0, 200.0), texture_size=256, photos=photos)
+
+
+def _write_images(writer: BopWriter, renderer: Renderer, run: _Run, cam_rng, image_rngs, on_image) -> tuple:
+    """Render and write every image, scene by scene, each from its own stream; returns (images, instances)."""
+    config = run.config
+    n_instances = done = 0
+    for scene_id in range(config.n_scenes):
+        for im_id in range(config.images_per_scene):
+            K = sample_camera(config, cam_rng) if config.focal_per_image else run.K0
+            image = render_image(renderer, run.objects, config, image_rngs[done], K=K,
+                                 distractors=run.distractors, photos=run.photos)
+            writer.add_image(scene_id, im_id, image)
+            n_instances += len(image.instances)
+            done += 1
+            if on_image is not None:
+                on_image(done, len(image_rngs))
+        writer.finish_scene(scene_id)
+    return done, n_instances

@@ -19,6 +19,7 @@ from typing import Literal, Optional, Sequence
 import numpy as np
 
 from ..bop.symmetry import ContinuousSymmetry
+from ..constants import SYNTH_DIAMETER_RANGE_MM
 from ..errors import InputError, InputTypeError, MeshError
 from ..mesh import Mesh, Units, load_mesh, mesh_from_arrays
 
@@ -282,7 +283,7 @@ def pybullet_objects(
     rng=None,
     *,
     subset: Literal["objects", "random_urdfs", "all"] = "all",
-    diameter_range: tuple = (60.0, 250.0),
+    diameter_range: tuple = SYNTH_DIAMETER_RANGE_MM,
     colorize: bool = True,
 ) -> list:
     """``n`` pybullet_data meshes as :class:`SynthObject` s, chosen and rescaled by ``rng``.

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from ..config import TemplateParams
+from ..constants import SYNTH_DIAMETER_RANGE_MM
 from ..crop import bbox_from_mask, crop_image, make_crop
 from ..errors import InputError
 from ..flow import FlowEstimator
@@ -122,7 +123,7 @@ def object_set(split: Literal["train", "heldout"], *, n_procedural: int, n_urdf:
     proc_rng = streams[0] if split == "train" else streams[1]
     pick_rng = streams[2] if split == "train" else streams[3]
     photos = load_photos()
-    objects = procedural_objects(n_procedural, proc_rng, diameter_range=(60.0, 250.0), texture_size=256,
+    objects = procedural_objects(n_procedural, proc_rng, diameter_range=SYNTH_DIAMETER_RANGE_MM, texture_size=256,
                                  photos=photos)
     if n_urdf or (everyday and split == "train"):
         try:
@@ -133,7 +134,7 @@ def object_set(split: Literal["train", "heldout"], *, n_procedural: int, n_urdf:
             paths = [pool[i] for i in pick_rng.choice(len(pool), size=min(n_urdf, len(pool)), replace=False)]
             if everyday and split == "train":
                 paths = sorted(pybullet_mesh_paths("objects")) + paths
-            objects += load_mesh_objects(paths, units="m", diameter_range=(60.0, 250.0), rng=pick_rng,
+            objects += load_mesh_objects(paths, units="m", diameter_range=SYNTH_DIAMETER_RANGE_MM, rng=pick_rng,
                                          argname="pybullet")
         except InputError as exc:  # pybullet absent: procedural shapes only
             log.warning("no pybullet meshes (%s); using procedural shapes only", exc)
@@ -184,6 +185,46 @@ def _choose_pairs(scores: np.ndarray, rot_err: np.ndarray, config: PairConfig, r
     return np.unique(np.concatenate([np.asarray(p, np.int64) for p in picks]))
 
 
+@dataclass(frozen=True)
+class _PairContext:
+    """What labelling the pairs of one object's queries needs: its bank, the template renders (and their
+    normalised gray), the classical selector, the flow, the in-plane angles and the diameter (mm)."""
+
+    bank: object
+    tpl: list
+    t_norm: list
+    classical: ClassicalSelector
+    flow: FlowEstimator
+    angles: np.ndarray
+    diameter: float
+
+
+def _add_query_pairs(out: dict, q: QueryView, ctx: _PairContext, config: PairConfig, rng) -> None:
+    """Choose the pairs of one query, label each, and append them to the lists of ``out``."""
+    bank, angles = ctx.bank, ctx.angles
+    # Half the queries are scored with their mask, half with the box only (both happen at run time).
+    mask = q.visible if rng.random() < 0.5 else None
+    scores = ctx.classical.score(QueryCrop(q.rgb, mask), bank.features, angles)
+    rot_err = rotation_errors_deg(q.cam_from_obj[:3, :3], bank.cam_from_obj[:, :3, :3], angles)
+    ranks = np.empty(scores.size, np.int64)
+    ranks[np.argsort(-scores.ravel())] = np.arange(scores.size)
+    q_norm = normalized_gray(q.rgb)
+    for flat in _choose_pairs(scores, rot_err, config, rng):
+        a, n = divmod(int(flat), scores.shape[1])
+        g_rot, v_rot = rotated_query_geometry(q.geometry, q.visible, angles[a])
+        f_gt, co = gt_flow(g_rot, v_rot, bank.cam_from_obj[n], bank.K[n], ctx.tpl[n].depth, ctx.tpl[n].mask,
+                           depth_tol_mm=max(2.0, 0.02 * ctx.diameter))
+        lab = label_pair(rotate_about_center(q_norm, angles[a]), ctx.t_norm[n], f_gt, co, v_rot, ctx.flow)
+        out["query"].append(network_input(q.rgb, float(angles[a]), config.input_size, normalized=q_norm))
+        out["template"].append(n)
+        out["angle"].append(angles[a])
+        out["label"].append(lab.accurate)
+        out["epe"].append(min(lab.epe_median, 1e3))
+        out["covisible"].append(lab.covisible)
+        out["rot_err"].append(rot_err[a, n])
+        out["rank"].append(ranks[flat])
+
+
 def make_object_pairs(obj: SynthObject, seed, config: PairConfig = PairConfig()) -> dict:
     """All pairs of one object (one renderer, one template bank).
 
@@ -204,12 +245,12 @@ def make_object_pairs(obj: SynthObject, seed, config: PairConfig = PairConfig())
     S, s = config.crop_size, config.input_size
     out = {k: [] for k in ("query", "template", "angle", "label", "epe", "covisible", "rot_err", "rank")}
     with Renderer() as renderer:
-        bank = build_template_bank(obj.mesh, renderer, classical, TemplateParams(config.n_templates, S, config.crop_enlarge),
-                                   use_cache=False)
+        bank = build_template_bank(obj.mesh, renderer, classical,
+                                   TemplateParams(config.n_templates, S, config.crop_enlarge), use_cache=False)
         tpl = renderer.render_many(obj.mesh, list(bank.cam_from_obj), bank.K, (S, S), light=TEMPLATE_LIGHT)
-        t_norm = [normalized_gray(t.rgb) for t in tpl]
         templates = np.stack([network_input(t.rgb, 0.0, s) for t in tpl])
-        diameter = obj.mesh.diameter
+        ctx = _PairContext(bank, tpl, [normalized_gray(t.rgb) for t in tpl], classical, flow, angles,
+                           obj.mesh.diameter)
         for _ in range(config.queries_per_object):
             q = None
             for _attempt in range(5):
@@ -217,29 +258,8 @@ def make_object_pairs(obj: SynthObject, seed, config: PairConfig = PairConfig())
                                  distractors=distractors)
                 if q is not None:
                     break
-            if q is None:
-                continue
-            # Half the queries are scored with their mask, half with the box only (both happen at run time).
-            mask = q.visible if rng.random() < 0.5 else None
-            scores = classical.score(QueryCrop(q.rgb, mask), bank.features, angles)
-            rot_err = rotation_errors_deg(q.cam_from_obj[:3, :3], bank.cam_from_obj[:, :3, :3], angles)
-            ranks = np.empty(scores.size, np.int64)
-            ranks[np.argsort(-scores.ravel())] = np.arange(scores.size)
-            q_norm = normalized_gray(q.rgb)
-            for flat in _choose_pairs(scores, rot_err, config, rng):
-                a, n = divmod(int(flat), scores.shape[1])
-                g_rot, v_rot = rotated_query_geometry(q.geometry, q.visible, angles[a])
-                f_gt, co = gt_flow(g_rot, v_rot, bank.cam_from_obj[n], bank.K[n], tpl[n].depth, tpl[n].mask,
-                                   depth_tol_mm=max(2.0, 0.02 * diameter))
-                lab = label_pair(rotate_about_center(q_norm, angles[a]), t_norm[n], f_gt, co, v_rot, flow)
-                out["query"].append(network_input(q.rgb, float(angles[a]), s, normalized=q_norm))
-                out["template"].append(n)
-                out["angle"].append(angles[a])
-                out["label"].append(lab.accurate)
-                out["epe"].append(min(lab.epe_median, 1e3))
-                out["covisible"].append(lab.covisible)
-                out["rot_err"].append(rot_err[a, n])
-                out["rank"].append(ranks[flat])
+            if q is not None:
+                _add_query_pairs(out, q, ctx, config, rng)
     res = {k: np.asarray(v) for k, v in out.items()}
     if len(res["query"]) == 0:
         res["query"] = np.zeros((0, 4, s, s), np.uint8)

@@ -85,12 +85,7 @@ def train_classifier(pairs_path, out_dir, recipe: ClassifierRecipe, *, resume: b
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(threads))
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    data = load_pairs(pairs_path)
-    data["y"] = ((data["epe"] < EPE_PX) & (data["covisible"] >= MIN_COVISIBLE)).astype(np.float32)
-    n_obj = len(data["templates"])
-    train_obj, val_obj = split_objects(n_obj, recipe.val_fraction, recipe.seed)
-    tr = np.flatnonzero(np.isin(data["pair_object"], train_obj))
-    va = np.flatnonzero(np.isin(data["pair_object"], val_obj))
+    data, tr, va, val_obj = _load_split(pairs_path, recipe)
     pos = float(data["y"][tr].sum())
     pos_weight = float(np.sqrt(max(len(tr) - pos, 1.0) / max(pos, 1.0)))
 
@@ -104,29 +99,11 @@ def train_classifier(pairs_path, out_dir, recipe: ClassifierRecipe, *, resume: b
     rng = np.random.default_rng(recipe.seed)
     ckpt = out_dir / "checkpoint.pt"
     if resume and ckpt.is_file():
-        state = torch.load(ckpt, map_location=device, weights_only=False)
-        if state["recipe"] != recipe.to_json():
-            raise ValueError(f"resume: {ckpt} was written by another recipe; use a fresh --out or the same options")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        history, start, best_auc, seconds = state["history"], state["epoch"] + 1, state["best_auc"], state["seconds"]
-        rng.bit_generator.state = state["rng"]
-        log.info("resumed from %s at epoch %d", ckpt, start)
+        history, start, best_auc, seconds = _resume(ckpt, (model, opt, sched), recipe, rng, device)
     pw = torch.tensor(pos_weight, device=device)
     for epoch in range(start, recipe.epochs):
         t0 = time.perf_counter()
-        model.train()
-        order = rng.permutation(tr)
-        losses = []
-        for i in range(0, len(order), recipe.batch_size):
-            q, t, y = _batch(data, order[i:i + recipe.batch_size], device, rng)
-            loss = F.binary_cross_entropy_with_logits(model(q, t), y, pos_weight=pw)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            losses.append(float(loss.detach()))
+        losses = _train_epoch((model, opt, sched), data, rng.permutation(tr), recipe.batch_size, device, rng, pw)
         val = _evaluate(model, data, va, device, 256)
         seconds += time.perf_counter() - t0
         record = {"epoch": epoch, "train_loss": float(np.mean(losses)) if losses else 0.0, "val": val,
@@ -146,6 +123,50 @@ def train_classifier(pairs_path, out_dir, recipe: ClassifierRecipe, *, resume: b
     hardware = (torch.cuda.get_device_name(0) if device.type == "cuda"
                 else f"CPU {platform.processor() or platform.machine()}, {threads} torch threads")
     return {"history": history, "seconds": seconds, "hardware": hardware, "device": device.type,
-            "n_train_pairs": int(len(tr)), "n_val_pairs": int(len(va)), "n_objects": int(n_obj),
+            "n_train_pairs": int(len(tr)), "n_val_pairs": int(len(va)), "n_objects": int(len(data["templates"])),
             "n_val_objects": int(len(val_obj)), "train_positive_fraction": pos / max(len(tr), 1),
             "pos_weight": pos_weight, "best_val_auc": best_auc}
+
+
+def _load_split(pairs_path, recipe: ClassifierRecipe) -> tuple:
+    """(pairs with labels ``y``, training pair indices, validation pair indices, validation object ids).
+
+    Whole objects are held out for validation, never pairs of a training object.
+    """
+    data = load_pairs(pairs_path)
+    data["y"] = ((data["epe"] < EPE_PX) & (data["covisible"] >= MIN_COVISIBLE)).astype(np.float32)
+    train_obj, val_obj = split_objects(len(data["templates"]), recipe.val_fraction, recipe.seed)
+    tr = np.flatnonzero(np.isin(data["pair_object"], train_obj))
+    va = np.flatnonzero(np.isin(data["pair_object"], val_obj))
+    return data, tr, va, val_obj
+
+
+def _resume(ckpt: Path, training: tuple, recipe: ClassifierRecipe, rng, device) -> tuple:
+    """Restore (model, optimiser, scheduler) and ``rng`` from ``ckpt``; returns (history, next epoch, best AUC,
+    seconds). A checkpoint of another recipe is refused: resuming it would mix two trainings."""
+    model, opt, sched = training
+    state = torch.load(ckpt, map_location=device, weights_only=False)
+    if state["recipe"] != recipe.to_json():
+        raise ValueError(f"resume: {ckpt} was written by another recipe; use a fresh --out or the same options")
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    rng.bit_generator.state = state["rng"]
+    log.info("resumed from %s at epoch %d", ckpt, state["epoch"] + 1)
+    return state["history"], state["epoch"] + 1, state["best_auc"], state["seconds"]
+
+
+def _train_epoch(training: tuple, data: dict, order: np.ndarray, batch_size: int, device, rng, pos_weight) -> list:
+    """One pass over the training pairs in ``order``; returns the batch losses."""
+    model, opt, sched = training
+    model.train()
+    losses = []
+    for i in range(0, len(order), batch_size):
+        q, t, y = _batch(data, order[i:i + batch_size], device, rng)
+        loss = F.binary_cross_entropy_with_logits(model(q, t), y, pos_weight=pos_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+    return losses
