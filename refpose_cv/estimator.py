@@ -21,7 +21,7 @@ import numpy as np
 from .coarse import coarse_pose, group_hypotheses, pose_from_candidate, rank_candidates
 from .config import CoarseParams, EstimatorConfig
 from .crop import Crop, ImageQuery, bbox_from_mask, crop_image, make_crop, validate_bbox
-from .errors import ClosedError, DetectionError, ImageError, InputTypeError
+from .errors import DetectionError, ImageError, InputTypeError
 from .flow import FlowEstimator
 from .geometry import validate_K
 from .objects import CatalogEstimator
@@ -161,17 +161,11 @@ class PoseEstimator(CatalogEstimator):
         PoseResult; on failure it is falsy, ``success`` is False and ``reason`` says why. Bad input raises
         a ValueError/TypeError subclass naming the argument.
         """
-        if self._renderer is None:
-            raise ClosedError("PoseEstimator: used after close()")
+        self._check_open()
         t_start = time.perf_counter()
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
-        key = self._resolve_id(obj_id)
-        timings = {}
-
-        t0 = time.perf_counter()
-        mesh = self.mesh(key)  # loading and template building happen once per object
-        bank = self.template_bank(key)
-        timings["templates"] = time.perf_counter() - t0
+        key, mesh, bank, seconds = self._object(obj_id)
+        timings = {"templates": seconds}
 
         c = self.config
         params = c.coarse_params()

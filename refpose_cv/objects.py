@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
-from .errors import InputError
+from .errors import ClosedError, InputError
 from .mesh import Mesh, load_mesh
 
 __all__ = ["ObjectCatalog", "CatalogEstimator", "bop_model_paths"]
@@ -107,3 +108,16 @@ class CatalogEstimator:
 
     def _resolve_id(self, obj_id):
         return self._objects.resolve(obj_id)
+
+    def _check_open(self) -> None:
+        """:class:`~refpose_cv.errors.ClosedError` once :meth:`close` has run."""
+        if self._renderer is None:
+            raise ClosedError(f"{type(self).__name__}: used after close()")
+
+    def _object(self, obj_id) -> tuple:
+        """(key, mesh, templates, seconds spent) of ``obj_id``: loading and template building happen on first use,
+        and the subclass' ``template_bank`` says what its templates are."""
+        key = self._resolve_id(obj_id)
+        t0 = time.perf_counter()
+        mesh, bank = self.mesh(key), self.template_bank(key)
+        return key, mesh, bank, time.perf_counter() - t0

@@ -37,7 +37,7 @@ import numpy as np
 
 from ..constants import LINE2D_CANNY_THRESHOLDS
 from ..crop import Crop, crop_image, make_crop
-from ..errors import ClosedError, InputError, InputTypeError
+from ..errors import InputError, InputTypeError
 from ..estimator import validate_query
 from ..geometry import make_pose, rotation_about_z
 from ..objects import CatalogEstimator
@@ -410,16 +410,11 @@ class Line2DEstimator(CatalogEstimator):
         build), ``selection`` (matching), ``refinement`` (chamfer offset/scale) and ``total``; on failure
         ``success`` is False. Bad input raises a ValueError/TypeError subclass naming the argument.
         """
-        if self._renderer is None:
-            raise ClosedError("Line2DEstimator: used after close()")
+        self._check_open()
         t_start = time.perf_counter()
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
-        key = self._resolve_id(obj_id)
-        timings = {}
-        t0 = time.perf_counter()
-        mesh = self.mesh(key)
-        tpl = self.template_bank(key)
-        timings["templates"] = time.perf_counter() - t0
+        key, mesh, tpl, seconds = self._object(obj_id)
+        timings = {"templates": seconds}
 
         t0 = time.perf_counter()
         best = self._best_match(tpl, [self._query(image, mask, bbox, K, float(g)) for g in self.config.scales])
