@@ -43,7 +43,8 @@ class Candidate:
 
 
 def rank_candidates(scores: np.ndarray, angles: np.ndarray, bank: TemplateBank, *, limit: int) -> list:
-    """The ``limit`` best (angle, template) pairs of a (A, N) score table, best first.
+    """The ``limit`` best (angle, template) pairs of a (A, N) score table, best first
+    (``limit``: :attr:`EstimatorConfig.candidate_limit <refpose_cv.config.EstimatorConfig.candidate_limit>`).
 
     A query crop rotated on screen by ``angle`` (camera rotation Rz(-angle)) that matches
     template ``n`` implies ``R_query = Rz(angle) @ R_n``.

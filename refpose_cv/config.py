@@ -69,7 +69,7 @@ class EstimatorConfig:
     """Seed of the random sampling inside RANSAC and point subsampling (results are repeatable)."""
 
     def __post_init__(self):
-        positive = ["n_templates", "k", "n_inplane", "hypotheses", "crop_size", "max_pnp_points"]
+        positive = ["n_templates", "k", "n_inplane", "hypotheses", "crop_size", "max_pnp_points", "candidate_limit"]
         for name in positive:
             if int(getattr(self, name)) < 1:
                 raise InputError(f"{name}: expected a positive integer, got {getattr(self, name)!r}")
@@ -77,6 +77,8 @@ class EstimatorConfig:
             raise InputError("refine_iterations / hypothesis_iterations: expected >= 0")
         if self.crop_enlarge < 1.0 or self.refine_enlarge < 1.0:
             raise InputError("crop_enlarge / refine_enlarge: expected >= 1")
+        if not self.template_distance > 0.5:
+            raise InputError(f"template_distance: expected more than 0.5 diameters, got {self.template_distance!r}")
         if self.selector not in ("classical", "onnx"):
             raise InputError(f"selector: expected 'classical' or 'onnx', got {self.selector!r}")
         for name in ("flow_preset", "hypothesis_flow_preset"):

@@ -149,3 +149,10 @@ def test_core_imports_no_torch():
     out = subprocess.run([sys.executable, "-c", _NO_TORCH], cwd=ROOT, capture_output=True, text=True, timeout=300,
                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_new_config_fields_are_checked():
+    with pytest.raises(InputError, match="candidate_limit"):
+        EstimatorConfig(candidate_limit=0)
+    with pytest.raises(InputError, match="template_distance"):
+        EstimatorConfig(template_distance=0.2)
