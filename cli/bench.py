@@ -7,12 +7,12 @@ import sys
 
 import click
 
-from .options import fail_on_input_error
+from .options import fail_on_input_error, output_dir_option, templates_option
 
 
 @click.command("bench")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="bench_out", show_default=True,
-              help="Output folder: bench.md, bench.json, one folder per variant (results CSV, scores, montage).")
+@output_dir_option(default="bench_out", show_default=True,
+                   help="Output folder: bench.md, bench.json, one folder per variant (results CSV, scores, montage).")
 @click.option("--dataset", "dataset_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Reuse this BOP dataset (default: make the synthetic one in OUT/dataset, or reuse it there).")
 @click.option("--images", type=click.IntRange(1), default=None,
@@ -24,8 +24,7 @@ from .options import fail_on_input_error
               help="Comma-separated variant names (default: all available; quick: classical-h1-m0,line2d). "
                    "Names: classical-h{4,1}-m{5,0}, onnx-h4-m5 (when models_onnx/template_classifier.onnx exists), "
                    "line2d.")
-@click.option("--templates", "n_templates", type=click.IntRange(8, 2048), default=None,
-              help="Override N (templates / viewpoints) of every variant (quick: 32).")
+@templates_option(help="Override N (templates / viewpoints) of every variant (quick: 32).")
 @click.option("--quick", is_flag=True,
               help="A tiny run (2 procedural objects, 2 images of 320x240, N=32, LINE-2D in-plane step 30 degrees) "
                    "to check that everything works.")

@@ -1,52 +1,27 @@
 """``refpose bop``: the BOP benchmark commands.
 
-``bop eval`` is defined here. Further subcommands live in their own modules and are found lazily:
-a module ``cli/bop_<name>.py`` listed in ``_LAZY_SUBCOMMANDS`` that exposes a click command named
-``<name>`` (e.g. ``cli/bop_estimate.py`` with ``estimate``) appears as ``refpose bop <name>``;
-when the module does not exist the subcommand is simply absent.
+``bop eval`` is defined here. Further subcommands live in their own modules and are found lazily
+(:class:`cli.options.LazyGroup`, the mechanism of the top-level group too): a module ``cli/bop_<name>.py``
+listed in ``_LAZY_SUBCOMMANDS`` that exposes a click command named ``<name>`` (e.g. ``cli/bop_estimate.py``
+with ``estimate``) appears as ``refpose bop <name>``; when the module does not exist the subcommand is
+simply absent.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from importlib import import_module
 from pathlib import Path
 
 import click
 
-from .options import fail_on_input_error
+from .options import LazyGroup, fail_on_input_error, output_file_option
 
 # subcommand name -> (module inside the cli package, attribute holding the click command)
 _LAZY_SUBCOMMANDS = {"estimate": ("bop_estimate", "estimate")}
 
 
-class _BopGroup(click.Group):
-    """A click group that adds the optional subcommands of ``_LAZY_SUBCOMMANDS`` on first use."""
-
-    def _lazy(self, name: str):
-        module, attr = _LAZY_SUBCOMMANDS[name]
-        try:
-            mod = import_module(f".{module}", __package__)
-        except ModuleNotFoundError as exc:
-            if exc.name == f"{__package__}.{module}":
-                return None  # subcommand not part of this build
-            raise
-        return getattr(mod, attr, None)
-
-    def list_commands(self, ctx):
-        names = set(super().list_commands(ctx))
-        names.update(n for n in _LAZY_SUBCOMMANDS if n not in names and self._lazy(n) is not None)
-        return sorted(names)
-
-    def get_command(self, ctx, name):
-        cmd = super().get_command(ctx, name)
-        if cmd is None and name in _LAZY_SUBCOMMANDS:
-            cmd = self._lazy(name)
-        return cmd
-
-
-@click.group("bop", cls=_BopGroup)
+@click.group("bop", cls=LazyGroup, lazy_subcommands=_LAZY_SUBCOMMANDS)
 def bop() -> None:
     """BOP benchmark: evaluate BOP19 results files (AR = mean of VSD, MSSD and MSPD recalls)."""
 
@@ -100,8 +75,7 @@ def _json_safe(obj):
 @click.option("--targets-from-gt", is_flag=True,
               help="Make the targets from the ground truth (instances at least 10 % visible), "
                    "for splits without a targets file.")
-@click.option("--out", "out_json", type=click.Path(dir_okay=False, path_type=Path),
-              help="Write the scores as JSON here (atomically).")
+@output_file_option("--out", "out_json", path_type=Path, help="Write the scores as JSON here (atomically).")
 @click.option("--no-progress", is_flag=True, help="Hide the progress bar.")
 @fail_on_input_error
 def eval_cmd(dataset_dir: Path, results_csv: Path, split: str, targets_file, targets_from_gt: bool, out_json,
@@ -113,7 +87,8 @@ def eval_cmd(dataset_dir: Path, results_csv: Path, split: str, targets_file, tar
     """
     from refpose_cv.bop import dataset as bop_dataset
     from refpose_cv.bop.evaluate import evaluate_bop19
-    from refpose_cv.bop.results import read_bop_results, write_text_atomic
+    from refpose_cv.atomic import write_text_atomic
+    from refpose_cv.bop.results import read_bop_results
 
     if targets_file is not None and targets_from_gt:
         raise click.UsageError("give either --targets or --targets-from-gt, not both")

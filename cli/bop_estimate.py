@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .options import estimator_options, fail_on_input_error, make_config
+from .options import estimator_options, fail_on_input_error, make_config, output_file_option
 
 
 @click.command("estimate")
@@ -15,7 +15,7 @@ from .options import estimator_options, fail_on_input_error, make_config
 @click.option("--split", default="test", show_default=True, help="Split folder (test, val, ...).")
 @click.option("--detections", default="gt", show_default=True,
               help="'gt' (ground-truth boxes and visible masks) or a CNOS / BOP default-detections JSON file.")
-@click.option("--out", "out_csv", type=click.Path(dir_okay=False), required=True, help="Results CSV (BOP19).")
+@output_file_option("--out", "out_csv", required=True, help="Results CSV (BOP19).")
 @click.option("--targets", "targets_file", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Targets file (default: DATASET/test_targets_bop19.json, else every GT instance).")
 @click.option("--max-images", type=click.IntRange(1), default=None, help="Stop after this many images.")

@@ -6,12 +6,12 @@ from pathlib import Path
 
 import click
 
-from .options import estimator_options, fail_on_input_error, make_config
+from .options import estimator_options, fail_on_input_error, make_config, output_dir_option
 
 
 @click.command("demo")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="refpose_demo", show_default=True,
-              help="Folder for overlays, the results CSV and the scores.")
+@output_dir_option(default="refpose_demo", show_default=True,
+                   help="Folder for overlays, the results CSV and the scores.")
 @click.option("--max-images", type=click.IntRange(1), default=None, help="Only the first N images.")
 @estimator_options
 @fail_on_input_error

@@ -8,15 +8,14 @@ from pathlib import Path
 
 import click
 
-from .options import estimator_options, fail_on_input_error, make_config
+from .options import estimator_options, fail_on_input_error, make_config, output_dir_option
 
 log = logging.getLogger("refpose.estimate")
 
 
 @click.command("estimate")
 @click.argument("folder", type=click.Path(exists=True, file_okay=False))
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="refpose_out", show_default=True,
-              help="Output folder: poses.json and overlays/.")
+@output_dir_option(default="refpose_out", show_default=True, help="Output folder: poses.json and overlays/.")
 @click.option("--meshes", "meshes_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Mesh folder (default: FOLDER/meshes).")
 @click.option("--no-overlay", is_flag=True, help="Do not write overlay pictures.")

@@ -4,39 +4,27 @@ from __future__ import annotations
 
 import click
 
-from .options import setup_logging
+from .options import LazyGroup, setup_logging
+
+# subcommand name -> (module of the cli package, attribute holding the click command[, required packages]);
+# see LazyGroup: a module missing from the build, or a required package not installed, leaves it out.
+_SUBCOMMANDS = {
+    "demo": ("demo", "demo"),
+    "estimate": ("estimate", "estimate"),
+    "templates": ("templates", "templates"),
+    "synth": ("synth", "synth"),
+    "bop": ("bop", "bop"),
+    "bench": ("bench", "bench"),
+    "train": ("train", "train", ("torch", "onnx")),
+}
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=LazyGroup, lazy_subcommands=_SUBCOMMANDS, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
 @click.version_option(package_name="refpose-cv")
 def cli(verbose: int) -> None:
     """refpose-cv: 6D pose of unseen objects from one RGB image, K, a detection and a mesh (CPU only)."""
     setup_logging(verbose)
-
-
-def _register() -> None:
-    from importlib import import_module
-
-    for module, name in [
-        ("demo", "demo"),
-        ("estimate", "estimate"),
-        ("templates", "templates"),
-        ("synth", "synth"),
-        ("bop", "bop"),
-        ("bench", "bench"),
-        ("train", "train"),
-    ]:
-        try:
-            mod = import_module(f".{module}", __package__)
-        except ModuleNotFoundError as exc:
-            if exc.name == f"{__package__}.{module}":
-                continue  # subcommand not part of this build
-            raise
-        cli.add_command(getattr(mod, name))
-
-
-_register()
 
 
 if __name__ == "__main__":

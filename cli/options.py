@@ -1,16 +1,84 @@
-"""Options and helpers shared by the subcommands."""
+"""What the subcommands share: the lazy command group, option declarations, output checks, error handling.
+
+Every option used by more than one subcommand is declared here once (``--templates``, ``--selector``,
+``--mesh-units``, ``--cache``, the estimator options) and every output location is checked by the
+callbacks here when the command line is parsed, before any work. Importing this module is cheap
+(click and the standard library only): ``refpose --help`` must stay fast and torch-free.
+"""
 
 from __future__ import annotations
 
 import functools
+import importlib.util
 import logging
 import sys
+from importlib import import_module
 
 import click
 
 from refpose_cv.errors import RefPoseError
 
+__all__ = [
+    "LazyGroup", "setup_logging", "fail_on_input_error", "estimator_options", "make_config",
+    "selector_option", "templates_option", "mesh_units_option", "cache_option",
+    "output_dir_option", "output_file_option", "output_dir_argument", "check_output_dir", "check_output_file",
+]
 
+MESH_UNITS = click.Choice(["mm", "cm", "m"])
+SELECTORS = click.Choice(["classical", "onnx"])
+N_TEMPLATES = click.IntRange(8, 2048)
+
+
+# -- subcommands ---------------------------------------------------------------------------------
+class LazyGroup(click.Group):
+    """A click group whose subcommands live in modules of the ``cli`` package, imported on first use.
+
+    ``lazy_subcommands`` maps a subcommand name to ``(module, attribute)`` or
+    ``(module, attribute, required_packages)``: ``refpose NAME`` is the click command ``attribute`` of
+    ``cli/<module>.py``. A subcommand whose module is not part of the build, or whose required
+    packages (optional extras such as torch) are not installed, is absent from the listing; invoking
+    the latter says which package is missing. Required packages are looked up, never imported.
+    """
+
+    def __init__(self, *args, lazy_subcommands=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.lazy_subcommands = lazy_subcommands if lazy_subcommands is not None else {}
+
+    def _entry(self, name: str) -> tuple:
+        module, attr, *rest = self.lazy_subcommands[name]
+        return module, attr, tuple(rest[0]) if rest else ()
+
+    def _missing_packages(self, name: str) -> list:
+        return [p for p in self._entry(name)[2] if importlib.util.find_spec(p) is None]
+
+    def _load(self, name: str):
+        module, attr, _ = self._entry(name)
+        qualified = f"{__package__}.{module}"
+        try:
+            mod = import_module(qualified)
+        except ModuleNotFoundError as exc:
+            if exc.name == qualified:
+                return None  # subcommand not part of this build
+            raise
+        return getattr(mod, attr)
+
+    def list_commands(self, ctx):
+        names = set(super().list_commands(ctx))
+        names.update(n for n in self.lazy_subcommands
+                     if n not in names and not self._missing_packages(n) and self._load(n) is not None)
+        return sorted(names)
+
+    def get_command(self, ctx, name):
+        cmd = super().get_command(ctx, name)
+        if cmd is not None or name not in self.lazy_subcommands:
+            return cmd
+        missing = self._missing_packages(name)
+        if missing:
+            ctx.fail(f"'{name}' needs the optional package(s) {', '.join(missing)}: pip install 'refpose-cv[{name}]'")
+        return self._load(name)
+
+
+# -- logging and errors --------------------------------------------------------------------------
 def setup_logging(verbose: int) -> None:
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
@@ -29,21 +97,93 @@ def fail_on_input_error(fn):
     return wrapper
 
 
+# -- outputs: checked while parsing, before any work ----------------------------------------------
+def check_output_dir(path, option: str = "--out"):
+    """:func:`refpose_cv.outputs.check_output_dir` as a click error naming ``option`` (for command bodies)."""
+    from refpose_cv.outputs import OutputPathError, check_output_dir as check
+
+    try:
+        return check(path, argname=option)
+    except OutputPathError as exc:
+        raise click.BadParameter(exc.problem, param_hint=f"'{option}'") from exc
+
+
+def check_output_file(path, option: str = "--out"):
+    """:func:`refpose_cv.outputs.check_output_file` as a click error naming ``option`` (for command bodies)."""
+    from refpose_cv.outputs import OutputPathError, check_output_file as check
+
+    try:
+        return check(path, argname=option)
+    except OutputPathError as exc:
+        raise click.BadParameter(exc.problem, param_hint=f"'{option}'") from exc
+
+
+def _output_callback(kind: str):
+    def callback(ctx, param, value):
+        if value is None or ctx.resilient_parsing:
+            return value
+        from refpose_cv import outputs
+
+        check = outputs.check_output_dir if kind == "dir" else outputs.check_output_file
+        try:
+            check(value, argname="/".join(param.opts) or param.name)
+        except outputs.OutputPathError as exc:
+            raise click.BadParameter(exc.problem, ctx=ctx, param=param) from exc
+        return value
+
+    return callback
+
+
+def output_dir_option(*param_decls, path_type=None, **kwargs):
+    """An output-folder option (default ``--out out_dir``), checked writable and of the right kind at parse time."""
+    return click.option(*(param_decls or ("--out", "out_dir")),
+                        type=click.Path(file_okay=False, path_type=path_type), callback=_output_callback("dir"),
+                        **kwargs)
+
+
+def output_file_option(*param_decls, path_type=None, **kwargs):
+    """An output-file option (default ``--out out_file``), checked: not a folder, in a writable folder."""
+    return click.option(*(param_decls or ("--out", "out_file")),
+                        type=click.Path(dir_okay=False, path_type=path_type), callback=_output_callback("file"),
+                        **kwargs)
+
+
+def output_dir_argument(name: str = "out_dir", path_type=None, **kwargs):
+    """An output-folder argument, checked like :func:`output_dir_option`."""
+    return click.argument(name, type=click.Path(file_okay=False, path_type=path_type),
+                          callback=_output_callback("dir"), **kwargs)
+
+
+# -- options shared by several subcommands --------------------------------------------------------
+def selector_option(*, default=None, help="Template selector (default: the configured default)."):
+    return click.option("--selector", type=SELECTORS, default=default, show_default=default is not None, help=help)
+
+
+def templates_option(*, default=None, help="Templates per object N (default 128)."):
+    return click.option("--templates", "n_templates", type=N_TEMPLATES, default=default,
+                        show_default=default is not None, help=help)
+
+
+def mesh_units_option(*, help="Units of the mesh files."):
+    return click.option("--mesh-units", type=MESH_UNITS, default="mm", show_default=True, help=help)
+
+
+def cache_option(*, help="Template cache folder (default: ~/.cache/refpose-cv/templates)."):
+    """``--cache``: a read-only cache does not stop estimation (templates are then rebuilt), so it is not checked."""
+    return click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None, help=help)
+
+
 def estimator_options(fn):
     """Options that configure the pose estimator, shared by estimate / bop estimate / demo."""
     opts = [
-        click.option("--selector", type=click.Choice(["classical", "onnx"]), default=None,
-                     help="Template selector (default: the configured default)."),
+        selector_option(),
         click.option("--hypotheses", type=click.IntRange(1, 32), default=None,
                      help="Coarse hypotheses refined and compared (default 4)."),
         click.option("--iterations", "refine_iterations", type=click.IntRange(0, 50), default=None,
                      help="Refinement iterations M (default 5)."),
-        click.option("--templates", "n_templates", type=click.IntRange(8, 2048), default=None,
-                     help="Templates per object N (default 128)."),
-        click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None,
-                     help="Template cache folder (default: ~/.cache/refpose-cv/templates)."),
-        click.option("--mesh-units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
-                     help="Units of the mesh files."),
+        templates_option(),
+        cache_option(),
+        mesh_units_option(),
     ]
     for o in reversed(opts):
         fn = o(fn)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .options import fail_on_input_error
+from .options import fail_on_input_error, mesh_units_option, output_dir_argument
 
 
 def _check_range(ctx, param, value):
@@ -17,11 +17,10 @@ def _check_range(ctx, param, value):
 
 
 @click.command("synth")
-@click.argument("out_dir", type=click.Path(file_okay=False, writable=True))
+@output_dir_argument("out_dir")
 @click.option("--meshes", "meshes", multiple=True, type=click.Path(exists=True, dir_okay=True),
               help="Mesh file (PLY/OBJ/GLB/STL) or folder of them; repeat the option for several.")
-@click.option("--mesh-units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
-              help="Units of the --meshes files.")
+@mesh_units_option(help="Units of the --meshes files.")
 @click.option("--diameter-range", nargs=2, type=float, default=None, callback=_check_range, metavar="MIN MAX",
               help="Rescale each mesh to a random diameter in this range, mm (default for --pybullet and "
                    "--procedural: 60 250; --meshes are not rescaled unless given).")
