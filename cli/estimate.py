@@ -35,7 +35,7 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
     from refpose_cv.atomic import write_image_atomic, write_json_atomic
     from refpose_cv.errors import RefPoseError
     from refpose_cv.estimator import PoseEstimator
-    from refpose_cv.inputs import find_mesh, read_folder, read_image
+    from refpose_cv.inputs import find_mesh, read_folder
     from refpose_cv.viz import overlay
 
     folder = Path(folder)
@@ -48,9 +48,9 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
     records, n_ok, n_fail = [], 0, 0
     with PoseEstimator(meshes, config=config, cache_dir=cache_dir, mesh_units=mesh_units) as est:
         for job in tqdm(jobs, desc="images", unit="img", disable=len(jobs) < 2):
-            rec = {"image": str(job.image_path), "K": job.K.tolist(), "objects": []}
+            rec = {"image": str(job.image_path), "K": None if job.K is None else job.K.tolist(), "objects": []}
             try:
-                image = read_image(job.image_path)
+                image = job.load_image()  # raises the job's own error (no K, image not there)
             except RefPoseError as exc:
                 log.error("%s: %s", job.image_path, exc)
                 rec["error"] = str(exc)

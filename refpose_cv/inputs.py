@@ -19,14 +19,18 @@ Generic layout (many images)::
 from __future__ import annotations
 
 import json
+import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
-
+from typing import Optional
 
 import cv2
 import numpy as np
 
-from .errors import DatasetError, ImageError
+from .errors import DatasetError, ImageError, RefPoseError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["Detection", "ImageJob", "read_folder", "read_image", "find_mesh", "read_json"]
 
@@ -45,11 +49,25 @@ class Detection:
 
 @dataclass(frozen=True)
 class ImageJob:
-    """One image to process: its path, camera ``K`` (3, 3) and detections."""
+    """One image to process.
+
+    image_path : Path of the image.
+    K : (3, 3) float64 camera matrix, pixels; None when the image has none (see ``error``).
+    detections : tuple of :class:`Detection`.
+    error : None, or why this image cannot be processed (no K for it, the image is not there); a batch
+        records it as the image's failure and goes on with the others.
+    """
 
     image_path: Path
-    K: np.ndarray
+    K: Optional[np.ndarray]
     detections: tuple
+    error: Optional[str] = None
+
+    def load_image(self) -> np.ndarray:
+        """The image, uint8 BGR (H, W, 3); :class:`DatasetError` with ``error`` when the job cannot run."""
+        if self.error is not None:
+            raise DatasetError(self.error)
+        return read_image(self.image_path)
 
 
 def read_json(path: Path, *, what: str):
@@ -73,27 +91,59 @@ def read_image(path, *, name: str = "image") -> np.ndarray:
     return img
 
 
+def _show(value) -> str:
+    """``value`` as the JSON text the user wrote (shortened)."""
+    text = json.dumps(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _numbers(entry: dict, key: str, form: str, where: str) -> np.ndarray:
+    """The list of 4 finite numbers under ``entry[key]``; DatasetError naming ``where``, the key and ``form``."""
+    value = entry[key]
+    if not (isinstance(value, list) and len(value) == 4 and all(_is_number(v) for v in value)):
+        raise DatasetError(f"{where}: '{key}' must be {form} (4 numbers, pixels), got {_show(value)}")
+    return np.array(value, dtype=np.float64)
+
+
 def _bbox_from_entry(entry: dict, where: str) -> np.ndarray:
-    if "bbox" in entry or "bbox_xywh" in entry:
-        b = np.asarray(entry.get("bbox", entry.get("bbox_xywh")), dtype=np.float64)
-        if b.shape != (4,):
-            raise DatasetError(f"{where}: 'bbox' must be [x, y, w, h], got {entry.get('bbox')}")
-        return b
+    """(4,) float64 [x, y, w, h] pixels from ``bbox`` / ``bbox_xywh`` [x, y, w, h] or ``bbox_modal`` [x0, y0, x1, y1]."""
+    for key in ("bbox", "bbox_xywh"):
+        if key in entry:
+            b = _numbers(entry, key, "[x, y, w, h]", where)
+            if b[2] <= 0 or b[3] <= 0:
+                raise DatasetError(f"{where}: '{key}' [x, y, w, h] needs w > 0 and h > 0, got {_show(entry[key])}")
+            return b
     if "bbox_modal" in entry:
-        x0, y0, x1, y1 = np.asarray(entry["bbox_modal"], dtype=np.float64)
+        x0, y0, x1, y1 = _numbers(entry, "bbox_modal", "[xmin, ymin, xmax, ymax]", where)
+        if x1 <= x0 or y1 <= y0:
+            raise DatasetError(f"{where}: 'bbox_modal' [xmin, ymin, xmax, ymax] needs xmax > xmin and ymax > ymin, "
+                               f"got {_show(entry['bbox_modal'])}")
         return np.array([x0, y0, x1 - x0, y1 - y0])
     raise DatasetError(f"{where}: a detection needs 'bbox' [x, y, w, h] or 'bbox_modal' [xmin, ymin, xmax, ymax]")
 
 
+def _detection(entry, where: str) -> Detection:
+    """One detection object ``{"label": L, "bbox": [...], "score": s}``; DatasetError naming ``where``."""
+    if not isinstance(entry, dict):
+        raise DatasetError(f"{where}: expected a detection object {{\"label\": ..., \"bbox\": [x, y, w, h]}}, "
+                           f"got {_show(entry)}")
+    label = entry.get("label")
+    if isinstance(label, bool) or not isinstance(label, (str, int)) or label == "":
+        raise DatasetError(f"{where}: 'label' must be the mesh name (a non-empty string), got {_show(label)}")
+    score = entry.get("score", 1.0)
+    if not _is_number(score):
+        raise DatasetError(f"{where}: 'score' must be a finite number, got {_show(score)}")
+    return Detection(str(label), _bbox_from_entry(entry, where), float(score))
+
+
 def _detections(entries, where: str) -> tuple:
     if not isinstance(entries, list):
-        raise DatasetError(f"{where}: expected a list of detections")
-    out = []
-    for i, e in enumerate(entries):
-        if not isinstance(e, dict) or "label" not in e:
-            raise DatasetError(f"{where}[{i}]: a detection needs a 'label' (the mesh name)")
-        out.append(Detection(str(e["label"]), _bbox_from_entry(e, f"{where}[{i}]"), float(e.get("score", 1.0))))
-    return tuple(out)
+        raise DatasetError(f"{where}: expected a list of detections, got {_show(entries)}")
+    return tuple(_detection(e, f"{where}[{i}]") for i, e in enumerate(entries))
 
 
 def _K(value, where: str) -> np.ndarray:
@@ -117,33 +167,103 @@ def find_mesh(meshes_dir: Path, label: str) -> Path:
 
 
 def read_folder(folder) -> list:
-    """The jobs of a folder in MegaPose's example layout or the generic layout (see module docstring)."""
+    """The jobs of a folder in MegaPose's example layout or the generic layout (see module docstring).
+
+    Malformed files raise :class:`DatasetError` naming the file, the key and the expected form, as do
+    a detections file without any detection and one whose image names match no image. A problem of one
+    image only (no ``K`` for it in ``camera.json``, detections naming an image that is not there) is
+    carried by its job (``K`` None or the path missing, ``error`` the reason), so that a batch records
+    it and goes on.
+    """
     folder = Path(folder)
     if not folder.is_dir():
         raise DatasetError(f"input folder not found: {folder}")
     if (folder / "camera_data.json").is_file():
-        cam = read_json(folder / "camera_data.json", what="camera_data.json")
-        objs = read_json(folder / "inputs" / "object_data.json", what="inputs/object_data.json")
-        image = next((folder / f"image_rgb{e}" for e in (".png", ".jpg") if (folder / f"image_rgb{e}").is_file()), None)
-        if image is None:
-            raise DatasetError(f"{folder}: MegaPose layout without image_rgb.png")
-        if "K" not in cam:
-            raise DatasetError("camera_data.json: missing 'K'")
-        return [ImageJob(image, _K(cam["K"], "camera_data.json K"), _detections(objs, "inputs/object_data.json"))]
+        return [_megapose_job(folder)]
     images_dir = folder / "images" if (folder / "images").is_dir() else folder
     images = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in _IMAGE_EXT)
     if not images:
         raise DatasetError(f"{folder}: no images found (expected images/*.png|jpg or MegaPose's image_rgb.png)")
-    cam = read_json(folder / "camera.json", what="camera.json")
-    dets = read_json(folder / "detections.json", what="detections.json")
-    jobs = []
-    for p in images:
-        if "K" in cam:
-            K = _K(cam["K"], "camera.json K")
-        elif p.name in cam and "K" in cam[p.name]:
-            K = _K(cam[p.name]["K"], f"camera.json[{p.name!r}] K")
-        else:
-            raise DatasetError(f"camera.json: no 'K' for image {p.name}")
-        entries = dets.get(p.name, []) if isinstance(dets, dict) else [d for d in dets if d.get("image") == p.name]
-        jobs.append(ImageJob(p, K, _detections(entries, f"detections.json[{p.name!r}]")))
+    cam_path, dets_path = folder / "camera.json", folder / "detections.json"
+    cam = read_json(cam_path, what="camera.json")
+    if not isinstance(cam, dict):
+        raise DatasetError(f"{cam_path}: expected an object {{\"K\": 3x3}} or {{\"IMAGE_NAME\": {{\"K\": 3x3}}}}, "
+                           f"got {_show(cam)}")
+    by_image = _detections_by_image(read_json(dets_path, what="detections.json"), dets_path)
+    names = {p.name for p in images}
+    missing = sorted(n for n, d in by_image.items() if d and n not in names)
+    if missing and len(missing) == sum(1 for d in by_image.values() if d):
+        raise DatasetError(f"{dets_path}: its image names {_names(missing)} match no image in {images_dir} "
+                           f"(images there: {_names([p.name for p in images])})")
+    cams = _cameras(cam, [p.name for p in images], cam_path)
+    jobs = [ImageJob(p, cams[p.name][0], by_image.get(p.name, ()), error=cams[p.name][1]) for p in images]
+    for name in missing:
+        reason = f"{dets_path} names image {name!r}, which is not in {images_dir}"
+        log.warning("%s", reason)
+        jobs.append(ImageJob(images_dir / name, None, by_image[name], error=reason))
     return jobs
+
+
+def _names(names: list) -> str:
+    shown = ", ".join(repr(n) for n in names[:5])
+    return shown + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+
+
+def _megapose_job(folder: Path) -> ImageJob:
+    cam = read_json(folder / "camera_data.json", what="camera_data.json")
+    objs_path = folder / "inputs" / "object_data.json"
+    objs = read_json(objs_path, what="inputs/object_data.json")
+    image = next((folder / f"image_rgb{e}" for e in (".png", ".jpg") if (folder / f"image_rgb{e}").is_file()), None)
+    if image is None:
+        raise DatasetError(f"{folder}: MegaPose layout without image_rgb.png")
+    if not isinstance(cam, dict) or "K" not in cam:
+        raise DatasetError(f"{folder / 'camera_data.json'}: missing 'K' (expected {{\"K\": 3x3, \"resolution\": [h, w]}})")
+    detections = _detections(objs, str(objs_path))
+    if not detections:
+        raise DatasetError(f"{objs_path}: the detection list is empty; nothing to estimate")
+    return ImageJob(image, _K(cam["K"], f"{folder / 'camera_data.json'} 'K'"), detections)
+
+
+def _detections_by_image(dets, path: Path) -> dict:
+    """``{image name: tuple of Detection}`` from ``{NAME: [...]}`` or ``[{"image": NAME, ...}, ...]``."""
+    if isinstance(dets, dict):
+        by_image = {str(name): _detections(entries, f"{path}[{name!r}]") for name, entries in dets.items()}
+    elif isinstance(dets, list):
+        grouped: dict = {}
+        for i, e in enumerate(dets):
+            if not isinstance(e, dict) or not isinstance(e.get("image"), str):
+                raise DatasetError(f"{path}[{i}]: expected a detection object with 'image' (the image file name), "
+                                   f"'label' and 'bbox', got {_show(e)}")
+            grouped.setdefault(e["image"], []).append(_detection(e, f"{path}[{i}]"))
+        by_image = {name: tuple(d) for name, d in grouped.items()}
+    else:
+        raise DatasetError(f"{path}: expected an object {{\"IMAGE_NAME\": [detections]}} or a list of detections "
+                           f"with 'image', got {_show(dets)}")
+    if not any(by_image.values()):
+        if by_image:
+            held = "an empty list for every image"
+        else:
+            held = "an empty object" if isinstance(dets, dict) else "an empty list"
+        raise DatasetError(f"{path}: no detections at all (the file holds {held}); nothing to estimate")
+    return by_image
+
+
+def _cameras(cam: dict, names: list, path: Path) -> dict:
+    """``{name: (K or None, reason or None)}``: one K for all, or one per image (a missing one fails that image)."""
+    if "K" in cam:
+        K = _K(cam["K"], f"{path} 'K'")
+        return {n: (K, None) for n in names}
+    out = {}
+    for n in names:
+        entry = cam.get(n)
+        if not isinstance(entry, dict) or "K" not in entry:
+            out[n] = (None, f"{path}: no 'K' for image {n!r} (expected {{\"K\": 3x3}} for all images "
+                            f"or {{{json.dumps(n)}: {{\"K\": 3x3}}}})")
+            continue
+        try:
+            out[n] = (_K(entry["K"], f"{path}[{n!r}] 'K'"), None)
+        except RefPoseError as exc:
+            out[n] = (None, str(exc))
+    if all(K is None for K, _ in out.values()):
+        raise DatasetError(f"no usable 'K' for any of the {len(out)} images; the first: {next(iter(out.values()))[1]}")
+    return out
