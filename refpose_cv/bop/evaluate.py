@@ -413,6 +413,19 @@ def _depth_coverage(dataset: BopDataset, org: dict) -> tuple:
     return with_depth, total, scenes
 
 
+def _known_scenes_only(dataset: BopDataset, estimates: Sequence[PoseEstimate], notes: list) -> list:
+    """The estimates of the dataset's scenes; rows of other scenes are dropped (from the timing too), with a warning."""
+    known = set(dataset.scene_ids)
+    kept = [e for e in estimates if e.scene_id in known]
+    if len(kept) < len(estimates):
+        unknown = sorted({e.scene_id for e in estimates} - known)
+        note = (f"{len(estimates) - len(kept)} estimates of scenes {unknown[:10]} that are not in "
+                f"{dataset.split_dir} were ignored (left out of the mean time too)")
+        log.warning("%s", note)
+        notes.append(note)
+    return kept
+
+
 def _recall(tp: np.ndarray, n: int) -> np.ndarray:
     return tp / float(n) if n > 0 else np.zeros(tp.shape)
 
@@ -457,10 +470,11 @@ def evaluate_bop19(
     if targets is None:
         targets = dataset.load_targets()
     org = _group_targets(targets)
+    notes = []
+    estimates = _known_scenes_only(dataset, estimates, notes)
     ests_by = _group_estimates(estimates)
     image_times(estimates)  # rows of one image must agree on the time, as the toolkit demands
     with_depth, n_images, scenes = _depth_coverage(dataset, org)
-    notes = []
     use_vsd = with_vsd if with_vsd is not None else (n_images > 0 and with_depth == n_images)
     if with_vsd and with_depth < n_images:
         raise DatasetError(

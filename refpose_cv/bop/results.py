@@ -30,9 +30,11 @@ __all__ = [
     "write_text_atomic",
     "RESULTS_HEADER",
     "TIME_TOLERANCE_S",
+    "ROTATION_TOLERANCE",
 ]
 
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
+ROTATION_TOLERANCE = 1e-3  # largest Frobenius norm of R^T R - I accepted in a results file
 TIME_TOLERANCE_S = 0.001  # the toolkit's tolerance between the times of one image's rows
 
 
@@ -111,7 +113,18 @@ def _parse_line(line: str, where: str) -> PoseEstimate:
         raise ResultsError(f"{where}: t must hold 3 space-separated numbers (mm), got {len(t)}")
     if not all(math.isfinite(v) for v in R + t + [score, run_time]):
         raise ResultsError(f"{where}: non-finite number")
+    _check_rotation(np.array(R).reshape(3, 3), where)
     return PoseEstimate(scene_id, im_id, obj_id, score, R, t, run_time)
+
+
+def _check_rotation(R: np.ndarray, where: str) -> None:
+    """Refuse an R that is not a rotation: ||R^T R - I|| (Frobenius) above the tolerance, or a reflection."""
+    err = float(np.linalg.norm(R.T @ R - np.eye(3)))
+    if err > ROTATION_TOLERANCE:
+        raise ResultsError(f"{where}: R is not orthonormal (||R^T R - I|| = {err:.3g} > {ROTATION_TOLERANCE:g}); "
+                           "expected the 9 entries of a rotation matrix, row-major")
+    if np.linalg.det(R) < 0:
+        raise ResultsError(f"{where}: R is a reflection (det R = -1), not a rotation")
 
 
 def read_bop_results(path, *, check_times: bool = True) -> list:
@@ -131,18 +144,22 @@ def read_bop_results(path, *, check_times: bool = True) -> list:
     Raises
     ------
     ResultsError
-        Missing file, a malformed line (named by its number), or inconsistent times.
+        Missing or empty file (not even the header), a malformed line (named by its number; R must be a
+        rotation: ||R^T R - I|| <= 1e-3), or inconsistent times.
     """
     path = Path(os.fspath(path))
     if not path.is_file():
         raise ResultsError(f"results file not found: {path}")
-    out = []
+    out, blank = [], True
     with open(path, "r", encoding="utf-8", newline=None) as f:
         for line_no, line in enumerate(f, start=1):
             line = line.strip()
+            blank = blank and not line
             if not line or (line_no == 1 and line.replace(" ", "") == RESULTS_HEADER):
                 continue
             out.append(_parse_line(line, f"{path} line {line_no}"))
+    if blank:
+        raise ResultsError(f"{path}: empty results file (expected the header {RESULTS_HEADER} and one line per estimate)")
     if check_times:
         image_times(out, where=str(path))
     return out
