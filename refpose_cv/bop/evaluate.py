@@ -448,7 +448,9 @@ def evaluate_bop19(
         From :func:`refpose_cv.bop.read_bop_dataset`; its split folders need ``scene_gt.json`` and
         ``scene_gt_info.json``, and ``depth/`` for VSD.
     estimates : sequence of PoseEstimate
-        E.g. from :func:`refpose_cv.bop.read_bop_results`; estimates of non-target images are ignored.
+        E.g. from :func:`refpose_cv.bop.read_bop_results`; estimates of non-target images are ignored, and
+        those of scenes that are not in the split are dropped with a warning (and a note in the scores),
+        from the mean time too.
     targets : sequence of BopTarget, optional
         Default: the dataset's ``test_targets_bop19.json``.
     config : Bop19Config
