@@ -15,7 +15,7 @@ from pathlib import Path
 
 import click
 
-from .options import LazyGroup, fail_on_input_error, output_file_option
+from .options import LazyGroup, fail_on_input_error, output_file_option, split_option, targets_option
 
 # subcommand name -> (module inside the cli package, attribute holding the click command)
 _LAZY_SUBCOMMANDS = {"estimate": ("bop_estimate", "estimate")}
@@ -69,9 +69,8 @@ def _json_safe(obj):
 @bop.command("eval")
 @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.argument("results_csv", metavar="RESULTS.csv", type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("--split", default="test", show_default=True, help="Split folder of the dataset (test, val, ...).")
-@click.option("--targets", "targets_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="Targets JSON (default: DATASET_DIR/test_targets_bop19.json).")
+@split_option()
+@targets_option(path_type=Path)
 @click.option("--targets-from-gt", is_flag=True,
               help="Make the targets from the ground truth (instances at least 10 % visible), "
                    "for splits without a targets file.")

@@ -7,18 +7,20 @@ from pathlib import Path
 
 import click
 
-from .options import estimator_options, fail_on_input_error, make_config, output_file_option
+from .options import (
+    estimator_options, fail_on_input_error, make_config, max_images_option, output_file_option, split_option,
+    targets_option,
+)
 
 
 @click.command("estimate")
 @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
-@click.option("--split", default="test", show_default=True, help="Split folder (test, val, ...).")
+@split_option()
 @click.option("--detections", default="gt", show_default=True,
               help="'gt' (ground-truth boxes and visible masks) or a CNOS / BOP default-detections JSON file.")
 @output_file_option("--out", "out_csv", required=True, help="Results CSV (BOP19).")
-@click.option("--targets", "targets_file", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Targets file (default: DATASET/test_targets_bop19.json, else every GT instance).")
-@click.option("--max-images", type=click.IntRange(1), default=None, help="Stop after this many images.")
+@targets_option(help="Targets file (default: DATASET_DIR/test_targets_bop19.json, else every GT instance).")
+@max_images_option(help="Stop after this many images.")
 @estimator_options
 @fail_on_input_error
 def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, selector, hypotheses,

@@ -6,13 +6,13 @@ from pathlib import Path
 
 import click
 
-from .options import estimator_options, fail_on_input_error, make_config, output_dir_option
+from .options import estimator_options, fail_on_input_error, make_config, max_images_option, output_dir_option
 
 
 @click.command("demo")
 @output_dir_option(default="refpose_demo", show_default=True,
                    help="Folder for overlays, the results CSV and the scores.")
-@click.option("--max-images", type=click.IntRange(1), default=None, help="Only the first N images.")
+@max_images_option()
 @estimator_options
 @fail_on_input_error
 def demo(out_dir, max_images, selector, hypotheses, refine_iterations, n_templates, cache_dir, mesh_units):

@@ -20,7 +20,8 @@ from refpose_cv.errors import RefPoseError
 
 __all__ = [
     "LazyGroup", "setup_logging", "fail_on_input_error", "estimator_options", "make_config",
-    "selector_option", "templates_option", "mesh_units_option", "cache_option",
+    "selector_option", "templates_option", "mesh_units_option", "cache_option", "split_option", "targets_option",
+    "max_images_option",
     "output_dir_option", "output_file_option", "output_dir_argument", "check_output_dir", "check_output_file",
 ]
 
@@ -171,6 +172,19 @@ def mesh_units_option(*, help="Units of the mesh files."):
 def cache_option(*, help="Template cache folder (default: ~/.cache/refpose-cv/templates)."):
     """``--cache``: a read-only cache does not stop estimation (templates are then rebuilt), so it is not checked."""
     return click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None, help=help)
+
+
+def split_option(*, help="Split folder of the dataset (test, val, ...)."):
+    return click.option("--split", default="test", show_default=True, help=help)
+
+
+def targets_option(*, path_type=None, help="Targets JSON (default: DATASET_DIR/test_targets_bop19.json)."):
+    return click.option("--targets", "targets_file", type=click.Path(exists=True, dir_okay=False, path_type=path_type),
+                        default=None, help=help)
+
+
+def max_images_option(*, help="Only the first N images."):
+    return click.option("--max-images", type=click.IntRange(1), default=None, help=help)
 
 
 def estimator_options(fn):

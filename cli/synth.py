@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .options import fail_on_input_error, mesh_units_option, output_dir_argument
+from .options import fail_on_input_error, mesh_units_option, output_dir_argument, split_option
 
 
 def _check_range(ctx, param, value):
@@ -40,7 +40,7 @@ def _check_range(ctx, param, value):
 @click.option("--focal-range", nargs=2, type=float, default=(500.0, 700.0), show_default=True, metavar="MIN MAX",
               help="Focal length range, pixels.")
 @click.option("--fixed-camera", is_flag=True, help="One K for the whole dataset (default: a K per image).")
-@click.option("--split", default="test", show_default=True, help="Split folder (test, val, train_pbr, ...).")
+@split_option(help="Split folder (test, val, train_pbr, ...).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Same seed, identical files.")
 @click.option("--overwrite", is_flag=True, help="Replace a dataset already in OUT_DIR.")
 @fail_on_input_error

@@ -190,12 +190,12 @@ def test_train_is_absent_without_torch():
 
 
 def test_shared_options_are_declared_once():
-    """--templates, --selector, --mesh-units and --cache are declared in cli/options.py only."""
+    """--templates, --selector, --mesh-units, --cache, --split, --targets, --max-images: in cli/options.py only."""
     for source in sorted((ROOT / "cli").glob("*.py")):
         if source.name == "options.py":
             continue
         text = source.read_text()
-        for flag in ("--templates", "--selector", "--mesh-units", "--cache"):
+        for flag in ("--templates", "--selector", "--mesh-units", "--cache", "--split", "--targets", "--max-images"):
             assert f'option("{flag}"' not in text, f"{source.name} declares {flag} itself"
     # and every command that has one of them gets the same type
     types = {}
