@@ -75,8 +75,8 @@ def read_json(path: Path, *, what: str):
     if not path.is_file():
         raise DatasetError(f"{what}: file not found: {path}")
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError) as exc:  # ValueError: bad JSON or not UTF-8
         raise DatasetError(f"{what}: {path} is not valid JSON: {exc}") from exc
 
 
@@ -98,7 +98,13 @@ def _show(value) -> str:
 
 
 def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    """A finite JSON number (not a bool, not an integer too large for a float)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
 
 
 def _numbers(entry: dict, key: str, form: str, where: str) -> np.ndarray:

@@ -90,3 +90,10 @@ def test_rows_of_unknown_scenes_are_ignored_with_a_warning_and_left_out_of_the_t
     res = CliRunner().invoke(cli, ["bop", "eval", str(DEMO), str(csv), "--no-progress"])
     assert res.exit_code == 0, res.output
     assert "mean time per image: 1.000 s" in res.output and "scenes [99]" in res.output
+
+
+def test_results_file_that_is_not_text(tmp_path):
+    f = tmp_path / "r.csv"
+    f.write_bytes(b"scene_id,im_id,obj_id,score,R,t,time\n\xff\xfe\x00\x81garbage\n")
+    with pytest.raises(ResultsError, match=r"r.csv line 2: not UTF-8 text"):
+        read_bop_results(f)

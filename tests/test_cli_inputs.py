@@ -129,3 +129,12 @@ def test_estimate_fails_only_the_image_without_k_and_reports_missing_images(tmp_
     assert "no 'K' for image 'b.png'" in recs["b.png"]["error"] and recs["b.png"]["K"] is None
     assert "names image 'ghost.png', which is not in" in recs["ghost.png"]["error"]
     assert "1 poses, 2 failures" in res.output
+
+
+def test_undecodable_json_and_huge_numbers_are_clear_errors(tmp_path):
+    src = _folder(tmp_path / "job", {"a.png": [{"label": "block", "bbox": [10**400, 1, 2, 3]}]})
+    res = CliRunner().invoke(cli, ["estimate", str(src), "--out", str(tmp_path / "out")])
+    assert res.exit_code == 1 and "'bbox' must be [x, y, w, h] (4 numbers" in res.output, res.output
+    (src / "camera.json").write_bytes(b"\xff\xfe\x00garbage")
+    res = CliRunner().invoke(cli, ["estimate", str(src), "--out", str(tmp_path / "out")])
+    assert res.exit_code == 1 and "camera.json" in res.output and "is not valid JSON" in res.output, res.output

@@ -151,9 +151,12 @@ def read_bop_results(path, *, check_times: bool = True) -> list:
     if not path.is_file():
         raise ResultsError(f"results file not found: {path}")
     out, blank = [], True
-    with open(path, "r", encoding="utf-8", newline=None) as f:
-        for line_no, line in enumerate(f, start=1):
-            line = line.strip()
+    with open(path, "rb") as f:
+        for line_no, raw in enumerate(f, start=1):
+            try:
+                line = raw.decode("utf-8-sig" if line_no == 1 else "utf-8").strip()  # a BOM is tolerated
+            except UnicodeDecodeError as exc:
+                raise ResultsError(f"{path} line {line_no}: not UTF-8 text ({exc.reason}); expected a CSV file") from exc
             blank = blank and not line
             if not line or (line_no == 1 and line.replace(" ", "") == RESULTS_HEADER):
                 continue
