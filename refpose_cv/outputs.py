@@ -84,30 +84,13 @@ def check_output_dir(path, *, argname: str = "--out") -> Path:
 
 
 def check_output_file(path, *, argname: str = "--out") -> Path:
-    """Check that ``path`` can be an output file: not a folder, in a writable (or creatable) folder.
+    """Check that ``path`` can be an output file (an existing file is fine: it is replaced atomically).
 
-    An existing file is fine (it is replaced atomically).
-
-    Parameters
-    ----------
-    path : str or os.PathLike, the output file.
-    argname : the option or argument that named it, used in the error.
-
-    Returns
-    -------
-    Path of ``path`` (nothing is created).
-
-    Raises
-    ------
-    OutputPathError
-        ``path`` is an existing folder, its folder is a file, or its folder is not writable.
+    ``path`` must not be a folder, and its folder must pass :func:`check_output_dir`. Returns ``path`` as
+    a Path (nothing is created); raises :class:`OutputPathError` naming ``argname`` otherwise.
     """
     file = Path(os.fspath(path))
-    if file.is_dir():
-        raise OutputPathError(argname, f"{file} is a folder, expected a file path")
-    if str(path).endswith(("/", os.sep)):
-        raise OutputPathError(argname, f"{path} names a folder, expected a file path")
-    problem = _writable_folder_problem(file.parent)
-    if problem is not None:
-        raise OutputPathError(argname, problem)
+    if file.is_dir() or str(path).endswith(("/", os.sep)):
+        raise OutputPathError(argname, f"{path} is a folder, expected a file path")
+    check_output_dir(file.parent, argname=argname)
     return file
