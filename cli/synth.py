@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .options import fail_on_input_error
+from .options import fail_on_input_error, mesh_units_option, output_dir_argument, split_option
 
 
 def _check_range(ctx, param, value):
@@ -17,11 +17,10 @@ def _check_range(ctx, param, value):
 
 
 @click.command("synth")
-@click.argument("out_dir", type=click.Path(file_okay=False, writable=True))
+@output_dir_argument("out_dir")
 @click.option("--meshes", "meshes", multiple=True, type=click.Path(exists=True, dir_okay=True),
               help="Mesh file (PLY/OBJ/GLB/STL) or folder of them; repeat the option for several.")
-@click.option("--mesh-units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
-              help="Units of the --meshes files.")
+@mesh_units_option(help="Units of the --meshes files.")
 @click.option("--diameter-range", nargs=2, type=float, default=None, callback=_check_range, metavar="MIN MAX",
               help="Rescale each mesh to a random diameter in this range, mm (default for --pybullet and "
                    "--procedural: 60 250; --meshes are not rescaled unless given).")
@@ -41,7 +40,7 @@ def _check_range(ctx, param, value):
 @click.option("--focal-range", nargs=2, type=float, default=(500.0, 700.0), show_default=True, metavar="MIN MAX",
               help="Focal length range, pixels.")
 @click.option("--fixed-camera", is_flag=True, help="One K for the whole dataset (default: a K per image).")
-@click.option("--split", default="test", show_default=True, help="Split folder (test, val, train_pbr, ...).")
+@split_option(help="Split folder (test, val, train_pbr, ...).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Same seed, identical files.")
 @click.option("--overwrite", is_flag=True, help="Replace a dataset already in OUT_DIR.")
 @fail_on_input_error
@@ -51,6 +50,7 @@ def synth(out_dir, meshes, mesh_units, diameter_range, procedural, pybullet, pyb
     import numpy as np
     from tqdm import tqdm
 
+    from refpose_cv.constants import SYNTH_DIAMETER_RANGE_MM
     from refpose_cv.errors import DatasetError, RefPoseError
     from refpose_cv.synth import SynthConfig, generate_dataset, load_mesh_objects, procedural_objects, pybullet_objects
 
@@ -76,11 +76,11 @@ def synth(out_dir, meshes, mesh_units, diameter_range, procedural, pybullet, pyb
     if pybullet:
         try:
             objects += pybullet_objects(pybullet, pyb_rng, subset=pybullet_subset,
-                                        diameter_range=diameter_range or (60.0, 250.0))
+                                        diameter_range=diameter_range or SYNTH_DIAMETER_RANGE_MM)
         except RefPoseError as exc:
             raise click.BadParameter(str(exc), param_hint="'--pybullet'") from exc
     if procedural:
-        objects += procedural_objects(procedural, proc_rng, diameter_range=diameter_range or (60.0, 250.0))
+        objects += procedural_objects(procedural, proc_rng, diameter_range=diameter_range or SYNTH_DIAMETER_RANGE_MM)
 
     with tqdm(total=scenes * images, unit="img", desc="synth", leave=False) as bar:
         try:

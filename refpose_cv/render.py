@@ -8,6 +8,7 @@ exactly one function, :func:`gl_clip_from_cv_cam`.
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import weakref
 from dataclasses import dataclass
@@ -15,11 +16,11 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .errors import RenderError
+from .errors import ClosedError, RenderError
 from .geometry import validate_K
 from .mesh import Mesh
 
-__all__ = ["Renderer", "RenderOutput", "Light", "gl_clip_from_cv_cam"]
+__all__ = ["Renderer", "RenderOutput", "Light", "gl_clip_from_cv_cam", "shader_digest"]
 
 _VERTEX_SHADER = """
 #version 330
@@ -75,6 +76,11 @@ void main() {
     out_geom = vec4(v_obj, q.r + 256.0 * q.g + 65536.0 * q.b);
 }
 """
+
+
+def shader_digest() -> str:
+    """Hex digest of the shaders: how a render looks besides its inputs (template cache keys include it)."""
+    return hashlib.sha1((_VERTEX_SHADER + _FRAGMENT_SHADER).encode()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -298,7 +304,7 @@ class Renderer:
         """
         with self._lock:
             if self._ctx is None:
-                raise RenderError("renderer: used after close()")
+                raise ClosedError("renderer: used after close()")
             # Current on this thread for this call only (see the class docstring on threads).
             with self._ctx:
                 return self._render_many(mesh, cam_from_obj_list, K, size, light=light, color=color)

@@ -22,6 +22,7 @@ scenes; :meth:`BopDataset.load_scene` reads one scene's JSON files; images are r
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +33,7 @@ import numpy as np
 
 from ..geometry import make_pose
 from ..errors import DatasetError
+from .symmetry import ContinuousSymmetry
 
 __all__ = [
     "CameraInfo",
@@ -77,14 +79,6 @@ class CameraInfo:
     height: int
     K: np.ndarray
     depth_scale: float = 1.0
-
-
-@dataclass(frozen=True, eq=False)
-class ContinuousSymmetry:
-    """Rotation by any angle about the line through ``offset`` (mm) along ``axis`` (object frame), both (3,)."""
-
-    axis: np.ndarray
-    offset: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -346,7 +340,7 @@ def _int_key(key: str, where: str) -> int:
 def _scalar(entry, key: str, where: str, *, integer: bool = False) -> float:
     """A finite number field (a positive integer when ``integer``); DatasetError naming file and field."""
     value = _field(entry, key, where)
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) < 1e300 and math.isfinite(value)
     if ok and integer:
         ok = float(value).is_integer() and value > 0
     if not ok:
@@ -388,8 +382,8 @@ def _read_models_info(path: Path) -> Mapping[int, ModelInfo]:
         )
         cont = tuple(
             ContinuousSymmetry(
-                axis=_frozen_array(_numbers(_field(s, "axis", f"{where} symmetries_continuous[{k}]"), 3, where)),
-                offset=_frozen_array(_numbers(_field(s, "offset", f"{where} symmetries_continuous[{k}]"), 3, where)),
+                axis=tuple(_numbers(_field(s, "axis", f"{where} symmetries_continuous[{k}]"), 3, where)),
+                offset=tuple(_numbers(_field(s, "offset", f"{where} symmetries_continuous[{k}]"), 3, where)),
             )
             for k, s in enumerate(entry.get("symmetries_continuous", ()))
         )
