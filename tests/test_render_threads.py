@@ -14,7 +14,7 @@ from refpose_cv.crop import bbox_from_mask
 from refpose_cv.geometry import make_pose
 from refpose_cv.render import Renderer
 
-from conftest import synthetic_query
+from helpers import synthetic_query
 
 K = np.array([[500.0, 0, 64.0], [0, 500.0, 64.0], [0, 0, 1]])
 

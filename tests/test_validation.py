@@ -16,7 +16,7 @@ from refpose_cv.geometry import make_pose, validate_K
 from refpose_cv.inputs import read_image
 from refpose_cv.plausibility import box_distance_mm, pose_implausibility
 
-from conftest import synthetic_query
+from helpers import synthetic_query
 
 K0 = np.array([[600.0, 0, 320.0], [0, 600.0, 240.0], [0, 0, 1]])
 
