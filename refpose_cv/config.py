@@ -8,14 +8,10 @@ from typing import Literal
 
 import numpy as np
 
+from .constants import MAX_CROP_SIZE
 from .errors import InputError
 
-__all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams", "MAX_CROP_SIZE"]
-
-MAX_CROP_SIZE = 4096
-"""Largest crop side (px). Crops are rendered into GL renderbuffers; 4096 is within the
-minimum renderbuffer/texture size OpenGL 3.3 drivers provide in practice (llvmpipe: 16384),
-and a larger crop is a typo rather than a wish for more detail."""
+__all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams"]
 
 _LOWER_BOUNDS = {
     "n_templates": 1, "k": 1, "n_inplane": 1, "hypotheses": 1, "crop_size": 16, "max_pnp_points": 6,

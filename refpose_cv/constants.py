@@ -18,6 +18,10 @@ __all__ = [
     "TEMPLATE_CROP_FOCAL_PX",
     "TEMPLATE_CROP_MAX_VERTICES",
     "SYNTH_DIAMETER_RANGE_MM",
+    "FOCAL_RANGE",
+    "MAX_BOX_TO_IMAGE",
+    "DEPTH_RANGE",
+    "MAX_CROP_SIZE",
 ]
 
 SCORE_CANNY_THRESHOLDS = (40, 100)
@@ -49,3 +53,23 @@ TEMPLATE_CROP_MAX_VERTICES = 20000
 SYNTH_DIAMETER_RANGE_MM = (60.0, 250.0)
 """Default range (mm) of the diameters synthetic objects are rescaled to (training data, benchmark sets,
 ``refpose synth``)."""
+
+
+# -- input validation and the plausibility of results (issue 8) -----------------------------------
+
+FOCAL_RANGE = (1e-3, 1e7)
+"""Plausible focal lengths (fx, fy), as multiples of the image's larger side in pixels
+(:func:`refpose_cv.geometry.validate_K`): a K in metres, or for another resolution, falls outside."""
+
+MAX_BOX_TO_IMAGE = 4.0
+"""A detection box wider than this many image widths (or taller than this many heights) is rejected
+(:func:`refpose_cv.estimator.validate_query`): a box that large is in another image's pixels or format."""
+
+DEPTH_RANGE = (0.1, 100.0)
+"""Plausible depth t_z of a result as multiples of the distance implied by its box, focal length x mesh
+diameter / box side (:mod:`refpose_cv.plausibility`)."""
+
+MAX_CROP_SIZE = 4096
+"""Largest crop side (px) of :class:`~refpose_cv.config.EstimatorConfig`. Crops are rendered into GL
+renderbuffers; 4096 is within what OpenGL 3.3 drivers provide in practice (llvmpipe: 16384), and a larger
+crop is a typo rather than a wish for more detail."""

@@ -18,6 +18,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .constants import MAX_BOX_TO_IMAGE
 from .coarse import coarse_pose, group_hypotheses, pose_from_candidate, rank_candidates
 from .config import CoarseParams, EstimatorConfig
 from .crop import Crop, ImageQuery, bbox_from_mask, crop_image, make_crop, validate_bbox
@@ -53,11 +54,6 @@ def validate_image(image, *, name: str = "image") -> np.ndarray:
     if image.shape[0] < 16 or image.shape[1] < 16:
         raise ImageError(f"{name}: image of {image.shape[1]}x{image.shape[0]} px is too small")
     return image
-
-
-MAX_BOX_TO_IMAGE = 4.0
-"""A detection box wider than this many image widths (or taller than this many heights) is rejected:
-an object that large around the image is a box in another image's pixels or in the wrong format."""
 
 
 def _validate_mask(mask, image_size: tuple) -> np.ndarray:

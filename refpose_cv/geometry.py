@@ -20,6 +20,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .constants import FOCAL_RANGE
 from .errors import CameraError, InputTypeError
 
 __all__ = [
@@ -32,11 +33,7 @@ __all__ = [
     "rotation_angle_deg",
     "look_at_cam_from_obj",
     "rotation_about_z",
-    "FOCAL_RANGE",
 ]
-
-FOCAL_RANGE = (1e-3, 1e7)
-"""Plausible focal lengths (fx, fy), as multiples of the image's larger side in pixels."""
 
 
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from .constants import DEPTH_RANGE
 from .crop import make_crop
 
-__all__ = ["pose_implausibility", "box_distance_mm", "DEPTH_RANGE", "OVERLAP_RENDER_PX"]
+__all__ = ["pose_implausibility", "box_distance_mm", "OVERLAP_RENDER_PX"]
 
-DEPTH_RANGE = (0.1, 100.0)
-"""Plausible depth t_z as multiples of the distance implied by the box size (issue 8: [0.1, 100])."""
 OVERLAP_RENDER_PX = 64
 """Side of the small render of the box region used to test that the pose overlaps the box."""
 
