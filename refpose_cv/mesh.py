@@ -406,11 +406,14 @@ def _referenced_files(path: str) -> list:
         for name in re.findall(r"^[ \t]*mtllib[ \t]+(.+?)[ \t]*$", head, flags=re.M):
             mtl = os.path.join(folder, name)
             refs.append(("material library", mtl))
-            if os.path.isfile(mtl):
+            try:
                 with open(mtl, "rb") as fh:
                     text = fh.read(1 << 20).decode("utf-8", errors="replace")
-                for tex in re.findall(r"^[ \t]*map_\w+[ \t]+(?:-\S+[ \t]+\S+[ \t]+)*(.+?)[ \t]*$", text, flags=re.M):
-                    refs.append(("texture", os.path.join(os.path.dirname(mtl), tex)))
+            except OSError:
+                continue  # missing or unreadable: reported as missing below
+            for args in re.findall(r"^[ \t]*map_\w+[ \t]+(.+?)[ \t]*$", text, flags=re.M):
+                # Options (-s 1 1 1, -bm 0.5, ...) come first; the file name is the last word.
+                refs.append(("texture", os.path.join(os.path.dirname(mtl), args.split()[-1])))
     elif ext == ".ply" and head.startswith("ply"):
         header = head.split("end_header", 1)[0]
         for name in re.findall(r"^comment[ \t]+TextureFile[ \t]+(.+?)[ \t]*$", header, flags=re.M):

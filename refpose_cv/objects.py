@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from .errors import ClosedError, InputError, InputTypeError
-from .mesh import Mesh, check_mesh_path, load_mesh
+from .mesh import UNIT_SCALE_TO_MM, Mesh, check_mesh_path, load_mesh
 
 __all__ = ["ObjectCatalog", "CatalogEstimator", "bop_model_paths"]
 
@@ -60,6 +60,8 @@ class ObjectCatalog:
         if not items:
             raise InputError("meshes: expected at least one mesh, got an empty dict")
         self._sources = {k: _check_source(v, "meshes" if k is None else f"meshes[{k!r}]") for k, v in items.items()}
+        if units not in UNIT_SCALE_TO_MM:
+            raise InputError(f"mesh_units: expected one of {sorted(UNIT_SCALE_TO_MM)}, got {units!r}")
         self._units = units
         self._loaded: dict = {}
 

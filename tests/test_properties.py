@@ -15,11 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+from hypothesis import HealthCheck, given, settings  # the dev extra installs it
+from hypothesis import strategies as st
 
-from refpose_cv.errors import RefPoseError  # noqa: E402
+from refpose_cv.errors import RefPoseError
 
 SETTINGS = dict(deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -177,7 +176,6 @@ gt_entry = st.fixed_dictionaries({"obj_id": numberish,
 def test_random_scene_gt_json(bop_copy, gt):
     from refpose_cv.bop.dataset import read_bop_dataset
 
-    original = json.loads((bop_copy / "camera.json").read_text()) if False else None  # noqa: F841
     shutil.copy(_demo() / "camera.json", bop_copy / "camera.json")
     scene_dir = bop_copy / "test" / "000000"
     info = scene_dir / "scene_gt_info.json"

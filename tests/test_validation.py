@@ -132,6 +132,11 @@ def test_a_list_of_paths_is_refused_with_the_dict_spelling(renderer, tmp_path):
         PoseEstimator([p, p], renderer=renderer)
 
 
+def test_mesh_units_are_checked_at_construction(renderer, box_mesh):
+    with pytest.raises(InputError, match="mesh_units"):
+        PoseEstimator(box_mesh, renderer=renderer, mesh_units="inch")
+
+
 def test_dict_values_are_checked_at_construction(renderer, tmp_path):
     with pytest.raises(InputTypeError, match=r"meshes\[7\]"):
         PoseEstimator({7: 3.0}, renderer=renderer)
@@ -187,7 +192,8 @@ def test_missing_texture_is_a_warning_naming_the_file(tmp_path, caplog):
     p = _triangle_obj(tmp_path, "mtllib tri.mtl")
     with caplog.at_level(logging.WARNING, logger="refpose_cv.mesh"):
         load_mesh(p)
-    assert any("skin.png" in r.getMessage() for r in caplog.records)
+    assert any(r.getMessage().endswith(f"{tmp_path / 'skin.png'} is missing; the mesh is rendered without it")
+               for r in caplog.records)
 
 
 def test_missing_ply_texture_file_is_a_warning(tmp_path, caplog):
