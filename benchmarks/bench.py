@@ -1,5 +1,9 @@
 """The benchmark behind ``refpose bench``: RefPose variants against the LINE-2D peer on one synthetic BOP set.
 
+A script of the source checkout, not part of the installed package: ``refpose bench`` loads it from the
+``benchmarks/`` folder beside ``cli/`` (:func:`cli.bench.load_bench_module`), and each variant runs it as
+``python benchmarks/bench.py --worker SPEC.json``.
+
 What it does, in order:
 
 1. Makes (or reuses) a synthetic BOP dataset with :mod:`refpose_cv.synth` from meshes the pipeline was not
@@ -34,7 +38,7 @@ from typing import Callable, Literal, Optional, Sequence
 
 import numpy as np
 
-from .errors import DatasetError, InputError, RefPoseError
+from refpose_cv.errors import DatasetError, InputError, RefPoseError
 
 __all__ = [
     "BenchError",
@@ -80,10 +84,10 @@ class BenchVariant:
         """The estimator configuration, with ``overrides`` (e.g. ``n_templates``) applied last."""
         changes = dict(self.params, **overrides)
         if self.kind == "line2d":
-            from .peers import Line2DConfig
+            from refpose_cv.peers import Line2DConfig
 
             return Line2DConfig(**changes)
-        from .config import EstimatorConfig
+        from refpose_cv.config import EstimatorConfig
 
         return EstimatorConfig().with_(**changes)
 
@@ -146,8 +150,8 @@ class BenchDatasetSpec:
 
 def _bench_objects(spec: BenchDatasetSpec, rng) -> tuple:
     """(SynthObjects, their source names) for ``spec``."""
-    from .synth import load_mesh_objects, procedural_objects, pybullet_mesh_paths
-    from .synth.sources import PYBULLET_OBJECTS
+    from refpose_cv.synth import load_mesh_objects, procedural_objects, pybullet_mesh_paths
+    from refpose_cv.synth.sources import PYBULLET_OBJECTS
 
     pyb_rng, proc_rng = rng.spawn(2)
     paths = []
@@ -187,8 +191,8 @@ def make_bench_dataset(out_dir, spec: BenchDatasetSpec = BenchDatasetSpec(), *, 
     spec : BenchDatasetSpec.
     overwrite : regenerate even when a dataset of the same spec is there.
     """
-    from .atomic import write_json_atomic
-    from .synth import SynthConfig, generate_dataset
+    from refpose_cv.atomic import write_json_atomic
+    from refpose_cv.synth import SynthConfig, generate_dataset
 
     out_dir = Path(out_dir)
     info_path = out_dir / _DATASET_INFO
@@ -225,21 +229,21 @@ def _worker(spec_path: str) -> int:
     """Body of the variant process: estimate every target, write ``run.json`` beside the CSV."""
     import functools
 
-    from .atomic import write_json_atomic
-    from .bop.run import run_bop_estimation
+    from refpose_cv.atomic import write_json_atomic
+    from refpose_cv.bop.run import BopRunOptions, run_bop_estimation
 
     spec = json.loads(Path(spec_path).read_text())
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     variant = BenchVariant(spec["name"], spec["kind"], tuple(tuple(p) for p in spec["params"]))
     config = variant.config(**spec["overrides"])
     if variant.kind == "line2d":
-        from .peers import Line2DEstimator as Estimator
+        from refpose_cv.peers import Line2DEstimator as Estimator
     else:
-        from .estimator import PoseEstimator as Estimator
+        from refpose_cv.estimator import PoseEstimator as Estimator
     factory = functools.partial(Estimator.from_bop_models, config=config, cache_dir=spec["cache_dir"])
     t0 = time.perf_counter()
     report = run_bop_estimation(spec["dataset"], spec["csv"], estimator_factory=factory,
-                                max_images=spec["max_images"], progress=False)
+                                options=BopRunOptions(max_images=spec["max_images"], progress=False))
     write_json_atomic(Path(spec["csv"]).with_name("run.json"), {
         "wall_s": time.perf_counter() - t0, "peak_rss_mib": _peak_rss_mib(), "n_images": report.n_images,
         "n_targets": report.n_targets, "n_estimates": len(report.estimates), "failures": report.failures,
@@ -262,7 +266,7 @@ def _run_variant_process(variant: BenchVariant, dataset_dir: Path, folder: Path,
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     log_path = folder / "worker.log"
     with open(log_path, "w") as fh:
-        proc = subprocess.run([sys.executable, "-m", "refpose_cv.bench", "--worker", str(spec_path)],
+        proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", str(spec_path)],
                               stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=root)
     shutil.rmtree(cache, ignore_errors=True)
     if proc.returncode != 0:
@@ -307,7 +311,7 @@ class VariantResult:
 
 def _selected_targets(ds, max_images: Optional[int]) -> tuple:
     """The targets of the images ``run_bop_estimation`` estimates (its first ``max_images`` in sorted order)."""
-    from .bop.dataset import targets_from_gt
+    from refpose_cv.bop.dataset import targets_from_gt
 
     targets = ds.load_targets() if ds.targets_path.is_file() else targets_from_gt(ds)
     keys = sorted({(t.scene_id, t.im_id) for t in targets})
@@ -318,11 +322,12 @@ def _selected_targets(ds, max_images: Optional[int]) -> tuple:
 
 
 def _case_errors(ds, estimates, targets, *, n_points: int = 1000) -> list:
-    """One case per target GT instance: (MSSD / diameter or inf, scene_id, im_id, obj_id, gt, estimate or None),
-    the estimate being the target's best-scored estimate closest to that instance."""
-    from .bop.pose_error import mssd
-    from .bop.symmetry import get_symmetry_transformations
-    from .mesh import load_mesh
+    """One case per evaluated GT instance of each target: (MSSD / diameter or inf, scene_id, im_id, obj_id, gt,
+    estimate or None), estimates matched to instances as the BOP evaluation does
+    (:func:`~refpose_cv.bop.evaluate.per_instance_errors`, symmetries discretised as in BOP19)."""
+    from refpose_cv.bop.evaluate import Bop19Config, per_instance_errors
+    from refpose_cv.bop.symmetry import get_symmetry_transformations
+    from refpose_cv.mesh import load_mesh
 
     by_target: dict = {}
     for e in estimates:
@@ -337,22 +342,20 @@ def _case_errors(ds, estimates, targets, *, n_points: int = 1000) -> list:
         if t.obj_id not in pts:
             v = load_mesh(ds.model_path(t.obj_id, for_eval=True)).vertices.astype(np.float64)
             pts[t.obj_id] = v[rng.choice(len(v), min(n_points, len(v)), replace=False)]
-            syms[t.obj_id] = get_symmetry_transformations(ds.models_info[t.obj_id], 0.05)
-        diameter = ds.models_info[t.obj_id].diameter
-        gts = sorted([g for g in im.gt if g.obj_id == t.obj_id], key=lambda g: -(g.visib_fract or 0.0))
-        ests = sorted(by_target.get((t.scene_id, t.im_id, t.obj_id), []), key=lambda e: -e.score)[: t.inst_count]
-        for g in gts[: t.inst_count]:
-            errs = [mssd(e.R, e.t, g.R, g.t, pts[t.obj_id], syms[t.obj_id]) / diameter for e in ests]
-            k = int(np.argmin(errs)) if errs else -1
-            cases.append((errs[k] if errs else np.inf, t.scene_id, t.im_id, t.obj_id, g, ests[k] if errs else None))
+            syms[t.obj_id] = get_symmetry_transformations(ds.models_info[t.obj_id], Bop19Config().max_sym_disc_step)
+        ests = by_target.get((t.scene_id, t.im_id, t.obj_id), [])
+        for m in per_instance_errors(im.gt, ests, obj_id=t.obj_id, diameter=ds.models_info[t.obj_id].diameter,
+                                     pts=pts[t.obj_id], syms=syms[t.obj_id], inst_count=t.inst_count):
+            est = ests[m.estimate] if m.estimate >= 0 else None
+            cases.append((m.mssd_rel, t.scene_id, t.im_id, t.obj_id, m.gt, est))
     return cases
 
 
 def _tile(ds, renderer, case, meshes: dict, scenes: dict) -> np.ndarray:
     """The image around one case with its estimated (green) and ground-truth (blue) contours."""
-    from .geometry import make_pose
-    from .mesh import load_mesh
-    from .viz import overlay
+    from refpose_cv.geometry import make_pose
+    from refpose_cv.mesh import load_mesh
+    from refpose_cv.viz import overlay
 
     err, scene_id, im_id, obj_id, g, est = case
     if scene_id not in scenes:
@@ -375,8 +378,8 @@ def _tile(ds, renderer, case, meshes: dict, scenes: dict) -> np.ndarray:
 
 def _montage(ds, renderer, cases: list, path: Path, *, n: int) -> Optional[str]:
     """Best ``n`` cases (first row) and worst ``n`` (second row) as one PNG."""
-    from .atomic import write_image_atomic
-    from .viz import montage
+    from refpose_cv.atomic import write_image_atomic
+    from refpose_cv.viz import montage
 
     if not cases:
         return None
@@ -536,11 +539,11 @@ def run_benchmark(
     -------
     BenchReport; a variant whose process fails is left out of the table and named in ``errors``.
     """
-    from .atomic import write_json_atomic, write_text_atomic
-    from .bop.dataset import read_bop_dataset
-    from .bop.evaluate import evaluate_bop19
-    from .bop.results import read_bop_results
-    from .render import Renderer
+    from refpose_cv.atomic import write_json_atomic, write_text_atomic
+    from refpose_cv.bop.dataset import read_bop_dataset
+    from refpose_cv.bop.evaluate import evaluate_bop19
+    from refpose_cv.bop.results import read_bop_results
+    from refpose_cv.render import Renderer
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -606,7 +609,7 @@ def run_benchmark(
     return report
 
 
-if __name__ == "__main__":  # the variant worker: python -m refpose_cv.bench --worker SPEC.json
+if __name__ == "__main__":  # the variant worker: python benchmarks/bench.py --worker SPEC.json
     if len(sys.argv) != 3 or sys.argv[1] != "--worker":
-        sys.exit("usage: python -m refpose_cv.bench --worker SPEC.json (run by refpose bench)")
+        sys.exit("usage: python benchmarks/bench.py --worker SPEC.json (run by refpose bench)")
     sys.exit(_worker(sys.argv[2]))

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
 import shlex
 import sys
+from pathlib import Path
 
 import click
 
@@ -32,8 +34,9 @@ from .options import fail_on_input_error
 @fail_on_input_error
 def bench(out_dir, dataset_dir, images, objects, objects_per_image, seed, variants, n_templates, quick):
     """Benchmark RefPose variants and the LINE-2D peer with GT detections; print and write one table."""
-    from refpose_cv.bench import QUICK_VARIANTS, BenchDatasetSpec, run_benchmark
-
+    bench_mod = load_bench_module()
+    QUICK_VARIANTS, BenchDatasetSpec, run_benchmark = (bench_mod.QUICK_VARIANTS, bench_mod.BenchDatasetSpec,
+                                                       bench_mod.run_benchmark)
     names = [v.strip() for v in variants.split(",") if v.strip()] if variants else None
     if quick:
         spec = BenchDatasetSpec(images=images or 2, objects=objects or 2, objects_per_image=min(objects_per_image, 2),
@@ -57,3 +60,28 @@ def bench(out_dir, dataset_dir, images, objects, objects_per_image, seed, varian
                            n_templates=n_templates, inplane_step_deg=step, command=command, on_variant=done)
     click.echo(report.to_markdown())
     click.echo(f"wrote {out_dir}/bench.md, {out_dir}/bench.json and a montage.png per variant")
+
+
+_BENCH_MODULE = "refpose_bench"
+
+
+def load_bench_module():
+    """``benchmarks/bench.py`` of the checkout this command runs from (benchmarks are not part of the package).
+
+    Loaded once under the name ``refpose_bench``; ClickException when the folder is not there
+    (an installed wheel rather than a source checkout).
+    """
+    if _BENCH_MODULE in sys.modules:
+        return sys.modules[_BENCH_MODULE]
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench.py"
+    if not path.is_file():
+        raise click.ClickException(f"refpose bench needs a source checkout: {path} not found")
+    spec = importlib.util.spec_from_file_location(_BENCH_MODULE, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[_BENCH_MODULE] = module  # dataclasses look their module up while the file runs
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[_BENCH_MODULE]
+        raise
+    return module

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import shlex
+import signal
+import sys
 from pathlib import Path
 
 import click
@@ -19,30 +23,61 @@ from .options import estimator_options, fail_on_input_error, make_config
 @click.option("--targets", "targets_file", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Targets file (default: DATASET/test_targets_bop19.json, else every GT instance).")
 @click.option("--max-images", type=click.IntRange(1), default=None, help="Stop after this many images.")
+@click.option("--resume", is_flag=True,
+              help="Continue an interrupted run from OUT.partial (or keep the images already in OUT) instead of "
+                   "starting over; the other options must be the same.")
 @estimator_options
 @fail_on_input_error
-def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, selector, hypotheses,
+def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, resume, selector, hypotheses,
              refine_iterations, n_templates, cache_dir, mesh_units):
     """Estimate every target of DATASET_DIR and write a BOP19 CSV (scene_id,im_id,obj_id,score,R,t,time).
 
-    A per-object timing and failure report is written beside it (OUT.report.json).
+    A per-object timing and failure report is written beside it (OUT.report.json, with "complete"). While
+    running, finished images are kept in OUT.partial; OUT is written when every image is done, so an
+    interrupted run never replaces a complete file. After an interruption, run again with --resume.
     """
-    from refpose_cv.atomic import write_json_atomic
-    from refpose_cv.bop.run import run_bop_estimation
+    from refpose_cv.bop.run import BopRunOptions, RunInterrupted, run_bop_estimation
     from refpose_cv.estimator import PoseEstimator
 
     if detections != "gt" and not Path(detections).is_file():
         raise click.BadParameter(f"expected 'gt' or an existing JSON file, got {detections!r}", param_hint="--detections")
     config = make_config(selector, hypotheses, refine_iterations, n_templates)
     factory = functools.partial(PoseEstimator.from_bop_models, config=config, cache_dir=cache_dir, mesh_units=mesh_units)
-    report = run_bop_estimation(dataset_dir, out_csv, estimator_factory=factory, split=split, detections=detections,
-                                targets_file=targets_file, max_images=max_images)
-    stages = report.stage_means()
-    write_json_atomic(Path(str(out_csv) + ".report.json"), {
-        "n_images": report.n_images, "n_targets": report.n_targets, "n_estimates": len(report.estimates),
-        "failures": report.failures, "stage_seconds_mean": stages, "per_object_timings": report.timings,
-        "config": config.__dict__})
+    options = BopRunOptions(split=split, detections=detections, targets_file=targets_file, max_images=max_images,
+                            resume=resume, report_extra={"config": config.__dict__})
+    try:
+        with _sigterm_as_interrupt() as caught:
+            report = run_bop_estimation(dataset_dir, out_csv, estimator_factory=factory, options=options)
+    except RunInterrupted as exc:
+        r = exc.report
+        again = " ".join(shlex.quote(a) for a in ["refpose", *sys.argv[1:]] + ([] if resume else ["--resume"]))
+        click.echo(f"interrupted after {r.n_images_done} of {r.n_images} images; the finished ones are kept in "
+                   f"{exc.partial}. Resume with:\n  {again}", err=True)
+        raise click.exceptions.Exit(143 if caught else 130) from None
     click.echo(f"{len(report.estimates)} estimates for {report.n_targets} targets in {report.n_images} images, "
-               f"{len(report.failures)} failures -> {out_csv}")
+               f"{len(report.failures)} failures -> {out_csv}"
+               + (f" ({report.n_images_resumed} images kept from the earlier run)" if resume else ""))
+    stages = report.stage_means()
     if stages:
         click.echo("seconds per object: " + ", ".join(f"{k} {v:.3f}" for k, v in stages.items()))
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """While inside, SIGTERM interrupts like SIGINT (the run keeps what it finished); yields a list that is
+    non-empty when SIGTERM was received."""
+    caught: list = []
+
+    def handler(signum, frame):
+        caught.append(signum)
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield caught
+        return
+    try:
+        yield caught
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -1,4 +1,4 @@
-"""The LINE-2D peer (refpose_cv.peers) and ``refpose bench`` (refpose_cv.bench) on tiny configurations."""
+"""The LINE-2D peer (refpose_cv.peers) and ``refpose bench`` (benchmarks/bench.py) on tiny configurations."""
 
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ from refpose_cv.geometry import make_pose, rotation_angle_deg
 from refpose_cv.mesh import mesh_from_arrays
 from refpose_cv.peers import Line2DConfig, Line2DEstimator
 from refpose_cv.peers.line2d import _ray_rotation
+
+from cli.bench import load_bench_module
 
 from conftest import synthetic_query
 
@@ -149,8 +151,7 @@ def test_line2d_rejects_bad_input(renderer, lblock):
 
 # -- refpose bench -----------------------------------------------------------------------------------------
 def test_available_variants():
-    from refpose_cv.bench import available_variants
-
+    available_variants = load_bench_module().available_variants
     v = available_variants(include_onnx=False)
     assert {"classical-h4-m5", "classical-h1-m5", "classical-h4-m0", "classical-h1-m0", "line2d"} == set(v)
     assert v["classical-h1-m0"].config().hypotheses == 1 and v["classical-h1-m0"].config().refine_iterations == 0
@@ -160,7 +161,7 @@ def test_available_variants():
 
 def test_bench_quick_writes_the_table(tmp_path):
     from cli.main import cli
-    from refpose_cv.bench import TABLE_COLUMNS
+    TABLE_COLUMNS = load_bench_module().TABLE_COLUMNS
 
     out = tmp_path / "bench"
     res = CliRunner().invoke(cli, ["bench", "--quick", "--out", str(out)])
@@ -181,6 +182,10 @@ def test_bench_quick_writes_the_table(tmp_path):
         assert pic is not None and pic.shape[1] >= 240
     assert data["rows"][1]["warping_pnp s/obj"] is None  # LINE-2D has no such stage
     assert "classical-h1-m0" in res.output and "line2d" in res.output
+    for v in data["variants"]:  # every variant's run finished: complete report, no journal left behind
+        folder = tmp_path / "bench" / v["name"]
+        assert json.loads((folder / "results.csv.report.json").read_text())["complete"] is True
+        assert not (folder / "results.csv.partial").exists()
 
     # Reusing the dataset just made, on one image and one variant.
     again = CliRunner().invoke(cli, ["bench", "--quick", "--out", str(tmp_path / "b2"), "--dataset",

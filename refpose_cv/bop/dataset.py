@@ -22,8 +22,9 @@ scenes; :meth:`BopDataset.load_scene` reads one scene's JSON files; images are r
 from __future__ import annotations
 
 import json
+import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 from typing import Iterator, Mapping, Optional, Sequence
@@ -32,6 +33,8 @@ import numpy as np
 
 from ..geometry import make_pose
 from ..errors import DatasetError
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "CameraInfo",
@@ -224,6 +227,8 @@ class BopScene:
     images : mapping im_id -> :class:`BopImage`, in increasing im_id.
     has_gt : bool, ``scene_gt.json`` exists.
     has_gt_info : bool, ``scene_gt_info.json`` exists.
+    image_errors : mapping im_id -> reason, images left out of ``images`` because their records are broken
+        (a non-numeric box, a missing ground-truth entry, ...): one bad record fails its own image only.
     """
 
     scene_id: int
@@ -231,6 +236,7 @@ class BopScene:
     images: Mapping[int, BopImage]
     has_gt: bool
     has_gt_info: bool
+    image_errors: Mapping[int, str] = field(default_factory=lambda: MappingProxyType({}))
 
 
 @dataclass(frozen=True)
@@ -333,6 +339,12 @@ def _numbers(value, n: int, where: str) -> np.ndarray:
     if a.size != n or not np.all(np.isfinite(a)):
         raise DatasetError(f"{where}: expected {n} finite numbers, got {a.size} values")
     return a
+
+
+def _number(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise DatasetError(f"{where}: expected a finite number, got {value!r:.60}")
+    return float(value)
 
 
 def _int_key(key: str, where: str) -> int:
@@ -458,18 +470,20 @@ def _read_gt(path: Path, im_key: str, entries, infos) -> tuple:
     for gt_id, e in enumerate(entries):
         w = f"{where} instance {gt_id}"
         info = infos[gt_id] if infos is not None else {}
+        if not isinstance(info, Mapping):
+            raise DatasetError(f"{w}: scene_gt_info.json entry must be an object, got {info!r:.60}")
         visib = info.get("visib_fract")
         px = info.get("px_count_visib")
         bb_v, bb_o = info.get("bbox_visib"), info.get("bbox_obj")
         gts.append(GtInstance(
             gt_id=gt_id,
-            obj_id=int(_field(e, "obj_id", w)),
+            obj_id=int(_number(_field(e, "obj_id", w), f"{w} obj_id")),
             R=_frozen_array(_numbers(_field(e, "cam_R_m2c", w), 9, f"{w} cam_R_m2c"), shape=(3, 3)),
             t=_frozen_array(_numbers(_field(e, "cam_t_m2c", w), 3, f"{w} cam_t_m2c")),
-            visib_fract=None if visib is None else float(visib),
-            px_count_visib=None if px is None else int(px),
-            bbox_visib=None if bb_v is None else tuple(int(v) for v in bb_v),
-            bbox_obj=None if bb_o is None else tuple(int(v) for v in bb_o),
+            visib_fract=None if visib is None else _number(visib, f"{w} visib_fract"),
+            px_count_visib=None if px is None else int(_number(px, f"{w} px_count_visib")),
+            bbox_visib=None if bb_v is None else tuple(int(v) for v in _numbers(bb_v, 4, f"{w} bbox_visib")),
+            bbox_obj=None if bb_o is None else tuple(int(v) for v in _numbers(bb_o, 4, f"{w} bbox_obj")),
         ))
     return tuple(gts)
 
@@ -487,38 +501,51 @@ def _read_scene(ds: BopDataset, scene_id: int) -> BopScene:
     scene_info = _load_json(info_path, "ground-truth info file") if info_path.is_file() else None
     rgb = _index_files(sdir / "rgb", _IMAGE_EXTS) or _index_files(sdir / "gray", _IMAGE_EXTS)
     depth = _index_files(sdir / "depth", _DEPTH_EXTS)
-    mask_dir = sdir / "mask_visib"
-    images = {}
+    images, errors = {}, {}
     for key in sorted(cams, key=lambda k: _int_key(k, str(cam_path))):
-        im_id = int(key)
-        cam = cams[key]
-        if not isinstance(cam, Mapping):
-            raise DatasetError(f"{cam_path} image {key}: expected an object with cam_K and depth_scale")
-        K = cam.get("cam_K")
-        K = ds.camera.K if K is None else _frozen_array(_numbers(K, 9, f"{cam_path} image {key} cam_K"), shape=(3, 3))
-        gt = ()
-        if scene_gt is not None:
-            if key not in scene_gt:
-                raise DatasetError(f"{gt_path}: no entry for image {im_id} (listed in {cam_path.name})")
-            infos = None
-            if scene_info is not None:
-                if key not in scene_info:
-                    raise DatasetError(f"{info_path}: no entry for image {im_id} (listed in {cam_path.name})")
-                infos = scene_info[key]
-            gt = _read_gt(gt_path, key, scene_gt[key], infos)
-        images[im_id] = BopImage(
-            scene_id=scene_id,
-            im_id=im_id,
-            K=K,
-            depth_scale=float(cam.get("depth_scale", ds.camera.depth_scale)),
-            width=ds.camera.width,
-            height=ds.camera.height,
-            gt=gt,
-            rgb_path=rgb.get(im_id),
-            depth_path=depth.get(im_id),
-            mask_visib_dir=mask_dir if mask_dir.is_dir() else None,
-        )
-    return BopScene(scene_id, sdir, MappingProxyType(images), scene_gt is not None, scene_info is not None)
+        # A broken record fails its own image only: it is listed in image_errors, the others are read.
+        try:
+            images[int(key)] = _read_image_record(ds, sdir, key, cams[key], scene_gt, scene_info, rgb, depth)
+        except DatasetError as exc:
+            log.warning("scene %d image %s is left out: %s", scene_id, key, exc)
+            errors[int(key)] = str(exc)
+    return BopScene(scene_id, sdir, MappingProxyType(images), scene_gt is not None, scene_info is not None,
+                    MappingProxyType(errors))
+
+
+def _read_image_record(ds: BopDataset, sdir: Path, key: str, cam, scene_gt, scene_info, rgb: dict,
+                       depth: dict) -> BopImage:
+    """The BopImage of image ``key`` of a scene from its scene's parsed JSON files (DatasetError when broken)."""
+    cam_path, gt_path, info_path = sdir / "scene_camera.json", sdir / "scene_gt.json", sdir / "scene_gt_info.json"
+    mask_dir = sdir / "mask_visib"
+    im_id = int(key)
+    if not isinstance(cam, Mapping):
+        raise DatasetError(f"{cam_path} image {key}: expected an object with cam_K and depth_scale")
+    K = cam.get("cam_K")
+    K = ds.camera.K if K is None else _frozen_array(_numbers(K, 9, f"{cam_path} image {key} cam_K"), shape=(3, 3))
+    depth_scale = cam.get("depth_scale", ds.camera.depth_scale)
+    gt = ()
+    if scene_gt is not None:
+        if key not in scene_gt:
+            raise DatasetError(f"{gt_path}: no entry for image {im_id} (listed in {cam_path.name})")
+        infos = None
+        if scene_info is not None:
+            if key not in scene_info:
+                raise DatasetError(f"{info_path}: no entry for image {im_id} (listed in {cam_path.name})")
+            infos = scene_info[key]
+        gt = _read_gt(gt_path, key, scene_gt[key], infos)
+    return BopImage(
+        scene_id=int(sdir.name),
+        im_id=im_id,
+        K=K,
+        depth_scale=_number(depth_scale, f"{cam_path} image {key} depth_scale"),
+        width=ds.camera.width,
+        height=ds.camera.height,
+        gt=gt,
+        rgb_path=rgb.get(im_id),
+        depth_path=depth.get(im_id),
+        mask_visib_dir=mask_dir if mask_dir.is_dir() else None,
+    )
 
 
 # -- targets -----------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from typing import Optional
 import numpy as np
 
 from ..errors import DatasetError
+from .evaluate import most_visible
 
 __all__ = ["Detection2D", "read_cnos_detections", "rle_to_mask", "gt_detections"]
 
@@ -42,6 +43,8 @@ def _decode_coco_string(s: str) -> list:
     while i < len(s):
         x, k, more = 0, 0, True
         while more:
+            if i >= len(s) or not 48 <= ord(s[i]) < 48 + 64:
+                raise DatasetError(f"segmentation: {s[:40]!r} is not a COCO compressed RLE string")
             c = ord(s[i]) - 48
             x |= (c & 0x1F) << (5 * k)
             more = bool(c & 0x20)
@@ -55,6 +58,18 @@ def _decode_coco_string(s: str) -> list:
     return counts
 
 
+def _check_counts(counts, h: int, w: int) -> list:
+    """Run lengths as non-negative ints (integral floats accepted), or DatasetError."""
+    if h < 0 or w < 0 or not isinstance(counts, (list, tuple)):
+        raise DatasetError(f"segmentation: expected size [h, w] >= 0 and a list of run lengths, got {counts!r:.60}")
+    out = []
+    for c in counts:
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not float(c).is_integer() or c < 0:
+            raise DatasetError(f"segmentation: RLE run lengths must be non-negative integers, got {c!r}")
+        out.append(int(c))
+    return out
+
+
 def rle_to_mask(rle: dict) -> np.ndarray:
     """Decode a COCO RLE (``{"size": [h, w], "counts": list or str}``, column-major) to bool (h, w)."""
     try:
@@ -63,7 +78,8 @@ def rle_to_mask(rle: dict) -> np.ndarray:
     except (KeyError, TypeError, ValueError) as exc:
         raise DatasetError(f"segmentation: expected an RLE dict with 'size' and 'counts', got {rle!r:.80}") from exc
     if isinstance(counts, (bytes, str)):
-        counts = _decode_coco_string(counts.decode() if isinstance(counts, bytes) else counts)
+        counts = _decode_coco_string(counts.decode("latin-1") if isinstance(counts, bytes) else counts)
+    counts = _check_counts(counts, h, w)
     flat = np.zeros(h * w, dtype=bool)
     pos, val = 0, False
     for c in counts:
@@ -76,10 +92,49 @@ def rle_to_mask(rle: dict) -> np.ndarray:
     return flat.reshape(w, h).T
 
 
-def read_cnos_detections(path) -> dict:
+def _entry_ids(e) -> dict:
+    """What can be read of an entry's scene, image and object ids (for the record of a rejected entry)."""
+    out = {}
+    for key, name in (("scene_id", "scene_id"), ("image_id", "im_id"), ("category_id", "obj_id")):
+        try:
+            out[name] = int(e[key])
+        except (KeyError, TypeError, ValueError):
+            out[name] = None
+    return out
+
+
+def _detection(e) -> Detection2D:
+    """One entry as a Detection2D; DatasetError saying what is wrong."""
+    try:
+        obj_id = int(e["category_id"])
+        bbox = np.asarray(e["bbox"], dtype=np.float64).reshape(4)
+        score = float(e.get("score", 1.0))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise DatasetError("needs scene_id, image_id, category_id, bbox [x,y,w,h] and a numeric score") from exc
+    if not np.all(np.isfinite(bbox)) or not np.isfinite(score):
+        raise DatasetError(f"non-finite bbox or score ({bbox.tolist()}, {score})")
+    seg = e.get("segmentation")
+    if isinstance(seg, dict) and isinstance(seg.get("counts"), (list, tuple)):
+        _check_counts(seg["counts"], 0, 0)  # list counts are checked now; strings when decoded
+    return Detection2D(obj_id, bbox, score, None, seg)
+
+
+def read_cnos_detections(path, *, rejected: Optional[list] = None) -> dict:
     """Detections of a CNOS / BOP default-detections JSON, grouped by (scene_id, im_id), best score first.
 
     Each entry: ``scene_id, image_id, category_id (obj_id), bbox [x, y, w, h], score, segmentation`` (RLE, optional).
+
+    Parameters
+    ----------
+    path : the JSON file.
+    rejected : a list to collect the malformed entries in (dicts ``index, scene_id, im_id, obj_id, reason``; ids
+        None where unreadable), which are then left out; when None, the first malformed entry raises.
+
+    Raises
+    ------
+    DatasetError
+        A missing or invalid file, or (without ``rejected``) an entry with missing fields, a non-finite score or
+        box, or RLE counts that are not non-negative integers.
     """
     path = Path(path)
     if not path.is_file():
@@ -92,13 +147,17 @@ def read_cnos_detections(path) -> dict:
         raise DatasetError(f"detections: {path} must hold a list of detections")
     out: dict = {}
     for i, e in enumerate(entries):
+        ids = _entry_ids(e)
         try:
-            key = (int(e["scene_id"]), int(e["image_id"]))
-            det = Detection2D(int(e["category_id"]), np.asarray(e["bbox"], dtype=np.float64).reshape(4),
-                              float(e.get("score", 1.0)), None, e.get("segmentation"))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DatasetError(f"detections[{i}] in {path}: needs scene_id, image_id, category_id, bbox [x,y,w,h]") from exc
-        out.setdefault(key, []).append(det)
+            if ids["scene_id"] is None or ids["im_id"] is None:
+                raise DatasetError("needs scene_id, image_id, category_id, bbox [x,y,w,h]")
+            det = _detection(e)
+        except DatasetError as exc:
+            if rejected is None:
+                raise DatasetError(f"detections[{i}] in {path}: {exc}") from exc
+            rejected.append(dict(index=i, **ids, reason=f"detections[{i}] in {path}: {exc}"))
+            continue
+        out.setdefault((ids["scene_id"], ids["im_id"]), []).append(det)
     for dets in out.values():
         dets.sort(key=lambda d: -d.score)
     return out
@@ -107,10 +166,8 @@ def read_cnos_detections(path) -> dict:
 def gt_detections(image, obj_id: int, count: int) -> list:
     """The ``count`` most visible GT instances of ``obj_id`` in a :class:`~refpose_cv.bop.dataset.BopImage`,
     as detections with box ``bbox_visib`` and the ``mask_visib`` mask (when the files exist)."""
-    inst = [g for g in image.gt if g.obj_id == obj_id]
-    inst.sort(key=lambda g: -(g.visib_fract if g.visib_fract is not None else 1.0))
     out = []
-    for g in inst[:count]:
+    for g in most_visible(image.gt, obj_id, count):
         mask = None
         if image.mask_visib_dir is not None and image.mask_visib_path(g.gt_id).is_file():
             mask = image.load_mask_visib(g.gt_id)

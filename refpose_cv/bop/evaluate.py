@@ -41,6 +41,10 @@ __all__ = [
     "evaluate_bop19",
     "valid_gt_mask",
     "match_greedy",
+    "most_visible",
+    "per_instance_errors",
+    "InstanceError",
+    "MISSING_VISIB_FRACT",
     "VSD_TAUS",
     "VSD_THETAS",
     "MSSD_THRESHOLDS",
@@ -56,6 +60,10 @@ MSSD_THRESHOLDS = tuple(float(x) for x in np.arange(0.05, 0.51, 0.05))  # fracti
 MSPD_THRESHOLDS = tuple(float(x) for x in np.arange(5, 51, 5))  # px at a 640-px-wide image
 
 _METRICS = ("vsd", "mssd", "mspd")
+
+MISSING_VISIB_FRACT = 1.0
+"""``visib_fract`` taken for a GT instance without ``scene_gt_info.json`` when instances are ordered by
+visibility outside the BOP19 evaluation (which requires the file): such an instance counts as fully visible."""
 
 
 @dataclass(frozen=True)
@@ -214,6 +222,83 @@ def match_greedy(errors: np.ndarray, valid: np.ndarray, threshold: float) -> np.
             j = int(np.argmin(np.where(ok, errors[e], np.inf)))
             out[e] = j
             free[j] = False
+    return out
+
+
+def most_visible(gt: Sequence[GtInstance], obj_id, count: Optional[int]) -> list:
+    """The ``count`` (all when None) most visible GT instances of ``obj_id``, by decreasing ``visib_fract``
+    (:data:`MISSING_VISIB_FRACT` when unknown); equal fractions keep the file order, as in the toolkit."""
+    inst = [g for g in gt if g.obj_id == obj_id]
+    inst.sort(key=lambda g: -(g.visib_fract if g.visib_fract is not None else MISSING_VISIB_FRACT))
+    return inst if count is None else inst[: max(int(count), 0)]
+
+
+@dataclass(frozen=True, eq=False)
+class InstanceError:
+    """The errors of the estimate matched to one GT instance (see :func:`per_instance_errors`).
+
+    gt : the GtInstance.
+    estimate : index of the matched estimate in the sequence given, -1 when none is left for this instance.
+    mssd_rel : MSSD / diameter (inf without an estimate).
+    re_deg : rotation error in degrees, to the symmetric GT pose that gives the MSSD (inf without an estimate).
+    te_mm : translation error in mm, to that same pose (inf without an estimate).
+    """
+
+    gt: GtInstance
+    estimate: int
+    mssd_rel: float
+    re_deg: float
+    te_mm: float
+
+
+def _sym_errors(R_est, t_est, g: GtInstance, pts: np.ndarray, syms) -> tuple:
+    """(MSSD, rotation error deg, translation error mm) to the symmetric GT pose with the smallest MSSD."""
+    from ..geometry import rotation_angle_deg
+    from .pose_error import _gt_sym_poses, _max_sq_dist, _symmetries
+
+    R_est, t_est = np.asarray(R_est, dtype=np.float64), np.asarray(t_est, dtype=np.float64).reshape(3)
+    R, t = _gt_sym_poses(g.R, g.t, *_symmetries(syms))
+    sq = _max_sq_dist(pts @ R_est.T + t_est, pts, R, t, None)
+    s = int(np.argmin(sq))
+    return float(np.sqrt(sq[s])), rotation_angle_deg(R[s], R_est), float(np.linalg.norm(t[s] - t_est))
+
+
+def per_instance_errors(gt: Sequence[GtInstance], estimates: Sequence, *, obj_id, diameter: float,
+                        pts: np.ndarray, syms=None, inst_count: Optional[int] = None) -> list:
+    """Match the estimates of one object in one image to its GT instances and give each instance's errors.
+
+    The same steps as the BOP toolkit's evaluation (``pose_matching.match_poses``): the ``inst_count`` most
+    visible instances of ``obj_id`` are evaluated (:func:`most_visible`); the ``inst_count`` best-scored
+    estimates are taken in decreasing score, and each is matched greedily (:func:`match_greedy`) to the still
+    unmatched instance with the lowest symmetry-aware MSSD.
+
+    Parameters
+    ----------
+    gt : the image's GT instances (any objects; only those of ``obj_id`` are used).
+    estimates : sequence of objects with ``R`` (3, 3), ``t`` (3,) mm and ``score`` (e.g. PoseEstimate), of ``obj_id``.
+    obj_id : the object.
+    diameter : float, mm.
+    pts : ndarray of shape (N, 3), float64, mm, model points.
+    syms : (R (S, 3, 3), t (S, 3)) from :func:`get_symmetry_transformations`; None = no symmetry.
+    inst_count : instances to find (BOP's target ``inst_count``); None = every instance.
+
+    Returns
+    -------
+    list of InstanceError, one per evaluated instance, most visible first.
+    """
+    gts = most_visible(gt, obj_id, inst_count)
+    order = sorted(range(len(estimates)), key=lambda i: -float(estimates[i].score))
+    order = order if inst_count is None else order[: max(int(inst_count), 0)]
+    errs = np.full((len(order), len(gts), 3), np.inf)
+    for a, i in enumerate(order):
+        for j, g in enumerate(gts):
+            errs[a, j] = _sym_errors(estimates[i].R, estimates[i].t, g, pts, syms)
+    errs[..., 0] /= float(diameter)
+    match = match_greedy(errs[..., 0], np.ones(len(gts), dtype=bool), np.inf)
+    out = [InstanceError(g, -1, np.inf, np.inf, np.inf) for g in gts]
+    for a, j in enumerate(match):
+        if j >= 0:
+            out[j] = InstanceError(gts[j], order[a], *(float(v) for v in errs[a, j]))
     return out
 
 
@@ -406,7 +491,9 @@ def _depth_coverage(dataset: BopDataset, org: dict) -> tuple:
         for im_id in ims:
             im = scene.images.get(im_id)
             if im is None:
-                raise DatasetError(f"targets name image {im_id} of scene {scene_id}, not in {scene.path}")
+                why = scene.image_errors.get(im_id)
+                raise DatasetError(f"targets name image {im_id} of scene {scene_id}, not in {scene.path}"
+                                   + (f" ({why})" if why else ""))
             total += 1
             with_depth += im.has_depth
         scenes[scene_id] = scene
@@ -452,24 +539,13 @@ def evaluate_bop19(
     -------
     Bop19Scores
     """
-    from tqdm import tqdm
-
     if targets is None:
         targets = dataset.load_targets()
     org = _group_targets(targets)
     ests_by = _group_estimates(estimates)
     image_times(estimates)  # rows of one image must agree on the time, as the toolkit demands
     with_depth, n_images, scenes = _depth_coverage(dataset, org)
-    notes = []
-    use_vsd = with_vsd if with_vsd is not None else (n_images > 0 and with_depth == n_images)
-    if with_vsd and with_depth < n_images:
-        raise DatasetError(
-            f"VSD needs depth images: {n_images - with_depth} of {n_images} target images have no depth/ file"
-        )
-    if not use_vsd:
-        reason = ("switched off" if with_vsd is False else
-                  f"the dataset has no depth images for {n_images - with_depth} of {n_images} target images")
-        notes.append(f"AR_VSD unavailable ({reason}); AR = mean(AR_MSSD, AR_MSPD), not the BOP19 AR")
+    use_vsd, notes = _vsd_choice(with_vsd, with_depth, n_images)
     cfg = config
     tally = _Tally((len(cfg.vsd_taus), len(cfg.vsd_thetas)), len(cfg.mssd_thresholds), len(cfg.mspd_thresholds))
     own_renderer = None
@@ -477,22 +553,45 @@ def evaluate_bop19(
         from ..render import Renderer
 
         renderer = own_renderer = Renderer()
-    n_estimates = 0
     try:
         ev = _Evaluator(dataset, cfg, renderer, use_vsd)
-        with tqdm(total=n_images, desc="bop eval", unit="image", disable=not progress, leave=False) as bar:
-            for scene_id, ims in org.items():
-                scene = scenes[scene_id]
-                for im_id, inst_counts in ims.items():
-                    n_estimates += ev.image(scene.images[im_id], inst_counts, ests_by, tally)
-                    bar.update(1)
+        n_estimates = _evaluate_images(ev, org, scenes, ests_by, tally, n_images=n_images, progress=progress)
     finally:
         if own_renderer is not None:
             own_renderer.close()
     if n_estimates < len(estimates):
         log.info("%d of %d estimates were not evaluated (not a target, or beyond a target's inst_count "
                  "best-scored estimates)", len(estimates) - n_estimates, len(estimates))
-    return _scores(tally, use_vsd, estimates, n_images, n_estimates, tuple(notes))
+    return _scores(tally, use_vsd, estimates, n_images, n_estimates, notes)
+
+
+def _vsd_choice(with_vsd: Optional[bool], with_depth: int, n_images: int) -> tuple:
+    """(whether VSD is computed, notes) for :func:`evaluate_bop19`'s ``with_vsd`` and the depth coverage."""
+    use_vsd = with_vsd if with_vsd is not None else (n_images > 0 and with_depth == n_images)
+    if with_vsd and with_depth < n_images:
+        raise DatasetError(
+            f"VSD needs depth images: {n_images - with_depth} of {n_images} target images have no depth/ file"
+        )
+    if use_vsd:
+        return True, ()
+    reason = ("switched off" if with_vsd is False else
+              f"the dataset has no depth images for {n_images - with_depth} of {n_images} target images")
+    return False, (f"AR_VSD unavailable ({reason}); AR = mean(AR_MSSD, AR_MSPD), not the BOP19 AR",)
+
+
+def _evaluate_images(ev: _Evaluator, org: dict, scenes: dict, ests_by: dict, tally: _Tally, *, n_images: int,
+                     progress: bool) -> int:
+    """Tally every target image; returns the number of estimates evaluated."""
+    from tqdm import tqdm
+
+    n_estimates = 0
+    with tqdm(total=n_images, desc="bop eval", unit="image", disable=not progress, leave=False) as bar:
+        for scene_id, ims in org.items():
+            scene = scenes[scene_id]
+            for im_id, inst_counts in ims.items():
+                n_estimates += ev.image(scene.images[im_id], inst_counts, ests_by, tally)
+                bar.update(1)
+    return n_estimates
 
 
 def _scores(tally: _Tally, use_vsd: bool, estimates, n_images: int, n_estimates: int, notes: tuple) -> Bop19Scores:
