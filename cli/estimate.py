@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import functools
 import logging
-import time
 from pathlib import Path
 
 import click
@@ -31,12 +31,10 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
     OUT/poses.json and OUT/overlays/IMAGE.png (estimated contours in green). Failures are recorded
     there and the rest goes on; the exit status is 1 only when no pose at all was found.
     """
-    from tqdm import tqdm
-
     from refpose_cv.atomic import write_image_atomic, write_json_atomic
-    from refpose_cv.errors import RefPoseError
+    from refpose_cv.bop.run import iter_images
     from refpose_cv.estimator import PoseEstimator
-    from refpose_cv.inputs import find_mesh, read_folder, read_image
+    from refpose_cv.inputs import find_mesh, read_folder
     from refpose_cv.viz import overlay
 
     folder = Path(folder)
@@ -48,44 +46,38 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
     config = make_config(selector, hypotheses, refine_iterations, n_templates)
     records, n_ok, n_fail = [], 0, 0
     with PoseEstimator(meshes, config=config, cache_dir=cache_dir, mesh_units=mesh_units) as est:
-        for job in tqdm(jobs, desc="images", unit="img", disable=len(jobs) < 2):
-            rec = {"image": str(job.image_path), "K": job.K.tolist(), "objects": []}
-            try:
-                image = read_image(job.image_path)
-            except RefPoseError as exc:
-                log.error("%s: %s", job.image_path, exc)
-                rec["error"] = str(exc)
+        for res in iter_images(_tasks(jobs), est, keep_image=not no_overlay, progress=len(jobs) >= 2,
+                               total=len(jobs)):
+            path = res.key
+            rec = {"image": str(path), "K": res.K.tolist(), "objects": []}
+            if res.error:
+                log.error("%s: %s", path, res.error)
+                rec["error"] = res.error
                 records.append(rec)
                 n_fail += 1
                 continue
-            t0 = time.perf_counter()
             items, captions = [], []
-            for det in job.detections:
-                try:
-                    res = est.estimate(image, job.K, bbox=det.bbox, obj_id=det.label)
-                    d = res.to_dict()
-                except RefPoseError as exc:
-                    log.error("%s / %s: %s", job.image_path.name, det.label, exc)
-                    d = {"obj_id": det.label, "success": False, "reason": str(exc)}
-                    res = None
-                d["label"] = det.label
-                d["bbox"] = det.bbox.tolist()
+            for r in res.records:
+                d = r.result.to_dict() if r.result is not None else {"obj_id": r.obj_id, "success": False,
+                                                                      "reason": r.reason}
+                d["label"] = r.obj_id
+                d["bbox"] = r.detection.bbox.tolist()
                 rec["objects"].append(d)
-                if res is not None and res.success:
+                if r.success:
                     n_ok += 1
-                    items.append((est.mesh(det.label), res.cam_from_obj, None))
-                    captions.append(f"{det.label} {res.score:.2f}")
-                    click.echo(f"{job.image_path.name} {det.label}: t = {_fmt(res.t)} mm, score {res.score:.2f}, "
-                               f"{res.timings['total'] * 1000:.0f} ms")
+                    items.append((est.mesh(r.obj_id), r.result.cam_from_obj, None))
+                    captions.append(f"{r.obj_id} {r.result.score:.2f}")
+                    click.echo(f"{path.name} {r.obj_id}: t = {_fmt(r.result.t)} mm, score {r.result.score:.2f}, "
+                               f"{r.result.timings['total'] * 1000:.0f} ms")
                 else:
                     n_fail += 1
-                    click.echo(f"{job.image_path.name} {det.label}: failed ({d.get('reason')})", err=True)
-            rec["seconds"] = time.perf_counter() - t0
-            if not no_overlay:
-                ov = overlay(image, est.renderer, items, job.K, labels=captions)
-                path = out / "overlays" / f"{job.image_path.stem}.png"
-                write_image_atomic(path, ov)
-                rec["overlay"] = str(path)
+                    click.echo(f"{path.name} {r.obj_id}: failed ({r.reason})", err=True)
+            rec["seconds"] = res.seconds
+            if res.image is not None:
+                ov = overlay(res.image, est.renderer, items, res.K, labels=captions)
+                opath = out / "overlays" / f"{path.stem}.png"
+                write_image_atomic(opath, ov)
+                rec["overlay"] = str(opath)
             records.append(rec)
             write_json_atomic(out / "poses.json", {"results": records})  # after every image: nothing is lost
     write_json_atomic(out / "poses.json", {"results": records})
@@ -93,6 +85,18 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
                + ("" if no_overlay else f" and overlays in {out / 'overlays'}"))
     if n_ok == 0 and n_fail > 0:
         raise click.exceptions.Exit(1)  # nothing succeeded: let scripts notice
+
+
+def _tasks(jobs) -> list:
+    """The runner's tasks for the images of a folder: one request per detection, box only, keyed by the path."""
+    from refpose_cv.bop.detections import Detection2D
+    from refpose_cv.bop.run import ImageTask, ObjectRequest, fixed_detections
+    from refpose_cv.inputs import read_image
+
+    return [ImageTask(job.image_path, job.K, functools.partial(read_image, job.image_path),
+                      tuple(ObjectRequest(d.label, fixed_detections([Detection2D(d.label, d.bbox, d.score)]))
+                            for d in job.detections))
+            for job in jobs]
 
 
 def _fmt(v) -> str:
