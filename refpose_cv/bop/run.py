@@ -223,14 +223,13 @@ def _targets_by_image(ds: BopDataset, targets_file) -> dict:
 
 def _cnos_requests(cnos, rejected: Sequence[dict], key, targets) -> tuple:
     """Requests of one image from CNOS detections: per target its ``inst_count`` best; rejected entries fail."""
+    mine = [r for r in rejected if (r.get("scene_id"), r.get("im_id")) == key]
     out = []
     for t in targets:
         dets = [d for d in cnos.get(key, []) if d.obj_id == t.obj_id][: t.inst_count]
-        out.append(ObjectRequest(t.obj_id, fixed_detections(dets)))
-    for r in rejected:
-        if (r.get("scene_id"), r.get("im_id")) == key:
-            out.append(ObjectRequest(r.get("obj_id"), reason=r["reason"]))
-    return tuple(out)
+        if dets or not any(r.get("obj_id") == t.obj_id for r in mine):  # else its rejection says why
+            out.append(ObjectRequest(t.obj_id, fixed_detections(dets)))
+    return tuple(out) + tuple(ObjectRequest(r.get("obj_id"), reason=r["reason"]) for r in mine)
 
 
 def _scene_or_error(ds: BopDataset, scene_id: int) -> tuple:
