@@ -49,6 +49,7 @@ __all__ = [
     "available_variants",
     "make_bench_dataset",
     "run_benchmark",
+    "BenchOptions",
     "TABLE_COLUMNS",
     "STAGES",
     "DEFAULT_VARIANTS",
@@ -507,32 +508,93 @@ def code_version() -> str:
     return f"commit {commit}" + (" with uncommitted changes to tracked files" if dirty else "")
 
 
-def run_benchmark(
-    out_dir,
-    *,
-    dataset_dir=None,
-    spec: BenchDatasetSpec = BenchDatasetSpec(),
-    variants: Optional[Sequence[str]] = None,
-    max_images: Optional[int] = None,
-    n_templates: Optional[int] = None,
-    inplane_step_deg: Optional[float] = None,
-    montage_cases: int = 4,
-    command: str = "",
-    on_variant: Optional[Callable[[VariantResult], None]] = None,
-) -> BenchReport:
+@dataclass(frozen=True)
+class BenchOptions:
+    """What :func:`run_benchmark` runs, beside its output folder."""
+
+    dataset_dir: Optional[str] = None
+    """A BOP dataset to reuse; None makes the synthetic one of ``spec`` in ``OUT/dataset``."""
+    spec: BenchDatasetSpec = BenchDatasetSpec()
+    """The dataset made."""
+    variants: Optional[tuple] = None
+    """Names from :func:`available_variants`; None: :data:`DEFAULT_VARIANTS` (those available)."""
+    max_images: Optional[int] = None
+    """Estimate only the first images (sorted by scene, image); the evaluation uses the same ones."""
+    n_templates: Optional[int] = None
+    """Override N of every variant (RefPose and LINE-2D alike)."""
+    inplane_step_deg: Optional[float] = None
+    """Override the LINE-2D peer's in-plane step."""
+    montage_cases: int = 4
+    """Best and worst cases drawn per variant."""
+    command: str = ""
+    """The command line, recorded in the report."""
+
+    def overrides(self, variant: BenchVariant) -> dict:
+        """Configuration fields every variant of this run changes."""
+        out = {}
+        if self.n_templates is not None:
+            out["n_templates"] = int(self.n_templates)
+        if self.inplane_step_deg is not None and variant.kind == "line2d":
+            out["inplane_step_deg"] = float(self.inplane_step_deg)
+        return out
+
+
+def _variant_names(variants: Optional[Sequence[str]], known: dict) -> list:
+    if variants is None:
+        return [v for v in DEFAULT_VARIANTS if v in known]
+    names = list(dict.fromkeys(variants))
+    unknown = [v for v in names if v not in known]
+    if unknown:
+        raise InputError(f"variants: unknown {unknown}; available: {sorted(known)} (onnx-h4-m5 needs "
+                         "models_onnx/template_classifier.onnx)")
+    return names
+
+
+def _bench_dataset(out_dir: Path, options: BenchOptions) -> tuple:
+    """(dataset folder, its description, the BopDataset, the targets evaluated)."""
+    from refpose_cv.bop.dataset import read_bop_dataset
+
+    if options.dataset_dir is None:
+        dataset_dir = out_dir / "dataset"
+        info = make_bench_dataset(dataset_dir, options.spec)
+    else:
+        dataset_dir = Path(options.dataset_dir)
+        info_path = dataset_dir / _DATASET_INFO
+        info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    ds = read_bop_dataset(dataset_dir)
+    targets = _selected_targets(ds, options.max_images)
+    if not targets:
+        raise DatasetError(f"dataset {dataset_dir}: no targets to estimate")
+    info = dict(info, path=str(dataset_dir), n_images_evaluated=len({(t.scene_id, t.im_id) for t in targets}),
+                n_targets_evaluated=sum(t.inst_count for t in targets))
+    return dataset_dir, info, ds, targets
+
+
+def _score_variant(v: BenchVariant, run: dict, ds, targets, renderer, folder: Path, montage_cases: int) -> VariantResult:
+    """Evaluate one variant's results CSV, draw its montage and gather its row."""
+    from refpose_cv.atomic import write_json_atomic
+    from refpose_cv.bop.evaluate import evaluate_bop19
+    from refpose_cv.bop.results import read_bop_results
+
+    estimates = read_bop_results(folder / "results.csv") if (folder / "results.csv").is_file() else []
+    scores = evaluate_bop19(ds, estimates, targets=targets, renderer=renderer, progress=False)
+    write_json_atomic(folder / "scores.json", scores.to_dict())
+    cases = _case_errors(ds, estimates, targets)
+    picture = _montage(ds, renderer, cases, folder / "montage.png", n=montage_cases)
+    n_objects = len({t.obj_id for t in targets})
+    build = sum(t.get("templates", 0.0) for t in run["per_object_timings"]) / max(n_objects, 1)
+    return VariantResult(v, scores.to_dict(), run["stage_seconds_per_object"], run["peak_rss_mib"], run["wall_s"],
+                         run["n_estimates"], len(run["failures"]), str(folder), picture, run.get("config", {}), build)
+
+
+def run_benchmark(out_dir, options: BenchOptions = BenchOptions(), *,
+                  on_variant: Optional[Callable[[VariantResult], None]] = None) -> BenchReport:
     """Run the benchmark and write ``bench.md``, ``bench.json`` and one folder per variant into ``out_dir``.
 
     Parameters
     ----------
     out_dir : output folder.
-    dataset_dir : a BOP dataset to reuse; None makes the synthetic one of ``spec`` in ``out_dir/dataset``.
-    spec : BenchDatasetSpec of the dataset made.
-    variants : names from :func:`available_variants`; default :data:`DEFAULT_VARIANTS` (those available).
-    max_images : estimate only the first images (sorted by scene, image); the evaluation uses the same ones.
-    n_templates : override N of every variant (RefPose and LINE-2D alike).
-    inplane_step_deg : override the LINE-2D peer's in-plane step.
-    montage_cases : best and worst cases drawn per variant.
-    command : the command line, recorded in the report.
+    options : BenchOptions.
     on_variant : called with each :class:`VariantResult` as it is done.
 
     Returns
@@ -540,69 +602,31 @@ def run_benchmark(
     BenchReport; a variant whose process fails is left out of the table and named in ``errors``.
     """
     from refpose_cv.atomic import write_json_atomic, write_text_atomic
-    from refpose_cv.bop.dataset import read_bop_dataset
-    from refpose_cv.bop.evaluate import evaluate_bop19
-    from refpose_cv.bop.results import read_bop_results
     from refpose_cv.render import Renderer
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     load_start = _load_average()
     known = available_variants()
-    if variants is None:
-        names = [v for v in DEFAULT_VARIANTS if v in known]
-    else:
-        names = list(dict.fromkeys(variants))
-        unknown = [v for v in names if v not in known]
-        if unknown:
-            raise InputError(f"variants: unknown {unknown}; available: {sorted(known)} (onnx-h4-m5 needs "
-                             "models_onnx/template_classifier.onnx)")
-    if dataset_dir is None:
-        dataset_dir = out_dir / "dataset"
-        info = make_bench_dataset(dataset_dir, spec)
-    else:
-        dataset_dir = Path(dataset_dir)
-        info_path = dataset_dir / _DATASET_INFO
-        info = json.loads(info_path.read_text()) if info_path.is_file() else {}
-    ds = read_bop_dataset(dataset_dir)
-    targets = _selected_targets(ds, max_images)
-    if not targets:
-        raise DatasetError(f"dataset {dataset_dir}: no targets to estimate")
-    info = dict(info, path=str(dataset_dir), n_images_evaluated=len({(t.scene_id, t.im_id) for t in targets}),
-                n_targets_evaluated=sum(t.inst_count for t in targets))
-
+    names = _variant_names(options.variants, known)
+    dataset_dir, info, ds, targets = _bench_dataset(out_dir, options)
     results, errors = [], {}
     with Renderer() as renderer:
         for name in names:
-            v = known[name]
-            overrides = {}
-            if n_templates is not None:
-                overrides["n_templates"] = int(n_templates)
-            if inplane_step_deg is not None and v.kind == "line2d":
-                overrides["inplane_step_deg"] = float(inplane_step_deg)
-            folder = out_dir / name
+            v, folder = known[name], out_dir / name
             log.info("bench: running %s", name)
             try:
-                run = _run_variant_process(v, dataset_dir, folder, max_images=max_images, overrides=overrides)
+                run = _run_variant_process(v, dataset_dir, folder, max_images=options.max_images,
+                                           overrides=options.overrides(v))
             except BenchError as exc:  # one broken variant must not lose the others' results
                 log.error("%s", exc)
                 errors[name] = str(exc)
                 continue
-            estimates = read_bop_results(folder / "results.csv") if (folder / "results.csv").is_file() else []
-            scores = evaluate_bop19(ds, estimates, targets=targets, renderer=renderer, progress=False)
-            write_json_atomic(folder / "scores.json", scores.to_dict())
-            cases = _case_errors(ds, estimates, targets)
-            picture = _montage(ds, renderer, cases, folder / "montage.png", n=montage_cases)
-            n_objects = len({t.obj_id for t in targets})
-            build = sum(t.get("templates", 0.0) for t in run["per_object_timings"]) / max(n_objects, 1)
-            res = VariantResult(v, scores.to_dict(), run["stage_seconds_per_object"], run["peak_rss_mib"],
-                                run["wall_s"], run["n_estimates"], len(run["failures"]), str(folder), picture,
-                                run.get("config", {}), build)
-            results.append(res)
+            results.append(_score_variant(v, run, ds, targets, renderer, folder, options.montage_cases))
             if on_variant is not None:
-                on_variant(res)
+                on_variant(results[-1])
     report = BenchReport(results, info, datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-                         machine_description(), command, str(out_dir), code_version(), errors,
+                         machine_description(), options.command, str(out_dir), code_version(), errors,
                          tuple(x for x in (load_start, _load_average()) if x is not None))
     write_text_atomic(out_dir / "bench.md", report.to_markdown())
     write_json_atomic(out_dir / "bench.json", report.to_dict())

@@ -34,19 +34,17 @@ from .options import fail_on_input_error
 @fail_on_input_error
 def bench(out_dir, dataset_dir, images, objects, objects_per_image, seed, variants, n_templates, quick):
     """Benchmark RefPose variants and the LINE-2D peer with GT detections; print and write one table."""
-    bench_mod = load_bench_module()
-    QUICK_VARIANTS, BenchDatasetSpec, run_benchmark = (bench_mod.QUICK_VARIANTS, bench_mod.BenchDatasetSpec,
-                                                       bench_mod.run_benchmark)
+    b = load_bench_module()
     names = [v.strip() for v in variants.split(",") if v.strip()] if variants else None
     if quick:
-        spec = BenchDatasetSpec(images=images or 2, objects=objects or 2, objects_per_image=min(objects_per_image, 2),
-                                seed=seed, width=320, height=240, pybullet=False)
-        names = names or list(QUICK_VARIANTS)
+        spec = b.BenchDatasetSpec(images=images or 2, objects=objects or 2, objects_per_image=min(objects_per_image, 2),
+                                  seed=seed, width=320, height=240, pybullet=False)
+        names = names or list(b.QUICK_VARIANTS)
         n_templates = n_templates or 32
         step = 30.0
     else:
-        spec = BenchDatasetSpec(images=images or 50, objects=objects or 6, objects_per_image=objects_per_image,
-                                seed=seed)
+        spec = b.BenchDatasetSpec(images=images or 50, objects=objects or 6, objects_per_image=objects_per_image,
+                                  seed=seed)
         step = None
     max_images = images if dataset_dir is not None else None
     command = "refpose " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else ""
@@ -56,8 +54,9 @@ def bench(out_dir, dataset_dir, images, objects, objects_per_image, seed, varian
         click.echo(f"{res.variant.name}: AR {s['AR']:.3f}, {res.stage_seconds.get('total', float('nan')):.3f} s/object, "
                    f"peak {res.peak_rss_mib:.0f} MiB", err=True)
 
-    report = run_benchmark(out_dir, dataset_dir=dataset_dir, spec=spec, variants=names, max_images=max_images,
-                           n_templates=n_templates, inplane_step_deg=step, command=command, on_variant=done)
+    options = b.BenchOptions(dataset_dir=dataset_dir, spec=spec, variants=None if names is None else tuple(names),
+                             max_images=max_images, n_templates=n_templates, inplane_step_deg=step, command=command)
+    report = b.run_benchmark(out_dir, options, on_variant=done)
     click.echo(report.to_markdown())
     click.echo(f"wrote {out_dir}/bench.md, {out_dir}/bench.json and a montage.png per variant")
 

@@ -1,0 +1,114 @@
+"""Kill ``refpose bop estimate`` with SIGKILL at random points, resume, and compare with an uninterrupted run.
+
+    python benchmarks/resume_check.py DATASET_DIR OUT_DIR [--kills 5] [--seed 0] [--cache DIR] [-- OPTIONS...]
+
+1. An uninterrupted run writes ``OUT_DIR/reference.csv`` (its wall time sets the range of the kill times).
+2. ``OUT_DIR/resumed.csv`` is started, then killed with SIGKILL after a random delay, ``--kills`` times, each
+   restart with ``--resume``; a run that finishes before its kill is started again with a new delay.
+3. A last ``--resume`` run completes it.
+4. The two CSVs are compared: the same rows in the same order (scene, image, object, score, R, t; not the time
+   column), each (scene, image, object, pose) once. Prints a JSON summary; exit status 1 on any difference.
+
+OPTIONS are passed to every ``bop estimate`` run (e.g. ``--templates 32 --hypotheses 1``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _command(dataset, out, cache, options, resume: bool) -> list:
+    cmd = [sys.executable, "-m", "cli", "bop", "estimate", str(dataset), "--out", str(out), "--cache", str(cache),
+           *options]
+    return cmd + (["--resume"] if resume else [])
+
+
+def _run(cmd) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(cmd, cwd=ROOT, env=_env(), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def _env() -> dict:
+    return dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+
+
+def _journalled(out: Path) -> int:
+    path = Path(str(out) + ".partial.jsonl")
+    return max(0, len(path.read_text().splitlines()) - 1) if path.is_file() else 0
+
+
+def _kill_after(cmd, delay: float, out: Path) -> dict:
+    """Start ``cmd``, SIGKILL it after ``delay`` s; what was journalled before and after, or None if it finished."""
+    before = _journalled(out)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        proc.wait(timeout=delay)
+        return None  # it finished first
+    except subprocess.TimeoutExpired:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    return {"delay_s": round(delay, 2), "images_journalled_before": before, "images_journalled_at_kill": _journalled(out),
+            "final_csv_exists": out.exists()}
+
+
+def _rows(csv: Path) -> list:
+    return [tuple(line.split(",")[:6]) for line in csv.read_text().splitlines()[1:]]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dataset")
+    ap.add_argument("out_dir")
+    ap.add_argument("--kills", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cache", default=None, help="template cache (default OUT_DIR/cache)")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cut = argv.index("--") if "--" in argv else len(argv)
+    a, options = ap.parse_args(argv[:cut]), argv[cut + 1 :]  # after --: options of bop estimate
+    out_dir = Path(a.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cache = Path(a.cache) if a.cache else out_dir / "cache"
+    ref, out = out_dir / "reference.csv", out_dir / "resumed.csv"
+    for p in (out, Path(str(out) + ".partial"), Path(str(out) + ".partial.jsonl")):
+        p.unlink(missing_ok=True)
+    _run(_command(a.dataset, ref, cache, options, False))  # warms the template cache
+    ref_wall = _run(_command(a.dataset, ref, cache, options, False))
+    rng = np.random.default_rng(a.seed)
+    kills, attempts = [], 0
+    while len(kills) < a.kills and attempts < 4 * a.kills:
+        attempts += 1
+        done = _journalled(out) / max(1, json.loads(Path(str(ref) + ".report.json").read_text())["n_images"])
+        delay = float(rng.uniform(0.5, max(1.0, 0.95 * ref_wall * (1.0 - done) + 2.0)))
+        k = _kill_after(_command(a.dataset, out, cache, options, resume=bool(kills) or attempts > 1), delay, out)
+        if k is None:
+            out.unlink(missing_ok=True)  # finished before the kill: start that interruption again
+            continue
+        kills.append(k)
+    final_wall = _run(_command(a.dataset, out, cache, options, True))
+    ref_rows, got = _rows(ref), _rows(out)
+    report = json.loads(Path(str(out) + ".report.json").read_text())
+    summary = {"reference_rows": len(ref_rows), "resumed_rows": len(got), "identical": got == ref_rows,
+               "duplicates": len(got) - len(set(got)), "reference_wall_s": round(ref_wall, 1),
+               "final_resume_wall_s": round(final_wall, 1), "kills": kills,
+               "final_report": {k: report[k] for k in ("complete", "n_images", "n_images_done", "n_images_resumed",
+                                                        "n_estimates")},
+               "failures_reference": len(json.loads(Path(str(ref) + ".report.json").read_text())["failures"]),
+               "failures_resumed": len(report["failures"])}
+    print(json.dumps(summary, indent=2))
+    return 0 if summary["identical"] and not summary["duplicates"] and report["complete"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
