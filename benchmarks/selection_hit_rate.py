@@ -128,7 +128,7 @@ def bop_benchmark(objects, out_dir: Path, *, images: int, seed: int) -> dict:
     """AR, the three recalls and seconds per object of the full estimator with each selector."""
     from refpose_cv.bop.dataset import read_bop_dataset
     from refpose_cv.bop.evaluate import evaluate_bop19
-    from refpose_cv.bop.run import run_bop_estimation
+    from refpose_cv.bop.run import BopRunOptions, run_bop_estimation
     from refpose_cv.config import EstimatorConfig
     from refpose_cv.estimator import PoseEstimator
     from refpose_cv.synth import generate_dataset
@@ -142,7 +142,8 @@ def bop_benchmark(objects, out_dir: Path, *, images: int, seed: int) -> dict:
         config = EstimatorConfig().with_(selector=name)
         factory = lambda models_dir: PoseEstimator.from_bop_models(ds_dir / "models", config=config,  # noqa: E731
                                                         cache_dir=out_dir / "cache")
-        report = run_bop_estimation(ds_dir, out_dir / f"{name}.csv", estimator_factory=factory, progress=False)
+        report = run_bop_estimation(ds_dir, out_dir / f"{name}.csv", estimator_factory=factory,
+                                    options=BopRunOptions(progress=False))
         scores = evaluate_bop19(read_bop_dataset(ds_dir), report.estimates, progress=False)
         stages = report.stage_means()
         res[name] = {"ar": scores.ar, "ar_vsd": scores.ar_vsd, "ar_mssd": scores.ar_mssd, "ar_mspd": scores.ar_mspd,
