@@ -2,7 +2,8 @@
 
     python benchmarks/resume_check.py DATASET_DIR OUT_DIR [--kills 5] [--seed 0] [--cache DIR] [-- OPTIONS...]
 
-1. An uninterrupted run writes ``OUT_DIR/reference.csv`` (its wall time sets the range of the kill times).
+1. An uninterrupted run writes ``OUT_DIR/reference.csv`` (kept when there; its per-image times set the range
+   of the kill times).
 2. ``OUT_DIR/resumed.csv`` is started, then killed with SIGKILL after a random delay, ``--kills`` times, each
    restart with ``--resume``; a run that finishes before its kill is started again with a new delay.
 3. A last ``--resume`` run completes it.
@@ -74,6 +75,10 @@ def main(argv=None) -> int:
     ap.add_argument("--kills", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cache", default=None, help="template cache (default OUT_DIR/cache)")
+    ap.add_argument("--min-delay", type=float, default=3.0, help="seconds; start-up (imports, GL) takes some")
+    ap.add_argument("--reach", type=float, default=0.5,
+                    help="each kill falls at a uniform time in [MIN_DELAY, MIN_DELAY + REACH x the work left]")
+    ap.add_argument("--new-reference", action="store_true", help="rerun the reference even if OUT_DIR has one")
     argv = list(sys.argv[1:] if argv is None else argv)
     cut = argv.index("--") if "--" in argv else len(argv)
     a, options = ap.parse_args(argv[:cut]), argv[cut + 1 :]  # after --: options of bop estimate
@@ -81,16 +86,19 @@ def main(argv=None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     cache = Path(a.cache) if a.cache else out_dir / "cache"
     ref, out = out_dir / "reference.csv", out_dir / "resumed.csv"
-    for p in (out, Path(str(out) + ".partial"), Path(str(out) + ".partial.jsonl")):
-        p.unlink(missing_ok=True)
-    _run(_command(a.dataset, ref, cache, options, False))  # warms the template cache
-    ref_wall = _run(_command(a.dataset, ref, cache, options, False))
+    for p in out_dir.glob(out.name + "*"):  # the results, report and journal of an earlier check
+        p.unlink()
+    if not ref.is_file() or a.new_reference:
+        _run(_command(a.dataset, ref, cache, options, False))  # also fills the template cache
+    n_images = json.loads(Path(str(ref) + ".report.json").read_text())["n_images"]
+    ref_wall = sum({r[:2]: float(line.split(",")[6]) for r, line in
+                    zip(_rows(ref), ref.read_text().splitlines()[1:])}.values())  # seconds of estimation
     rng = np.random.default_rng(a.seed)
     kills, attempts = [], 0
     while len(kills) < a.kills and attempts < 4 * a.kills:
         attempts += 1
-        done = _journalled(out) / max(1, json.loads(Path(str(ref) + ".report.json").read_text())["n_images"])
-        delay = float(rng.uniform(0.5, max(1.0, 0.95 * ref_wall * (1.0 - done) + 2.0)))
+        left = ref_wall * (1.0 - _journalled(out) / max(1, n_images))
+        delay = float(rng.uniform(a.min_delay, a.min_delay + a.reach * left))
         k = _kill_after(_command(a.dataset, out, cache, options, resume=bool(kills) or attempts > 1), delay, out)
         if k is None:
             out.unlink(missing_ok=True)  # finished before the kill: start that interruption again
@@ -100,7 +108,7 @@ def main(argv=None) -> int:
     ref_rows, got = _rows(ref), _rows(out)
     report = json.loads(Path(str(out) + ".report.json").read_text())
     summary = {"reference_rows": len(ref_rows), "resumed_rows": len(got), "identical": got == ref_rows,
-               "duplicates": len(got) - len(set(got)), "reference_wall_s": round(ref_wall, 1),
+               "duplicates": len(got) - len(set(got)), "reference_image_seconds": round(ref_wall, 1),
                "final_resume_wall_s": round(final_wall, 1), "kills": kills,
                "final_report": {k: report[k] for k in ("complete", "n_images", "n_images_done", "n_images_resumed",
                                                         "n_estimates")},

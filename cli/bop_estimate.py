@@ -32,9 +32,10 @@ def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, 
              refine_iterations, n_templates, cache_dir, mesh_units):
     """Estimate every target of DATASET_DIR and write a BOP19 CSV (scene_id,im_id,obj_id,score,R,t,time).
 
-    A per-object timing and failure report is written beside it (OUT.report.json, with "complete"). While
+    A per-object timing and failure report is written beside it (OUT.report.json, "complete": true). While
     running, finished images are kept in OUT.partial; OUT is written when every image is done, so an
-    interrupted run never replaces a complete file. After an interruption, run again with --resume.
+    interrupted run never replaces a complete file (its report is OUT.partial.report.json, "complete":
+    false). After an interruption, run again with --resume.
     """
     from refpose_cv.bop.run import BopRunOptions, RunInterrupted, run_bop_estimation
     from refpose_cv.estimator import PoseEstimator
@@ -52,7 +53,7 @@ def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, 
         r = exc.report
         again = " ".join(shlex.quote(a) for a in ["refpose", *sys.argv[1:]] + ([] if resume else ["--resume"]))
         click.echo(f"interrupted after {r.n_images_done} of {r.n_images} images; the finished ones are kept in "
-                   f"{exc.partial}. Resume with:\n  {again}", err=True)
+                   f"{exc.partial} (report: {exc.partial}.report.json). Resume with:\n  {again}", err=True)
         raise click.exceptions.Exit(143 if caught else 130) from None
     click.echo(f"{len(report.estimates)} estimates for {report.n_targets} targets in {report.n_images} images, "
                f"{len(report.failures)} failures -> {out_csv}"

@@ -219,16 +219,20 @@ def test_sigkill_then_resume_gives_the_uninterrupted_csv(dataset, tmp_path, cach
 def test_sigterm_keeps_the_complete_file_and_says_how_to_resume(dataset, tmp_path, cache):
     out = tmp_path / "res.csv"
     assert _estimate(dataset, out, cache).exit_code == 0
-    before = out.read_bytes()
+    before, report_before = out.read_bytes(), (tmp_path / "res.csv.report.json").read_bytes()
     proc = _spawn(dataset, out, cache)
     _wait_for_images(proc, Path(str(out) + ".partial.jsonl"), 1)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode not in (0, None) and proc.returncode > 0, err  # exited non-zero, not killed
     assert "--resume" in err
-    assert out.read_bytes() == before  # the interrupted run did not replace the complete file
-    report = json.loads((tmp_path / "res.csv.report.json").read_text())
+    assert out.read_bytes() == before  # the interrupted run did not replace the complete file, nor its report
+    assert (tmp_path / "res.csv.report.json").read_bytes() == report_before
+    report = json.loads((tmp_path / "res.csv.partial.report.json").read_text())
     assert report["complete"] is False and 1 <= report["n_images_done"] < 3
+    res = _estimate(dataset, out, cache, "--resume")  # resuming it finishes and cleans up
+    assert res.exit_code == 0 and not list(tmp_path.glob("res.csv.partial*"))
+    assert json.loads((tmp_path / "res.csv.report.json").read_text())["complete"] is True
 
 
 def test_resume_refuses_a_journal_of_other_settings(dataset, tmp_path, cache):
@@ -240,3 +244,106 @@ def test_resume_refuses_a_journal_of_other_settings(dataset, tmp_path, cache):
     res = CliRunner().invoke(cli, ["bop", "estimate", str(dataset), "--out", str(out), "--cache", cache,
                                    "--templates", "16", "--hypotheses", "1", "--iterations", "0", "--resume"])
     assert res.exit_code != 0 and "other settings" in res.output
+
+
+# -- the runner's API and the one matcher -----------------------------------------------------------------
+def test_tasks_and_records_pickle_for_other_schedulers(dataset):
+    """Tasks built from BOP targets travel to worker processes (one estimator per worker): they pickle."""
+    import functools
+    import pickle
+
+    from refpose_cv.bop.dataset import read_bop_dataset
+    from refpose_cv.bop.run import DetectionRecord, ImageTask, _targets_by_image, bop_image_tasks, estimate_image
+
+    ds = read_bop_dataset(dataset)
+    by_image = _targets_by_image(ds, None)
+    tasks = list(bop_image_tasks(ds, by_image, sorted(by_image)))
+    back = pickle.loads(pickle.dumps(tasks))
+    assert [t.key for t in back] == [(0, 0), (0, 1), (0, 2)]
+    np.testing.assert_array_equal(back[0].load_image(), tasks[0].load_image())
+    assert [d.bbox.tolist() for d in back[1].requests[0].load_detections()] == \
+        [d.bbox.tolist() for d in tasks[1].requests[0].load_detections()]
+
+    class Unused:  # never called: the image cannot be read
+        def estimate(self, *a, **k):
+            raise AssertionError("estimate must not be called without an image")
+
+    broken = ImageTask("x.png", np.eye(3), functools.partial(_raise_image_error, "x.png"), tasks[0].requests)
+    res = estimate_image(broken, Unused())
+    assert res.error and len(res.records) == 2 and not any(r.success for r in res.records)
+    assert all(isinstance(r, DetectionRecord) and "x.png" in r.reason and r.image_seconds >= 0 for r in res.records)
+    pickle.loads(pickle.dumps(res))
+
+
+def _raise_image_error(path):
+    from refpose_cv.errors import ImageError
+
+    raise ImageError(f"image: could not decode {path}")
+
+
+def _gt(gt_id, obj_id, R, t, visib):
+    from refpose_cv.bop.dataset import GtInstance
+
+    return GtInstance(gt_id, obj_id, np.asarray(R, float), np.asarray(t, float), visib)
+
+
+def test_per_instance_errors_matches_greedily_with_symmetries():
+    from types import SimpleNamespace
+
+    from refpose_cv.bop.evaluate import per_instance_errors
+    from refpose_cv.bop.symmetry import get_symmetry_transformations
+    from refpose_cv.geometry import rotation_angle_deg
+
+    # A box 100 x 60 x 20 mm, symmetric under 180 degrees about z.
+    pts = np.array([[x, y, z] for x in (-50, 50) for y in (-30, 30) for z in (-10, 10)], float)
+    flip = np.diag([-1.0, -1.0, 1.0])
+    syms = get_symmetry_transformations({"symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]})
+    a = _gt(0, 1, np.eye(3), [0, 0, 500], 0.9)
+    b = _gt(1, 1, np.eye(3), [80, 0, 600], None)  # no visib_fract: counts as fully visible, so first
+    other = _gt(2, 2, np.eye(3), [0, 0, 400], 1.0)
+    est = [SimpleNamespace(R=flip, t=np.array([1.0, 0, 500]), score=0.5),  # a, seen upside down
+           SimpleNamespace(R=np.eye(3), t=np.array([80.0, 2, 600]), score=0.9)]  # b
+    out = per_instance_errors([a, b, other], est, obj_id=1, diameter=120.0, pts=pts, syms=syms)
+    assert [m.gt.gt_id for m in out] == [1, 0]  # most visible first, the unknown one as fully visible
+    assert [m.estimate for m in out] == [1, 0]
+    assert out[1].re_deg < 1e-6 and abs(out[1].te_mm - 1.0) < 1e-9  # the symmetric twin is not an error
+    assert abs(out[0].mssd_rel - 2.0 / 120.0) < 1e-9
+    plain = per_instance_errors([a], est[:1], obj_id=1, diameter=120.0, pts=pts)  # without the symmetry
+    assert abs(plain[0].re_deg - rotation_angle_deg(np.eye(3), flip)) < 1e-9
+    # inst_count: one instance wanted, the best-scored estimate only; an instance without an estimate is inf.
+    one = per_instance_errors([a, b], est, obj_id=1, diameter=120.0, pts=pts, syms=syms, inst_count=1)
+    assert len(one) == 1 and one[0].gt.gt_id == 1 and one[0].estimate == 1
+    none = per_instance_errors([a], [], obj_id=1, diameter=120.0, pts=pts)
+    assert none[0].estimate == -1 and np.isinf(none[0].mssd_rel)
+
+
+def test_journal_ignores_torn_lines_and_unjournalled_rows(tmp_path):
+    from refpose_cv.bop._journal import Journal
+    from refpose_cv.bop.results import PoseEstimate
+    from refpose_cv.errors import InputError
+
+    def row(im, obj):
+        return PoseEstimate(0, im, obj, 0.5, np.eye(3), [1.0, 2.0, 300.0 + obj], 0.25)
+
+    keys = [(0, 0), (0, 1), (0, 2)]
+    out = tmp_path / "r.csv"
+    j = Journal(out, {"a": 1})
+    assert j.start(resume=False, keys=keys) == {}
+    j.add((0, 0), [row(0, 1), row(0, 2)], [], [{"total": 1.0}])
+    j.add((0, 1), [row(1, 1)], [{"scene_id": 0, "im_id": 1, "obj_id": 2, "reason": "no detection"}], [])
+    j.close()
+    partial, log = Path(str(out) + ".partial"), Path(str(out) + ".partial.jsonl")
+    with open(partial, "a") as fh:  # image 2: its rows written, then killed before its journal line ...
+        fh.write("0,2,1,0.5,1 0 0 0 1 0 0 0 1,1 2 3,0.1\n0,2,2,0.5,1 0 0")  # ... in the middle of a row
+    with open(log, "a") as fh:
+        fh.write('{"key": [0, 2], "n_ro')
+    with pytest.raises(InputError, match="other settings"):
+        Journal(out, {"a": 2}).start(resume=True, keys=keys)
+    j2 = Journal(out, {"a": 1})
+    done = j2.start(resume=True, keys=keys)
+    j2.close()
+    assert sorted(done) == [(0, 0), (0, 1)]
+    assert [e.obj_id for e in done[(0, 0)][0]] == [1, 2] and done[(0, 1)][1][0]["reason"] == "no detection"
+    lines = partial.read_text().splitlines()
+    assert len(lines) == 4 and not any(ln.startswith("0,2,") for ln in lines)  # header + 3 rows, no duplicates
+    assert len(log.read_text().splitlines()) == 3  # settings + 2 images

@@ -9,8 +9,9 @@ Beside the results file ``OUT`` a running :func:`~refpose_cv.bop.run.run_bop_est
 A line reaches ``OUT.partial.jsonl`` only after the image's rows are in ``OUT.partial``, so an image is finished
 exactly when its journal line is there and the CSV holds as many of its rows; a process killed in the middle of
 a write leaves a torn last line, which is ignored (that image is estimated again). Data is flushed to the
-operating system, which keeps it when the process is killed (not on a power cut). ``OUT`` itself is written
-only when the run completes, and then the journal is removed.
+operating system, which keeps it when the process is killed (not on a power cut). An interrupted run (SIGINT,
+SIGTERM) also leaves ``OUT.partial.report.json``. ``OUT`` and ``OUT.report.json`` are written only when the run
+completes, and then the journal is removed: they always describe a finished run.
 """
 
 from __future__ import annotations
@@ -34,12 +35,13 @@ def jsonable(value):
 
 
 def report_path(out_csv) -> Path:
+    """``OUT.report.json``: the report of the run that wrote ``OUT``."""
     return Path(str(out_csv) + ".report.json")
 
 
-def write_report(out_csv, data: Mapping) -> Path:
-    """Write ``OUT.report.json`` atomically."""
-    return write_json_atomic(report_path(out_csv), jsonable(dict(data)))
+def write_json(path, data: Mapping) -> Path:
+    """Write ``data`` atomically as JSON."""
+    return write_json_atomic(path, jsonable(dict(data)))
 
 
 def _read_rows(path: Path) -> dict:
@@ -82,6 +84,7 @@ class Journal:
         self.final = Path(out_csv)
         self.partial = Path(str(out_csv) + ".partial")
         self.log_path = Path(str(out_csv) + ".partial.jsonl")
+        self.report = Path(str(out_csv) + ".partial.report.json")
         self.settings = jsonable(dict(settings))
         self._csv = self._log = None
 
@@ -114,6 +117,7 @@ class Journal:
     def start(self, *, resume: bool, keys: Sequence) -> dict:
         """Open the journal (rewritten with what is kept) and return the finished images, by key."""
         done = self._resumed(keys) if resume else {}
+        self.report.unlink(missing_ok=True)  # an interrupted run's report is stale once a new run starts
         if not resume and self.partial.exists():
             log.warning("%s: a journal of an interrupted run is there; starting over (use resume to continue it)",
                         self.partial)
@@ -139,6 +143,11 @@ class Journal:
         self._log.write(self._entry(key, rows, failures, timings) + "\n")
         self._log.flush()
 
+    def write_report(self, data: Mapping) -> Path:
+        """The report of an interrupted run, ``OUT.partial.report.json`` (``OUT.report.json`` stays the complete
+        run's)."""
+        return write_json(self.report, data)
+
     def close(self) -> None:
         for fh in (self._csv, self._log):
             if fh is not None:
@@ -148,7 +157,7 @@ class Journal:
     def remove(self) -> None:
         """Delete the journal (after the final results file was written)."""
         self.close()
-        for p in (self.partial, self.log_path):
+        for p in (self.partial, self.log_path, self.report):
             try:
                 os.unlink(p)
             except FileNotFoundError:

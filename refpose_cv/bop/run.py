@@ -379,8 +379,10 @@ def run_bop_estimation(dataset_dir, out_csv, *, estimator_factory: Callable,
     """Estimate every target of a BOP split and write ``out_csv`` (BOP19) with ``OUT.report.json`` beside it.
 
     While running, each finished image is appended to ``OUT.partial`` (its rows) and ``OUT.partial.jsonl`` (its
-    failures and timings), flushed to disk; ``out_csv`` is written (atomically) only when every image is done,
-    so an interrupted run never replaces a complete file, and ``options.resume`` continues from the journal.
+    failures and timings), flushed to the operating system; ``out_csv`` and its report (``complete: true``) are
+    written (atomically) only when every image is done, so an interrupted run never replaces a complete file.
+    An interrupted run's report is ``OUT.partial.report.json`` (``complete: false``); ``options.resume``
+    continues from the journal.
 
     Parameters
     ----------
@@ -391,8 +393,8 @@ def run_bop_estimation(dataset_dir, out_csv, *, estimator_factory: Callable,
 
     Returns
     -------
-    BopRunReport (``complete`` True). A KeyboardInterrupt (SIGINT) becomes :class:`RunInterrupted`, after the
-    report file was written with ``complete: false``.
+    BopRunReport (``complete`` True). A KeyboardInterrupt (SIGINT) becomes :class:`RunInterrupted`, after
+    ``OUT.partial.report.json`` was written.
     """
     out_csv = Path(out_csv)
     out_csv.parent.mkdir(parents=True, exist_ok=True)
@@ -413,14 +415,14 @@ def run_bop_estimation(dataset_dir, out_csv, *, estimator_factory: Callable,
                 report.n_images_done += 1
     except KeyboardInterrupt as exc:
         _collect(report, done, keys)
-        _journal.write_report(out_csv, report.to_dict(dict(options.report_extra, partial=str(journal.partial))))
+        journal.write_report(report.to_dict(dict(options.report_extra, partial=str(journal.partial))))
         raise RunInterrupted(report, journal.partial) from exc
     finally:
         journal.close()
     _collect(report, done, keys)
     report.complete = True
     write_bop_results(out_csv, report.estimates)
-    _journal.write_report(out_csv, report.to_dict(options.report_extra))
+    _journal.write_json(_journal.report_path(out_csv), report.to_dict(options.report_extra))
     journal.remove()
     return report
 
