@@ -5,7 +5,8 @@
 1. An uninterrupted run writes ``OUT_DIR/reference.csv`` (kept when there; its per-image times set the range
    of the kill times).
 2. ``OUT_DIR/resumed.csv`` is started, then killed with SIGKILL after a random delay, ``--kills`` times, each
-   restart with ``--resume``; a run that finishes before its kill is started again with a new delay.
+   restart with ``--resume``; when a run finishes before its kill, the whole sequence starts again from nothing
+   (so the result always comes from exactly ``--kills`` interruptions and one last resume).
 3. A last ``--resume`` run completes it.
 4. The two CSVs are compared: the same rows in the same order (scene, image, object, score, R, t; not the time
    column), each (scene, image, object, pose) once. Prints a JSON summary; exit status 1 on any difference.
@@ -94,14 +95,17 @@ def main(argv=None) -> int:
     ref_wall = sum({r[:2]: float(line.split(",")[6]) for r, line in
                     zip(_rows(ref), ref.read_text().splitlines()[1:])}.values())  # seconds of estimation
     rng = np.random.default_rng(a.seed)
-    kills, attempts = [], 0
+    kills, attempts, finished_first = [], 0, 0
     while len(kills) < a.kills and attempts < 4 * a.kills:
         attempts += 1
         left = ref_wall * (1.0 - _journalled(out) / max(1, n_images))
         delay = float(rng.uniform(a.min_delay, a.min_delay + a.reach * left))
         k = _kill_after(_command(a.dataset, out, cache, options, resume=bool(kills) or attempts > 1), delay, out)
-        if k is None:
-            out.unlink(missing_ok=True)  # finished before the kill: start that interruption again
+        if k is None:  # finished before its kill: start the interrupted run again from nothing
+            finished_first += 1
+            for p in out_dir.glob(out.name + "*"):
+                p.unlink()
+            kills = []
             continue
         kills.append(k)
     final_wall = _run(_command(a.dataset, out, cache, options, True))
@@ -110,6 +114,7 @@ def main(argv=None) -> int:
     summary = {"reference_rows": len(ref_rows), "resumed_rows": len(got), "identical": got == ref_rows,
                "duplicates": len(got) - len(set(got)), "reference_image_seconds": round(ref_wall, 1),
                "final_resume_wall_s": round(final_wall, 1), "kills": kills,
+               "runs_that_finished_before_their_kill": finished_first,
                "final_report": {k: report[k] for k in ("complete", "n_images", "n_images_done", "n_images_resumed",
                                                         "n_estimates")},
                "failures_reference": len(json.loads(Path(str(ref) + ".report.json").read_text())["failures"]),

@@ -347,3 +347,10 @@ def test_journal_ignores_torn_lines_and_unjournalled_rows(tmp_path):
     lines = partial.read_text().splitlines()
     assert len(lines) == 4 and not any(ln.startswith("0,2,") for ln in lines)  # header + 3 rows, no duplicates
     assert len(log.read_text().splitlines()) == 3  # settings + 2 images
+
+
+def test_rle_of_a_huge_size_is_rejected_before_allocating():
+    with pytest.raises(DatasetError, match="sum to 10"):
+        rle_to_mask({"size": [10**6, 10**6], "counts": [4, 6]})
+    with pytest.raises(DatasetError, match="non-negative"):
+        rle_to_mask({"size": [2, 2], "counts": [5, -1]})

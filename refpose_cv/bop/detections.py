@@ -58,10 +58,10 @@ def _decode_coco_string(s: str) -> list:
     return counts
 
 
-def _check_counts(counts, h: int, w: int) -> list:
+def _check_counts(counts) -> list:
     """Run lengths as non-negative ints (integral floats accepted), or DatasetError."""
-    if h < 0 or w < 0 or not isinstance(counts, (list, tuple)):
-        raise DatasetError(f"segmentation: expected size [h, w] >= 0 and a list of run lengths, got {counts!r:.60}")
+    if not isinstance(counts, (list, tuple)):
+        raise DatasetError(f"segmentation: expected a list of run lengths or an RLE string, got {counts!r:.60}")
     out = []
     for c in counts:
         if isinstance(c, bool) or not isinstance(c, (int, float)) or not float(c).is_integer() or c < 0:
@@ -79,7 +79,9 @@ def rle_to_mask(rle: dict) -> np.ndarray:
         raise DatasetError(f"segmentation: expected an RLE dict with 'size' and 'counts', got {rle!r:.80}") from exc
     if isinstance(counts, (bytes, str)):
         counts = _decode_coco_string(counts.decode("latin-1") if isinstance(counts, bytes) else counts)
-    counts = _check_counts(counts, h, w)
+    counts = _check_counts(counts)
+    if h < 0 or w < 0 or sum(counts) != h * w:  # checked before allocating h * w
+        raise DatasetError(f"segmentation: RLE counts sum to {sum(counts)}, expected {h * w} for size {h}x{w}")
     flat = np.zeros(h * w, dtype=bool)
     pos, val = 0, False
     for c in counts:
@@ -87,8 +89,6 @@ def rle_to_mask(rle: dict) -> np.ndarray:
             flat[pos : pos + c] = True
         pos += c
         val = not val
-    if pos != h * w:
-        raise DatasetError(f"segmentation: RLE counts sum to {pos}, expected {h * w} for size {h}x{w}")
     return flat.reshape(w, h).T
 
 
@@ -115,7 +115,7 @@ def _detection(e) -> Detection2D:
         raise DatasetError(f"non-finite bbox or score ({bbox.tolist()}, {score})")
     seg = e.get("segmentation")
     if isinstance(seg, dict) and isinstance(seg.get("counts"), (list, tuple)):
-        _check_counts(seg["counts"], 0, 0)  # list counts are checked now; strings when decoded
+        _check_counts(seg["counts"])  # list counts are checked now; strings when decoded
     return Detection2D(obj_id, bbox, score, None, seg)
 
 
