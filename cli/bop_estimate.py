@@ -11,18 +11,20 @@ from pathlib import Path
 
 import click
 
-from .options import estimator_options, fail_on_input_error, make_config
+from .options import (
+    estimator_options, fail_on_input_error, make_config, max_images_option, output_file_option, split_option,
+    targets_option,
+)
 
 
 @click.command("estimate")
 @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
-@click.option("--split", default="test", show_default=True, help="Split folder (test, val, ...).")
+@split_option()
 @click.option("--detections", default="gt", show_default=True,
               help="'gt' (ground-truth boxes and visible masks) or a CNOS / BOP default-detections JSON file.")
-@click.option("--out", "out_csv", type=click.Path(dir_okay=False), required=True, help="Results CSV (BOP19).")
-@click.option("--targets", "targets_file", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Targets file (default: DATASET/test_targets_bop19.json, else every GT instance).")
-@click.option("--max-images", type=click.IntRange(1), default=None, help="Stop after this many images.")
+@output_file_option("--out", "out_csv", required=True, help="Results CSV (BOP19).")
+@targets_option(help="Targets file (default: DATASET_DIR/test_targets_bop19.json, else every GT instance).")
+@max_images_option(help="Stop after this many images.")
 @click.option("--resume", is_flag=True,
               help="Continue an interrupted run from OUT.partial (or keep the images already in OUT) instead of "
                    "starting over; the other options must be the same.")

@@ -2,21 +2,19 @@
 
 from __future__ import annotations
 
-import functools
 import logging
 from pathlib import Path
 
 import click
 
-from .options import estimator_options, fail_on_input_error, make_config
+from .options import estimator_options, fail_on_input_error, make_config, output_dir_option
 
 log = logging.getLogger("refpose.estimate")
 
 
 @click.command("estimate")
 @click.argument("folder", type=click.Path(exists=True, file_okay=False))
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="refpose_out", show_default=True,
-              help="Output folder: poses.json and overlays/.")
+@output_dir_option(default="refpose_out", show_default=True, help="Output folder: poses.json and overlays/.")
 @click.option("--meshes", "meshes_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Mesh folder (default: FOLDER/meshes).")
 @click.option("--no-overlay", is_flag=True, help="Do not write overlay pictures.")
@@ -49,7 +47,7 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
         for res in iter_images(_tasks(jobs), est, keep_image=not no_overlay, progress=len(jobs) >= 2,
                                total=len(jobs)):
             path = res.key
-            rec = {"image": str(path), "K": res.K.tolist(), "objects": []}
+            rec = {"image": str(path), "K": None if res.K is None else res.K.tolist(), "objects": []}
             if res.error:
                 log.error("%s: %s", path, res.error)
                 rec["error"] = res.error
@@ -91,9 +89,9 @@ def _tasks(jobs) -> list:
     """The runner's tasks for the images of a folder: one request per detection, box only, keyed by the path."""
     from refpose_cv.bop.detections import Detection2D
     from refpose_cv.bop.run import ImageTask, ObjectRequest, fixed_detections
-    from refpose_cv.inputs import read_image
 
-    return [ImageTask(job.image_path, job.K, functools.partial(read_image, job.image_path),
+    # job.load_image raises the job's own error (no K for it, the image not there): the image's failure.
+    return [ImageTask(job.image_path, job.K, job.load_image,
                       tuple(ObjectRequest(d.label, fixed_detections([Detection2D(d.label, d.bbox, d.score)]))
                             for d in job.detections))
             for job in jobs]

@@ -23,6 +23,7 @@ is *not* the BOP19 score (the result says so in ``notes``).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from dataclasses import dataclass, field
 from typing import Mapping, Optional, Sequence
@@ -500,6 +501,19 @@ def _depth_coverage(dataset: BopDataset, org: dict) -> tuple:
     return with_depth, total, scenes
 
 
+def _known_scenes_only(dataset: BopDataset, estimates: Sequence[PoseEstimate], notes: list) -> list:
+    """The estimates of the dataset's scenes; rows of other scenes are dropped (from the timing too), with a warning."""
+    known = set(dataset.scene_ids)
+    kept = [e for e in estimates if e.scene_id in known]
+    if len(kept) < len(estimates):
+        unknown = sorted({e.scene_id for e in estimates} - known)
+        note = (f"{len(estimates) - len(kept)} estimates of scenes {unknown[:10]} that are not in "
+                f"{dataset.split_dir} were ignored (left out of the mean time too)")
+        log.warning("%s", note)
+        notes.append(note)
+    return kept
+
+
 def _recall(tp: np.ndarray, n: int) -> np.ndarray:
     return tp / float(n) if n > 0 else np.zeros(tp.shape)
 
@@ -522,7 +536,9 @@ def evaluate_bop19(
         From :func:`refpose_cv.bop.read_bop_dataset`; its split folders need ``scene_gt.json`` and
         ``scene_gt_info.json``, and ``depth/`` for VSD.
     estimates : sequence of PoseEstimate
-        E.g. from :func:`refpose_cv.bop.read_bop_results`; estimates of non-target images are ignored.
+        E.g. from :func:`refpose_cv.bop.read_bop_results`; estimates of non-target images are ignored, and
+        those of scenes that are not in the split are dropped with a warning (and a note in the scores),
+        from the mean time too.
     targets : sequence of BopTarget, optional
         Default: the dataset's ``test_targets_bop19.json``.
     config : Bop19Config
@@ -542,27 +558,34 @@ def evaluate_bop19(
     if targets is None:
         targets = dataset.load_targets()
     org = _group_targets(targets)
+    notes = []
+    estimates = _known_scenes_only(dataset, estimates, notes)
     ests_by = _group_estimates(estimates)
     image_times(estimates)  # rows of one image must agree on the time, as the toolkit demands
     with_depth, n_images, scenes = _depth_coverage(dataset, org)
-    use_vsd, notes = _vsd_choice(with_vsd, with_depth, n_images)
+    use_vsd, vsd_notes = _vsd_choice(with_vsd, with_depth, n_images)
+    notes.extend(vsd_notes)
     cfg = config
     tally = _Tally((len(cfg.vsd_taus), len(cfg.vsd_thetas)), len(cfg.mssd_thresholds), len(cfg.mspd_thresholds))
-    own_renderer = None
-    if use_vsd and renderer is None:
-        from ..render import Renderer
-
-        renderer = own_renderer = Renderer()
-    try:
-        ev = _Evaluator(dataset, cfg, renderer, use_vsd)
+    with _renderer_for(use_vsd, renderer) as r:
+        ev = _Evaluator(dataset, cfg, r, use_vsd)
         n_estimates = _evaluate_images(ev, org, scenes, ests_by, tally, n_images=n_images, progress=progress)
-    finally:
-        if own_renderer is not None:
-            own_renderer.close()
     if n_estimates < len(estimates):
         log.info("%d of %d estimates were not evaluated (not a target, or beyond a target's inst_count "
                  "best-scored estimates)", len(estimates) - n_estimates, len(estimates))
-    return _scores(tally, use_vsd, estimates, n_images, n_estimates, notes)
+    return _scores(tally, use_vsd, estimates, n_images, n_estimates, tuple(notes))
+
+
+@contextlib.contextmanager
+def _renderer_for(use_vsd: bool, renderer):
+    """``renderer``, or one made (and closed) here when VSD needs one and none was given."""
+    if not use_vsd or renderer is not None:
+        yield renderer
+        return
+    from ..render import Renderer
+
+    with Renderer() as own:
+        yield own
 
 
 def _vsd_choice(with_vsd: Optional[bool], with_depth: int, n_images: int) -> tuple:
