@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import cv2
@@ -237,8 +238,9 @@ def test_dataset_errors_name_the_file(tmp_path):
     gt = json.loads(gt_path.read_text())
     del gt["0"][0]["cam_t_m2c"]
     gt_path.write_text(json.dumps(gt))
-    with pytest.raises(DatasetError, match="scene_gt.json image 0 instance 0: missing field 'cam_t_m2c'"):
-        read_bop_dataset(root).load_scene(2)
+    scene = read_bop_dataset(root).load_scene(2)  # a broken record fails its own image, named with the reason
+    assert 0 not in scene.images and set(scene.image_errors) == {0}
+    assert re.search(r"scene_gt.json image 0 instance 0: missing field 'cam_t_m2c'", scene.image_errors[0])
     root = _mini_dataset(tmp_path / "h")
     (root / "test" / "000002" / "scene_camera.json").write_text("{not json")
     with pytest.raises(DatasetError, match="scene_camera.json"):
