@@ -214,6 +214,10 @@ def test_sigkill_then_resume_gives_the_uninterrupted_csv(dataset, tmp_path, cach
     report = json.loads((tmp_path / "res.csv.report.json").read_text())
     assert report["complete"] is True and report["n_images_resumed"] >= 1 and report["n_images_done"] == 3
     assert not Path(str(out) + ".partial").exists() and not Path(str(out) + ".partial.jsonl").exists()
+    res = _estimate(dataset, out, cache, "--resume")  # resuming a complete CSV keeps its images: nothing to do
+    assert res.exit_code == 0, res.output
+    report = json.loads((tmp_path / "res.csv.report.json").read_text())
+    assert report["n_images_resumed"] == 3 and report["complete"] is True and _rows(out) == _rows(ref)
 
 
 def test_sigterm_keeps_the_complete_file_and_says_how_to_resume(dataset, tmp_path, cache):

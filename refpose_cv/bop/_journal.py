@@ -47,7 +47,7 @@ def write_json(path, data: Mapping) -> Path:
 def _read_rows(path: Path) -> dict:
     """Rows of a partial CSV grouped by (scene_id, im_id), file order kept; unreadable lines are skipped."""
     out: dict = {}
-    with open(path, "r", encoding="utf-8") as fh:
+    with open(path, "r", encoding="utf-8", errors="replace") as fh:
         for n, line in enumerate(fh, start=1):
             line = line.strip()
             if not line or line.replace(" ", "") == RESULTS_HEADER:
@@ -64,7 +64,7 @@ def _read_rows(path: Path) -> dict:
 def _read_log(path: Path) -> tuple:
     """(settings, {key: (n_rows, failures, timings)}) of a journal; reading stops at a torn line."""
     settings, entries = None, {}
-    with open(path, "r", encoding="utf-8") as fh:
+    with open(path, "r", encoding="utf-8", errors="replace") as fh:
         for line in fh:
             try:
                 item = json.loads(line)
