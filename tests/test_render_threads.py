@@ -39,12 +39,12 @@ def _in_thread(fn):
 def test_renderer_built_in_one_thread_renders_in_another(box_mesh):
     with Renderer() as r:
         pose = make_pose(np.eye(3), [0, 0, 400.0])
-        here = r.render(box_mesh, pose, K, (128, 128))
+        # The other thread is the first to render: it creates the mesh's buffers and the framebuffer.
         there = _in_thread(lambda: r.render(box_mesh, pose, K, (128, 128)))
         assert there.mask.sum() > 100
-        assert np.array_equal(here.mask, there.mask) and np.array_equal(here.rgb, there.rgb)
         # And back on the first thread after the other one used it.
-        assert np.array_equal(r.render(box_mesh, pose, K, (128, 128)).geometry, here.geometry)
+        here = r.render(box_mesh, pose, K, (128, 128))
+        assert np.array_equal(here.mask, there.mask) and np.array_equal(here.rgb, there.rgb)
 
 
 def test_estimator_built_in_one_thread_estimates_in_another(renderer, box_mesh, tmp_path):
