@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from .errors import ClosedError, InputError, InputTypeError
+from .decimate import for_rendering
 from .mesh import UNIT_SCALE_TO_MM, Mesh, check_mesh_path, load_mesh
 
 __all__ = ["ObjectCatalog", "CatalogEstimator", "bop_model_paths"]
@@ -86,6 +87,7 @@ class ObjectCatalog:
         if m is None:
             src = self._sources[key]
             m = src if isinstance(src, Mesh) else load_mesh(src, units=self._units, argname=f"mesh of obj_id {key}")
+            m = for_rendering(m)  # dense scans: a clustered copy, far below a pixel at template scale
             self._loaded[key] = m
         return m
 
