@@ -33,7 +33,7 @@ from typing import Iterator, Mapping, Optional, Sequence
 import numpy as np
 
 from ..geometry import make_pose
-from ..errors import DatasetError
+from ..errors import DatasetError, ImageError
 from .symmetry import ContinuousSymmetry
 
 log = logging.getLogger(__name__)
@@ -203,10 +203,13 @@ class BopImage:
         """Visible mask of GT instance ``gt_id``, bool (H, W)."""
         import cv2
 
+        from ..imagefile import read_image_file
+
         path = self.mask_visib_path(gt_id)
-        m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if m is None:
-            raise DatasetError(f"missing or unreadable mask file {path}")
+        try:
+            m = read_image_file(path, name=f"mask_visib of GT instance {gt_id}", flags=cv2.IMREAD_UNCHANGED)
+        except ImageError as exc:
+            raise DatasetError(f"missing, unreadable or damaged mask file {path}: {exc}") from exc
         return m > 0
 
 
