@@ -24,6 +24,7 @@ def _register() -> None:
         ("templates", "templates"),
         ("synth", "synth"),
         ("bop", "bop"),
+        ("track", "track"),
         ("bench", "bench"),
         ("train", "train"),
     ]:

@@ -44,9 +44,13 @@ def _check_range(ctx, param, value):
 @click.option("--split", default="test", show_default=True, help="Split folder (test, val, train_pbr, ...).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Same seed, identical files.")
 @click.option("--overwrite", is_flag=True, help="Replace a dataset already in OUT_DIR.")
+@click.option("--sequence", is_flag=True,
+              help="Write ONE test scene of --images frames in smooth camera and object motion, with motion blur "
+                   "(every object in every frame; one K of the mean focal length; --scenes, --objects-per-image, "
+                   "--distractors, --fixed-camera and --split do not apply).")
 @fail_on_input_error
 def synth(out_dir, meshes, mesh_units, diameter_range, procedural, pybullet, pybullet_subset, images, scenes,
-          objects_per_image, distractors, width, height, focal_range, fixed_camera, split, seed, overwrite):
+          objects_per_image, distractors, width, height, focal_range, fixed_camera, split, seed, overwrite, sequence):
     """Generate a synthetic BOP dataset in OUT_DIR: camera.json, models/, SPLIT/SCENE/{rgb,depth,mask,mask_visib}."""
     import numpy as np
     from tqdm import tqdm
@@ -82,10 +86,19 @@ def synth(out_dir, meshes, mesh_units, diameter_range, procedural, pybullet, pyb
     if procedural:
         objects += procedural_objects(procedural, proc_rng, diameter_range=diameter_range or (60.0, 250.0))
 
+    if sequence:
+        from refpose_cv.synth.sequence import SequenceConfig, generate_sequence
+
+        seq = SequenceConfig(n_images=images, width=width, height=height, focal=0.5 * (lo + hi))
+        scenes = 1
     with tqdm(total=scenes * images, unit="img", desc="synth", leave=False) as bar:
         try:
-            summary = generate_dataset(out_dir, objects, config, gen_rng, overwrite=overwrite,
-                                       on_image=lambda done, total: bar.update(1))
+            if sequence:
+                summary = generate_sequence(out_dir, objects, seq, gen_rng, overwrite=overwrite,
+                                            on_image=lambda done, total: bar.update(1))
+            else:
+                summary = generate_dataset(out_dir, objects, config, gen_rng, overwrite=overwrite,
+                                           on_image=lambda done, total: bar.update(1))
         except DatasetError as exc:
             raise click.BadParameter(f"{exc} (pass --overwrite to replace it)", param_hint="OUT_DIR") from exc
     click.echo(

@@ -1,0 +1,319 @@
+"""Tracking one object through an image sequence: :class:`PoseTracker`.
+
+The first frame comes from a full estimate (:class:`~refpose_cv.PoseEstimator`, from a box or a mask).
+Every later frame starts from a constant-velocity prediction on SE(3),
+
+    cam_from_obj_pred(t) = cam_from_obj(t-1) @ inv(cam_from_obj(t-2)) @ cam_from_obj(t-1),
+
+i.e. the last frame-to-frame motion ``cam(t-1)_from_cam(t-2)``, expressed in the camera, applied once
+more; it is then refined by a few cheap render-and-compare iterations (small crop, fast DIS flow,
+silhouette correspondences). When the render-and-compare score falls below ``lost_score`` the track is
+lost: a full estimate around the last projected box re-detects the object. Each frame says which of
+these happened (:attr:`TrackFrame.status`).
+
+Frames and units follow :mod:`refpose_cv.geometry`: ``cam_from_obj``, mm, OpenCV camera.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, fields, replace
+from typing import Iterable, Iterator, Literal, Optional
+
+import cv2
+import numpy as np
+
+from .config import EstimatorConfig
+from .errors import InputError, InputTypeError
+from .estimator import PoseEstimator, PoseResult, validate_image
+from .flow import FlowEstimator
+from .geometry import rvec_tvec_from_pose, validate_K
+from .mesh import Mesh
+from .refine import RefineState, projected_bbox, refine_classical
+
+__all__ = ["TrackerConfig", "TrackFrame", "PoseTracker", "predict_constant_velocity"]
+
+log = logging.getLogger(__name__)
+
+Status = Literal["init", "tracked", "redetected", "lost"]
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Parameters of :class:`PoseTracker` (the first frame and re-detections use the estimator's own config)."""
+
+    refine_iterations: int = 2
+    """[M] render-and-compare iterations per frame (the estimator uses 5 from a coarse pose; a frame's
+    prediction is already close)."""
+    crop_size: int = 128
+    """Side of the refinement crop, pixels (the estimator: 256)."""
+    refine_enlarge: float = 1.25
+    """Crop side / projected box side."""
+    flow_preset: Literal["ultrafast", "fast", "medium"] = "ultrafast"
+    """DIS preset of the per-frame refinement."""
+    fb_threshold_px: float = 2.0
+    """Forward-backward consistency threshold of the flow, crop pixels."""
+    pnp_reproj_px: float = 2.0
+    """RANSAC inlier threshold of PnP, crop pixels."""
+    max_points: int = 600
+    """Flow correspondences sampled for each PnP."""
+    contour_weight: float = 1.0
+    """Silhouette-to-edge correspondences as a multiple of the flow ones (0 disables)."""
+    converge_deg: float = 0.1
+    """An iteration whose rotation update is below this (and translation below converge_rel) ends the frame."""
+    converge_rel: float = 0.001
+    """Translation update relative to the distance below which the frame's refinement stops."""
+    lost_score: float = 0.35
+    """Render-and-compare score (0..1) below which the track counts as lost."""
+    redetect: bool = True
+    """Re-detect (a full estimate around the last projected box) when the track is lost."""
+    velocity: float = 1.0
+    """Share of the last frame-to-frame motion predicted for the next frame (0: no prediction, 1: constant velocity)."""
+    seed: int = 0
+    """Seed of RANSAC and point sampling (repeatable tracks)."""
+
+    def __post_init__(self):
+        if int(self.refine_iterations) < 1 or int(self.crop_size) < 32 or int(self.max_points) < 6:
+            raise InputError("refine_iterations >= 1, crop_size >= 32 and max_points >= 6 expected, got "
+                             f"{self.refine_iterations!r}, {self.crop_size!r}, {self.max_points!r}")
+        if self.flow_preset not in ("ultrafast", "fast", "medium"):
+            raise InputError(f"flow_preset: expected ultrafast|fast|medium, got {self.flow_preset!r}")
+        if not 0.0 <= float(self.lost_score) <= 1.0:
+            raise InputError(f"lost_score: expected a score in [0, 1], got {self.lost_score!r}")
+        if not 0.0 <= float(self.velocity) <= 1.5:
+            raise InputError(f"velocity: expected 0..1.5, got {self.velocity!r}")
+        if self.refine_enlarge < 1.0 or self.contour_weight < 0:
+            raise InputError("refine_enlarge >= 1 and contour_weight >= 0 expected")
+
+    def with_(self, **changes) -> "TrackerConfig":
+        """A copy with some fields changed (unknown names raise)."""
+        unknown = set(changes) - {f.name for f in fields(self)}
+        if unknown:
+            raise InputError(f"unknown tracker configuration fields: {sorted(unknown)}")
+        return replace(self, **changes)
+
+
+@dataclass
+class TrackFrame:
+    """The tracker's answer for one frame.
+
+    index : frame number (0 = the first frame given to :meth:`PoseTracker.start`).
+    status : "init" (first frame, full estimate), "tracked" (refined from the prediction), "redetected"
+        (the track was lost and a full estimate found the object again) or "lost" (nothing scored above
+        ``lost_score``; the pose is the best attempt and the motion model is reset).
+    result : PoseResult (R, t mm, score, timings); ``success`` is False only when no pose at all exists.
+    seconds : wall time of this frame, s.
+    """
+
+    index: int
+    status: Status
+    result: PoseResult
+    seconds: float
+
+    @property
+    def cam_from_obj(self) -> Optional[np.ndarray]:
+        """(4, 4) float64 mm or None."""
+        return self.result.cam_from_obj
+
+    def to_dict(self) -> dict:
+        """JSON-ready record: frame, status, seconds and the pose fields of :meth:`PoseResult.to_dict`."""
+        return dict(frame=self.index, status=self.status, seconds=round(self.seconds, 5), **self.result.to_dict())
+
+
+def predict_constant_velocity(last: np.ndarray, prev: Optional[np.ndarray], *, share: float = 1.0) -> np.ndarray:
+    """Constant-velocity prediction on SE(3): ``last @ inv(prev) @ last`` (``share`` = 1).
+
+    Parameters
+    ----------
+    last, prev : (4, 4) float64 mm, ``cam_from_obj`` at t-1 and t-2 (``prev`` None: no motion known).
+    share : fraction of the motion ``cam(t-1)_from_cam(t-2) = last @ inv(prev)`` applied (its rotation
+        angle and translation scaled).
+
+    Returns
+    -------
+    (4, 4) float64 mm, the predicted ``cam_from_obj`` at t.
+    """
+    if prev is None or share == 0.0:
+        return last.copy()
+    motion = last @ np.linalg.inv(prev)  # cam(t-1)_from_cam(t-2): the last step, in the camera frame
+    if share != 1.0:
+        rvec, _ = cv2.Rodrigues(motion[:3, :3])
+        R, _ = cv2.Rodrigues(rvec * share)
+        motion = np.eye(4)
+        motion[:3, :3] = R
+        motion[:3, 3] = share * (last @ np.linalg.inv(prev))[:3, 3]
+    return motion @ last
+
+
+def _result(pose: np.ndarray, score: float, timings: dict, obj_id) -> PoseResult:
+    rvec, tvec = rvec_tvec_from_pose(pose)
+    return PoseResult(True, "", pose[:3, :3].copy(), pose[:3, 3].copy(), rvec, tvec, pose.copy(), float(score),
+                      timings, obj_id)
+
+
+class PoseTracker:
+    """Track one object of known mesh through frames of one camera.
+
+    Parameters
+    ----------
+    source : a :class:`~refpose_cv.PoseEstimator` (shared, not closed by the tracker), or a Mesh / mesh
+        path (an estimator is made with ``estimator_config`` and ``cache_dir``, and closed by :meth:`close`).
+    config : TrackerConfig.
+    obj_id : which of the estimator's objects (needed when it holds several).
+    estimator_config, cache_dir, mesh_units : used only when ``source`` is a mesh.
+
+    Use::
+
+        with PoseTracker("obj.ply") as tracker:
+            frame = tracker.start(images[0], K, bbox=[x, y, w, h])
+            for image in images[1:]:
+                frame = tracker.step(image, K)
+    """
+
+    def __init__(self, source, *, config: TrackerConfig = TrackerConfig(), obj_id=None,
+                 estimator_config: EstimatorConfig = EstimatorConfig(), cache_dir=None, mesh_units: str = "mm"):
+        if not isinstance(config, TrackerConfig):
+            raise InputTypeError(f"config: expected TrackerConfig, got {type(config).__name__}")
+        self.config = config
+        self._own = not isinstance(source, PoseEstimator)
+        self.estimator = (PoseEstimator(source, config=estimator_config, cache_dir=cache_dir, mesh_units=mesh_units)
+                          if self._own else source)
+        self.obj_id = self.estimator._resolve_id(obj_id)
+        self.mesh: Mesh = self.estimator.mesh(self.obj_id)
+        self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
+        self._rng = np.random.default_rng(config.seed)
+        self._last: Optional[np.ndarray] = None
+        self._prev: Optional[np.ndarray] = None
+        self._index = -1
+
+    # -- lifetime --------------------------------------------------------------------------
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        """Close the estimator when the tracker made it. Safe to call twice."""
+        if self._own and self.estimator is not None:
+            self.estimator.close()
+        self.estimator = None
+
+    # -- tracking --------------------------------------------------------------------------
+    def _refine(self, image: np.ndarray, K: np.ndarray, start: np.ndarray) -> RefineState:
+        """The one call of the refiner: a few cheap iterations from ``start``, with the agreement at the end."""
+        c = self.config
+        return refine_classical(image, K, None, RefineState(start), self.mesh, self.estimator.renderer, self._flow,
+                                iterations=c.refine_iterations, size=c.crop_size, enlarge=c.refine_enlarge,
+                                reproj_px=c.pnp_reproj_px, max_points=c.max_points, converge_deg=c.converge_deg,
+                                converge_rel=c.converge_rel, contour_weight=c.contour_weight, background="query",
+                                rng=self._rng)
+
+    def _estimate(self, image, K, bbox, mask) -> PoseResult:
+        return self.estimator.estimate(image, K, bbox=bbox, mask=mask, obj_id=self.obj_id)
+
+    def start(self, image_bgr: np.ndarray, K, *, bbox=None, mask=None) -> TrackFrame:
+        """Begin a track on a frame with a full estimate from ``bbox`` [x, y, w, h] px or ``mask`` (H, W) bool.
+
+        Parameters
+        ----------
+        image_bgr : (H, W, 3) uint8 BGR; K : (3, 3) camera matrix.
+
+        Returns
+        -------
+        TrackFrame with status "init" (its ``result.success`` False when the estimate failed; :meth:`step`
+        then re-detects around ``bbox``).
+        """
+        if self.estimator is None:
+            raise InputError("PoseTracker: used after close()")
+        t0 = time.perf_counter()
+        res = self._estimate(image_bgr, K, bbox, mask)
+        self._index = 0
+        self._prev = None
+        self._last = res.cam_from_obj if res.success else None
+        self._start_box = None if bbox is None else np.asarray(bbox, dtype=np.float64)
+        return TrackFrame(0, "init", res, time.perf_counter() - t0)
+
+    def _search_box(self, K: np.ndarray, shape: tuple) -> Optional[np.ndarray]:
+        """Where to re-detect: the last pose's projected box, clipped to the image (or the first box)."""
+        if self._last is None:
+            return self._start_box
+        x, y, w, h = projected_bbox(self.mesh, self._last, K)
+        H, W = shape[:2]
+        x0, y0 = max(x, 0.0), max(y, 0.0)
+        x1, y1 = min(x + w, W - 1.0), min(y + h, H - 1.0)
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return None  # the object has left the image
+        return np.array([x0, y0, x1 - x0, y1 - y0])
+
+    def step(self, image_bgr: np.ndarray, K) -> TrackFrame:
+        """Track into the next frame.
+
+        Parameters
+        ----------
+        image_bgr : (H, W, 3) uint8 BGR; K : (3, 3) camera matrix of this frame.
+
+        Returns
+        -------
+        TrackFrame (status "tracked", "redetected" or "lost").
+        """
+        if self.estimator is None:
+            raise InputError("PoseTracker: used after close()")
+        if self._index < 0:
+            raise InputError("PoseTracker.step: call start() with the first frame's box or mask first")
+        t0 = time.perf_counter()
+        image = validate_image(image_bgr, name="image_bgr")
+        K = validate_K(K, image_size=image.shape[:2])
+        self._index += 1
+        c = self.config
+        best = None  # (score, pose, status)
+        if self._last is not None:
+            pred = predict_constant_velocity(self._last, self._prev, share=c.velocity)
+            state = self._refine(image, K, pred)
+            if np.all(np.isfinite(state.cam_from_obj)) and state.cam_from_obj[2, 3] > 0:
+                best = (state.agreement, state.cam_from_obj, "tracked")
+        timings = {"refinement": time.perf_counter() - t0}
+        if (best is None or best[0] < c.lost_score) and c.redetect:
+            best = self._redetect(image, K, best, timings)
+        return self._finish(best, timings, t0)
+
+    def _redetect(self, image, K, best, timings: dict):
+        """A full estimate around the last projected box; kept when it scores better than the tracked pose."""
+        t1 = time.perf_counter()
+        box = self._search_box(K, image.shape)
+        if box is not None:
+            res = self._estimate(image, K, box, None)
+            if res.success and (best is None or res.score > best[0]):
+                best = (res.score, res.cam_from_obj, "redetected")
+        timings["redetection"] = time.perf_counter() - t1
+        log.info("frame %d: track lost, re-detection %s", self._index,
+                 "found it" if best is not None and best[2] == "redetected" else "did not help")
+        return best
+
+    def _finish(self, best, timings: dict, t0: float) -> TrackFrame:
+        """Update the motion model and wrap the frame's answer."""
+        c = self.config
+        if best is None:
+            self._prev = None
+            timings["total"] = time.perf_counter() - t0
+            return TrackFrame(self._index, "lost", PoseResult(False, "no pose: the object was not found",
+                                                              timings=timings, obj_id=self.obj_id),
+                              timings["total"])
+        score, pose, status = best
+        if score < c.lost_score:
+            status = "lost"
+        if status == "tracked":
+            self._prev, self._last = self._last, pose
+        elif status == "redetected":
+            self._prev, self._last = None, pose  # a new start: no velocity across the jump
+        else:
+            self._prev = None  # keep the last good pose to search around; forget the motion
+        timings["total"] = time.perf_counter() - t0
+        return TrackFrame(self._index, status, _result(pose, score, timings, self.obj_id), timings["total"])
+
+    def track(self, frames: Iterable[np.ndarray], K, *, bbox=None, mask=None) -> Iterator[TrackFrame]:
+        """Track through ``frames`` (an iterable of (H, W, 3) uint8 BGR images, one camera ``K`` (3, 3)),
+        starting on the first from ``bbox`` or ``mask``; yields one :class:`TrackFrame` per frame."""
+        for i, image in enumerate(frames):
+            yield self.start(image, K, bbox=bbox, mask=mask) if i == 0 else self.step(image, K)
