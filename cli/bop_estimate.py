@@ -14,7 +14,9 @@ from .options import estimator_options, fail_on_input_error, make_config
 @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
 @click.option("--split", default="test", show_default=True, help="Split folder (test, val, ...).")
 @click.option("--detections", default="gt", show_default=True,
-              help="'gt' (ground-truth boxes and visible masks) or a CNOS / BOP default-detections JSON file.")
+              help="'gt' (ground-truth boxes and visible masks), 'none' (search each target's object in the whole image "
+                   "with LINE-2D, keep the best of a few by render-and-compare) or a CNOS / BOP default-detections "
+                   "JSON file.")
 @click.option("--out", "out_csv", type=click.Path(dir_okay=False), required=True, help="Results CSV (BOP19).")
 @click.option("--targets", "targets_file", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Targets file (default: DATASET/test_targets_bop19.json, else every GT instance).")
@@ -31,8 +33,9 @@ def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, 
     from refpose_cv.bop.run import run_bop_estimation
     from refpose_cv.estimator import PoseEstimator
 
-    if detections != "gt" and not Path(detections).is_file():
-        raise click.BadParameter(f"expected 'gt' or an existing JSON file, got {detections!r}", param_hint="--detections")
+    if detections not in ("gt", "none") and not Path(detections).is_file():
+        raise click.BadParameter(f"expected 'gt', 'none' or an existing JSON file, got {detections!r}",
+                                 param_hint="--detections")
     config = make_config(selector, hypotheses, refine_iterations, n_templates)
     factory = functools.partial(PoseEstimator.from_bop_models, config=config, cache_dir=cache_dir, mesh_units=mesh_units)
     report = run_bop_estimation(dataset_dir, out_csv, estimator_factory=factory, split=split, detections=detections,

@@ -20,10 +20,14 @@ log = logging.getLogger("refpose.estimate")
 @click.option("--meshes", "meshes_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Mesh folder (default: FOLDER/meshes).")
 @click.option("--no-overlay", is_flag=True, help="Do not write overlay pictures.")
+@click.option("--detections", "detections_mode", type=click.Choice(["given", "none"]), default="given",
+              show_default=True,
+              help="'given': the folder's boxes; 'none': search every mesh of the meshes folder in every image "
+                   "(LINE-2D box proposals, the best of a few by render-and-compare; detections.json not needed).")
 @estimator_options
 @fail_on_input_error
-def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refine_iterations, n_templates,
-             cache_dir, mesh_units):
+def estimate(folder, out_dir, meshes_dir, no_overlay, detections_mode, selector, hypotheses, refine_iterations,
+             n_templates, cache_dir, mesh_units):
     """Estimate the pose of every detection in FOLDER.
 
     FOLDER is MegaPose's example layout (image_rgb.png, camera_data.json, inputs/object_data.json,
@@ -41,8 +45,10 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
 
     folder = Path(folder)
     out = Path(out_dir)
-    jobs = read_folder(folder)
+    jobs = read_folder(folder, detections=detections_mode == "given")
     mdir = Path(meshes_dir) if meshes_dir else folder / "meshes"
+    if detections_mode == "none":
+        jobs = [_undetected(job, mdir) for job in jobs]
     labels = sorted({d.label for j in jobs for d in j.detections})
     meshes = {label: find_mesh(mdir, label) for label in labels}
     config = make_config(selector, hypotheses, refine_iterations, n_templates)
@@ -62,14 +68,14 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
             items, captions = [], []
             for det in job.detections:
                 try:
-                    res = est.estimate(image, job.K, bbox=det.bbox, obj_id=det.label)
+                    res = est.estimate(image, job.K, bbox=det.bbox, obj_id=det.label)  # bbox None: searched
                     d = res.to_dict()
                 except RefPoseError as exc:
                     log.error("%s / %s: %s", job.image_path.name, det.label, exc)
                     d = {"obj_id": det.label, "success": False, "reason": str(exc)}
                     res = None
                 d["label"] = det.label
-                d["bbox"] = det.bbox.tolist()
+                d["bbox"] = None if det.bbox is None else det.bbox.tolist()
                 rec["objects"].append(d)
                 if res is not None and res.success:
                     n_ok += 1
@@ -93,6 +99,20 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
                + ("" if no_overlay else f" and overlays in {out / 'overlays'}"))
     if n_ok == 0 and n_fail > 0:
         raise click.exceptions.Exit(1)  # nothing succeeded: let scripts notice
+
+
+def _undetected(job, meshes_dir: Path):
+    """The job with one box-less detection per mesh of ``meshes_dir`` (``--detections none``)."""
+    from dataclasses import replace
+
+    from refpose_cv.errors import DatasetError
+    from refpose_cv.inputs import Detection
+
+    exts = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
+    labels = sorted({p.stem for p in meshes_dir.iterdir() if p.suffix.lower() in exts}) if meshes_dir.is_dir() else []
+    if not labels:
+        raise DatasetError(f"--detections none: no meshes in {meshes_dir} to search for")
+    return replace(job, detections=tuple(Detection(label, None) for label in labels))
 
 
 def _fmt(v) -> str:

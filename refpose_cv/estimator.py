@@ -137,6 +137,7 @@ class PoseEstimator(CatalogEstimator):
         self._selector = make_selector(config.selector)
         self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=config.fb_threshold_px)
+        self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
 
     def template_bank(self, obj_id=None) -> TemplateBank:
         """The template bank of ``obj_id``, built (or read from the cache) on first use."""
@@ -173,6 +174,18 @@ class PoseEstimator(CatalogEstimator):
             best = refine_classical(image, K, mask, best, mesh, self._renderer, self._flow, iterations=rest, **kw)
         return best_i, best
 
+    def detect(self, image_bgr: np.ndarray, K, *, obj_id=None):
+        """Estimate without a detection: LINE-2D box proposals over the whole image, the pipeline on the best few,
+        the highest render-and-compare score kept. Returns a :class:`~refpose_cv.detect.Detection` (its
+        ``result`` is the PoseResult; ``chosen`` the box it came from)."""
+        from .detect import Line2DScanner
+
+        if self._renderer is None:
+            raise InputError("PoseEstimator: used after close()")
+        if self._scanner is None:
+            self._scanner = Line2DScanner(self._renderer)
+        return self._scanner.estimate(self, image_bgr, K, obj_id=obj_id)
+
     # -- estimation ------------------------------------------------------------------------
     def estimate(self, image_bgr: np.ndarray, K, *, bbox=None, mask=None, obj_id=None) -> PoseResult:
         """Estimate the 6D pose of one object.
@@ -183,6 +196,7 @@ class PoseEstimator(CatalogEstimator):
         K : (3, 3) camera matrix of the image.
         bbox : [x, y, w, h] detection box in pixels (BOP convention); derived from ``mask`` if omitted.
         mask : (H, W) bool/uint8 visible mask of the object (optional, improves selection and scoring).
+            With neither ``bbox`` nor ``mask`` the object is searched in the whole image (:meth:`detect`).
         obj_id : which object (needed when the estimator holds several).
 
         Returns
@@ -190,6 +204,8 @@ class PoseEstimator(CatalogEstimator):
         PoseResult; on failure ``success`` is False and ``reason`` says why. Bad input raises
         a ValueError/TypeError subclass naming the argument.
         """
+        if bbox is None and mask is None:
+            return self.detect(image_bgr, K, obj_id=obj_id).result
         if self._renderer is None:
             raise InputError("PoseEstimator: used after close()")
         t_start = time.perf_counter()

@@ -116,8 +116,11 @@ def find_mesh(meshes_dir: Path, label: str) -> Path:
     raise DatasetError(f"meshes: no mesh for label {label!r} in {meshes_dir} (expected {label}.ply|obj|glb or {label}/*.ply)")
 
 
-def read_folder(folder) -> list:
-    """The jobs of a folder in MegaPose's example layout or the generic layout (see module docstring)."""
+def read_folder(folder, *, detections: bool = True) -> list:
+    """The jobs of a folder in MegaPose's example layout or the generic layout (see module docstring).
+
+    With ``detections=False`` a missing ``detections.json`` is allowed (jobs then have no detections).
+    """
     folder = Path(folder)
     if not folder.is_dir():
         raise DatasetError(f"input folder not found: {folder}")
@@ -135,7 +138,8 @@ def read_folder(folder) -> list:
     if not images:
         raise DatasetError(f"{folder}: no images found (expected images/*.png|jpg or MegaPose's image_rgb.png)")
     cam = read_json(folder / "camera.json", what="camera.json")
-    dets = read_json(folder / "detections.json", what="detections.json")
+    has_dets = detections or (folder / "detections.json").is_file()
+    dets = read_json(folder / "detections.json", what="detections.json") if has_dets else {}
     jobs = []
     for p in images:
         if "K" in cam:

@@ -28,7 +28,7 @@ from .config import EstimatorConfig
 from .errors import InputError, InputTypeError
 from .estimator import PoseEstimator, PoseResult, validate_image
 from .flow import FlowEstimator
-from .geometry import rvec_tvec_from_pose, validate_K
+from .geometry import make_pose, rvec_tvec_from_pose, validate_K
 from .mesh import Mesh
 from .refine import RefineState, projected_bbox, refine_classical
 
@@ -60,12 +60,20 @@ class TrackerConfig:
     """Flow correspondences sampled for each PnP."""
     contour_weight: float = 1.0
     """Silhouette-to-edge correspondences as a multiple of the flow ones (0 disables)."""
+    background: Literal["query", "mean", "black"] = "mean"
+    """What the rendered reference is pasted on before flow (``refine._reference_on_background``): the query's mean
+    colour around the object gives the rim contrast without the query's own clutter, which draws the flow to zero."""
     converge_deg: float = 0.1
     """An iteration whose rotation update is below this (and translation below converge_rel) ends the frame."""
     converge_rel: float = 0.001
     """Translation update relative to the distance below which the frame's refinement stops."""
-    lost_score: float = 0.35
-    """Render-and-compare score (0..1) below which the track counts as lost."""
+    lost_score: float = 0.2
+    """Render-and-compare score (0..1) below which the track always counts as lost."""
+    lost_ratio: float = 0.7
+    """The track also counts as lost below this share of the reference score (the median score of the last
+    ``reference_frames`` frames): scores differ much between objects, their sudden drops less."""
+    reference_frames: int = 10
+    """Frames whose median score is the reference of ``lost_ratio``."""
     redetect: bool = True
     """Re-detect (a full estimate around the last projected box) when the track is lost."""
     velocity: float = 1.0
@@ -79,8 +87,11 @@ class TrackerConfig:
                              f"{self.refine_iterations!r}, {self.crop_size!r}, {self.max_points!r}")
         if self.flow_preset not in ("ultrafast", "fast", "medium"):
             raise InputError(f"flow_preset: expected ultrafast|fast|medium, got {self.flow_preset!r}")
-        if not 0.0 <= float(self.lost_score) <= 1.0:
-            raise InputError(f"lost_score: expected a score in [0, 1], got {self.lost_score!r}")
+        if not 0.0 <= float(self.lost_score) <= 1.0 or not 0.0 <= float(self.lost_ratio) <= 1.0:
+            raise InputError(f"lost_score / lost_ratio: expected values in [0, 1], got {self.lost_score!r}, "
+                             f"{self.lost_ratio!r}")
+        if int(self.reference_frames) < 1:
+            raise InputError(f"reference_frames: expected a positive integer, got {self.reference_frames!r}")
         if not 0.0 <= float(self.velocity) <= 1.5:
             raise InputError(f"velocity: expected 0..1.5, got {self.velocity!r}")
         if self.refine_enlarge < 1.0 or self.contour_weight < 0:
@@ -140,9 +151,7 @@ def predict_constant_velocity(last: np.ndarray, prev: Optional[np.ndarray], *, s
     if share != 1.0:
         rvec, _ = cv2.Rodrigues(motion[:3, :3])
         R, _ = cv2.Rodrigues(rvec * share)
-        motion = np.eye(4)
-        motion[:3, :3] = R
-        motion[:3, 3] = share * (last @ np.linalg.inv(prev))[:3, 3]
+        motion = make_pose(R, share * motion[:3, 3])
     return motion @ last
 
 
@@ -185,6 +194,7 @@ class PoseTracker:
         self._rng = np.random.default_rng(config.seed)
         self._last: Optional[np.ndarray] = None
         self._prev: Optional[np.ndarray] = None
+        self._scores: list = []  # scores of the last frames (the reference of lost_ratio)
         self._index = -1
 
     # -- lifetime --------------------------------------------------------------------------
@@ -207,7 +217,7 @@ class PoseTracker:
         return refine_classical(image, K, None, RefineState(start), self.mesh, self.estimator.renderer, self._flow,
                                 iterations=c.refine_iterations, size=c.crop_size, enlarge=c.refine_enlarge,
                                 reproj_px=c.pnp_reproj_px, max_points=c.max_points, converge_deg=c.converge_deg,
-                                converge_rel=c.converge_rel, contour_weight=c.contour_weight, background="query",
+                                converge_rel=c.converge_rel, contour_weight=c.contour_weight, background=c.background,
                                 rng=self._rng)
 
     def _estimate(self, image, K, bbox, mask) -> PoseResult:
@@ -232,6 +242,7 @@ class PoseTracker:
         self._index = 0
         self._prev = None
         self._last = res.cam_from_obj if res.success else None
+        self._scores = [res.score] if res.success else []
         self._start_box = None if bbox is None else np.asarray(bbox, dtype=np.float64)
         return TrackFrame(0, "init", res, time.perf_counter() - t0)
 
@@ -274,9 +285,18 @@ class PoseTracker:
             if np.all(np.isfinite(state.cam_from_obj)) and state.cam_from_obj[2, 3] > 0:
                 best = (state.agreement, state.cam_from_obj, "tracked")
         timings = {"refinement": time.perf_counter() - t0}
-        if (best is None or best[0] < c.lost_score) and c.redetect:
+        if (best is None or self._is_lost(best[0])) and c.redetect:
             best = self._redetect(image, K, best, timings)
         return self._finish(best, timings, t0)
+
+    def lost_threshold(self) -> float:
+        """The score below which the current frame counts as lost (see ``lost_score`` and ``lost_ratio``)."""
+        c = self.config
+        ref = float(np.median(self._scores)) if self._scores else 0.0
+        return max(c.lost_score, c.lost_ratio * ref)
+
+    def _is_lost(self, score: float) -> bool:
+        return score < self.lost_threshold()
 
     def _redetect(self, image, K, best, timings: dict):
         """A full estimate around the last projected box; kept when it scores better than the tracked pose."""
@@ -301,8 +321,10 @@ class PoseTracker:
                                                               timings=timings, obj_id=self.obj_id),
                               timings["total"])
         score, pose, status = best
-        if score < c.lost_score:
+        if self._is_lost(score):
             status = "lost"
+        # Every frame's score joins the reference, so that it follows slow changes of appearance.
+        self._scores = (self._scores + [score])[-c.reference_frames:]
         if status == "tracked":
             self._prev, self._last = self._last, pose
         elif status == "redetected":

@@ -85,8 +85,6 @@ def test_bad_input_errors(estimator, renderer, box_mesh):
         estimator.estimate(img, K, bbox=[10, 10, 0, 0])
     with pytest.raises(DetectionError, match="outside"):
         estimator.estimate(img, K, bbox=[1000, 1000, 50, 50])
-    with pytest.raises(DetectionError, match="bbox"):
-        estimator.estimate(img, K)
     with pytest.raises(DetectionError, match="mask"):
         estimator.estimate(img, K, mask=np.zeros(img.shape[:2], bool))
     with pytest.raises(DetectionError, match="shape"):

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import RefPoseError
 from .dataset import read_bop_dataset, targets_from_gt
-from .detections import gt_detections, read_cnos_detections
+from .detections import Detection2D, gt_detections, read_cnos_detections
 from .results import PoseEstimate, write_bop_results
 
 __all__ = ["BopRunReport", "run_bop_estimation"]
@@ -62,7 +62,9 @@ def run_bop_estimation(
     ----------
     dataset_dir : the dataset root (``camera.json``, ``models/``, ``SPLIT/``).
     estimator_factory : callable(models_dir) -> PoseEstimator (lets the caller set configuration).
-    detections : ``"gt"`` (boxes and masks of the targets' GT instances) or a CNOS JSON path.
+    detections : ``"gt"`` (boxes and masks of the targets' GT instances), ``"none"`` (no detection: each target's
+        object is searched in the whole image, one instance per target; see :mod:`refpose_cv.detect`) or a
+        CNOS JSON path.
     targets_file : ``test_targets_bop19.json`` by default; when absent, targets come from the GT.
     max_images : stop after this many images (quick runs).
     flush_every : rewrite the CSV every this many images, so an interrupted run keeps its results.
@@ -78,7 +80,7 @@ def run_bop_estimation(
     keys = sorted(by_image)
     if max_images is not None:
         keys = keys[:max_images]
-    cnos = None if detections == "gt" else read_cnos_detections(detections)
+    cnos = None if detections in ("gt", "none") else read_cnos_detections(detections)
     report = BopRunReport(n_images=len(keys), n_targets=sum(len(by_image[k]) for k in keys))
     scenes: dict = {}
     out_csv = Path(out_csv)
@@ -101,7 +103,9 @@ def run_bop_estimation(
                 log.error("scene %d image %d: %s", scene_id, im_id, exc)
                 continue
             for t in by_image[(scene_id, im_id)]:
-                if cnos is None:
+                if detections == "none":
+                    dets = [Detection2D(t.obj_id, None)]  # no box, no mask: the estimator searches the image
+                elif cnos is None:
                     dets = gt_detections(image, t.obj_id, t.inst_count)
                 else:
                     dets = [d for d in cnos.get((scene_id, im_id), []) if d.obj_id == t.obj_id][: t.inst_count]
