@@ -65,3 +65,25 @@ def test_bop_estimate_without_detections(tmp_path):
     assert ev.exit_code == 0 and ev.output.startswith("AR: "), ev.output
     bad = CliRunner().invoke(cli, ["bop", "estimate", str(ds), "--detections", "nothing", "--out", str(csv)])
     assert bad.exit_code != 0 and "'none'" in bad.output
+
+
+def test_estimate_folder_without_detections(renderer, box_mesh, tmp_path):
+    """``refpose estimate FOLDER --detections none``: no detections.json, every mesh searched in every image."""
+    import cv2
+    import json
+
+    from refpose_cv.synth.writer import write_ply
+
+    img, K, T, mask = synthetic_query(renderer, box_mesh, np.random.default_rng(2))
+    (tmp_path / "f" / "images").mkdir(parents=True)
+    (tmp_path / "f" / "meshes").mkdir()
+    cv2.imwrite(str(tmp_path / "f" / "images" / "a.png"), img)
+    (tmp_path / "f" / "camera.json").write_text(json.dumps({"K": K.tolist()}))
+    write_ply(tmp_path / "f" / "meshes" / "box.ply", box_mesh)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(cli, ["estimate", str(tmp_path / "f"), "--detections", "none", "--out", str(out),
+                                 "--cache", str(tmp_path / "cache"), "--hypotheses", "2", "--no-overlay"])
+    assert r.exit_code == 0, r.output
+    obj = json.loads((out / "poses.json").read_text())["results"][0]["objects"][0]
+    assert obj["label"] == "box" and obj["bbox"] is None and obj["success"]
+    assert np.linalg.norm(np.array(obj["t_mm"]) - T[:3, 3]) < 0.1 * np.linalg.norm(T[:3, 3])
