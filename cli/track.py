@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import click
 
@@ -153,33 +155,48 @@ class _Overlay:
             self._writer.release()
 
 
-def _track_source(source, mesh, out_dir, K, bbox, mask, tracker_config, cache_dir, mesh_units, overlay, fps,
-                  max_frames):
+@dataclass(frozen=True)
+class _SourceJob:
+    """What ``refpose track SOURCE`` was asked: where, which object, how it starts and what to write."""
+
+    source: Path
+    mesh: str
+    out: Path
+    K: object
+    bbox: object
+    mask: object
+    mesh_units: str = "mm"
+    overlay: str = "video"
+    fps: float = 10.0
+    max_frames: Optional[int] = None
+
+
+def _track_source(job: _SourceJob, tracker_config, cache_dir):
     """Track through a folder or video; returns the per-frame records."""
     from tqdm import tqdm
 
     from refpose_cv.atomic import write_json_atomic, write_text_atomic
     from refpose_cv.tracking import PoseTracker
 
-    out = Path(out_dir)
-    frames, count = _frames(Path(source))
+    out, K, max_frames = job.out, job.K, job.max_frames
+    frames, count = _frames(job.source)
     if max_frames is not None:
         count = min(count, max_frames) if count else max_frames
-    records, ov = [], _Overlay(overlay, out, fps)
-    with PoseTracker(mesh, config=tracker_config, cache_dir=cache_dir, mesh_units=mesh_units) as tracker, \
+    records, ov = [], _Overlay(job.overlay, out, job.fps)
+    with PoseTracker(job.mesh, config=tracker_config, cache_dir=cache_dir, mesh_units=job.mesh_units) as tracker, \
             tqdm(total=count, desc="track", unit="frame") as bar:
         for i, (name, image) in enumerate(frames):
             if max_frames is not None and i >= max_frames:
                 break
-            frame = tracker.start(image, K, bbox=bbox, mask=mask) if i == 0 else tracker.step(image, K)
+            frame = tracker.start(image, K, bbox=job.bbox, mask=job.mask) if i == 0 else tracker.step(image, K)
             records.append(dict(name=name, **frame.to_dict()))
             ov.add(name, image, tracker.estimator.renderer, tracker.mesh, frame, K)
             bar.update(1)
             bar.set_postfix_str(frame.status)
         ov.close()
     if not records:
-        raise click.ClickException(f"no frames could be read from {source}")
-    write_json_atomic(out / "poses.json", {"source": str(source), "K": K.tolist(), "frames": records,
+        raise click.ClickException(f"no frames could be read from {job.source}")
+    write_json_atomic(out / "poses.json", {"source": str(job.source), "K": K.tolist(), "frames": records,
                                            "config": tracker_config.__dict__})
     write_text_atomic(out / "poses.csv", _csv_text(records))
     return records
@@ -253,8 +270,8 @@ def track(source, mesh, out, camera, K_text, bbox_text, init_json, bop_dataset, 
             raise click.UsageError("give SOURCE (a video or a folder of frames) and --mesh, or --bop DATASET")
         K = _read_K(camera, K_text)
         bbox, mask = _read_init(bbox_text, init_json)
-        records = _track_source(source, mesh, out, K, bbox, mask, cfg, cache_dir, mesh_units, overlay, fps,
-                                max_frames)
+        job = _SourceJob(Path(source), mesh, Path(out), K, bbox, mask, mesh_units, overlay, fps, max_frames)
+        records = _track_source(job, cfg, cache_dir)
     _summary(records, out, time.perf_counter() - t0)
 
 
