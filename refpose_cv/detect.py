@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import cv2
@@ -235,7 +235,8 @@ class Line2DScanner:
         -------
         Detection; its ``result`` is a failed PoseResult when no box was found or none gave a pose.
         """
-        from .estimator import PoseResult, validate_image
+        from .estimator import validate_image
+        from .pose_result import PoseResult
 
         t0 = time.perf_counter()
         image = validate_image(image_bgr, name="image_bgr")
@@ -257,9 +258,9 @@ class Line2DScanner:
         if best is None:
             reason = ("LINE-2D found no box above {:g} % similarity".format(self.config.threshold) if not candidates
                       else "no candidate box gave a pose")
-            best = PoseResult(False, reason, obj_id=key)
-        best.timings = dict(best.timings, detection_templates=t_templates, detection=t_scan,
-                            total=time.perf_counter() - t0)
+            best = PoseResult.failure(reason, obj_id=key)
+        best = replace(best, timings=dict(best.timings, detection_templates=t_templates, detection=t_scan,
+                                          total=time.perf_counter() - t0))
         log.info("no detection given: %d boxes, %d tried, scores %s", len(candidates), len(scores),
                  [round(s, 3) for s in scores])
         return Detection(best, chosen, candidates, scores)

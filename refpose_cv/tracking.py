@@ -24,11 +24,13 @@ from typing import Iterable, Iterator, Literal, Optional
 import cv2
 import numpy as np
 
-from .config import EstimatorConfig
-from .errors import InputError, InputTypeError
-from .estimator import PoseEstimator, PoseResult, validate_image
+from .config import EstimatorConfig, RefineParams
+from .crop import ImageQuery
+from .errors import ClosedError, InputError, InputTypeError
+from .estimator import PoseEstimator, validate_image
+from .pose_result import PoseResult
 from .flow import FlowEstimator
-from .geometry import make_pose, rvec_tvec_from_pose, validate_K
+from .geometry import make_pose, validate_K
 from .mesh import Mesh
 from .refine import RefineState, projected_bbox, refine_classical
 
@@ -124,8 +126,8 @@ class TrackFrame:
 
     @property
     def cam_from_obj(self) -> Optional[np.ndarray]:
-        """(4, 4) float64 mm or None."""
-        return self.result.cam_from_obj
+        """(4, 4) float64 mm, or None when the frame has no pose."""
+        return self.result.cam_from_obj if self.result.success else None
 
     def to_dict(self) -> dict:
         """JSON-ready record: frame, status, seconds and the pose fields of :meth:`PoseResult.to_dict`."""
@@ -153,12 +155,6 @@ def predict_constant_velocity(last: np.ndarray, prev: Optional[np.ndarray], *, s
         R, _ = cv2.Rodrigues(rvec * share)
         motion = make_pose(R, share * motion[:3, 3])
     return motion @ last
-
-
-def _result(pose: np.ndarray, score: float, timings: dict, obj_id) -> PoseResult:
-    rvec, tvec = rvec_tvec_from_pose(pose)
-    return PoseResult(True, "", pose[:3, :3].copy(), pose[:3, 3].copy(), rvec, tvec, pose.copy(), float(score),
-                      timings, obj_id)
 
 
 class PoseTracker:
@@ -191,6 +187,10 @@ class PoseTracker:
         self.obj_id = self.estimator._resolve_id(obj_id)
         self.mesh: Mesh = self.estimator.mesh(self.obj_id)
         self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
+        self._params = RefineParams(size=config.crop_size, enlarge=config.refine_enlarge, reproj_px=config.pnp_reproj_px,
+                                    max_points=config.max_points, converge_deg=config.converge_deg,
+                                    converge_rel=config.converge_rel, contour_weight=config.contour_weight,
+                                    background=config.background)
         self._rng = np.random.default_rng(config.seed)
         self._last: Optional[np.ndarray] = None
         self._prev: Optional[np.ndarray] = None
@@ -213,12 +213,8 @@ class PoseTracker:
     # -- tracking --------------------------------------------------------------------------
     def _refine(self, image: np.ndarray, K: np.ndarray, start: np.ndarray) -> RefineState:
         """The one call of the refiner: a few cheap iterations from ``start``, with the agreement at the end."""
-        c = self.config
-        return refine_classical(image, K, None, RefineState(start), self.mesh, self.estimator.renderer, self._flow,
-                                iterations=c.refine_iterations, size=c.crop_size, enlarge=c.refine_enlarge,
-                                reproj_px=c.pnp_reproj_px, max_points=c.max_points, converge_deg=c.converge_deg,
-                                converge_rel=c.converge_rel, contour_weight=c.contour_weight, background=c.background,
-                                rng=self._rng)
+        return refine_classical(ImageQuery(image, K, None), RefineState(start), self.mesh, self.estimator.renderer,
+                                self._flow, self._params, iterations=self.config.refine_iterations, rng=self._rng)
 
     def _estimate(self, image, K, bbox, mask) -> PoseResult:
         return self.estimator.estimate(image, K, bbox=bbox, mask=mask, obj_id=self.obj_id)
@@ -236,7 +232,7 @@ class PoseTracker:
         then re-detects around ``bbox``).
         """
         if self.estimator is None:
-            raise InputError("PoseTracker: used after close()")
+            raise ClosedError("PoseTracker: used after close()")
         t0 = time.perf_counter()
         res = self._estimate(image_bgr, K, bbox, mask)
         self._index = 0
@@ -270,7 +266,7 @@ class PoseTracker:
         TrackFrame (status "tracked", "redetected" or "lost").
         """
         if self.estimator is None:
-            raise InputError("PoseTracker: used after close()")
+            raise ClosedError("PoseTracker: used after close()")
         if self._index < 0:
             raise InputError("PoseTracker.step: call start() with the first frame's box or mask first")
         t0 = time.perf_counter()
@@ -317,8 +313,8 @@ class PoseTracker:
         if best is None:
             self._prev = None
             timings["total"] = time.perf_counter() - t0
-            return TrackFrame(self._index, "lost", PoseResult(False, "no pose: the object was not found",
-                                                              timings=timings, obj_id=self.obj_id),
+            return TrackFrame(self._index, "lost", PoseResult.failure("no pose: the object was not found",
+                                                                      timings=timings, obj_id=self.obj_id),
                               timings["total"])
         score, pose, status = best
         if self._is_lost(score):
@@ -332,7 +328,8 @@ class PoseTracker:
         else:
             self._prev = None  # keep the last good pose to search around; forget the motion
         timings["total"] = time.perf_counter() - t0
-        return TrackFrame(self._index, status, _result(pose, score, timings, self.obj_id), timings["total"])
+        return TrackFrame(self._index, status, PoseResult.from_pose(pose, score=score, timings=timings, obj_id=self.obj_id),
+                          timings["total"])
 
     def track(self, frames: Iterable[np.ndarray], K, *, bbox=None, mask=None) -> Iterator[TrackFrame]:
         """Track through ``frames`` (an iterable of (H, W, 3) uint8 BGR images, one camera ``K`` (3, 3)),

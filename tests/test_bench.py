@@ -1,4 +1,4 @@
-"""The LINE-2D peer (refpose_cv.peers) and ``refpose bench`` (refpose_cv.bench) on tiny configurations."""
+"""The LINE-2D peer (refpose_cv.peers) and ``refpose bench`` (benchmarks/bench.py) on tiny configurations."""
 
 from __future__ import annotations
 
@@ -10,13 +10,16 @@ import pytest
 from click.testing import CliRunner
 
 from refpose_cv.crop import bbox_from_mask
-from refpose_cv.errors import CameraError, DetectionError, ImageError, InputError, InputTypeError
+from refpose_cv.errors import (CameraError, ClosedError, DetectionError, FailedEstimateError, ImageError, InputError,
+                               InputTypeError)
 from refpose_cv.geometry import make_pose, rotation_angle_deg
 from refpose_cv.mesh import mesh_from_arrays
 from refpose_cv.peers import Line2DConfig, Line2DEstimator
 from refpose_cv.peers.line2d import _ray_rotation
 
-from conftest import synthetic_query
+from cli.bench import load_bench_module
+
+from helpers import synthetic_query
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -113,7 +116,9 @@ def test_line2d_box_only(line2d, renderer, lblock):
 def test_line2d_failure_is_a_value(line2d):
     """A blank image has no gradients: no template matches, and that is a result, not an exception."""
     res = line2d.estimate(np.zeros((480, 640, 3), np.uint8), K, bbox=[250, 180, 120, 100])
-    assert not res.success and "no template matched" in res.reason and res.R is None
+    assert not res.success and not res and "no template matched" in res.reason
+    with pytest.raises(FailedEstimateError, match="no template matched"):
+        res.R
     assert "total" in res.timings
 
 
@@ -135,7 +140,7 @@ def test_line2d_rejects_bad_input(renderer, lblock):
     with pytest.raises(InputError, match="obj_id"):
         est.estimate(img, K, bbox=[10, 10, 50, 50], obj_id=7)
     est.close()
-    with pytest.raises(InputError, match="close"):
+    with pytest.raises(ClosedError, match="close"):
         est.estimate(img, K, bbox=[10, 10, 50, 50], obj_id=1)
     with pytest.raises(InputTypeError, match="config"):
         Line2DEstimator(lblock, config={"n_templates": 8}, renderer=renderer)
@@ -149,8 +154,7 @@ def test_line2d_rejects_bad_input(renderer, lblock):
 
 # -- refpose bench -----------------------------------------------------------------------------------------
 def test_available_variants():
-    from refpose_cv.bench import available_variants
-
+    available_variants = load_bench_module().available_variants
     v = available_variants(include_onnx=False)
     assert {"classical-h4-m5", "classical-h1-m5", "classical-h4-m0", "classical-h1-m0", "line2d"} == set(v)
     assert v["classical-h1-m0"].config().hypotheses == 1 and v["classical-h1-m0"].config().refine_iterations == 0
@@ -160,7 +164,7 @@ def test_available_variants():
 
 def test_bench_quick_writes_the_table(tmp_path):
     from cli.main import cli
-    from refpose_cv.bench import TABLE_COLUMNS
+    TABLE_COLUMNS = load_bench_module().TABLE_COLUMNS
 
     out = tmp_path / "bench"
     res = CliRunner().invoke(cli, ["bench", "--quick", "--out", str(out)])
@@ -181,6 +185,10 @@ def test_bench_quick_writes_the_table(tmp_path):
         assert pic is not None and pic.shape[1] >= 240
     assert data["rows"][1]["warping_pnp s/obj"] is None  # LINE-2D has no such stage
     assert "classical-h1-m0" in res.output and "line2d" in res.output
+    for v in data["variants"]:  # every variant's run finished: complete report, no journal left behind
+        folder = tmp_path / "bench" / v["name"]
+        assert json.loads((folder / "results.csv.report.json").read_text())["complete"] is True
+        assert not (folder / "results.csv.partial").exists()
 
     # Reusing the dataset just made, on one image and one variant.
     again = CliRunner().invoke(cli, ["bench", "--quick", "--out", str(tmp_path / "b2"), "--dataset",

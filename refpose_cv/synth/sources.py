@@ -18,6 +18,8 @@ from typing import Literal, Optional, Sequence
 
 import numpy as np
 
+from ..bop.symmetry import ContinuousSymmetry
+from ..constants import SYNTH_DIAMETER_RANGE_MM
 from ..errors import InputError, InputTypeError, MeshError
 from ..mesh import Mesh, Units, load_mesh, mesh_from_arrays
 
@@ -53,16 +55,6 @@ PYBULLET_OBJECTS = (
 )
 
 _MESH_EXTENSIONS = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
-
-
-@dataclass(frozen=True)
-class ContinuousSymmetry:
-    """A continuous rotational symmetry, one entry of BOP's ``symmetries_continuous``."""
-
-    axis: tuple = (0.0, 0.0, 1.0)
-    """Unit rotation axis (3,) in the object frame."""
-    offset: tuple = (0.0, 0.0, 0.0)
-    """A point on the axis (3,), object frame, mm."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -291,7 +283,7 @@ def pybullet_objects(
     rng=None,
     *,
     subset: Literal["objects", "random_urdfs", "all"] = "all",
-    diameter_range: tuple = (60.0, 250.0),
+    diameter_range: tuple = SYNTH_DIAMETER_RANGE_MM,
     colorize: bool = True,
 ) -> list:
     """``n`` pybullet_data meshes as :class:`SynthObject` s, chosen and rescaled by ``rng``.
