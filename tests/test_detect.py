@@ -7,7 +7,7 @@ import pytest
 from click.testing import CliRunner
 
 from cli.main import cli
-from conftest import synthetic_query
+from helpers import synthetic_query
 from refpose_cv.crop import bbox_from_mask
 from refpose_cv.detect import BoxCandidate, DetectConfig, box_iou, nms
 from refpose_cv.errors import InputError, InputTypeError

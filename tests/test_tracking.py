@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from cli.main import cli
-from conftest import random_rotation
+from helpers import random_rotation
 from refpose_cv.bop.dataset import read_bop_dataset
 from refpose_cv.bop.results import read_bop_results
 from refpose_cv.bop.tracking import track_bop_scene
