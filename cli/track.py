@@ -10,7 +10,7 @@ from typing import Optional
 
 import click
 
-from .options import fail_on_input_error
+from .options import cache_option, check_output_dir, check_output_file, fail_on_input_error, mesh_units_option
 
 log = logging.getLogger("refpose.track")
 
@@ -235,7 +235,7 @@ def _track_bop(dataset, scene, obj_id, out_csv, tracker_config, cache_dir, max_f
               help="Track through a BOP dataset's scene instead (with --scene and --obj-id), from the first GT box.")
 @click.option("--scene", type=int, default=None, help="BOP scene id (with --bop).")
 @click.option("--obj-id", type=int, default=None, help="BOP object id (with --bop).")
-@click.option("--cache", "cache_dir", type=click.Path(file_okay=False), default=None, help="Template cache folder.")
+@cache_option()
 @click.option("--iterations", type=click.IntRange(1, 20), default=None, help="Refinement iterations per frame.")
 @click.option("--crop", type=click.IntRange(32, 512), default=None, help="Refinement crop side, pixels.")
 @click.option("--lost-score", type=click.FloatRange(0, 1), default=None,
@@ -245,7 +245,7 @@ def _track_bop(dataset, scene, obj_id, out_csv, tracker_config, cache_dir, max_f
               help="Overlay output: OUT/overlay.avi (MJPG), OUT/overlays/*.png, or none.")
 @click.option("--fps", type=click.FloatRange(min=0.1), default=10.0, show_default=True, help="Frame rate of the overlay video.")
 @click.option("--max-frames", type=click.IntRange(min=1), default=None, help="Stop after this many frames.")
-@click.option("--mesh-units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True)
+@mesh_units_option(help="Units of the --mesh file.")
 @fail_on_input_error
 def track(source, mesh, out, camera, K_text, bbox_text, init_json, bop_dataset, scene, obj_id, cache_dir, iterations,
           crop, lost_score, no_redetect, overlay, fps, max_frames, mesh_units):
@@ -264,10 +264,12 @@ def track(source, mesh, out, camera, K_text, bbox_text, init_json, bop_dataset, 
     if bop_dataset is not None:
         if scene is None or obj_id is None or source is not None:
             raise click.UsageError("--bop needs --scene and --obj-id, and no SOURCE")
+        check_output_file(out)
         records = _track_bop(bop_dataset, scene, obj_id, out, cfg, cache_dir, max_frames)
     else:
         if source is None or mesh is None:
             raise click.UsageError("give SOURCE (a video or a folder of frames) and --mesh, or --bop DATASET")
+        check_output_dir(out)
         K = _read_K(camera, K_text)
         bbox, mask = _read_init(bbox_text, init_json)
         job = _SourceJob(Path(source), mesh, Path(out), K, bbox, mask, mesh_units, overlay, fps, max_frames)
