@@ -11,7 +11,7 @@ Typical use::
 
 Modules: :mod:`.sources` (objects from mesh files and pybullet_data), :mod:`.procedural`
 (procedural shapes), :mod:`.backgrounds` (photos and textures), :mod:`.scene` (sampling and
-rendering), :mod:`.writer` (the BOP layout).
+rendering), :mod:`.sequence` (one scene in smooth motion, for tracking), :mod:`.writer` (the BOP layout).
 """
 
 from .backgrounds import load_photos, procedural_texture, random_background
@@ -28,6 +28,7 @@ from .scene import (
     sample_camera,
     sample_light,
 )
+from .sequence import SequenceConfig, generate_sequence
 from .sources import (
     ContinuousSymmetry,
     SynthObject,
@@ -42,6 +43,7 @@ __all__ = [
     "SHAPES",
     "BopWriter",
     "ContinuousSymmetry",
+    "SequenceConfig",
     "SynthConfig",
     "SynthImage",
     "SynthInstance",
@@ -49,6 +51,7 @@ __all__ = [
     "SynthSummary",
     "apply_sensor_effects",
     "generate_dataset",
+    "generate_sequence",
     "load_mesh_objects",
     "load_photos",
     "prepare_mesh",
