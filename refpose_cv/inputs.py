@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from .errors import DatasetError, ImageError, RefPoseError
+from .imagefile import read_image_file
 
 log = logging.getLogger(__name__)
 
@@ -81,14 +82,11 @@ def read_json(path: Path, *, what: str):
 
 
 def read_image(path, *, name: str = "image") -> np.ndarray:
-    """uint8 BGR (H, W, 3) image; :class:`ImageError` for a missing or unreadable file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ImageError(f"{name}: file not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ImageError(f"{name}: could not decode {path} as an image (png/jpg/...)")
-    return img
+    """uint8 BGR (H, W, 3) image; :class:`ImageError` for a missing, empty, damaged or undecodable file.
+
+    A truncated or corrupt PNG/JPEG is reported as damaged (see :mod:`refpose_cv.imagefile`).
+    """
+    return read_image_file(path, name=name)
 
 
 def _show(value) -> str:
