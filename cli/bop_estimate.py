@@ -21,7 +21,9 @@ from .options import (
 @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
 @split_option()
 @click.option("--detections", default="gt", show_default=True,
-              help="'gt' (ground-truth boxes and visible masks) or a CNOS / BOP default-detections JSON file.")
+              help="'gt' (ground-truth boxes and visible masks), 'none' (search each target's object in the whole image "
+                   "with LINE-2D, keep the best of a few by render-and-compare) or a CNOS / BOP default-detections "
+                   "JSON file.")
 @output_file_option("--out", "out_csv", required=True, help="Results CSV (BOP19).")
 @targets_option(help="Targets file (default: DATASET_DIR/test_targets_bop19.json, else every GT instance).")
 @max_images_option(help="Stop after this many images.")
@@ -42,8 +44,9 @@ def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, 
     from refpose_cv.bop.run import BopRunOptions, RunInterrupted, run_bop_estimation
     from refpose_cv.estimator import PoseEstimator
 
-    if detections != "gt" and not Path(detections).is_file():
-        raise click.BadParameter(f"expected 'gt' or an existing JSON file, got {detections!r}", param_hint="--detections")
+    if detections not in ("gt", "none") and not Path(detections).is_file():
+        raise click.BadParameter(f"expected 'gt', 'none' or an existing JSON file, got {detections!r}",
+                                 param_hint="--detections")
     config = make_config(selector, hypotheses, refine_iterations, n_templates)
     factory = functools.partial(PoseEstimator.from_bop_models, config=config, cache_dir=cache_dir, mesh_units=mesh_units)
     options = BopRunOptions(split=split, detections=detections, targets_file=targets_file, max_images=max_images,

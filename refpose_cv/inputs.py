@@ -170,8 +170,10 @@ def find_mesh(meshes_dir: Path, label: str) -> Path:
     raise DatasetError(f"meshes: no mesh for label {label!r} in {meshes_dir} (expected {label}.ply|obj|glb or {label}/*.ply)")
 
 
-def read_folder(folder) -> list:
+def read_folder(folder, *, detections: bool = True) -> list:
     """The jobs of a folder in MegaPose's example layout or the generic layout (see module docstring).
+
+    With ``detections=False`` a generic folder may lack ``detections.json`` (its jobs then have none).
 
     Malformed files raise :class:`DatasetError` naming the file, the key and the expected form, as do
     a detections file without any detection and one whose image names match no image. A problem of one
@@ -193,7 +195,8 @@ def read_folder(folder) -> list:
     if not isinstance(cam, dict):
         raise DatasetError(f"{cam_path}: expected an object {{\"K\": 3x3}} or {{\"IMAGE_NAME\": {{\"K\": 3x3}}}}, "
                            f"got {_show(cam)}")
-    by_image = _detections_by_image(read_json(dets_path, what="detections.json"), dets_path)
+    by_image = ({} if not detections and not dets_path.is_file()
+                else _detections_by_image(read_json(dets_path, what="detections.json"), dets_path))
     names = {p.name for p in images}
     missing = sorted(n for n, d in by_image.items() if d and n not in names)
     if missing and len(missing) == sum(1 for d in by_image.values() if d):
