@@ -88,7 +88,8 @@ def cluster_decimate(mesh: Mesh, cell_mm: float) -> Mesh:
     colors = None if mesh.vertex_colors is None else _cluster_mean(mesh.vertex_colors, labels, n)
     uv = None if mesh.uv is None else _cluster_mean(mesh.uv, labels, n)
     out = mesh_from_arrays(_cluster_mean(v, labels, n), faces, vertex_colors=colors, uv=uv, texture=mesh.texture,
-                           name=mesh.name, argname=f"decimated {mesh.name}", diameter=mesh.diameter)
+                           name=mesh.name, argname=f"decimated {mesh.name}")
+    out._diameter[:] = [mesh.diameter]  # the original's, exact (and not recomputed)
     return out
 
 

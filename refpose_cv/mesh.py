@@ -277,13 +277,12 @@ def mesh_from_arrays(
     normals=None,
     name: str = "object",
     argname: str = "mesh",
-    diameter: Optional[float] = None,
 ) -> Mesh:
     """Build a :class:`Mesh` from arrays, validating them.
 
     ``vertices`` (V, 3) mm, ``faces`` (F, 3) int, ``vertex_colors`` (V, 3|4) in [0, 1]
-    or 0..255, ``uv`` (V, 2), ``texture`` (H, W, 3) uint8 RGB; ``diameter`` (mm), when known
-    (e.g. of the mesh these arrays were simplified from), is kept instead of being computed.
+    or 0..255, ``uv`` (V, 2), ``texture`` (H, W, 3) uint8 RGB.
+    The diameter is computed on first use.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces)
@@ -325,9 +324,7 @@ def mesh_from_arrays(
         name=name,
         content_hash=_hash_arrays(v.astype(np.float32), f.astype(np.int32), vertex_colors, uv, texture),
     )
-    if diameter is not None:
-        mesh._diameter[:] = [float(diameter)]
-    if mesh.diameter <= 0:
+    if not np.ptp(v, axis=0).max() > 0:  # the diameter is 0 exactly when every vertex is the same point
         raise MeshError(f"{argname}: the mesh has zero extent")
     return mesh
 
