@@ -358,3 +358,77 @@ def test_rle_of_a_huge_size_is_rejected_before_allocating():
         rle_to_mask({"size": [10**6, 10**6], "counts": [4, 6]})
     with pytest.raises(DatasetError, match="non-negative"):
         rle_to_mask({"size": [2, 2], "counts": [5, -1]})
+
+
+# -- COCO RLE through pycocotools, against the hand-written decoder it replaced ----------------------------
+def _reference_counts_of_string(s: str) -> list:
+    """The project's former decoder of COCO's compressed RLE strings (kept here as the reference only)."""
+    counts, i = [], 0
+    while i < len(s):
+        x, k, more = 0, 0, True
+        while more:
+            c = ord(s[i]) - 48
+            x |= (c & 0x1F) << (5 * k)
+            more = bool(c & 0x20)
+            i += 1
+            k += 1
+            if not more and (c & 0x10):
+                x |= -1 << (5 * k)
+        if len(counts) > 2:
+            x += counts[-2]
+        counts.append(x)
+    return counts
+
+
+def _reference_rle_to_mask(rle: dict) -> np.ndarray:
+    """The project's former run painter (column-major COCO runs, background first)."""
+    h, w = rle["size"]
+    counts = rle["counts"]
+    if isinstance(counts, (bytes, str)):
+        counts = _reference_counts_of_string(counts.decode("ascii") if isinstance(counts, bytes) else counts)
+    flat = np.zeros(h * w, dtype=bool)
+    pos, val = 0, False
+    for c in counts:
+        if val:
+            flat[pos: pos + c] = True
+        pos += c
+        val = not val
+    return flat.reshape(w, h).T
+
+
+def test_rle_decoding_matches_the_former_decoder_on_random_masks():
+    from pycocotools import mask as coco_mask
+
+    rng = np.random.default_rng(11)
+    for n in range(40):
+        h, w = (int(v) for v in rng.integers(1, 90, size=2))
+        kind = n % 4
+        if kind == 0:  # salt and pepper: many short runs
+            m = rng.random((h, w)) < 0.5
+        elif kind == 1:  # blobs: long runs, large deltas of both signs in the string code
+            m = cv2.resize((rng.random((4, 4)) < 0.5).astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+        else:  # empty or full, and a mask starting with foreground
+            m = np.zeros((h, w), bool) if kind == 2 else np.ones((h, w), bool)
+            m[0, : w // 2] = kind == 2
+        as_list = _rle(m)
+        as_string = coco_mask.encode(np.asfortranarray(m.astype(np.uint8)))
+        for rle in (as_list, as_string, {"size": [h, w], "counts": as_string["counts"].decode("ascii")}):
+            ref = _reference_rle_to_mask(rle)
+            got = rle_to_mask(rle)
+            assert got.dtype == bool and got.shape == (h, w)
+            np.testing.assert_array_equal(got, ref)
+            np.testing.assert_array_equal(got, m)
+
+
+def test_rle_strings_that_pycocotools_would_misread_are_rejected():
+    from pycocotools import mask as coco_mask
+
+    m = np.zeros((2, 3), np.uint8)
+    m[1, 1] = 1
+    short = coco_mask.encode(np.asfortranarray(m))["counts"]
+    with pytest.raises(DatasetError, match="sum to 6, expected 9"):  # runs fall short: no uninitialised pixels
+        rle_to_mask({"size": [3, 3], "counts": short})
+    with pytest.raises(DatasetError, match="not a COCO compressed RLE string"):  # truncated: no read past its end
+        rle_to_mask({"size": [2, 3], "counts": short.decode() + "a"})
+    with pytest.raises(DatasetError, match="larger than COCO RLE can hold"):
+        rle_to_mask({"size": [2**17, 2**16], "counts": [2**33]})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -37,8 +38,19 @@ class Detection2D:
         return None
 
 
-def _decode_coco_string(s: str) -> list:
-    """Counts of COCO's compressed RLE string (LEB128-like, 5 bits a char, delta-coded after the 3rd)."""
+_RLE_MAX_PIXELS = 2**32 - 1
+"""pycocotools keeps run lengths and sizes in 32-bit unsigned ints: a larger mask is not a COCO RLE."""
+
+
+def _compressed_total(s: str) -> int:
+    """The sum of the run lengths of COCO's compressed RLE string, or DatasetError when ``s`` is not one.
+
+    pycocotools decodes these strings without checking them: a truncated one is read past its end, and one whose
+    runs fall short of the mask is decoded into uninitialised memory. So the characters are checked here, and the
+    total is computed (without allocating anything) for the size check of :func:`rle_to_mask`.
+    Format: 6 bits a character offset by 48, 5 of value and a continuation bit, the sign in the last 5-bit group,
+    counts after the third delta-coded against the one two before.
+    """
     counts, i = [], 0
     while i < len(s):
         x, k, more = 0, 0, True
@@ -54,8 +66,10 @@ def _decode_coco_string(s: str) -> list:
                 x |= -1 << (5 * k)
         if len(counts) > 2:
             x += counts[-2]
+        if x < 0:
+            raise DatasetError(f"segmentation: RLE run lengths must be non-negative integers, got {x}")
         counts.append(x)
-    return counts
+    return sum(counts)
 
 
 def _check_counts(counts) -> list:
@@ -71,25 +85,36 @@ def _check_counts(counts) -> list:
 
 
 def rle_to_mask(rle: dict) -> np.ndarray:
-    """Decode a COCO RLE (``{"size": [h, w], "counts": list or str}``, column-major) to bool (h, w)."""
+    """Decode a COCO RLE (``{"size": [h, w], "counts": list or str}``, column-major) to bool (h, w).
+
+    Decoded by ``pycocotools.mask`` (``frPyObjects`` for a list of run lengths, ``decode`` for a compressed
+    string), after checks that raise :class:`~refpose_cv.errors.DatasetError`: run lengths that are not
+    non-negative integers, a string that is not COCO's compressed format, or run lengths that do not sum to
+    ``h * w`` (checked before the mask is allocated).
+    """
+    from pycocotools import mask as coco_mask
+
     try:
         h, w = (int(v) for v in rle["size"])
         counts = rle["counts"]
     except (KeyError, TypeError, ValueError) as exc:
         raise DatasetError(f"segmentation: expected an RLE dict with 'size' and 'counts', got {rle!r:.80}") from exc
     if isinstance(counts, (bytes, str)):
-        counts = _decode_coco_string(counts.decode("latin-1") if isinstance(counts, bytes) else counts)
-    counts = _check_counts(counts)
-    if h < 0 or w < 0 or sum(counts) != h * w:  # checked before allocating h * w
-        raise DatasetError(f"segmentation: RLE counts sum to {sum(counts)}, expected {h * w} for size {h}x{w}")
-    flat = np.zeros(h * w, dtype=bool)
-    pos, val = 0, False
-    for c in counts:
-        if val:
-            flat[pos : pos + c] = True
-        pos += c
-        val = not val
-    return flat.reshape(w, h).T
+        text = counts.decode("latin-1") if isinstance(counts, bytes) else counts
+        total = _compressed_total(text)
+        coded = {"size": [h, w], "counts": text.encode("ascii")}
+    else:
+        counts = _check_counts(counts)
+        total, coded = sum(counts), None
+    if h < 0 or w < 0 or total != h * w:  # checked before allocating h * w
+        raise DatasetError(f"segmentation: RLE counts sum to {total}, expected {h * w} for size {h}x{w}")
+    if h * w > _RLE_MAX_PIXELS:
+        raise DatasetError(f"segmentation: a {h}x{w} mask is larger than COCO RLE can hold ({_RLE_MAX_PIXELS} pixels)")
+    if coded is None:
+        coded = coco_mask.frPyObjects({"size": [h, w], "counts": counts}, h, w)
+    with warnings.catch_warnings():  # pycocotools' own array wrapper predates numpy 2's ``copy`` keyword
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return coco_mask.decode(coded).astype(bool)
 
 
 def _entry_ids(e) -> dict:
