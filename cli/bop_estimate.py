@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 import shlex
 import signal
 import sys
@@ -28,10 +29,15 @@ from .options import (
 @click.option("--resume", is_flag=True,
               help="Continue an interrupted run from OUT.partial (or keep the images already in OUT) instead of "
                    "starting over; the other options must be the same.")
+@click.option("--scheduler", default=None, metavar="local|tcp://HOST:PORT",
+              help="Run the images as tasks on dask.distributed: 'local' starts a cluster on this machine, an "
+                   "address uses a running scheduler (default: this process). Needs the dask extra.")
+@click.option("--workers", type=click.IntRange(1), default=None,
+              help="Worker processes of --scheduler local, one thread each (default: the CPU count).")
 @estimator_options
 @fail_on_input_error
-def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, resume, selector, hypotheses,
-             refine_iterations, n_templates, cache_dir, mesh_units):
+def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, resume, scheduler, workers, selector,
+             hypotheses, refine_iterations, n_templates, cache_dir, mesh_units):
     """Estimate every target of DATASET_DIR and write a BOP19 CSV (scene_id,im_id,obj_id,score,R,t,time).
 
     A per-object timing and failure report is written beside it (OUT.report.json, "complete": true). While
@@ -50,7 +56,8 @@ def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, 
                             resume=resume, report_extra={"config": config.__dict__})
     try:
         with _sigterm_as_interrupt() as caught:
-            report = run_bop_estimation(dataset_dir, out_csv, estimator_factory=factory, options=options)
+            report = run_bop_estimation(dataset_dir, out_csv, estimator_factory=factory, options=options,
+                                        scheduler=_dask_scheduler(scheduler, workers))
     except RunInterrupted as exc:
         r = exc.report
         again = " ".join(shlex.quote(a) for a in ["refpose", *sys.argv[1:]] + ([] if resume else ["--resume"]))
@@ -63,6 +70,25 @@ def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, 
     stages = report.stage_means()
     if stages:
         click.echo("seconds per object: " + ", ".join(f"{k} {v:.3f}" for k, v in stages.items()))
+
+
+def _dask_scheduler(address, workers):
+    """The DaskScheduler of --scheduler / --workers, or None (this process)."""
+    if address is None:
+        if workers is not None:
+            raise click.BadParameter("needs --scheduler local", param_hint="--workers")
+        return None
+    from refpose_cv.bop.cluster import DaskScheduler, require_distributed
+
+    try:
+        require_distributed()
+        scheduler = DaskScheduler(address, workers)
+    except ValueError as exc:
+        hint = "--workers" if str(exc).startswith("workers:") else "--scheduler"
+        raise click.BadParameter(str(exc), param_hint=hint) from exc
+    # dask logs its cluster's comings and goings at INFO on its own handler: only as verbose as the rest
+    logging.getLogger("distributed").setLevel(max(logging.WARNING, logging.getLogger().getEffectiveLevel()))
+    return scheduler
 
 
 @contextlib.contextmanager

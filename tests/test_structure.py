@@ -131,21 +131,22 @@ _NO_TORCH = """
 import importlib.abc, sys
 class _Block(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        if name == "torch" or name.startswith("torch."):
-            raise ImportError("torch is blocked in this test")
+        if name.split(".")[0] in ("torch", "dask", "distributed"):
+            raise ImportError(name + " is blocked in this test")
 sys.meta_path.insert(0, _Block())
 import refpose_cv
-import refpose_cv.estimator, refpose_cv.bop.run, refpose_cv.peers, refpose_cv.synth
+import refpose_cv.estimator, refpose_cv.bop.run, refpose_cv.bop.cluster, refpose_cv.peers, refpose_cv.synth
 import refpose_cv.training, refpose_cv.training.data, refpose_cv.training.recipe
 import cli.main
-loaded = sorted(m for m in sys.modules if m == "torch" or m.startswith("torch."))
+loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "dask", "distributed"))
 assert not loaded, loaded
 print("ok")
 """
 
 
 def test_core_imports_no_torch():
-    """The package, the estimator, the CLI and the torch-free parts of training import without torch."""
+    """The package, the estimator, the CLI, the dask runner's options and the torch-free parts of training import
+    without torch or dask (optional extras, imported only inside their features)."""
     out = subprocess.run([sys.executable, "-c", _NO_TORCH], cwd=ROOT, capture_output=True, text=True, timeout=300,
                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr

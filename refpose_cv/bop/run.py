@@ -15,6 +15,7 @@ results CSV; it journals every finished image, so an interrupted run resumes whe
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import time
@@ -374,8 +375,15 @@ def _plan(dataset_dir, options: BopRunOptions) -> tuple:
     return ds, by_image, keys, cnos, rejected
 
 
+@contextlib.contextmanager
+def _in_process(estimator_factory: Callable, models_dir) -> Iterator[Callable]:
+    """The default scheduler: one estimator in this process, the images in order (:func:`iter_images`)."""
+    with estimator_factory(models_dir) as est:
+        yield functools.partial(iter_images, estimator=est)
+
+
 def run_bop_estimation(dataset_dir, out_csv, *, estimator_factory: Callable,
-                       options: BopRunOptions = BopRunOptions()) -> BopRunReport:
+                       options: BopRunOptions = BopRunOptions(), scheduler=None) -> BopRunReport:
     """Estimate every target of a BOP split and write ``out_csv`` (BOP19) with ``OUT.report.json`` beside it.
 
     While running, each finished image is appended to ``OUT.partial`` (its rows) and ``OUT.partial.jsonl`` (its
@@ -390,6 +398,10 @@ def run_bop_estimation(dataset_dir, out_csv, *, estimator_factory: Callable,
     out_csv : the results CSV; its folder is created.
     estimator_factory : callable(models_dir) -> estimator usable as a context manager (lets the caller configure it).
     options : BopRunOptions.
+    scheduler : None (the images in this process, in order) or an object whose ``open(estimator_factory,
+        models_dir)`` is a context manager yielding ``map_images(tasks, *, progress, total)``, an iterator of
+        :class:`ImageResult` in any order, e.g. :class:`refpose_cv.bop.cluster.DaskScheduler`. The results file
+        is the same either way (rows in the run's image order; each image's own time).
 
     Returns
     -------
@@ -407,8 +419,9 @@ def run_bop_estimation(dataset_dir, out_csv, *, estimator_factory: Callable,
     todo = [k for k in keys if k not in done]
     tasks = bop_image_tasks(ds, by_image, todo, cnos=cnos, rejected=rejected)
     try:
-        with estimator_factory(ds.models_dir) as est:
-            for res in iter_images(tasks, est, progress=options.progress, total=len(todo)):
+        opened = (scheduler.open if scheduler is not None else _in_process)(estimator_factory, ds.models_dir)
+        with opened as map_images:
+            for res in map_images(tasks, progress=options.progress, total=len(todo)):
                 outcome = _image_outcome(res)
                 journal.add(res.key, *outcome)
                 done[res.key] = outcome
