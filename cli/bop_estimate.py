@@ -50,6 +50,9 @@ def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, 
 
     if detections != "gt" and not Path(detections).is_file():
         raise click.BadParameter(f"expected 'gt' or an existing JSON file, got {detections!r}", param_hint="--detections")
+    on_dask = _dask_scheduler(scheduler, workers)
+    if on_dask is not None:  # the workers may run elsewhere, in other folders: absolute paths
+        dataset_dir, cache_dir = str(Path(dataset_dir).resolve()), cache_dir and str(Path(cache_dir).resolve())
     config = make_config(selector, hypotheses, refine_iterations, n_templates)
     factory = functools.partial(PoseEstimator.from_bop_models, config=config, cache_dir=cache_dir, mesh_units=mesh_units)
     options = BopRunOptions(split=split, detections=detections, targets_file=targets_file, max_images=max_images,
@@ -57,7 +60,7 @@ def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, 
     try:
         with _sigterm_as_interrupt() as caught:
             report = run_bop_estimation(dataset_dir, out_csv, estimator_factory=factory, options=options,
-                                        scheduler=_dask_scheduler(scheduler, workers))
+                                        scheduler=on_dask)
     except RunInterrupted as exc:
         r = exc.report
         again = " ".join(shlex.quote(a) for a in ["refpose", *sys.argv[1:]] + ([] if resume else ["--resume"]))
