@@ -179,3 +179,30 @@ def test_without_dask_the_scheduler_option_says_which_extra_to_install(dataset, 
     code, _, output = out.stdout.partition("\n")
     assert code == "2" and "pip install 'refpose-cv[dask]'" in output, out.stdout + out.stderr
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_an_image_that_kills_its_workers_fails_alone(dataset, cache):
+    """An image whose task kills every worker it runs on (here: reading it exits the process) becomes a failed
+    image once it has killed allowed_failures + 1 workers; the other images are estimated."""
+    import functools
+
+    from refpose_cv.bop.cluster import DaskScheduler
+    from refpose_cv.bop.dataset import read_bop_dataset
+    from refpose_cv.bop.run import ImageTask, _targets_by_image, bop_image_tasks
+    from refpose_cv.config import EstimatorConfig
+    from refpose_cv.estimator import PoseEstimator
+
+    ds = read_bop_dataset(dataset)
+    by_image = _targets_by_image(ds, None)
+    tasks = list(bop_image_tasks(ds, by_image, sorted(by_image)[:2]))
+    poison = ImageTask("poison", tasks[0].K, functools.partial(os._exit, 3), tasks[0].requests)
+    config = EstimatorConfig().with_(n_templates=32, hypotheses=1, refine_iterations=2)
+    factory = functools.partial(PoseEstimator.from_bop_models, config=config, cache_dir=cache)
+    with DaskScheduler("local", workers=2, allowed_failures=1).open(factory, ds.models_dir) as map_images:
+        results = {r.key: r for r in map_images([tasks[0], poison, tasks[1]])}
+    assert sorted(results, key=str) == sorted([tasks[0].key, "poison", tasks[1].key], key=str)
+    lost = results["poison"]
+    assert lost.error and "worker process died while estimating it, on 2 workers" in lost.error
+    assert len(lost.records) == 2 and all(not r.success and r.reason == lost.error for r in lost.records)
+    for t in tasks:
+        assert all(r.success for r in results[t.key].records), results[t.key].records
