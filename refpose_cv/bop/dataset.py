@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -167,28 +168,28 @@ class BopImage:
         return self.depth_path is not None
 
     def load_rgb(self) -> np.ndarray:
-        """The image as uint8 BGR (H, W, 3) (grey images are replicated to three channels)."""
-        import cv2
+        """The image as uint8 BGR (H, W, 3) (grey images are replicated to three channels).
+
+        A missing, truncated or corrupt file raises :class:`~refpose_cv.errors.ImageError` naming it.
+        """
+        from ..imagefile import read_image_file
 
         if self.rgb_path is None:
             raise DatasetError(f"scene {self.scene_id} image {self.im_id}: no rgb/ or gray/ image file")
-        im = cv2.imread(str(self.rgb_path), cv2.IMREAD_COLOR)
-        if im is None:
-            raise DatasetError(f"could not read image {self.rgb_path}")
-        return im
+        return read_image_file(self.rgb_path, name=f"scene {self.scene_id} image {self.im_id}")
 
     def load_depth(self) -> np.ndarray:
         """Depth in mm, float32 (H, W), 0 = no data (the stored values times ``depth_scale``)."""
         import cv2
+
+        from ..imagefile import read_image_file
 
         if self.depth_path is None:
             raise DatasetError(
                 f"scene {self.scene_id} image {self.im_id}: no depth image (depth/{self.im_id:06d}.png); "
                 "the dataset is RGB-only"
             )
-        raw = cv2.imread(str(self.depth_path), cv2.IMREAD_ANYDEPTH)
-        if raw is None:
-            raise DatasetError(f"could not read depth image {self.depth_path}")
+        raw = read_image_file(self.depth_path, name=f"scene {self.scene_id} depth {self.im_id}", flags=cv2.IMREAD_ANYDEPTH)
         # float32 product, as the BOP toolkit computes it (load as float32, then scale in place).
         return raw.astype(np.float32) * np.float32(self.depth_scale)
 
@@ -335,7 +336,9 @@ def _numbers(value, n: int, where: str) -> np.ndarray:
 
 
 def _number(value, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+    # math.isfinite of an int beyond float range raises OverflowError (np.isfinite a TypeError): bound it first.
+    if (isinstance(value, bool) or not isinstance(value, (int, float)) or not abs(value) < 1e300
+            or not math.isfinite(value)):
         raise DatasetError(f"{where}: expected a finite number, got {value!r:.60}")
     return float(value)
 
@@ -348,20 +351,29 @@ def _int_key(key: str, where: str) -> int:
 
 
 # -- dataset-level files -------------------------------------------------------------------
+def _scalar(entry, key: str, where: str, *, integer: bool = False) -> float:
+    """Field ``key`` of ``entry``: a finite number (a positive integer when ``integer``); DatasetError naming it."""
+    value = _number(_field(entry, key, where), f"{where}: field {key!r}")
+    if integer:
+        if not (value.is_integer() and value > 0):
+            raise DatasetError(f"{where}: field {key!r} must be a positive integer, got {value:g}")
+        return int(value)
+    return value
+
+
 def _read_camera(path: Path) -> CameraInfo:
     c = _load_json(path, "camera file")
     where = str(path)
-    K = np.array([
-        [float(_field(c, "fx", where)), 0.0, float(_field(c, "cx", where))],
-        [0.0, float(_field(c, "fy", where)), float(_field(c, "cy", where))],
-        [0.0, 0.0, 1.0],
-    ])
+    fx, fy, cx, cy = (_scalar(c, k, where) for k in ("fx", "fy", "cx", "cy"))
+    if fx <= 0 or fy <= 0:
+        raise DatasetError(f"{where}: focal lengths fx, fy must be positive, got {fx:g}, {fy:g}")
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     K.setflags(write=False)
     return CameraInfo(
-        width=int(_field(c, "width", where)),
-        height=int(_field(c, "height", where)),
+        width=_scalar(c, "width", where, integer=True),
+        height=_scalar(c, "height", where, integer=True),
         K=K,
-        depth_scale=float(c.get("depth_scale", 1.0)),
+        depth_scale=_scalar(c, "depth_scale", where) if "depth_scale" in c else 1.0,
     )
 
 
@@ -492,6 +504,9 @@ def _read_scene(ds: BopDataset, scene_id: int) -> BopScene:
     gt_path, info_path = sdir / "scene_gt.json", sdir / "scene_gt_info.json"
     scene_gt = _load_json(gt_path, "ground-truth file") if gt_path.is_file() else None
     scene_info = _load_json(info_path, "ground-truth info file") if info_path.is_file() else None
+    for path, content in ((gt_path, scene_gt), (info_path, scene_info)):
+        if content is not None and not isinstance(content, Mapping):
+            raise DatasetError(f"{path}: expected an object mapping image ids to lists of instances")
     rgb = _index_files(sdir / "rgb", _IMAGE_EXTS) or _index_files(sdir / "gray", _IMAGE_EXTS)
     depth = _index_files(sdir / "depth", _DEPTH_EXTS)
     images, errors = {}, {}
