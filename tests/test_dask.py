@@ -54,8 +54,9 @@ def cluster():
     import dask
 
     with dask.config.set({"distributed.scheduler.allowed-failures": 3}):
-        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                      dashboard_address=None) as c, distributed.Client(c) as client:
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                      scheduler_kwargs={"dashboard_address": ":0"}) as c, \
+                distributed.Client(c) as client:
             yield c, client
 
 

@@ -86,8 +86,10 @@ class DaskScheduler:
 
         n = self.workers or os.cpu_count() or 1
         with dask.config.set({"distributed.scheduler.allowed-failures": self.allowed_failures}):
-            with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                          dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+            # no dashboard; the scheduler's HTTP endpoints on a free port, not 8787 (other clusters may hold it)
+            with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                          scheduler_kwargs={"dashboard_address": ":0"}) as cluster, \
+                    distributed.Client(cluster) as client:
                 yield client
 
     @contextlib.contextmanager
