@@ -6,7 +6,8 @@
 Every object of scene 0 is tracked from the first image's GT box (``refpose_cv.bop.tracking.track_bop_scene``,
 the code behind ``refpose track --bop``), with and without re-detection. Reported per object and mode:
 per-frame rotation error (deg) and translation error (% of the diameter) against the GT, without
-symmetries (plain re/te; BOP's AR below handles symmetries); the share of frames within 5 deg / 5 %; the
+symmetries (plain re/te; BOP's AR below handles symmetries); the share of frames within 5 deg / 5 %; ADD-S
+(% of the diameter, blind to symmetries) and the share of frames under 10 %; the
 errors at the last frame (drift); losses (frames whose status is lost) and recoveries (redetected);
 frames per second after the first frame (tracking time only, image reading excluded). Then each mode's
 BOP19 CSV (all objects) is scored by the same evaluation as ``refpose bop eval``.
@@ -27,6 +28,7 @@ from refpose_cv.bop.evaluate import evaluate_bop19
 from refpose_cv.bop.results import PoseEstimate, write_bop_results
 from refpose_cv.bop.tracking import track_bop_scene
 from refpose_cv.geometry import rotation_angle_deg
+from refpose_cv.mesh import load_mesh
 from refpose_cv.tracking import PoseTracker, TrackerConfig
 
 
@@ -42,8 +44,26 @@ def _errors(track, diameter: float) -> tuple:
     return np.array(re), np.array(te)
 
 
-def _summary(track, diameter: float) -> dict:
+def _adds_pct(track, points: np.ndarray, diameter: float) -> np.ndarray:
+    """ADD-S per frame, % of the diameter: mean distance from each model point at the estimate to the nearest
+    model point at the GT. Blind to symmetries (declared or not: a near-symmetric shape with a faint texture
+    has a large re whichever way it is flipped, and a small ADD-S)."""
+    from scipy.spatial import cKDTree
+
+    out = []
+    for f, g in zip(track.frames, track.gt):
+        if f.cam_from_obj is None or g is None:
+            out.append(np.nan)
+            continue
+        est = points @ f.cam_from_obj[:3, :3].T + f.cam_from_obj[:3, 3]
+        ref = points @ g[:3, :3].T + g[:3, 3]
+        out.append(100.0 * float(cKDTree(ref).query(est)[0].mean()) / diameter)
+    return np.array(out)
+
+
+def _summary(track, diameter: float, points: np.ndarray) -> dict:
     re, te = _errors(track, diameter)
+    adds = _adds_pct(track, points, diameter)
     status = [f.status for f in track.frames]
     later = [f.seconds for f in track.frames[1:]]
     return {
@@ -52,6 +72,8 @@ def _summary(track, diameter: float) -> dict:
         "first_frame_s": track.frames[0].seconds,
         "median_re_deg": float(np.nanmedian(re)), "median_te_pct": float(np.nanmedian(te)),
         "share_re5_te5pct": float(np.mean((re < 5) & (te < 5))),
+        "median_adds_pct": float(np.nanmedian(adds)), "last_adds_pct": float(adds[-1]),
+        "share_adds10pct": float(np.mean(adds < 10)),
         "last_re_deg": float(re[-1]), "last_te_pct": float(te[-1]),
         "max_re_deg": float(np.nanmax(re)), "max_te_pct": float(np.nanmax(te)),
         "lost": status.count("lost"), "redetected": status.count("redetected"),
@@ -92,13 +114,16 @@ def main(argv=None) -> dict:
             t0 = time.perf_counter()
             track = track_bop_scene(args.dataset, 0, obj, lambda p: PoseTracker(p, config=cfg, cache_dir=args.cache),
                                     max_images=args.max_frames)
-            s = _summary(track, ds.models_info[obj].diameter)
+            vertices = load_mesh(ds.model_path(obj)).vertices
+            points = np.asarray(vertices[:: max(len(vertices) // 1000, 1)], np.float64)
+            s = _summary(track, ds.models_info[obj].diameter, points)
             s["wall_s"] = time.perf_counter() - t0
             per_obj[obj] = s
             estimates += track.estimates
             print(f"{mode} obj {obj}: {s['fps_after_first']:.1f} fps, median re {s['median_re_deg']:.2f} deg "
                   f"te {s['median_te_pct']:.2f} %, last re {s['last_re_deg']:.2f} te {s['last_te_pct']:.2f} %, "
-                  f"within 5/5 {s['share_re5_te5pct']:.2f}, lost {s['lost']}, redetected {s['redetected']}",
+                  f"within 5/5 {s['share_re5_te5pct']:.2f}, ADD-S median {s['median_adds_pct']:.1f} % last "
+                  f"{s['last_adds_pct']:.1f} %, lost {s['lost']}, redetected {s['redetected']}",
                   file=sys.stderr)
         # One CSV for all objects: BOP19 wants the whole image's time (here: the objects' times summed) on each row.
         per_image: dict = {}

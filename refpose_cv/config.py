@@ -227,3 +227,6 @@ class RefineParams:
     """Silhouette correspondences as a multiple of the flow correspondences (0 disables)."""
     background: Literal["query", "mean", "black"]
     """What the rendered reference is pasted on before flow (``"auto"`` resolved already)."""
+    subpixel: bool = False
+    """Shift each flow correspondence's image point by the rounding of its nearest-neighbour warp, so that the
+    pixel and the 3D point it is paired with agree to sub-pixel precision (otherwise +-0.5 px of noise)."""

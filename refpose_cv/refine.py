@@ -117,7 +117,30 @@ def _flow_correspondences(view: _View, flow: FlowEstimator, params: RefineParams
     g, valid = warp_geometry(ref.geometry, inner & _textured(r, inner), f, ok)
     if view.mask is not None:
         valid &= view.mask
-    return correspondences_from_map(g, valid, max_points=params.max_points, rng=rng)
+    img_pts, obj_pts = correspondences_from_map(g, valid, max_points=params.max_points, rng=rng)
+    if params.subpixel and len(img_pts):
+        img_pts = img_pts + rounding_shift(f, img_pts)
+    return img_pts, obj_pts
+
+
+def rounding_shift(flow: np.ndarray, img_pts: np.ndarray) -> np.ndarray:
+    """Where the query match of each nearest-neighbour-warped 3D point really is, relative to its pixel.
+
+    The warp pairs query pixel p with the reference pixel round(p + f(p)); the flow being locally a
+    translation, that reference pixel's match in the query is p + round(p + f(p)) - (p + f(p)).
+
+    Parameters
+    ----------
+    flow : (S, S, 2) float32 px, query -> reference.
+    img_pts : (n, 2) float64 px, integer query pixels (u, v).
+
+    Returns
+    -------
+    (n, 2) float64 px, each component in [-0.5, 0.5].
+    """
+    u, v = img_pts[:, 0].astype(np.int64), img_pts[:, 1].astype(np.int64)
+    target = img_pts + flow[v, u].astype(np.float64)
+    return np.rint(target) - target
 
 
 def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float) -> tuple:

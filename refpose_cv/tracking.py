@@ -6,10 +6,10 @@ Every later frame starts from a constant-velocity prediction on SE(3),
     cam_from_obj_pred(t) = cam_from_obj(t-1) @ inv(cam_from_obj(t-2)) @ cam_from_obj(t-1),
 
 i.e. the last frame-to-frame motion ``cam(t-1)_from_cam(t-2)``, expressed in the camera, applied once
-more; it is then refined by a few cheap render-and-compare iterations (small crop, fast DIS flow,
-silhouette correspondences). When the render-and-compare score falls below ``lost_score`` the track is
-lost: a full estimate around the last projected box re-detects the object. Each frame says which of
-these happened (:attr:`TrackFrame.status`).
+more; it is then refined by a few cheap render-and-compare iterations (a small crop that grows for thin
+silhouettes, DIS flow with sub-pixel correspondences, silhouette correspondences). When the render-and-compare
+score stays below the lost threshold for ``lost_frames`` frames the track is lost: a full estimate around the
+last projected box re-detects the object. Each frame says which of these happened (:attr:`TrackFrame.status`).
 
 Frames and units follow :mod:`refpose_cv.geometry`: ``cam_from_obj``, mm, OpenCV camera.
 """
@@ -30,7 +30,7 @@ from .errors import ClosedError, InputError, InputTypeError
 from .estimator import PoseEstimator, validate_image
 from .pose_result import PoseResult
 from .flow import FlowEstimator
-from .geometry import make_pose, validate_K
+from .geometry import make_pose, project_points, validate_K
 from .mesh import Mesh
 from .refine import RefineState, projected_bbox, refine_classical
 
@@ -49,10 +49,17 @@ class TrackerConfig:
     """[M] render-and-compare iterations per frame (the estimator uses 5 from a coarse pose; a frame's
     prediction is already close)."""
     crop_size: int = 128
-    """Side of the refinement crop, pixels (the estimator: 256)."""
+    """Side of the refinement crop, pixels (the estimator: 256); the smallest one, see ``min_object_px``."""
+    min_object_px: int = 48
+    """The crop grows (in steps of 32 px, up to ``max_crop_size``) until the silhouette's width (the shorter side
+    of the smallest rotated rectangle around the projected vertices) spans this many crop pixels (0: always
+    ``crop_size``). The crop is square around the longer side, so a thin object would otherwise cover a thin
+    band of it, too thin for flow once its rim is eroded."""
+    max_crop_size: int = 256
+    """Largest refinement crop, pixels."""
     refine_enlarge: float = 1.25
     """Crop side / projected box side."""
-    flow_preset: Literal["ultrafast", "fast", "medium"] = "ultrafast"
+    flow_preset: Literal["ultrafast", "fast", "medium"] = "medium"
     """DIS preset of the per-frame refinement."""
     fb_threshold_px: float = 2.0
     """Forward-backward consistency threshold of the flow, crop pixels."""
@@ -65,6 +72,8 @@ class TrackerConfig:
     background: Literal["query", "mean", "black"] = "mean"
     """What the rendered reference is pasted on before flow (``refine._reference_on_background``): the query's mean
     colour around the object gives the rim contrast without the query's own clutter, which draws the flow to zero."""
+    subpixel: bool = True
+    """Sub-pixel flow correspondences (:attr:`~refpose_cv.config.RefineParams.subpixel`)."""
     converge_deg: float = 0.1
     """An iteration whose rotation update is below this (and translation below converge_rel) ends the frame."""
     converge_rel: float = 0.001
@@ -74,6 +83,11 @@ class TrackerConfig:
     lost_ratio: float = 0.7
     """The track also counts as lost below this share of the reference score (the median score of the last
     ``reference_frames`` frames): scores differ much between objects, their sudden drops less."""
+    lost_frames: int = 2
+    """Consecutive frames below the lost threshold before the track counts as lost (1: the first such frame).
+    Earlier ones are a dip (motion blur, a background edge crossing the rim): their pose is reported as tracked,
+    without re-detection, and the next frame starts from the last good pose without velocity; a frame with no
+    pose at all is always lost."""
     reference_frames: int = 10
     """Frames whose median score is the reference of ``lost_ratio``."""
     redetect: bool = True
@@ -92,6 +106,11 @@ class TrackerConfig:
         if not 0.0 <= float(self.lost_score) <= 1.0 or not 0.0 <= float(self.lost_ratio) <= 1.0:
             raise InputError(f"lost_score / lost_ratio: expected values in [0, 1], got {self.lost_score!r}, "
                              f"{self.lost_ratio!r}")
+        if int(self.min_object_px) < 0 or int(self.max_crop_size) < 32:
+            raise InputError(f"min_object_px >= 0 and max_crop_size >= 32 expected, got {self.min_object_px!r}, "
+                             f"{self.max_crop_size!r}")
+        if int(self.lost_frames) < 1:
+            raise InputError(f"lost_frames: expected a positive integer, got {self.lost_frames!r}")
         if int(self.reference_frames) < 1:
             raise InputError(f"reference_frames: expected a positive integer, got {self.reference_frames!r}")
         if not 0.0 <= float(self.velocity) <= 1.5:
@@ -190,12 +209,15 @@ class PoseTracker:
         self._params = RefineParams(size=config.crop_size, enlarge=config.refine_enlarge, reproj_px=config.pnp_reproj_px,
                                     max_points=config.max_points, converge_deg=config.converge_deg,
                                     converge_rel=config.converge_rel, contour_weight=config.contour_weight,
-                                    background=config.background)
+                                    background=config.background, subpixel=config.subpixel)
         self._rng = np.random.default_rng(config.seed)
+        step = max(len(self.mesh.vertices) // 400, 1)
+        self._outline_points = np.asarray(self.mesh.vertices[::step], dtype=np.float64)  # (<= ~400, 3) mm
         self._last: Optional[np.ndarray] = None
         self._prev: Optional[np.ndarray] = None
         self._scores: list = []  # scores of the last frames (the reference of lost_ratio)
         self._index = -1
+        self._low = 0
 
     # -- lifetime --------------------------------------------------------------------------
     def __enter__(self):
@@ -211,10 +233,25 @@ class PoseTracker:
         self.estimator = None
 
     # -- tracking --------------------------------------------------------------------------
+    def crop_size_at(self, cam_from_obj: np.ndarray, K: np.ndarray) -> int:
+        """Side (px) of the refinement crop at ``cam_from_obj`` (4, 4) mm with camera ``K`` (3, 3): ``crop_size``,
+        grown so that the silhouette's width spans ``min_object_px`` crop pixels (see :class:`TrackerConfig`)."""
+        c = self.config
+        if c.min_object_px <= 0:
+            return int(c.crop_size)
+        _, _, w, h = projected_bbox(self.mesh, cam_from_obj, K)
+        # The silhouette's width: the shorter side of the smallest rotated rectangle around the projected vertices.
+        uv = project_points(self._outline_points, cam_from_obj, K).astype(np.float32)
+        width = min(cv2.minAreaRect(uv)[1])
+        need = c.refine_enlarge * max(w, h) * c.min_object_px / max(width, 1.0)
+        size = int(np.ceil(need / 32.0) * 32)
+        return int(min(max(size, c.crop_size), max(c.max_crop_size, c.crop_size)))
+
     def _refine(self, image: np.ndarray, K: np.ndarray, start: np.ndarray) -> RefineState:
         """The one call of the refiner: a few cheap iterations from ``start``, with the agreement at the end."""
+        params = replace(self._params, size=self.crop_size_at(start, K))
         return refine_classical(ImageQuery(image, K, None), RefineState(start), self.mesh, self.estimator.renderer,
-                                self._flow, self._params, iterations=self.config.refine_iterations, rng=self._rng)
+                                self._flow, params, iterations=self.config.refine_iterations, rng=self._rng)
 
     def _estimate(self, image, K, bbox, mask) -> PoseResult:
         return self.estimator.estimate(image, K, bbox=bbox, mask=mask, obj_id=self.obj_id)
@@ -239,6 +276,7 @@ class PoseTracker:
         self._prev = None
         self._last = res.cam_from_obj if res.success else None
         self._scores = [res.score] if res.success else []
+        self._low = 0  # consecutive frames scored below the lost threshold
         self._start_box = None if bbox is None else np.asarray(bbox, dtype=np.float64)
         return TrackFrame(0, "init", res, time.perf_counter() - t0)
 
@@ -281,7 +319,8 @@ class PoseTracker:
             if np.all(np.isfinite(state.cam_from_obj)) and state.cam_from_obj[2, 3] > 0:
                 best = (state.agreement, state.cam_from_obj, "tracked")
         timings = {"refinement": time.perf_counter() - t0}
-        if (best is None or self._is_lost(best[0])) and c.redetect:
+        self._low = self._low + 1 if best is None or self._is_lost(best[0]) else 0
+        if self._low and (best is None or self._low >= c.lost_frames) and c.redetect:
             best = self._redetect(image, K, best, timings)
         return self._finish(best, timings, t0)
 
@@ -317,11 +356,16 @@ class PoseTracker:
                                                                       timings=timings, obj_id=self.obj_id),
                               timings["total"])
         score, pose, status = best
-        if self._is_lost(score):
+        dip = self._is_lost(score) and self._low < c.lost_frames and status == "tracked"
+        if self._is_lost(score) and not dip:
             status = "lost"
+        elif status == "redetected":
+            self._low = 0
         # Every frame's score joins the reference, so that it follows slow changes of appearance.
         self._scores = (self._scores + [score])[-c.reference_frames:]
-        if status == "tracked":
+        if dip:
+            self._prev = None  # a short dip (blur, a passing edge): report the pose, go on from the last good one
+        elif status == "tracked":
             self._prev, self._last = self._last, pose
         elif status == "redetected":
             self._prev, self._last = None, pose  # a new start: no velocity across the jump

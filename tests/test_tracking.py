@@ -79,9 +79,9 @@ def test_constant_velocity_prediction_is_exact_for_constant_motion():
 
 
 def test_tracks_a_short_sequence_with_bounded_error(sequence, cache):
-    # The object spans ~130 px: the full-size crop keeps the refinement unbiased at that size (at 128 px the
-    # classical refiner settles ~4 deg off on this image).
-    config = TrackerConfig(crop_size=256)
+    # The default tracker (its crop grows with the silhouette's width). With the medium DIS preset
+    # a fixed 256 px crop drifts to ~12 deg by frame 12 on this image (ultrafast at 256: ~4 deg).
+    config = TrackerConfig()
     track = track_bop_scene(sequence, 0, 1, lambda p: PoseTracker(p, cache_dir=cache, config=config))
     diameter = read_bop_dataset(sequence).models_info[1].diameter
     assert [f.index for f in track.frames] == list(range(12)) and track.frames[0].status == "init"
@@ -123,14 +123,62 @@ def test_redetection_triggers_when_the_object_jumps(box_mesh, renderer, cache):
         first = tracker.start(frames[0][0], K, mask=frames[0][1])
         out = [first] + [tracker.step(img, K) for img, _ in frames[1:]]
     assert [f.status for f in out[1:5]] == ["tracked"] * 4
-    assert out[5].status == "redetected"
-    assert rotation_angle_deg(out[5].cam_from_obj[:3, :3], jumped[:3, :3]) < 10.0
-    assert "redetection" in out[5].result.timings
+    # The first frame after the jump scores below the threshold: a dip (kept, no re-detection yet); the second
+    # one confirms the loss (lost_frames = 2) and the re-detection finds the new pose.
+    assert out[5].status == "tracked" and out[5].result.score < 0.7 * np.median([f.result.score for f in out[1:5]])
+    assert "redetection" not in out[5].result.timings
+    assert out[6].status == "redetected" and "redetection" in out[6].result.timings
+    assert rotation_angle_deg(out[6].cam_from_obj[:3, :3], jumped[:3, :3]) < 10.0
+    # With lost_frames = 1 the jump frame itself is re-detected.
+    with PoseTracker(box_mesh, cache_dir=cache, config=TrackerConfig(lost_frames=1)) as tracker:
+        tracker.start(frames[0][0], K, mask=frames[0][1])
+        eager = [tracker.step(img, K) for img, _ in frames[1:6]]
+    assert eager[4].status == "redetected" and rotation_angle_deg(eager[4].cam_from_obj[:3, :3], jumped[:3, :3]) < 10.0
     # Without re-detection the same jump is reported lost (or tracked badly), never redetected.
     with PoseTracker(box_mesh, cache_dir=cache, config=TrackerConfig(redetect=False)) as tracker:
         tracker.start(frames[0][0], K, mask=frames[0][1])
         statuses = [tracker.step(img, K).status for img, _ in frames[1:]]
-    assert "redetected" not in statuses and statuses[4] == "lost"
+    assert "redetected" not in statuses and statuses[5] == "lost"
+
+
+def test_crop_grows_for_thin_silhouettes(box_mesh):
+    """The crop is square around the longer side: a thin object's crop grows until its width has
+    min_object_px pixels; a compact one (or the thin one seen end-on) keeps crop_size."""
+    import trimesh
+
+    from refpose_cv.mesh import mesh_from_arrays
+
+    rod = trimesh.creation.box(extents=(20.0, 20.0, 120.0))
+    rod = mesh_from_arrays(rod.vertices, rod.faces, vertex_colors=np.full((len(rod.vertices), 3), 0.5, np.float32))
+    K = np.array([[600.0, 0, 320.0], [0, 600.0, 240.0], [0, 0, 1]])
+    side_on = make_pose(cv2.Rodrigues(np.array([0.0, np.pi / 2, 0.0]))[0], np.array([0.0, 0.0, 600.0]))
+    end_on = make_pose(np.eye(3), np.array([0.0, 0.0, 600.0]))
+    with PoseTracker(rod) as tracker:
+        # Side-on: ~120 x 20 px, crop side 1.25 * 120 px; 48 px across the 20 px width needs ~360 px -> capped.
+        assert tracker.crop_size_at(side_on, K) == 256
+        assert tracker.crop_size_at(end_on, K) == 128
+    config = TrackerConfig(min_object_px=32, max_crop_size=512)
+    with PoseTracker(rod, config=config) as tracker:
+        size = tracker.crop_size_at(side_on, K)
+        assert size % 32 == 0 and 200 <= size <= 288  # 1.25 * ~125 px * 32 / ~20 px, rounded up to 32
+    with PoseTracker(rod, config=TrackerConfig(min_object_px=0)) as tracker:
+        assert tracker.crop_size_at(side_on, K) == 128
+    with PoseTracker(box_mesh) as tracker:
+        assert tracker.crop_size_at(make_pose(np.eye(3), np.array([0.0, 0.0, 500.0])), K) == 128
+
+
+def test_rounding_shift_pairs_pixels_with_the_warped_points():
+    """Nearest-neighbour warping pairs query pixel p with reference pixel round(p + f); for a locally constant
+    flow, that reference pixel's true match is round(p + f) - f, which the shift recovers."""
+    from refpose_cv.refine import rounding_shift
+
+    rng = np.random.default_rng(2)
+    f = np.array([2.7, -1.2])
+    flow = np.broadcast_to(f.astype(np.float32), (32, 32, 2)).copy()
+    p = rng.integers(0, 28, size=(50, 2)).astype(np.float64)
+    shift = rounding_shift(flow, p)
+    assert np.all(np.abs(shift) <= 0.5 + 1e-9) and np.abs(shift).max() > 0.1
+    assert np.allclose(p + shift, np.rint(p + f) - f, atol=1e-6)
 
 
 def test_tracker_errors(box_mesh, renderer):
@@ -138,6 +186,10 @@ def test_tracker_errors(box_mesh, renderer):
         TrackerConfig(lost_score=2.0)
     with pytest.raises(InputError, match="refine_iterations"):
         TrackerConfig(refine_iterations=0)
+    with pytest.raises(InputError, match="lost_frames"):
+        TrackerConfig(lost_frames=0)
+    with pytest.raises(InputError, match="min_object_px"):
+        TrackerConfig(min_object_px=-1)
     with pytest.raises(InputError, match="unknown"):
         TrackerConfig().with_(nonsense=1)
     with pytest.raises(InputTypeError, match="config"):
