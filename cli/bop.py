@@ -18,7 +18,7 @@ import click
 from .options import fail_on_input_error
 
 # subcommand name -> (module inside the cli package, attribute holding the click command)
-_LAZY_SUBCOMMANDS = {"estimate": ("bop_estimate", "estimate")}
+_LAZY_SUBCOMMANDS = {"estimate": ("bop_estimate", "estimate"), "diagnose": ("bop_diagnose", "diagnose")}
 
 
 class _BopGroup(click.Group):

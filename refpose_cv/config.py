@@ -50,6 +50,13 @@ class EstimatorConfig:
     reference_background: Literal["auto", "query", "mean", "black"] = "auto"
     """What the rendered reference is pasted on before flow (see refine._reference_on_background);
     "auto": the query's mean colour with a mask, the query itself with a box only."""
+    box_mask: Literal["none", "grabcut"] = "none"
+    """With a box and no mask: "grabcut" estimates the object's mask inside the box
+    (:func:`refpose_cv.objmask.box_object_mask`) and selection, warping, refinement and the score use it."""
+    selector_mask_edges: bool = False
+    """Classical selector: with a (given or estimated) mask, ignore the query's edges outside it."""
+    box_mask_contour_weight: float = 2.0
+    """``contour_weight`` when the mask is the estimate of ``box_mask`` (less trusted than a given mask)."""
     max_pnp_points: int = 1500
     """Correspondences sampled for each PnP."""
     hypothesis_separation_deg: float = 25.0
@@ -74,6 +81,8 @@ class EstimatorConfig:
             raise InputError("crop_enlarge / refine_enlarge: expected >= 1")
         if self.selector not in ("classical", "onnx"):
             raise InputError(f"selector: expected 'classical' or 'onnx', got {self.selector!r}")
+        if self.box_mask not in ("none", "grabcut"):
+            raise InputError(f"box_mask: expected 'none' or 'grabcut', got {self.box_mask!r}")
         for name in ("flow_preset", "hypothesis_flow_preset"):
             if getattr(self, name) not in ("ultrafast", "fast", "medium"):
                 raise InputError(f"{name}: expected ultrafast|fast|medium, got {getattr(self, name)!r}")

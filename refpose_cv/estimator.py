@@ -27,6 +27,7 @@ from .errors import DetectionError, ImageError, InputError, InputTypeError
 from .flow import FlowEstimator
 from .geometry import rvec_tvec_from_pose, validate_K
 from .objects import CatalogEstimator
+from .objmask import box_object_mask
 from .mesh import Mesh
 from .refine import RefineState, refine_classical
 from .render import Renderer
@@ -134,7 +135,8 @@ class PoseEstimator(CatalogEstimator):
         self._banks: dict = {}
         self._cache_dir = cache_dir
         self._use_cache = use_cache
-        self._selector = make_selector(config.selector)
+        self._selector = make_selector(config.selector, **(
+            {"mask_query_edges": config.selector_mask_edges} if config.selector == "classical" else {}))
         self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=config.fb_threshold_px)
 
@@ -150,15 +152,18 @@ class PoseEstimator(CatalogEstimator):
             self._banks[key] = bank
         return bank
 
-    def _refine_hypotheses(self, image, K, mask, mesh, starts: list, rng) -> tuple:
+    def _refine_hypotheses(self, image, K, mask, mesh, starts: list, rng, trace: Optional[dict] = None,
+                           estimated_mask: bool = False) -> tuple:
         """Refine every hypothesis a little, keep the best by render-and-compare, finish it (M in all).
 
-        Returns (index of the winning start, its RefineState).
+        Returns (index of the winning start, its RefineState); ``trace`` (optional) receives each
+        hypothesis' pose and agreement after the first iterations.
         """
         c = self.config
         kw = dict(size=c.crop_size, enlarge=c.refine_enlarge, reproj_px=c.pnp_reproj_px,
                   max_points=c.max_pnp_points, converge_deg=c.converge_deg, converge_rel=c.converge_rel,
-                  contour_weight=c.contour_weight if mask is not None else c.contour_weight_box,
+                  contour_weight=(c.box_mask_contour_weight if estimated_mask else c.contour_weight)
+                  if mask is not None else c.contour_weight_box,
                   background=c.reference_background if c.reference_background != "auto"
                   else ("mean" if mask is not None else "query"), rng=rng)
         several = len(starts) > 1
@@ -167,6 +172,8 @@ class PoseEstimator(CatalogEstimator):
         states = [refine_classical(image, K, mask, RefineState(p), mesh, self._renderer, flow, iterations=first, **kw)
                   for p in starts]
         best_i = int(np.argmax([s.agreement for s in states]))
+        if trace is not None:
+            trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
         best = states[best_i]
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
@@ -174,7 +181,8 @@ class PoseEstimator(CatalogEstimator):
         return best_i, best
 
     # -- estimation ------------------------------------------------------------------------
-    def estimate(self, image_bgr: np.ndarray, K, *, bbox=None, mask=None, obj_id=None) -> PoseResult:
+    def estimate(self, image_bgr: np.ndarray, K, *, bbox=None, mask=None, obj_id=None,
+                 trace: Optional[dict] = None) -> PoseResult:
         """Estimate the 6D pose of one object.
 
         Parameters
@@ -184,6 +192,10 @@ class PoseEstimator(CatalogEstimator):
         bbox : [x, y, w, h] detection box in pixels (BOP convention); derived from ``mask`` if omitted.
         mask : (H, W) bool/uint8 visible mask of the object (optional, improves selection and scoring).
         obj_id : which object (needed when the estimator holds several).
+        trace : optional dict that receives the intermediate results, for diagnosis
+            (:mod:`refpose_cv.diagnose`): ``crop_K`` (3, 3), ``ranked_R`` (n, 3, 3) rotations of the
+            16 best candidates, ``seeds_R`` (h, 3, 3) of the hypotheses' seeds, ``coarse`` (h, 4, 4)
+            P0 of each hypothesis, ``hypotheses`` [(pose (4, 4), agreement)] and ``best`` (index).
 
         Returns
         -------
@@ -196,6 +208,12 @@ class PoseEstimator(CatalogEstimator):
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key = self._resolve_id(obj_id)
         timings = {}
+        estimated_mask = mask is None and self.config.box_mask != "none"
+        if estimated_mask:
+            t0 = time.perf_counter()
+            mask = box_object_mask(image, bbox)  # None when no plausible region: box only then
+            estimated_mask = mask is not None
+            timings["box_mask"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         mesh = self.mesh(key)  # loading and template building happen once per object
@@ -215,6 +233,9 @@ class PoseEstimator(CatalogEstimator):
         groups = group_hypotheses(ranked, hypotheses=c.hypotheses, k=c.k, separation_deg=c.hypothesis_separation_deg,
                                   neighbour_deg=c.neighbour_deg)
         timings["selection"] = time.perf_counter() - t0
+        if trace is not None:
+            trace.update(crop_K=crop.K, ranked_R=np.stack([r.R for r in ranked[:16]]),
+                         seeds_R=np.stack([g[0].R for g in groups]))
 
         t0 = time.perf_counter()
         starts = []
@@ -226,7 +247,9 @@ class PoseEstimator(CatalogEstimator):
         timings["warping_pnp"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        best_i, best = self._refine_hypotheses(image, K, mask, mesh, starts, rng)
+        best_i, best = self._refine_hypotheses(image, K, mask, mesh, starts, rng, trace, estimated_mask)
+        if trace is not None:
+            trace.update(coarse=np.stack(starts), best=best_i)
         timings["refinement"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
 

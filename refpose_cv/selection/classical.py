@@ -65,6 +65,7 @@ class ClassicalSelector:
     w_edge: float = 1.0
     w_mask: float = 1.0
     w_gray: float = 0.5
+    mask_query_edges: bool = False
     name: str = "classical"
 
     def cache_params(self) -> dict:
@@ -96,6 +97,11 @@ class ClassicalSelector:
             mask = None if query.mask is None else rotate_about_center(query.mask, a, interpolation=cv2.INTER_NEAREST)
             qs.append(crop_descriptor(rgb, mask, cells=self.cells))
         qe = np.stack([q["edge"] for q in qs])  # (A, 2P)
+        if query.mask is not None and self.mask_query_edges:
+            R = self.cells
+            near = np.stack([cv2.dilate((q["mask"].reshape(R, R) > 0.05).astype(np.uint8), np.ones((3, 3), np.uint8))
+                             .ravel() for q in qs]).astype(np.float32)
+            qe = qe * np.repeat(near, 2, axis=1)
         qg = np.stack([q["gray"] for q in qs])  # (A, P)
         te, ts = features["cls_edge"], features["cls_support"]
         # Edge correlation, normalised by the query's edge energy inside the template's support.
