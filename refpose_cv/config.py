@@ -53,6 +53,10 @@ class EstimatorConfig:
     box_mask: Literal["none", "grabcut"] = "none"
     """With a box and no mask: "grabcut" estimates the object's mask inside the box
     (:func:`refpose_cv.objmask.box_object_mask`) and selection, warping, refinement and the score use it."""
+    appearance_weight: float = 0.0
+    """Weight of the gradient correlation between the query and each hypothesis' render
+    (:func:`refpose_cv.appearance.pose_appearance`) added to its agreement when the hypotheses are compared
+    (0: agreement alone)."""
     selector_mask_edges: bool = False
     """Classical selector: with a (given or estimated) mask, ignore the query's edges outside it."""
     box_mask_contour_weight: float = 2.0

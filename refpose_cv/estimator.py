@@ -20,6 +20,7 @@ from typing import Optional, Union
 import cv2
 import numpy as np
 
+from .appearance import pose_appearance
 from .coarse import coarse_pose, group_hypotheses, pose_from_candidate, rank_candidates
 from .config import EstimatorConfig
 from .crop import bbox_from_mask, crop_image, make_crop, validate_bbox
@@ -29,7 +30,7 @@ from .geometry import rvec_tvec_from_pose, validate_K
 from .objects import CatalogEstimator
 from .objmask import box_object_mask
 from .mesh import Mesh
-from .refine import RefineState, refine_classical
+from .refine import RefineState, projected_bbox, refine_classical
 from .render import Renderer
 from .selection import QueryCrop, inplane_angles, make_selector
 from .templates import TemplateBank, build_template_bank
@@ -171,7 +172,13 @@ class PoseEstimator(CatalogEstimator):
         flow = self._flow_fast if several else self._flow
         states = [refine_classical(image, K, mask, RefineState(p), mesh, self._renderer, flow, iterations=first, **kw)
                   for p in starts]
-        best_i = int(np.argmax([s.agreement for s in states]))
+        scores = [s.agreement for s in states]
+        if c.appearance_weight > 0 and several:
+            # Texture agreement tells apart hypotheses whose outlines coincide (refpose_cv.appearance).
+            scores = [a + c.appearance_weight * pose_appearance(image, K, mask, mesh, self._renderer, s.cam_from_obj,
+                                                                projected_bbox(mesh, s.cam_from_obj, K))
+                      for a, s in zip(scores, states)]
+        best_i = int(np.argmax(scores))
         if trace is not None:
             trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
         best = states[best_i]
