@@ -6,7 +6,7 @@ from refpose_cv.appearance import gradient_ncc, pose_appearance
 from refpose_cv.geometry import make_pose
 from refpose_cv.refine import projected_bbox
 
-from conftest import synthetic_query
+from helpers import synthetic_query
 
 
 def test_the_truth_beats_its_silhouette_twin(renderer, box_mesh):

@@ -8,7 +8,7 @@ from refpose_cv.diagnose import (DiagnoseParams, TargetDiagnosis, diagnose_trace
                                  summarize, symmetric_rotation_errors_deg)
 from refpose_cv.geometry import make_pose
 
-from conftest import random_rotation
+from helpers import random_rotation
 
 # A box-like object with a declared 180-degree symmetry about its z axis (BOP's discrete format, row-major).
 RZ180 = [-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]

@@ -7,7 +7,7 @@ from refpose_cv.crop import bbox_from_mask
 from refpose_cv.errors import InputError
 from refpose_cv.objmask import BoxMaskParams, box_object_mask
 
-from conftest import synthetic_query
+from helpers import synthetic_query
 
 
 def _iou(a, b):
