@@ -53,17 +53,20 @@ class EstimatorConfig:
     reference_background: Literal["auto", "query", "mean", "black"] = "auto"
     """What the rendered reference is pasted on before flow (see refine._reference_on_background);
     "auto": the query's mean colour with a mask, the query itself with a box only."""
-    box_mask: Literal["none", "grabcut"] = "none"
+    box_mask: Literal["none", "grabcut"] = "grabcut"
     """With a box and no mask: "grabcut" estimates the object's mask inside the box
-    (:func:`refpose_cv.objmask.box_object_mask`) and selection, warping, refinement and the score use it."""
+    (:func:`refpose_cv.objmask.box_object_mask`) and selection, warping, refinement and the score use it;
+    "none" uses the box alone. Box-only AR with "grabcut" (box_mask_contour_weight 0.5) vs "none": synthetic
+    0.346 vs 0.275, ycbv-mini 0.396 vs 0.329 (benchmarks/RESULTS.md, "Real photographs")."""
     appearance_weight: float = 0.0
     """Weight of the gradient correlation between the query and each hypothesis' render
     (:func:`refpose_cv.appearance.pose_appearance`) added to its agreement when the hypotheses are compared
     (0: agreement alone)."""
     selector_mask_edges: bool = False
     """Classical selector: with a (given or estimated) mask, ignore the query's edges outside it."""
-    box_mask_contour_weight: float = 2.0
-    """``contour_weight`` when the mask is the estimate of ``box_mask`` (less trusted than a given mask)."""
+    box_mask_contour_weight: float = 0.5
+    """``contour_weight`` when the mask is the estimate of ``box_mask`` (less trusted than a given mask;
+    2.0 measured worse on ycbv-mini, 0.308 vs 0.396, and about the same on the synthetic set)."""
     max_pnp_points: int = 1500
     """Correspondences sampled for each PnP."""
     hypothesis_separation_deg: float = 25.0
