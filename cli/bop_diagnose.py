@@ -21,7 +21,10 @@ def apply_settings(config, settings: tuple):
             raise click.BadParameter(f"expected FIELD=VALUE with a configuration field, got {item!r}",
                                      param_hint="--set")
         kind = types[key]
-        changes[key] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
+        try:
+            changes[key] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
+        except ValueError as exc:
+            raise click.BadParameter(f"{key}: expected a {kind.__name__}, got {value!r}", param_hint="--set") from exc
     return config.with_(**changes)
 
 

@@ -124,3 +124,5 @@ def test_bop_diagnose_command(tmp_path):
     assert res.exit_code == 0 and res.output.startswith("AR: "), res.output
     res = CliRunner().invoke(cli, ["bop", "diagnose", str(ds), "--out", str(out), "--set", "nonsense=1"])
     assert res.exit_code != 0 and "--set" in res.output
+    res = CliRunner().invoke(cli, ["bop", "diagnose", str(ds), "--out", str(out), "--set", "appearance_weight=abc"])
+    assert res.exit_code != 0 and "appearance_weight" in res.output
