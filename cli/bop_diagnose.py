@@ -8,7 +8,9 @@ from pathlib import Path
 
 import click
 
-from .options import estimator_options, fail_on_input_error, make_config
+from .options import (
+    estimator_options, fail_on_input_error, make_config, max_images_option, output_dir_option, split_option,
+)
 
 
 def apply_settings(config, settings: tuple):
@@ -30,12 +32,12 @@ def apply_settings(config, settings: tuple):
 
 @click.command("diagnose")
 @click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
-              help="Folder for diagnosis.json (per target), diagnosis.md (tables) and results.csv (BOP19, for bop eval).")
-@click.option("--split", default="test", show_default=True, help="Split folder (test, val, ...).")
+@output_dir_option(required=True, help="Folder for diagnosis.json (per target), diagnosis.md (tables) and "
+                                       "results.csv (BOP19, for bop eval).")
+@split_option()
 @click.option("--masks/--no-masks", default=True, show_default=True,
               help="Give the estimator the GT visible masks (where the dataset has mask_visib) or boxes only.")
-@click.option("--max-images", type=click.IntRange(1), default=None, help="Stop after this many images.")
+@max_images_option(help="Stop after this many images.")
 @click.option("--set", "settings", multiple=True, metavar="FIELD=VALUE",
               help="Override an EstimatorConfig field (repeatable), e.g. --set box_mask=grabcut.")
 @click.option("--no-progress", is_flag=True, help="Hide the progress bar.")

@@ -250,7 +250,8 @@ def markdown_table(records: list, params: DiagnoseParams = DiagnoseParams()) -> 
     groups = {}
     for r in records:
         groups.setdefault(r.obj_id, []).append(r)
-    rows = [(f"obj {o}", summarize(rs, params)) for o, rs in sorted(groups.items())] + [("all", summarize(records, params))]
+    rows = [(f"obj {o}", summarize(rs, params)) for o, rs in sorted(groups.items())]
+    rows.append(("all", summarize(records, params)))
     cols = [c for c in _COLUMNS if not c.startswith("hit@") or int(c[4:]) in params.ks]
     lines = ["| object | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
     for name, s in rows:

@@ -152,9 +152,9 @@ class PoseEstimator(CatalogEstimator):
         scores = [s.agreement for s in states]
         if c.appearance_weight > 0 and several:
             # Texture agreement tells apart hypotheses whose outlines coincide (refpose_cv.appearance).
-            scores = [a + c.appearance_weight * pose_appearance(query.image, query.K, query.mask, mesh, self._renderer,
-                                                                s.cam_from_obj, projected_bbox(mesh, s.cam_from_obj, query.K))
-                      for a, s in zip(scores, states)]
+            scores = [a + c.appearance_weight * pose_appearance(
+                query.image, query.K, query.mask, mesh, self._renderer, s.cam_from_obj,
+                projected_bbox(mesh, s.cam_from_obj, query.K)) for a, s in zip(scores, states)]
         best_i = int(np.argmax(scores))
         if trace is not None:
             trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
