@@ -15,6 +15,7 @@ results CSV; it journals every finished image, so an interrupted run resumes whe
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import time
@@ -240,12 +241,13 @@ def _scene_or_error(ds: BopDataset, scene_id: int) -> tuple:
 
 
 def bop_image_tasks(ds: BopDataset, by_image: Mapping, keys: Sequence, *, cnos=None,
-                    rejected: Sequence[dict] = ()) -> Iterator[ImageTask]:
+                    rejected: Sequence[dict] = (), search: bool = False) -> Iterator[ImageTask]:
     """One :class:`ImageTask` per key ``(scene_id, im_id)`` of ``by_image`` (targets per image), in ``keys`` order.
 
     Scenes are read one at a time, as the tasks are consumed. ``cnos`` (from
     :func:`~refpose_cv.bop.detections.read_cnos_detections`) replaces the ground-truth detections; ``rejected``
-    are its entries rejected at read time, recorded as failures of their image.
+    are its entries rejected at read time, recorded as failures of their image. ``search``: no detection at all,
+    one box-less request per target (the estimator searches the whole image; :mod:`refpose_cv.detect`).
     """
     scene, scene_id, scene_error = None, None, ""
     for key in keys:
@@ -261,7 +263,9 @@ def bop_image_tasks(ds: BopDataset, by_image: Mapping, keys: Sequence, *, cnos=N
         if error:
             yield ImageTask(key, None, None, tuple(ObjectRequest(t.obj_id) for t in targets), error)
             continue
-        if cnos is None:
+        if search:
+            requests = tuple(ObjectRequest(t.obj_id, fixed_detections([Detection2D(t.obj_id, None)])) for t in targets)
+        elif cnos is None:
             requests = tuple(ObjectRequest(t.obj_id, functools.partial(gt_detections, image, t.obj_id, t.inst_count))
                              for t in targets)
         else:
@@ -277,7 +281,8 @@ class BopRunOptions:
     split: str = "test"
     """Split folder (``test``, ``val``, ...)."""
     detections: str = "gt"
-    """``"gt"`` (boxes and visible masks of the targets' GT instances) or a CNOS / BOP default-detections JSON."""
+    """``"gt"`` (boxes and visible masks of the targets' GT instances), ``"none"`` (no detection: each target's
+    object is searched in the whole image, one instance per target) or a CNOS / BOP default-detections JSON."""
     targets_file: Optional[str] = None
     """Targets file; default ``DATASET/test_targets_bop19.json``, else every GT instance at least 10 % visible."""
     max_images: Optional[int] = None
@@ -369,13 +374,20 @@ def _plan(dataset_dir, options: BopRunOptions) -> tuple:
     by_image = _targets_by_image(ds, options.targets_file)
     keys = sorted(by_image)[: options.max_images]
     cnos, rejected = None, []
-    if options.detections != "gt":
+    if options.detections not in ("gt", "none"):
         cnos = read_cnos_detections(options.detections, rejected=rejected)
     return ds, by_image, keys, cnos, rejected
 
 
+@contextlib.contextmanager
+def _in_process(estimator_factory: Callable, models_dir) -> Iterator[Callable]:
+    """The default scheduler: one estimator in this process, the images in order (:func:`iter_images`)."""
+    with estimator_factory(models_dir) as est:
+        yield functools.partial(iter_images, estimator=est)
+
+
 def run_bop_estimation(dataset_dir, out_csv, *, estimator_factory: Callable,
-                       options: BopRunOptions = BopRunOptions()) -> BopRunReport:
+                       options: BopRunOptions = BopRunOptions(), scheduler=None) -> BopRunReport:
     """Estimate every target of a BOP split and write ``out_csv`` (BOP19) with ``OUT.report.json`` beside it.
 
     While running, each finished image is appended to ``OUT.partial`` (its rows) and ``OUT.partial.jsonl`` (its
@@ -390,6 +402,10 @@ def run_bop_estimation(dataset_dir, out_csv, *, estimator_factory: Callable,
     out_csv : the results CSV; its folder is created.
     estimator_factory : callable(models_dir) -> estimator usable as a context manager (lets the caller configure it).
     options : BopRunOptions.
+    scheduler : None (the images in this process, in order) or an object whose ``open(estimator_factory,
+        models_dir)`` is a context manager yielding ``map_images(tasks, *, progress, total)``, an iterator of
+        :class:`ImageResult` in any order, e.g. :class:`refpose_cv.bop.cluster.DaskScheduler`. The results file
+        is the same either way (rows in the run's image order; each image's own time).
 
     Returns
     -------
@@ -405,10 +421,11 @@ def run_bop_estimation(dataset_dir, out_csv, *, estimator_factory: Callable,
     done = journal.start(resume=options.resume, keys=keys)
     report.n_images_resumed = report.n_images_done = len(done)
     todo = [k for k in keys if k not in done]
-    tasks = bop_image_tasks(ds, by_image, todo, cnos=cnos, rejected=rejected)
+    tasks = bop_image_tasks(ds, by_image, todo, cnos=cnos, rejected=rejected, search=options.detections == "none")
     try:
-        with estimator_factory(ds.models_dir) as est:
-            for res in iter_images(tasks, est, progress=options.progress, total=len(todo)):
+        opened = (scheduler.open if scheduler is not None else _in_process)(estimator_factory, ds.models_dir)
+        with opened as map_images:
+            for res in map_images(tasks, progress=options.progress, total=len(todo)):
                 outcome = _image_outcome(res)
                 journal.add(res.key, *outcome)
                 done[res.key] = outcome

@@ -42,6 +42,7 @@ from ..estimator import validate_query
 from ..geometry import make_pose, rotation_about_z
 from ..objects import CatalogEstimator
 from ..mesh import Mesh
+from ..plausibility import pose_implausibility
 from ..pose_result import PoseResult
 from ..render import Renderer
 from ..templates import TEMPLATE_LIGHT
@@ -429,8 +430,9 @@ class Line2DEstimator(CatalogEstimator):
         pose, unrefined = self._pose_of_match(tpl, mesh, *best)
         timings["refinement"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
-        if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
-            return PoseResult.failure("LINE-2D: the match gave no valid pose", timings=timings, obj_id=key)
+        reason = pose_implausibility(pose, K, bbox, mesh, self._renderer)
+        if reason:
+            return PoseResult.failure(f"LINE-2D: {reason}", timings=timings, obj_id=key)
         return PoseResult.from_pose(pose, score=float(best[0].similarity) / 100.0, timings=timings, obj_id=key,
                                     coarse_cam_from_obj=unrefined)
 
