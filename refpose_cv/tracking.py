@@ -177,10 +177,13 @@ class PoseTracker:
     """
 
     def __init__(self, source, *, config: TrackerConfig = TrackerConfig(), obj_id=None,
-                 estimator_config: EstimatorConfig = EstimatorConfig(), cache_dir=None, mesh_units: str = "mm"):
+                 estimator_config: EstimatorConfig = EstimatorConfig(box_mask="none"), cache_dir=None,
+                 mesh_units: str = "mm"):
         if not isinstance(config, TrackerConfig):
             raise InputTypeError(f"config: expected TrackerConfig, got {type(config).__name__}")
         self.config = config
+        # box_mask "none" by default: a re-detection's score is compared with the tracked pose's, which is
+        # measured without a mask, and a score against an estimated (GrabCut) mask is not on the same scale.
         self._own = not isinstance(source, PoseEstimator)
         self.estimator = (PoseEstimator(source, config=estimator_config, cache_dir=cache_dir, mesh_units=mesh_units)
                           if self._own else source)
