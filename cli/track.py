@@ -237,7 +237,7 @@ def _track_bop(dataset, scene, obj_id, out_csv, tracker_config, cache_dir, max_f
 @click.option("--obj-id", type=int, default=None, help="BOP object id (with --bop).")
 @cache_option()
 @click.option("--iterations", type=click.IntRange(1, 20), default=None, help="Refinement iterations per frame.")
-@click.option("--crop", type=click.IntRange(32, 512), default=None, help="Refinement crop side, pixels.")
+@click.option("--crop", type=click.IntRange(32, 512), default=None, help="Smallest refinement crop side, pixels (it grows for thin silhouettes).")
 @click.option("--lost-score", type=click.FloatRange(0, 1), default=None,
               help="Render-and-compare score below which the track is lost (and re-detected).")
 @click.option("--no-redetect", is_flag=True, help="Never re-detect: report lost frames and go on.")
