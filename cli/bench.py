@@ -7,7 +7,7 @@ import sys
 
 import click
 
-from .options import fail_on_input_error, output_dir_option, templates_option
+from .options import fail_on_input_error, output_dir_option, refiner_option, templates_option
 
 
 @click.command("bench")
@@ -25,11 +25,12 @@ from .options import fail_on_input_error, output_dir_option, templates_option
                    "Names: classical-h{4,1}-m{5,0}, onnx-h4-m5 (when models_onnx/template_classifier.onnx exists), "
                    "line2d.")
 @templates_option(help="Override N (templates / viewpoints) of every variant (quick: 32).")
+@refiner_option(help="Override the refiner of every RefPose variant: classical | learned | hybrid.")
 @click.option("--quick", is_flag=True,
               help="A tiny run (2 procedural objects, 2 images of 320x240, N=32, LINE-2D in-plane step 30 degrees) "
                    "to check that everything works.")
 @fail_on_input_error
-def bench(out_dir, dataset_dir, images, objects, objects_per_image, seed, variants, n_templates, quick):
+def bench(out_dir, dataset_dir, images, objects, objects_per_image, seed, variants, n_templates, refiner, quick):
     """Benchmark RefPose variants and the LINE-2D peer with GT detections; print and write one table."""
     from refpose_cv.bench import QUICK_VARIANTS, BenchDatasetSpec, run_benchmark
 
@@ -53,6 +54,6 @@ def bench(out_dir, dataset_dir, images, objects, objects_per_image, seed, varian
                    f"peak {res.peak_rss_mib:.0f} MiB", err=True)
 
     report = run_benchmark(out_dir, dataset_dir=dataset_dir, spec=spec, variants=names, max_images=max_images,
-                           n_templates=n_templates, inplane_step_deg=step, command=command, on_variant=done)
+                           n_templates=n_templates, inplane_step_deg=step, refiner=refiner, command=command, on_variant=done)
     click.echo(report.to_markdown())
     click.echo(f"wrote {out_dir}/bench.md, {out_dir}/bench.json and a montage.png per variant")

@@ -24,7 +24,7 @@ from .options import (
 @estimator_options
 @fail_on_input_error
 def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, selector, hypotheses,
-             refine_iterations, n_templates, cache_dir, mesh_units):
+             refine_iterations, n_templates, refiner, cache_dir, mesh_units):
     """Estimate every target of DATASET_DIR and write a BOP19 CSV (scene_id,im_id,obj_id,score,R,t,time).
 
     A per-object timing and failure report is written beside it (OUT.report.json).
@@ -35,7 +35,7 @@ def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, 
 
     if detections != "gt" and not Path(detections).is_file():
         raise click.BadParameter(f"expected 'gt' or an existing JSON file, got {detections!r}", param_hint="--detections")
-    config = make_config(selector, hypotheses, refine_iterations, n_templates)
+    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner)
     factory = functools.partial(PoseEstimator.from_bop_models, config=config, cache_dir=cache_dir, mesh_units=mesh_units)
     report = run_bop_estimation(dataset_dir, out_csv, estimator_factory=factory, split=split, detections=detections,
                                 targets_file=targets_file, max_images=max_images)

@@ -21,7 +21,7 @@ log = logging.getLogger("refpose.estimate")
 @click.option("--no-overlay", is_flag=True, help="Do not write overlay pictures.")
 @estimator_options
 @fail_on_input_error
-def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refine_iterations, n_templates,
+def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refine_iterations, n_templates, refiner,
              cache_dir, mesh_units):
     """Estimate the pose of every detection in FOLDER.
 
@@ -44,7 +44,7 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
     mdir = Path(meshes_dir) if meshes_dir else folder / "meshes"
     labels = sorted({d.label for j in jobs for d in j.detections})
     meshes = {label: find_mesh(mdir, label) for label in labels}
-    config = make_config(selector, hypotheses, refine_iterations, n_templates)
+    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner)
     records, n_ok, n_fail = [], 0, 0
     with PoseEstimator(meshes, config=config, cache_dir=cache_dir, mesh_units=mesh_units) as est:
         for job in tqdm(jobs, desc="images", unit="img", disable=len(jobs) < 2):

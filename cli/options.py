@@ -19,7 +19,7 @@ import click
 from refpose_cv.errors import RefPoseError
 
 __all__ = [
-    "LazyGroup", "setup_logging", "fail_on_input_error", "estimator_options", "make_config",
+    "LazyGroup", "setup_logging", "fail_on_input_error", "estimator_options", "make_config", "refiner_option",
     "selector_option", "templates_option", "mesh_units_option", "cache_option", "split_option", "targets_option",
     "max_images_option",
     "output_dir_option", "output_file_option", "output_dir_argument", "check_output_dir", "check_output_file",
@@ -160,6 +160,12 @@ def selector_option(*, default=None, help="Template selector (default: the confi
     return click.option("--selector", type=SELECTORS, default=default, show_default=default is not None, help=help)
 
 
+def refiner_option(*, default=None, help="Refiner: classical (DIS flow + PnP), learned (geometry + relative-pose "
+                                                "networks) or hybrid (geometry network + PnP) (default: classical)."):
+    return click.option("--refiner", type=click.Choice(["classical", "learned", "hybrid"]), default=default,
+                        show_default=default is not None, help=help)
+
+
 def templates_option(*, default=None, help="Templates per object N (default 128)."):
     return click.option("--templates", "n_templates", type=N_TEMPLATES, default=default,
                         show_default=default is not None, help=help)
@@ -195,6 +201,7 @@ def estimator_options(fn):
                      help="Coarse hypotheses refined and compared (default 4)."),
         click.option("--iterations", "refine_iterations", type=click.IntRange(0, 50), default=None,
                      help="Refinement iterations M (default 5)."),
+        refiner_option(),
         templates_option(),
         cache_option(),
         mesh_units_option(),
@@ -204,10 +211,10 @@ def estimator_options(fn):
     return fn
 
 
-def make_config(selector=None, hypotheses=None, refine_iterations=None, n_templates=None):
+def make_config(selector=None, hypotheses=None, refine_iterations=None, n_templates=None, refiner=None):
     """EstimatorConfig from CLI values (None keeps the default)."""
     from refpose_cv.config import EstimatorConfig
 
     changes = {k: v for k, v in dict(selector=selector, hypotheses=hypotheses, refine_iterations=refine_iterations,
-                                     n_templates=n_templates).items() if v is not None}
+                                     n_templates=n_templates, refiner=refiner).items() if v is not None}
     return EstimatorConfig().with_(**changes)

@@ -65,3 +65,64 @@ def classifier(out_dir, pairs, epochs, smoke, resume, seed, workers, threads, de
         shutil.copyfile(onnx_path, model_path("template_classifier.onnx"))
     click.echo(f"trained on {summary['n_train_pairs']} pairs in {summary['seconds']:.0f} s ({summary['hardware']}), "
                f"data {t_data:.0f} s, best val AUC {summary['best_val_auc']:.3f} -> {onnx_path}")
+
+
+@train.command("refiner")
+@click.option("--net", type=click.Choice(["geometry", "relpose"]), required=True,
+              help="The geometry estimation network or the relative-pose network.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Run folder: refine_pairs.npz, checkpoint.pt, NET.onnx, summary.json.")
+@click.option("--pairs", "pairs_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Use this refine_pairs.npz instead of generating OUT/refine_pairs.npz.")
+@click.option("--ablation", type=click.Choice(["none", "no_pe", "bilinear", "no_cg"]), default="none",
+              show_default=True, help="Geometry-network ablation (paper Table 5).")
+@click.option("--steps", type=click.IntRange(min=1), default=None, help="Optimiser steps [default: 1500].")
+@click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Pairs per step [default: 24].")
+@click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
+              help="Stop after this wall-clock time (the checkpoint and summary say how many steps ran).")
+@click.option("--smoke", is_flag=True, help="2 procedural objects, 8 pairs, 2 steps: seconds.")
+@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt (same options).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Processes rendering pairs.")
+@click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True, help="Torch CPU threads.")
+@click.option("--install", is_flag=True, help="Also copy the ONNX file into models_onnx/ (geometry_net.onnx, "
+                                               "relpose_net.onnx, or geometry_net_ABLATION.onnx).")
+@fail_on_input_error
+def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, smoke, resume, seed, workers,
+            threads, install):
+    """Render refinement pairs, train one network of the learned refiner, export OUT/NET.onnx."""
+    try:
+        from refpose_cv.training.refine_data import RefinePairConfig, prepare_refine_pairs, smoke_pair_config
+        from refpose_cv.training.refiner_train import RefinerRecipe, export_refiner_onnx, train_refiner_net
+    except ModuleNotFoundError as exc:
+        raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
+    import dataclasses
+
+    recipe = RefinerRecipe(net=net, ablation=ablation, seed=seed)
+    if smoke:
+        recipe = dataclasses.replace(recipe, steps=2, batch_size=4, checkpoint_every=1)
+    changes = {k: v for k, v in dict(steps=steps, batch_size=batch_size).items() if v is not None}
+    recipe = dataclasses.replace(recipe, **changes)
+    t0 = time.perf_counter()
+    if pairs_path is None:
+        cfg = smoke_pair_config(seed) if smoke else RefinePairConfig(seed=seed)
+        pairs_path = prepare_refine_pairs(out_dir, cfg, workers=workers,
+                                          on_object=lambda d, n: click.echo(f"pairs: object {d}/{n}", err=True))
+    t_data = time.perf_counter() - t0
+    summary = train_refiner_net(pairs_path, out_dir, recipe, resume=resume, threads=threads,
+                                max_seconds=None if max_minutes is None else 60.0 * max_minutes,
+                                on_log=lambda s, loss: click.echo(f"step {s}: loss {loss:.4f}", err=True))
+    name = "relpose_net" if net == "relpose" else ("geometry_net" if ablation == "none" else f"geometry_net_{ablation}")
+    onnx_path, err = export_refiner_onnx(out_dir / "checkpoint.pt", out_dir / f"{name}.onnx",
+                                         metadata={"hardware": summary["hardware"],
+                                                   "train_seconds": f"{summary['seconds']:.0f}",
+                                                   "steps": str(summary["steps"])})
+    summary.update(data_seconds=t_data, onnx=str(onnx_path), onnx_max_abs_diff=err, pairs=str(pairs_path))
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    if install:
+        from models_onnx import model_path
+
+        shutil.copyfile(onnx_path, model_path(f"{name}.onnx"))
+    click.echo(f"{name}: {summary['steps']} steps in {summary['seconds']:.0f} s ({summary['hardware']}), "
+               f"val {json.dumps({k: round(v, 4) for k, v in summary['val'].items()})}, "
+               f"|onnx - torch| {err:.1e} -> {onnx_path}")

@@ -513,6 +513,7 @@ def run_benchmark(
     max_images: Optional[int] = None,
     n_templates: Optional[int] = None,
     inplane_step_deg: Optional[float] = None,
+    refiner: Optional[str] = None,
     montage_cases: int = 4,
     command: str = "",
     on_variant: Optional[Callable[[VariantResult], None]] = None,
@@ -528,6 +529,7 @@ def run_benchmark(
     max_images : estimate only the first images (sorted by scene, image); the evaluation uses the same ones.
     n_templates : override N of every variant (RefPose and LINE-2D alike).
     inplane_step_deg : override the LINE-2D peer's in-plane step.
+    refiner : override the refiner (classical | learned | hybrid) of every RefPose variant.
     montage_cases : best and worst cases drawn per variant.
     command : the command line, recorded in the report.
     on_variant : called with each :class:`VariantResult` as it is done.
@@ -577,6 +579,8 @@ def run_benchmark(
                 overrides["n_templates"] = int(n_templates)
             if inplane_step_deg is not None and v.kind == "line2d":
                 overrides["inplane_step_deg"] = float(inplane_step_deg)
+            if refiner is not None and v.kind == "refpose":
+                overrides["refiner"] = str(refiner)
             folder = out_dir / name
             log.info("bench: running %s", name)
             try:

@@ -34,6 +34,9 @@ class EstimatorConfig:
     """Crop side / projected-silhouette box side during refinement."""
     selector: Literal["classical", "onnx"] = "classical"
     """Template selector: the classical score or the learned ONNX classifier."""
+    refiner: Literal["classical", "learned", "hybrid"] = "classical"
+    """Refinement: classical (DIS flow + PnP), learned (geometry network + relative-pose network, M steps) or
+    hybrid (geometry network + PnP); the learned ones run models_onnx/geometry_net.onnx, relpose_net.onnx."""
     flow_preset: Literal["ultrafast", "fast", "medium"] = "medium"
     """DIS optical-flow preset of the final refinement."""
     hypothesis_flow_preset: Literal["ultrafast", "fast", "medium"] = "fast"
@@ -74,6 +77,8 @@ class EstimatorConfig:
             raise InputError("crop_enlarge / refine_enlarge: expected >= 1")
         if self.selector not in ("classical", "onnx"):
             raise InputError(f"selector: expected 'classical' or 'onnx', got {self.selector!r}")
+        if self.refiner not in ("classical", "learned", "hybrid"):
+            raise InputError(f"refiner: expected 'classical', 'learned' or 'hybrid', got {self.refiner!r}")
         for name in ("flow_preset", "hypothesis_flow_preset"):
             if getattr(self, name) not in ("ultrafast", "fast", "medium"):
                 raise InputError(f"{name}: expected ultrafast|fast|medium, got {getattr(self, name)!r}")

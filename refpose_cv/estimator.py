@@ -123,10 +123,13 @@ class PoseEstimator(CatalogEstimator):
     cache_dir : template cache folder (default: the user's cache dir); ``use_cache=False`` disables it.
     mesh_units : units of mesh files given by path ("mm" default, "cm", "m").
     renderer : an existing Renderer to share; otherwise one is created and owned.
+    learned_refiner : a :class:`~refpose_cv.refine_learned.LearnedRefiner` to use when ``config.refiner`` is
+        "learned" or "hybrid" (e.g. an ablation's networks); otherwise the shipped networks are opened.
     """
 
     def __init__(self, meshes, *, config: EstimatorConfig = EstimatorConfig(), cache_dir=None,
-                 use_cache: bool = True, mesh_units: str = "mm", renderer: Optional[Renderer] = None):
+                 use_cache: bool = True, mesh_units: str = "mm", renderer: Optional[Renderer] = None,
+                 learned_refiner=None):
         if not isinstance(config, EstimatorConfig):
             raise InputTypeError(f"config: expected EstimatorConfig, got {type(config).__name__}")
         self.config = config
@@ -137,6 +140,18 @@ class PoseEstimator(CatalogEstimator):
         self._selector = make_selector(config.selector)
         self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=config.fb_threshold_px)
+        self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
+        if config.refiner != "classical" and self._learned is None:
+            from .refine_learned import LearnedRefiner
+
+            self._learned = LearnedRefiner()
+
+    def close(self) -> None:
+        """Free the GL context (when owned) and the learned refiner's sessions. Safe to call twice."""
+        if self._learned is not None:
+            self._learned.close()
+            self._learned = None
+        super().close()
 
     def template_bank(self, obj_id=None) -> TemplateBank:
         """The template bank of ``obj_id``, built (or read from the cache) on first use."""
@@ -164,14 +179,52 @@ class PoseEstimator(CatalogEstimator):
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
         flow = self._flow_fast if several else self._flow
-        states = [refine_classical(image, K, mask, RefineState(p), mesh, self._renderer, flow, iterations=first, **kw)
-                  for p in starts]
+        states = [self._refine(image, K, mask, RefineState(p), mesh, flow, first, kw) for p in starts]
         best_i = int(np.argmax([s.agreement for s in states]))
         best = states[best_i]
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
-            best = refine_classical(image, K, mask, best, mesh, self._renderer, self._flow, iterations=rest, **kw)
+            best = self._refine(image, K, mask, best, mesh, self._flow, rest, kw)
         return best_i, best
+
+    def _refine(self, image, K, mask, state, mesh, flow, iterations, kw) -> RefineState:
+        """The configured refiner (``config.refiner``) from ``state``."""
+        if self.config.refiner == "classical":
+            return refine_classical(image, K, mask, state, mesh, self._renderer, flow, iterations=iterations, **kw)
+        from .refine_learned import refine_learned
+
+        return refine_learned(image, K, mask, state, mesh, self._renderer, self._learned, mode=self.config.refiner,
+                              iterations=iterations, converge_deg=kw["converge_deg"],
+                              converge_rel=kw["converge_rel"], rng=kw["rng"])
+
+    def refine(self, image_bgr: np.ndarray, K, cam_from_obj, *, bbox=None, mask=None, obj_id=None) -> PoseResult:
+        """Refine a given pose with the configured refiner (M = ``config.refine_iterations``), no coarse stage.
+
+        ``cam_from_obj`` : (4, 4) float mm, the starting pose; other arguments as :meth:`estimate` (the box
+        defaults to the projection of the object at the start). Timings: ``refinement`` and ``total``.
+        """
+        if self._renderer is None:
+            raise InputError("PoseEstimator: used after close()")
+        t0 = time.perf_counter()
+        key = self._resolve_id(obj_id)
+        mesh = self.mesh(key)
+        start = np.asarray(cam_from_obj, dtype=np.float64)
+        if bbox is None and mask is None:
+            from .refine import projected_bbox
+
+            bbox = projected_bbox(mesh, start, validate_K(K))
+        image, K, _, mask = validate_query(image_bgr, K, bbox, mask)
+        _, best = self._refine_hypotheses(image, K, mask, mesh, [start], np.random.default_rng(self.config.seed))
+        timings = {"refinement": time.perf_counter() - t0}
+        if self._learned is not None:
+            timings.update(self._learned.pop_timings())
+        timings["total"] = timings["refinement"]
+        pose = best.cam_from_obj
+        if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
+            return PoseResult(False, "refinement gave no valid pose", timings=timings, obj_id=key)
+        rvec, tvec = rvec_tvec_from_pose(pose)
+        return PoseResult(True, "", pose[:3, :3].copy(), pose[:3, 3].copy(), rvec, tvec, pose, float(best.agreement),
+                          timings, key, start)
 
     # -- estimation ------------------------------------------------------------------------
     def estimate(self, image_bgr: np.ndarray, K, *, bbox=None, mask=None, obj_id=None) -> PoseResult:
@@ -228,6 +281,8 @@ class PoseEstimator(CatalogEstimator):
         t0 = time.perf_counter()
         best_i, best = self._refine_hypotheses(image, K, mask, mesh, starts, rng)
         timings["refinement"] = time.perf_counter() - t0
+        if self._learned is not None:
+            timings.update(self._learned.pop_timings())
         timings["total"] = time.perf_counter() - t_start
 
         pose = best.cam_from_obj

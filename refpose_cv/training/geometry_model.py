@@ -1,0 +1,150 @@
+"""The geometry estimation network f(I_q, I_r, G_r^pos) -> G_q^pos, mask (paper Sec. 3.2), in torch.
+
+Layout (crop side S = 64 by default, see :data:`refpose_cv.refine_views.NET_SIZE`):
+
+- an image encoder shared by I_q and I_r (three stride-2 stages: 1/2, 1/4, 1/8) and a geometry
+  encoder of G_r^pos with the same stages;
+- at every stage, **correlation-volume-guided attention**: the correlation of query features (Q) with
+  reference features (K) over all reference positions, softmaxed, weighs the reference's geometry
+  features (V); the attended geometry is fused with the query's features;
+- the fused stages are carried down to 1/8 and merged; a **geo head** predicts G_q^pos and a mask logit
+  at 1/8, and a **mask head** predicts RAFT's up-mask (9 x 8 x 8 weights per cell) for **convex
+  upsampling** to full resolution.
+
+Ablations (paper Table 5): ``no_pe`` (raw normalised coordinates in and out instead of G^pos),
+``bilinear`` (bilinear instead of convex upsampling), ``no_cg`` (plain self-attention on the fused
+query / reference / geometry features instead of correlation-guided attention).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+__all__ = ["ABLATIONS", "GeometryNet", "posenc_torch", "convex_upsample_torch", "geometry_loss"]
+
+ABLATIONS = ("none", "no_pe", "bilinear", "no_cg")
+_UP = 8
+
+
+def posenc_torch(u: torch.Tensor, n_freq: int = 5) -> torch.Tensor:
+    """(B, 3, H, W) normalised coordinates -> (B, 6 n_freq, H, W); same channels as :func:`refpose_cv.posenc.posenc`."""
+    parts = []
+    for f in range(n_freq):
+        a = u * ((2.0 ** f) * math.pi / 2.0)
+        parts += [torch.sin(a), torch.cos(a)]
+    return torch.cat(parts, dim=1)
+
+
+def convex_upsample_torch(x: torch.Tensor, up_mask: torch.Tensor, factor: int = _UP) -> torch.Tensor:
+    """RAFT's convex upsampling: (B, C, h, w), (B, 9 r^2, h, w) -> (B, C, r h, r w).
+
+    The 3 x 3 neighbourhoods are gathered by slicing a zero-padded map (exports to any ONNX opset).
+    """
+    B, C, h, w = x.shape
+    r = factor
+    m = torch.softmax(up_mask.view(B, 9, r, r, h, w), dim=1)
+    p = F.pad(x, (1, 1, 1, 1))
+    nb = torch.stack([p[:, :, dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3)], dim=2)  # B C 9 h w
+    out = torch.einsum("bkijyx,bckyx->bcyixj", m, nb)
+    return out.reshape(B, C, h * r, w * r)
+
+
+def _conv(cin, cout, stride=1):
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class _Pyramid(nn.Module):
+    """Three stride-2 stages: features at 1/2, 1/4, 1/8."""
+
+    def __init__(self, cin, widths):
+        super().__init__()
+        stages, c = [], cin
+        for w in widths:
+            stages.append(nn.Sequential(_conv(c, w, 2), _conv(w, w)))
+            c = w
+        self.stages = nn.ModuleList(stages)
+
+    def forward(self, x):
+        out = []
+        for s in self.stages:
+            x = s(x)
+            out.append(x)
+        return out
+
+
+class _CGAttention(nn.Module):
+    """softmax(Q_q . K_r / sqrt(d)) weighs V from G_r^pos features (``guided``), or plain self-attention."""
+
+    def __init__(self, c_img, c_geo, d, guided: bool):
+        super().__init__()
+        self.guided = guided
+        if guided:
+            self.q, self.k = nn.Conv2d(c_img, d, 1), nn.Conv2d(c_img, d, 1)
+            self.v = nn.Conv2d(c_geo, c_geo, 1)
+        else:
+            self.fuse = nn.Conv2d(2 * c_img + c_geo, c_geo, 1)
+            self.q, self.k, self.v = nn.Conv2d(c_geo, d, 1), nn.Conv2d(c_geo, d, 1), nn.Conv2d(c_geo, c_geo, 1)
+        self.scale = 1.0 / math.sqrt(d)
+
+    def forward(self, fq, fr, fg):
+        B, _, h, w = fq.shape
+        if self.guided:
+            q, k, v = self.q(fq), self.k(fr), self.v(fg)
+        else:
+            z = self.fuse(torch.cat([fq, fr, fg], 1))
+            q, k, v = self.q(z), self.k(z), self.v(z)
+        corr = torch.einsum("bdn,bdm->bnm", q.flatten(2), k.flatten(2)) * self.scale  # the correlation volume
+        att = torch.softmax(corr, dim=2)
+        out = torch.einsum("bnm,bcm->bcn", att, v.flatten(2))
+        return out.view(B, -1, h, w)
+
+
+class GeometryNet(nn.Module):
+    """f(I_q, I_r, G_r) -> (G_q code at full resolution, mask logit at full resolution).
+
+    Inputs: ``query`` and ``reference`` (B, 4, S, S) image channels, ``ref_geometry`` (B, C + 1, S, S)
+    (C = 30 with PE, 3 for ``no_pe``; last channel the reference mask). Outputs ``code`` (B, C, S, S)
+    and ``mask_logit`` (B, 1, S, S). S must be a multiple of 8.
+    """
+
+    def __init__(self, ablation: str = "none", n_freq: int = 5, widths=(16, 32, 48), geo_widths=(16, 24, 32)):
+        super().__init__()
+        if ablation not in ABLATIONS:
+            raise ValueError(f"ablation: expected one of {ABLATIONS}, got {ablation!r}")
+        self.ablation = ablation
+        self.code_channels = 3 if ablation == "no_pe" else 6 * n_freq
+        self.image_enc = _Pyramid(4, widths)
+        self.geo_enc = _Pyramid(self.code_channels + 1, geo_widths)
+        # Attention at 1/4 and 1/8 only: at 1/2 the (S/2)^4 correlation volume costs more than the CPU budget.
+        self.attn = nn.ModuleList(_CGAttention(wi, wg, 16, ablation != "no_cg")
+                                  for wi, wg in zip(widths[1:], geo_widths[1:]))
+        fused = [widths[0] + geo_widths[0]] + [wi + wg for wi, wg in zip(widths[1:], geo_widths[1:])]
+        self.down = nn.ModuleList([nn.Sequential(_conv(fused[0], 32, 2), _conv(32, 32, 2)), _conv(fused[1], 32, 2)])
+        self.merge = nn.Sequential(_conv(fused[2] + 64, 96), _conv(96, 96))
+        self.geo_head = nn.Sequential(_conv(96, 64), nn.Conv2d(64, self.code_channels + 1, 1))
+        self.mask_head = nn.Sequential(_conv(96, 96), nn.Conv2d(96, 9 * _UP * _UP, 1))
+
+    def forward(self, query, reference, ref_geometry):
+        fq, fr, fg = self.image_enc(query), self.image_enc(reference), self.geo_enc(ref_geometry)
+        # The finest level has no attention: its query features travel with the reference's geometry features.
+        fused = [torch.cat([fq[0], fg[0]], 1)]
+        fused += [torch.cat([q, a(q, r, g)], 1) for q, r, g, a in zip(fq[1:], fr[1:], fg[1:], self.attn)]
+        x = self.merge(torch.cat([fused[2], self.down[1](fused[1]), self.down[0](fused[0])], 1))
+        coarse = self.geo_head(x)
+        if self.ablation == "bilinear":
+            out = F.interpolate(coarse, scale_factor=_UP, mode="bilinear", align_corners=False)
+        else:
+            out = convex_upsample_torch(coarse, 0.25 * self.mask_head(x), _UP)
+        return out[:, :-1], out[:, -1:]
+
+
+def geometry_loss(code, mask_logit, target_code, visible, *, mask_weight: float = 0.5) -> tuple:
+    """L1 on the code inside the visible object plus ``mask_weight`` x BCE on the mask; (total, l1, bce)."""
+    v = visible.unsqueeze(1).float()
+    l1 = ((code - target_code).abs() * v).sum() / (v.sum() * code.shape[1]).clamp(min=1.0)
+    bce = F.binary_cross_entropy_with_logits(mask_logit, v)
+    return l1 + mask_weight * bce, l1, bce

@@ -1,0 +1,275 @@
+"""Training and ONNX export of the learned refiner's two networks (torch; the ``train`` extra).
+
+``train_refiner_net`` trains the geometry network (L1 on G_q^pos inside the object + mask BCE) or the
+relative-pose network (sequence loss of grid-matching + grid-distance losses) on
+``refine_pairs.npz`` (:mod:`refpose_cv.training.refine_data`). Whole objects are held out for validation.
+``OUT/checkpoint.pt`` is written every ``checkpoint_every`` steps and at the end; ``resume=True``
+continues from it. A wall-clock limit stops the run early (the summary says how many steps ran).
+
+The relative-pose network is trained with M = 1 (one step from the perturbed reference; its input is
+the true G_q^pos with noise and occlusion-like holes): iterating with a re-render inside training is
+beyond this CPU budget. The sequence loss is implemented for any M and used with M = 1.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..photometric import local_normalize, to_gray
+from ..refine_views import bbox_grid
+from .geometry_model import GeometryNet, geometry_loss, posenc_torch
+from .relpose_model import RelPoseNet, apply_delta_torch, grid_losses, sequence_loss
+
+__all__ = ["RefinerRecipe", "train_refiner_net", "export_refiner_onnx", "load_refine_pairs"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RefinerRecipe:
+    """Everything that determines one trained refiner network."""
+
+    net: str = "geometry"
+    """"geometry" or "relpose"."""
+    ablation: str = "none"
+    """Geometry network ablation: none | no_pe | bilinear | no_cg."""
+    steps: int = 1500
+    """Optimiser steps."""
+    batch_size: int = 24
+    """Pairs per step."""
+    lr: float = 2e-3
+    """AdamW learning rate (cosine decay to 5 %)."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    gamma: float = 0.8
+    """[gamma] sequence-loss decay (relpose)."""
+    iterations: int = 1
+    """[M] unrolled iterations in training (relpose; 1 here, see the module docstring)."""
+    seed: int = 0
+    """Seeds the batches and the initial weights."""
+    checkpoint_every: int = 100
+    """Steps between checkpoints."""
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+
+def load_refine_pairs(path) -> dict:
+    """The arrays of ``refine_pairs.npz`` plus the image channels of both crops (float16)."""
+    with np.load(path, allow_pickle=False) as z:
+        d = {k: z[k] for k in z.files}
+    for side in ("q", "r"):
+        rgb = d[f"{side}_rgb"]
+        g = np.stack([local_normalize(to_gray(x)) for x in rgb])[..., None]
+        d[f"{side}_img"] = (np.concatenate([g, rgb], -1).astype(np.float32) / 255.0 - 0.5).transpose(0, 3, 1, 2).astype(np.float16)
+    return d
+
+
+def _t(a, dtype=torch.float32):
+    return torch.from_numpy(np.ascontiguousarray(a)).to(dtype)
+
+
+def _code(u, mask, pe: bool):
+    """(B, S, S, 3) normalised coordinates, (B, S, S) mask -> (B, C + 1, S, S) network geometry input."""
+    u = _t(u).permute(0, 3, 1, 2)
+    m = _t(mask).unsqueeze(1)
+    c = posenc_torch(u) if pe else u
+    return torch.cat([c * m, m], 1)
+
+
+def _geometry_batch(d, idx, rng, pe: bool):
+    q, r = _t(d["q_img"][idx]), _t(d["r_img"][idx])
+    ref = _code(d["r_u"][idx], d["r_mask"][idx], pe)
+    target = _code(d["q_u"][idx], d["q_mask"][idx], pe)[:, :-1]
+    vis = _t(d["q_visible"][idx])
+    if rng is not None and rng.random() < 0.5:
+        # A joint mirror keeps every pixel's correspondence (the object coordinates move with the pixels).
+        q, r, ref, target, vis = (x.flip(-1) for x in (q, r, ref, target, vis))
+    return q, r, ref, target, vis
+
+
+def _holes(mask: np.ndarray, rng) -> np.ndarray:
+    """Random rectangles removed from masks (B, S, S): the geometry network's misses and occlusions."""
+    out = mask.copy()
+    S = mask.shape[1]
+    for b in range(len(out)):
+        for _ in range(rng.integers(0, 3)):
+            h, w = rng.integers(S // 8, S // 2, size=2)
+            y, x = rng.integers(0, S - h), rng.integers(0, S - w)
+            out[b, y:y + h, x:x + w] = False
+    return out
+
+
+def _relpose_batch(d, idx, rng):
+    vis = d["q_visible"][idx] if rng is None else _holes(d["q_visible"][idx], rng)
+    qc = _code(d["q_u"][idx], vis, True)
+    if rng is not None:
+        qc[:, :-1] += 0.15 * torch.randn_like(qc[:, :-1]) * qc[:, -1:]
+    rc = _code(d["r_u"][idx], d["r_mask"][idx], True)
+    grid = np.stack([bbox_grid(lo, hi) for lo, hi in zip(d["bbox_min"][idx], d["bbox_max"][idx])])
+    ref, gt = _t(d["ref_pose"][idx]), _t(d["gt_pose"][idx])
+    return qc, rc, ref, gt, _t(grid), _t(d["diameter"][idx]), _t(d["K"][idx])
+
+
+def _relpose_loss(model, batch, recipe, size):
+    qc, rc, ref, gt, grid, diam, K = batch
+    R, t = ref[:, :3, :3], ref[:, :3, 3]
+    losses = []
+    for _ in range(recipe.iterations):
+        R, t = apply_delta_torch(R, t, model(qc, rc), K, size)
+        match, dist = grid_losses(R, t, gt[:, :3, :3], gt[:, :3, 3], grid, diam, K, size)
+        losses.append((match + dist).mean())
+    return sequence_loss(losses, recipe.gamma), R, t
+
+
+def _rot_err_deg(Ra, Rb):
+    tr = torch.einsum("bij,bij->b", Ra, Rb)
+    return torch.rad2deg(torch.arccos(((tr - 1) / 2).clamp(-1, 1)))
+
+
+def _validate(model, d, idx, recipe, bs=48) -> dict:
+    model.eval()
+    size = d["q_rgb"].shape[1]
+    acc = {}
+    with torch.no_grad():
+        for i in range(0, len(idx), bs):
+            b = idx[i:i + bs]
+            if recipe.net == "geometry":
+                q, r, ref, target, vis = _geometry_batch(d, b, None, recipe.ablation != "no_pe")
+                code, ml = model(q, r, ref)
+                _, l1, _ = geometry_loss(code, ml, target, vis)
+                pred, v = ml[:, 0] > 0, vis.bool()
+                iou = ((pred & v).sum((1, 2)).float() / (pred | v).sum((1, 2)).clamp(min=1).float()).mean()
+                vals = {"l1": float(l1), "mask_iou": float(iou)}
+            else:
+                batch = _relpose_batch(d, b, None)
+                loss, R, t = _relpose_loss(model, batch, recipe, size)
+                _, _, ref, gt, _, diam, _ = batch
+                vals = {"loss": float(loss), "rot_before_deg": float(_rot_err_deg(ref[:, :3, :3], gt[:, :3, :3]).mean()),
+                        "rot_after_deg": float(_rot_err_deg(R, gt[:, :3, :3]).mean()),
+                        "trans_before_rel": float(((ref[:, :3, 3] - gt[:, :3, 3]).norm(dim=1) / diam).mean()),
+                        "trans_after_rel": float(((t - gt[:, :3, 3]).norm(dim=1) / diam).mean())}
+            for k, v in vals.items():
+                acc[k] = acc.get(k, 0.0) + v * len(b)
+    model.train()
+    return {k: v / max(len(idx), 1) for k, v in acc.items()}
+
+
+def _without_steps(recipe_json: str) -> dict:
+    d = json.loads(recipe_json)
+    d.pop("steps", None)
+    return d
+
+
+def _make_model(recipe, size):
+    torch.manual_seed(recipe.seed)
+    return GeometryNet(recipe.ablation) if recipe.net == "geometry" else RelPoseNet(size=size)
+
+
+def _step_loss(model, d, b, rng, recipe, size):
+    if recipe.net == "geometry":
+        q, r, ref, target, vis = _geometry_batch(d, b, rng, recipe.ablation != "no_pe")
+        code, ml = model(q, r, ref)
+        return geometry_loss(code, ml, target, vis)[0]
+    return _relpose_loss(model, _relpose_batch(d, b, rng), recipe, size)[0]
+
+
+def train_refiner_net(pairs_path, out_dir, recipe: RefinerRecipe, *, resume: bool = False, threads: int = 2,
+                      max_seconds: float | None = None, on_log=None) -> dict:
+    """Train one network; returns the summary (steps run, seconds, hardware, validation metrics, history)."""
+    torch.set_num_threads(threads)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    d = load_refine_pairs(pairs_path)
+    size = d["q_rgb"].shape[1]
+    objs = d["object"]
+    val = np.flatnonzero(objs % 10 == 9) if objs.max() >= 9 else np.flatnonzero(objs == objs.max())
+    train = np.setdiff1d(np.arange(len(objs)), val) if len(np.unique(objs)) > 1 else np.arange(len(objs))
+    model = _make_model(recipe, size)
+    opt = torch.optim.AdamW(model.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(s / max(recipe.steps, 1), 1.0))))
+    step, history, rng, seconds = 0, [], np.random.default_rng(recipe.seed), 0.0
+    ckpt = out_dir / "checkpoint.pt"
+    if resume and ckpt.is_file():
+        st = torch.load(ckpt, map_location="cpu", weights_only=False)
+        if _without_steps(st["recipe"]) != _without_steps(recipe.to_json()):
+            raise ValueError(f"resume: {ckpt} was made by another recipe (only --steps may change)")
+        model.load_state_dict(st["model"]), opt.load_state_dict(st["opt"]), sched.load_state_dict(st["sched"])
+        step, history, seconds = st["step"], st["history"], st["seconds"]
+        rng.bit_generator.state = st["rng"]
+    t0, model_ = time.perf_counter() - seconds, model.train()
+    while step < recipe.steps:
+        b = rng.choice(train, size=min(recipe.batch_size, len(train)), replace=False)
+        loss = _step_loss(model, d, b, rng, recipe, size)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step(), sched.step()
+        step += 1
+        history.append(float(loss.detach()))
+        out_of_time = max_seconds is not None and time.perf_counter() - t0 > max_seconds
+        if step % recipe.checkpoint_every == 0 or step == recipe.steps or out_of_time:
+            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
+                        "history": history, "seconds": time.perf_counter() - t0, "rng": rng.bit_generator.state,
+                        "recipe": recipe.to_json()}, ckpt)
+            if on_log:
+                on_log(step, float(np.mean(history[-recipe.checkpoint_every:])))
+        if out_of_time:
+            break
+    del model_
+    summary = {"steps": step, "planned_steps": recipe.steps, "seconds": time.perf_counter() - t0,
+               "hardware": f"{platform.processor() or platform.machine()}, {threads} torch threads, {platform.node()}",
+               "history_len": len(history), "n_train_pairs": int(len(train)), "n_val_pairs": int(len(val)), "val": _validate(model, d, val, recipe),
+               "train_loss_last100": float(np.mean(history[-100:])) if history else float("nan"),
+               "recipe": json.loads(recipe.to_json())}
+    return summary
+
+
+def export_refiner_onnx(checkpoint, onnx_path, *, size: int = 64, metadata: dict | None = None) -> tuple:
+    """Write ``onnx_path`` from a checkpoint and compare onnxruntime with torch on a batch of 3; (path, max diff)."""
+    import onnx
+    import onnxruntime as ort
+
+    st = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    recipe = RefinerRecipe(**json.loads(st["recipe"]))
+    model = _make_model(recipe, size)
+    model.load_state_dict(st["model"])
+    model.eval()
+    g = torch.Generator().manual_seed(0)
+    if recipe.net == "geometry":
+        c = model.code_channels + 1
+        args = (torch.rand(3, 4, size, size, generator=g) - 0.5, torch.rand(3, 4, size, size, generator=g) - 0.5,
+                torch.rand(3, c, size, size, generator=g) * 2 - 1)
+        names, outs = ["query", "reference", "ref_geometry"], ["code", "mask_logit"]
+    else:
+        args = (torch.rand(3, 31, size, size, generator=g) * 2 - 1, torch.rand(3, 31, size, size, generator=g) * 2 - 1)
+        names, outs = ["query_code", "ref_code"], ["delta"]
+    onnx_path = Path(onnx_path)
+    onnx_path.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(model, args, str(onnx_path), dynamo=False, opset_version=17, input_names=names,
+                      output_names=outs, dynamic_axes={n: {0: "B"} for n in names + outs})
+    m = onnx.load(str(onnx_path))
+    meta = {"net": recipe.net, "ablation": recipe.ablation, "size": str(size), "recipe": recipe.to_json(),
+            "producer": "refpose_cv.training"}
+    meta.update({k: (v if isinstance(v, str) else json.dumps(v)) for k, v in (metadata or {}).items()})
+    for k, v in meta.items():
+        e = m.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.checker.check_model(m)
+    onnx.save(m, str(onnx_path))
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {n: a.numpy() for n, a in zip(names, args)})
+    with torch.no_grad():
+        ref = model(*args)
+    ref = ref if isinstance(ref, tuple) else (ref,)
+    err = max(float(np.abs(a - b.numpy()).max()) for a, b in zip(got, ref))
+    return onnx_path, err

@@ -1,0 +1,191 @@
+"""The learned refiner: positional encoding, convex upsampling, pose steps, the shipped ONNX networks, training."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from models_onnx import model_path
+from refpose_cv.config import EstimatorConfig
+from refpose_cv.errors import InputError
+from refpose_cv.geometry import rotation_angle_deg
+from refpose_cv.posenc import N_FREQ, convex_upsample, decode_posenc, normalize_coords, posenc
+from refpose_cv.refine_views import apply_delta, bbox_grid, delta_from_poses, rotation_from_6d
+
+SHIPPED = model_path("geometry_net.onnx").is_file() and model_path("relpose_net.onnx").is_file()
+needs_models = pytest.mark.skipif(not SHIPPED, reason="models_onnx/geometry_net.onnx / relpose_net.onnx not shipped")
+
+
+def test_posenc_shape_and_values():
+    u = np.array([[0.0, 0.5, -1.0]], np.float32)
+    g = posenc(u)
+    assert g.shape == (1, 6 * N_FREQ) == (1, 30) and g.dtype == np.float32
+    s = np.sqrt(0.5)
+    # band 0: sin(pi/2 u), cos(pi/2 u); band 1: sin(pi u), cos(pi u)
+    np.testing.assert_allclose(g[0, :6], [0.0, s, -1.0, 1.0, s, 0.0], atol=1e-6)
+    np.testing.assert_allclose(g[0, 6:12], [0.0, 1.0, 0.0, 1.0, 0.0, -1.0], atol=1e-6)
+    assert posenc(np.zeros((4, 5, 3))).shape == (4, 5, 30)
+    with pytest.raises(InputError, match="u"):
+        posenc(np.zeros((4, 2)))
+
+
+def test_posenc_decodes_back_and_keeps_opposite_faces_apart():
+    u = np.random.default_rng(0).uniform(-1, 1, (500, 3)).astype(np.float32)
+    np.testing.assert_allclose(decode_posenc(posenc(u), bands=5), u, atol=1e-4)
+    faces = posenc(np.array([[-1.0, 0, 0], [1.0, 0, 0]], np.float32))
+    assert np.abs(faces[0] - faces[1]).max() > 1.0
+    lo, hi = np.array([-10.0, 0, 5]), np.array([10.0, 40, 6])
+    np.testing.assert_allclose(normalize_coords(np.array([[0.0, 40, 5]]), lo, hi), [[0.0, 1.0, -1.0]], atol=1e-6)
+
+
+def test_convex_upsampling_hand_computed():
+    x = np.array([[[1.0, 2.0], [3.0, 4.0]]], np.float32)  # (C=1, 2, 2)
+    r = 2
+    # Equal logits: every fine pixel is the mean of its coarse cell's zero-padded 3 x 3 neighbourhood.
+    out = convex_upsample(x, np.zeros((9 * r * r, 2, 2), np.float32), r)
+    assert out.shape == (1, 4, 4)
+    np.testing.assert_allclose(out[0, :2, :2], 10.0 / 9.0, atol=1e-6)  # (0+0+0 + 0+1+2 + 0+3+4) / 9
+    np.testing.assert_allclose(out[0, 2:, 2:], 10.0 / 9.0, atol=1e-6)  # (1+2+0 + 3+4+0 + 0+0+0) / 9
+    # A dominant weight on the centre neighbour (k = 4) is nearest-neighbour upsampling.
+    m = np.zeros((9, r, r, 2, 2), np.float32)
+    m[4] = 50.0
+    np.testing.assert_allclose(convex_upsample(x, m.reshape(-1, 2, 2), r)[0], np.kron(x[0], np.ones((2, 2))), atol=1e-6)
+    # Sub-pixel (0, 0) of coarse cell (1, 1) taking its top-left neighbour (k = 0) reads x[0, 0].
+    m = np.zeros((9, r, r, 2, 2), np.float32)
+    m[0, 0, 0, 1, 1] = 50.0
+    assert convex_upsample(x, m.reshape(-1, 2, 2), r)[0, 2, 2] == pytest.approx(1.0, abs=1e-6)
+    with pytest.raises(InputError, match="up_mask"):
+        convex_upsample(x, np.zeros((9, 2, 2)), r)
+
+
+def test_pose_step_round_trip():
+    rng = np.random.default_rng(1)
+    K = np.array([[80.0, 0, 32], [0, 80.0, 32], [0, 0, 1]])
+    a = np.eye(4)
+    a[:3, 3] = [10.0, -5.0, 600.0]
+    b = np.eye(4)
+    b[:3, :3] = rotation_from_6d(rng.normal(size=6))
+    b[:3, 3] = [20.0, 5.0, 640.0]
+    d = delta_from_poses(a, b, K, 64)
+    np.testing.assert_allclose(apply_delta(a, d, K, 64), b, atol=1e-9)
+    identity = np.array([1.0, 0, 0, 0, 1, 0, 0, 0, 0])
+    np.testing.assert_allclose(apply_delta(b, identity, K, 64), b, atol=1e-12)
+    assert bbox_grid([0, 0, 0], [1, 2, 3]).shape == (64, 3)
+
+
+def test_config_rejects_an_unknown_refiner():
+    assert EstimatorConfig().refiner == "classical"
+    with pytest.raises(InputError, match="refiner"):
+        EstimatorConfig(refiner="magic")
+
+
+def test_missing_model_is_a_clear_error(tmp_path):
+    from refpose_cv.refine_learned import LearnedRefiner
+    from refpose_cv.selection.onnx_classifier import ModelNotFoundError
+
+    with pytest.raises(ModelNotFoundError, match="not found"):
+        LearnedRefiner(tmp_path / "none.onnx", tmp_path / "none2.onnx")
+
+
+def _scene(renderer, seed):
+    from refpose_cv.synth import SynthConfig, procedural_objects, render_image
+    from refpose_cv.training.refine_data import perturb_pose
+
+    rng = np.random.default_rng(seed)
+    obj = procedural_objects(1, rng, diameter_range=(100.0, 160.0), texture_size=128)[0]
+    img = render_image(renderer, [obj], SynthConfig(objects_per_image=1, size_fraction=(0.3, 0.4)), rng)
+    inst = img.instances[0]
+    start = perturb_pose(inst.cam_from_obj, obj.mesh.diameter, rng, max_rot_deg=12.0, max_trans_rel=0.06)
+    return obj.mesh, img, inst, start
+
+
+def _errors(pose, gt, diameter):
+    return rotation_angle_deg(pose[:3, :3], gt[:3, :3]), float(np.linalg.norm(pose[:3, 3] - gt[:3, 3])) / diameter
+
+
+@needs_models
+@pytest.mark.parametrize("mode", ["hybrid", "learned"])
+def test_learned_refiner_improves_a_perturbed_pose(renderer, mode):
+    """Over 6 rendered scenes (a procedural object over a photo / procedural background, starts 12 degrees and
+    6 % of the diameter off at most), the mean pose error must fall: rotation by at least 15 %."""
+    from refpose_cv.refine import RefineState
+    from refpose_cv.refine_learned import LearnedRefiner, refine_learned
+
+    before, after = [], []
+    with LearnedRefiner() as nets:
+        for seed in range(6):
+            mesh, img, inst, start = _scene(renderer, 100 + seed)
+            st = refine_learned(img.rgb, img.K, inst.mask_visib, RefineState(start), mesh, renderer, nets, mode=mode,
+                                iterations=5, rng=0)
+            before.append(_errors(start, inst.cam_from_obj, mesh.diameter))
+            after.append(_errors(st.cam_from_obj, inst.cam_from_obj, mesh.diameter))
+            assert 0.0 <= st.agreement <= 1.0
+        timings = nets.pop_timings()
+    before, after = np.mean(before, axis=0), np.mean(after, axis=0)
+    assert after[0] < 0.85 * before[0], (before, after)
+    assert after[1] < before[1] * 1.1, (before, after)
+    assert {"refine_render", "refine_geometry_net"} <= set(timings)
+
+
+@needs_models
+def test_demo_with_the_learned_refiner(tmp_path):
+    from cli.main import cli
+
+    res = CliRunner().invoke(cli, ["demo", "--out", str(tmp_path), "--max-images", "1", "--refiner", "learned",
+                                   "--cache", str(tmp_path / "cache")])
+    assert res.exit_code == 0, res.output
+    scores = json.loads((tmp_path / "scores.json").read_text())
+    assert 0.0 <= scores["AR"] <= 1.0 and len(scores["per_object"]) == 3
+
+
+# -- training (torch; skipped without it) ----------------------------------------------------------------------
+def test_sequence_loss_weights():
+    torch = pytest.importorskip("torch")
+    from refpose_cv.training.relpose_model import sequence_loss, sequence_weights
+
+    w = sequence_weights(5, 0.8)
+    np.testing.assert_allclose(w.numpy(), [0.8 ** 4, 0.8 ** 3, 0.8 ** 2, 0.8, 1.0], rtol=1e-6)
+    losses = [torch.tensor(float(i)) for i in (1, 2, 3)]
+    assert float(sequence_loss(losses, 0.5)) == pytest.approx(0.25 * 1 + 0.5 * 2 + 1.0 * 3)
+    with pytest.raises(ValueError):
+        sequence_weights(0)
+
+
+def test_torch_posenc_and_convex_upsampling_equal_numpy():
+    torch = pytest.importorskip("torch")
+    from refpose_cv.training.geometry_model import convex_upsample_torch, posenc_torch
+
+    rng = np.random.default_rng(2)
+    u = rng.uniform(-1, 1, (2, 5, 6, 3)).astype(np.float32)
+    np.testing.assert_allclose(posenc_torch(torch.from_numpy(u).permute(0, 3, 1, 2)).numpy(),
+                               posenc(u).transpose(0, 3, 1, 2), atol=1e-6)
+    x, m = rng.normal(size=(2, 3, 4, 5)).astype(np.float32), rng.normal(size=(2, 576, 4, 5)).astype(np.float32)
+    got = convex_upsample_torch(torch.from_numpy(x), torch.from_numpy(m), 8).numpy()
+    np.testing.assert_allclose(got[1], convex_upsample(x[1], m[1], 8), atol=1e-5)
+
+
+def test_smoke_training_and_onnx_export_match_torch(tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from cli.main import cli
+
+    runner = CliRunner()
+    res = runner.invoke(cli, ["train", "refiner", "--net", "geometry", "--ablation", "no_cg", "--smoke",
+                              "--out", str(tmp_path / "g")])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "g" / "summary.json").read_text())
+    assert summary["steps"] == 2 and summary["onnx_max_abs_diff"] < 1e-4
+    res = runner.invoke(cli, ["train", "refiner", "--net", "relpose", "--smoke", "--out", str(tmp_path / "r"),
+                              "--pairs", str(tmp_path / "g" / "refine_pairs.npz"), "--steps", "3"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(cli, ["train", "refiner", "--net", "relpose", "--smoke", "--out", str(tmp_path / "r"),
+                              "--pairs", str(tmp_path / "g" / "refine_pairs.npz"), "--steps", "5", "--resume"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    # Resumed at step 3: two more steps, one loss history of five.
+    assert summary["steps"] == 5 and summary["history_len"] == 5 and summary["onnx_max_abs_diff"] < 1e-4
+    res = runner.invoke(cli, ["train", "refiner", "--net", "relpose", "--smoke", "--out", str(tmp_path / "r"),
+                              "--pairs", str(tmp_path / "g" / "refine_pairs.npz"), "--steps", "6", "--resume",
+                              "--batch-size", "3"])
+    assert res.exit_code != 0 and "another recipe" in str(res.exception)
