@@ -191,11 +191,12 @@ class PoseEstimator(CatalogEstimator):
         """The configured refiner (``config.refiner``) from ``state``."""
         if self.config.refiner == "classical":
             return refine_classical(image, K, mask, state, mesh, self._renderer, flow, iterations=iterations, **kw)
-        from .refine_learned import refine_learned
+        from .refine_learned import LearnedRefineParams, RefineTarget, refine_learned
 
-        return refine_learned(image, K, mask, state, mesh, self._renderer, self._learned, mode=self.config.refiner,
-                              iterations=iterations, converge_deg=kw["converge_deg"],
-                              converge_rel=kw["converge_rel"], rng=kw["rng"])
+        params = LearnedRefineParams(mode=self.config.refiner, iterations=iterations,
+                                     converge_deg=kw["converge_deg"], converge_rel=kw["converge_rel"])
+        return refine_learned(RefineTarget(image, K, mask, mesh), state, self._renderer, self._learned, params,
+                              rng=kw["rng"])
 
     def refine(self, image_bgr: np.ndarray, K, cam_from_obj, *, bbox=None, mask=None, obj_id=None) -> PoseResult:
         """Refine a given pose with the configured refiner (M = ``config.refine_iterations``), no coarse stage.
@@ -205,9 +206,9 @@ class PoseEstimator(CatalogEstimator):
         """
         if self._renderer is None:
             raise InputError("PoseEstimator: used after close()")
-        t0 = time.perf_counter()
         key = self._resolve_id(obj_id)
-        mesh = self.mesh(key)
+        mesh = self.mesh(key)  # loaded once per object, not timed
+        t0 = time.perf_counter()
         start = np.asarray(cam_from_obj, dtype=np.float64)
         if bbox is None and mask is None:
             from .refine import projected_bbox

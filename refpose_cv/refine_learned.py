@@ -16,6 +16,7 @@ refined either way compare alike.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -36,7 +37,41 @@ from .render import Renderer
 from .scoring import render_compare_score
 from .templates import TEMPLATE_LIGHT
 
-__all__ = ["LearnedRefiner", "refine_learned", "default_model_paths"]
+__all__ = ["LearnedRefiner", "LearnedRefineParams", "RefineTarget", "refine_learned", "default_model_paths"]
+
+
+@dataclass(frozen=True)
+class LearnedRefineParams:
+    """Parameters of :func:`refine_learned` (paper symbol in brackets)."""
+
+    mode: Literal["learned", "hybrid"] = "learned"
+    """"learned": the relative-pose network gives each step; "hybrid": PnP on the estimated G_q."""
+    iterations: int = 5
+    """[M] steps at most (fewer once converged)."""
+    reproj_px: float = 1.5
+    """RANSAC threshold of the hybrid's PnP, network-crop pixels."""
+    max_points: int = 1500
+    """Correspondences sampled for each PnP."""
+    converge_deg: float = 0.1
+    """Stop when the rotation update is below this (and the translation update below ``converge_rel``)."""
+    converge_rel: float = 0.001
+    """Translation update relative to the object's distance below which refinement stops."""
+
+    def __post_init__(self):
+        if self.mode not in ("learned", "hybrid"):
+            raise InputError(f"mode: expected 'learned' or 'hybrid', got {self.mode!r}")
+        if int(self.iterations) < 0:
+            raise InputError(f"iterations: expected >= 0, got {self.iterations!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class RefineTarget:
+    """What is refined: image_bgr (H, W, 3) uint8, K (3, 3), mask (H, W) bool visible mask or None, the mesh (mm)."""
+
+    image_bgr: np.ndarray
+    K: np.ndarray
+    mask: Optional[np.ndarray]
+    mesh: Mesh
 
 
 def default_model_paths() -> tuple:
@@ -129,8 +164,9 @@ def _agreement(image_bgr, K, mask, mesh, pose, renderer, size=256, enlarge=1.25)
     return render_compare_score(q, local_normalize(to_gray(ref.rgb)), ref.mask, q_mask)
 
 
-def _step(image_bgr, mask, pose, K, mesh, renderer, nets: LearnedRefiner, mode, reproj_px, max_points, rng):
+def _step(target: RefineTarget, pose, renderer, nets: LearnedRefiner, params: LearnedRefineParams, rng):
     """One iteration: the next pose, or None when the step fails (too few pixels, PnP failure)."""
+    image_bgr, K, mask, mesh = target.image_bgr, target.K, target.mask, target.mesh
     t0 = time.perf_counter()
     crop, crop2 = reference_crops(mesh, pose, K, size=nets.size)
     q_rgb = query_image(image_bgr, crop2)
@@ -144,47 +180,44 @@ def _step(image_bgr, mask, pose, K, mesh, renderer, nets: LearnedRefiner, mode, 
         m &= crop_image(mask, crop, interpolation=cv2.INTER_NEAREST)
     if int(m.sum()) < 12:
         return None
-    if mode == "learned":
+    if params.mode == "learned":
         q_code = np.concatenate([(posenc(u) * m[..., None]).transpose(2, 0, 1), m[None].astype(np.float32)])
         return apply_delta(pose, nets.delta(q_code.astype(np.float32),
                                             geometry_channels(ref.geometry, ref.mask, mesh, pe=True)), crop.K, nets.size)
     t0 = time.perf_counter()
     g = denormalize_coords(u, mesh.bbox_min, mesh.bbox_max)
-    img_pts, obj_pts = correspondences_from_map(g, m, max_points=max_points, rng=rng)
-    res = solve_pnp(img_pts, obj_pts, crop.K, reproj_px=reproj_px, initial=pose, rng=rng)
+    img_pts, obj_pts = correspondences_from_map(g, m, max_points=params.max_points, rng=rng)
+    res = solve_pnp(img_pts, obj_pts, crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng)
     nets._tick("refine_pose_step", t0)
     return res.cam_from_obj if res.success else None
 
 
-def refine_learned(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], state: RefineState, mesh: Mesh,
-                   renderer: Renderer, nets: LearnedRefiner, *, mode: Literal["learned", "hybrid"], iterations: int,
-                   reproj_px: float = 1.5, max_points: int = 1500, converge_deg: float = 0.1,
-                   converge_rel: float = 0.001, rng=None) -> RefineState:
-    """Run up to ``iterations`` (M) learned updates on ``state``; returns the updated copy with its agreement.
+def refine_learned(target: RefineTarget, state: RefineState, renderer: Renderer, nets: LearnedRefiner,
+                   params: LearnedRefineParams = LearnedRefineParams(), *, rng=None) -> RefineState:
+    """Run up to ``params.iterations`` (M) learned updates on ``state``; the updated copy, with its agreement.
 
     Parameters
     ----------
-    image_bgr : (H, W, 3) uint8 full image; K : (3, 3) its camera.
-    mask : (H, W) bool visible mask of the object or None.
-    mode : "learned" (relative-pose network) or "hybrid" (PnP on the estimated G_q).
-    reproj_px : RANSAC threshold of the hybrid's PnP, network-crop pixels.
+    target : the image, its camera, the visible mask (or None) and the mesh.
+    state : the starting point (:class:`~refpose_cv.refine.RefineState`, ``cam_from_obj`` (4, 4) mm).
+    renderer, nets : the GL renderer and the networks' sessions.
+    params : mode, M, PnP and convergence settings.
+    rng : seeds PnP sampling (hybrid).
     """
-    if mode not in ("learned", "hybrid"):
-        raise InputError(f"mode: expected 'learned' or 'hybrid', got {mode!r}")
     rng = np.random.default_rng(rng)
     pose, history, done, converged = state.cam_from_obj.copy(), list(state.history), state.iterations, False
-    for _ in range(iterations):
-        new = _step(image_bgr, mask, pose, K, mesh, renderer, nets, mode, reproj_px, max_points, rng)
+    for _ in range(params.iterations):
+        new = _step(target, pose, renderer, nets, params, rng)
         if new is None or not np.all(np.isfinite(new)) or new[2, 3] <= 0:
             break
         d_rot = rotation_angle_deg(pose[:3, :3], new[:3, :3])
         d_t = np.linalg.norm(new[:3, 3] - pose[:3, 3]) / max(abs(pose[2, 3]), 1.0)
         pose, done = new, done + 1
         history.append(pose.copy())
-        converged = d_rot < converge_deg and d_t < converge_rel
+        converged = d_rot < params.converge_deg and d_t < params.converge_rel
         if converged:
             break
     t0 = time.perf_counter()
-    agreement = _agreement(image_bgr, K, mask, mesh, pose, renderer)
+    agreement = _agreement(target.image_bgr, target.K, target.mask, target.mesh, pose, renderer)
     nets._tick("refine_render", t0)
     return RefineState(pose, done, converged, agreement, history)

@@ -75,9 +75,13 @@ def test_pose_step_round_trip():
 
 
 def test_config_rejects_an_unknown_refiner():
+    from refpose_cv.refine_learned import LearnedRefineParams
+
     assert EstimatorConfig().refiner == "classical"
     with pytest.raises(InputError, match="refiner"):
         EstimatorConfig(refiner="magic")
+    with pytest.raises(InputError, match="mode"):
+        LearnedRefineParams(mode="classical")
 
 
 def test_missing_model_is_a_clear_error(tmp_path):
@@ -110,14 +114,14 @@ def test_learned_refiner_improves_a_perturbed_pose(renderer, mode):
     """Over 6 rendered scenes (a procedural object over a photo / procedural background, starts 12 degrees and
     6 % of the diameter off at most), the mean pose error must fall: rotation by at least 15 %."""
     from refpose_cv.refine import RefineState
-    from refpose_cv.refine_learned import LearnedRefiner, refine_learned
+    from refpose_cv.refine_learned import LearnedRefineParams, LearnedRefiner, RefineTarget, refine_learned
 
     before, after = [], []
     with LearnedRefiner() as nets:
         for seed in range(6):
             mesh, img, inst, start = _scene(renderer, 100 + seed)
-            st = refine_learned(img.rgb, img.K, inst.mask_visib, RefineState(start), mesh, renderer, nets, mode=mode,
-                                iterations=5, rng=0)
+            st = refine_learned(RefineTarget(img.rgb, img.K, inst.mask_visib, mesh), RefineState(start), renderer, nets,
+                                LearnedRefineParams(mode=mode, iterations=5), rng=0)
             before.append(_errors(start, inst.cam_from_obj, mesh.diameter))
             after.append(_errors(st.cam_from_obj, inst.cam_from_obj, mesh.diameter))
             assert 0.0 <= st.agreement <= 1.0

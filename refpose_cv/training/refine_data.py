@@ -33,7 +33,10 @@ from ..synth import SynthConfig, load_photos, procedural_objects, render_image
 from ..crop import crop_image
 from .data import object_set
 
-__all__ = ["RefinePairConfig", "perturb_pose", "make_pairs", "prepare_refine_pairs", "smoke_pair_config"]
+__all__ = ["BENCH_EVERYDAY", "RefinePairConfig", "perturb_pose", "make_pairs", "prepare_refine_pairs", "smoke_pair_config"]
+
+#: Everyday meshes the benchmark draws (``refpose bench``, seed 50): never trained on.
+BENCH_EVERYDAY = ("bunny.obj", "torus/torus_textured.obj")
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,8 @@ class RefinePairConfig:
     """Pairs whose query shows fewer visible object pixels in the crop are redrawn."""
     seed: int = 0
     """Seeds the objects and the renders."""
+    exclude: tuple = BENCH_EVERYDAY
+    """Everyday meshes left out (path endings): those ``refpose bench`` evaluates on."""
 
 
 def smoke_pair_config(seed: int = 0) -> RefinePairConfig:
@@ -123,11 +128,13 @@ def _object_pairs(args) -> dict:
 
 
 def make_pairs(cfg: RefinePairConfig, *, workers: int = 1, on_object=None) -> dict:
-    """All pairs of the training objects, concatenated; ``object`` (P,) says which object made each."""
+    """All pairs of the training objects, concatenated; ``object`` (P,) is each pair's index in ``object_source``."""
     objects = object_set("train", n_procedural=cfg.n_procedural, n_urdf=cfg.n_urdf, everyday=cfg.everyday,
                          seed=cfg.seed)
     seeds = np.random.SeedSequence([cfg.seed, 10]).spawn(len(objects))
-    tasks = [(o, s, cfg) for o, s in zip(objects, seeds)]
+    # Seeds are drawn for the whole set first, so that excluding an object leaves the others' pairs unchanged.
+    chosen = [i for i, o in enumerate(objects) if not any(str(o.source).endswith(e) for e in cfg.exclude)]
+    tasks = [(objects[i], seeds[i], cfg) for i in chosen]
     results = []
     if workers <= 1:
         it = map(_object_pairs, tasks)
@@ -145,7 +152,7 @@ def make_pairs(cfg: RefinePairConfig, *, workers: int = 1, on_object=None) -> di
     finally:
         if ex is not None:
             ex.shutdown()
-    keep = [(i, r) for i, r in enumerate(results) if r]
+    keep = [(chosen[i], r) for i, r in enumerate(results) if r]
     data = {k: np.concatenate([r[k] for _, r in keep]) for k in keep[0][1]}
     data["object"] = np.concatenate([np.full(len(r["K"]), i, np.int64) for i, r in keep])
     data["object_source"] = np.array([o.source for o in objects])
