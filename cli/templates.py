@@ -26,6 +26,7 @@ def templates(mesh, cache_dir, mesh_units, n_templates, selector, preview):
     import time
     from pathlib import Path
 
+    from refpose_cv.config import TemplateParams
     from refpose_cv.mesh import load_mesh
     from refpose_cv.render import Renderer
     from refpose_cv.selection import make_selector
@@ -39,7 +40,8 @@ def templates(mesh, cache_dir, mesh_units, n_templates, selector, preview):
     t_load = time.perf_counter() - t0
     before = _cache_files(where, m.name)
     with Renderer() as r:
-        bank = build_template_bank(m, r, make_selector(selector), n_templates=n_templates, cache_dir=where)
+        bank = build_template_bank(m, r, make_selector(selector), TemplateParams(n_templates=n_templates),
+                                   cache_dir=where)
         if not bank.from_cache and _cache_files(where, m.name) == before:
             raise click.ClickException(f"the templates of {m.name} were built but could not be written to the "
                                        f"cache folder {where} (see the warning above)")

@@ -23,7 +23,7 @@ from typing import Literal, Optional
 import cv2
 import numpy as np
 
-from .crop import crop_image
+from .crop import ImageQuery, crop_image
 from .errors import InputError
 from .geometry import rotation_angle_deg
 from .mesh import Mesh
@@ -37,7 +37,7 @@ from .render import Renderer
 from .scoring import render_compare_score
 from .templates import TEMPLATE_LIGHT
 
-__all__ = ["LearnedRefiner", "LearnedRefineParams", "RefineTarget", "refine_learned", "default_model_paths"]
+__all__ = ["LearnedRefiner", "LearnedRefineParams", "refine_learned", "default_model_paths"]
 
 
 @dataclass(frozen=True)
@@ -62,16 +62,6 @@ class LearnedRefineParams:
             raise InputError(f"mode: expected 'learned' or 'hybrid', got {self.mode!r}")
         if int(self.iterations) < 0:
             raise InputError(f"iterations: expected >= 0, got {self.iterations!r}")
-
-
-@dataclass(frozen=True, eq=False)
-class RefineTarget:
-    """What is refined: image_bgr (H, W, 3) uint8, K (3, 3), mask (H, W) bool visible mask or None, the mesh (mm)."""
-
-    image_bgr: np.ndarray
-    K: np.ndarray
-    mask: Optional[np.ndarray]
-    mesh: Mesh
 
 
 def default_model_paths() -> tuple:
@@ -164,9 +154,9 @@ def _agreement(image_bgr, K, mask, mesh, pose, renderer, size=256, enlarge=1.25)
     return render_compare_score(q, local_normalize(to_gray(ref.rgb)), ref.mask, q_mask)
 
 
-def _step(target: RefineTarget, pose, renderer, nets: LearnedRefiner, params: LearnedRefineParams, rng):
+def _step(query: ImageQuery, pose, mesh, renderer, nets: LearnedRefiner, params: LearnedRefineParams, rng):
     """One iteration: the next pose, or None when the step fails (too few pixels, PnP failure)."""
-    image_bgr, K, mask, mesh = target.image_bgr, target.K, target.mask, target.mesh
+    image_bgr, K, mask = query.image, query.K, query.mask
     t0 = time.perf_counter()
     crop, crop2 = reference_crops(mesh, pose, K, size=nets.size)
     q_rgb = query_image(image_bgr, crop2)
@@ -192,14 +182,15 @@ def _step(target: RefineTarget, pose, renderer, nets: LearnedRefiner, params: Le
     return res.cam_from_obj if res.success else None
 
 
-def refine_learned(target: RefineTarget, state: RefineState, renderer: Renderer, nets: LearnedRefiner,
+def refine_learned(query: ImageQuery, state: RefineState, mesh: Mesh, renderer: Renderer, nets: LearnedRefiner,
                    params: LearnedRefineParams = LearnedRefineParams(), *, rng=None) -> RefineState:
     """Run up to ``params.iterations`` (M) learned updates on ``state``; the updated copy, with its agreement.
 
     Parameters
     ----------
-    target : the image, its camera, the visible mask (or None) and the mesh.
+    query : the full image (H, W, 3) uint8, its camera K (3, 3) and the visible mask (H, W) bool or None.
     state : the starting point (:class:`~refpose_cv.refine.RefineState`, ``cam_from_obj`` (4, 4) mm).
+    mesh : the object (mm).
     renderer, nets : the GL renderer and the networks' sessions.
     params : mode, M, PnP and convergence settings.
     rng : seeds PnP sampling (hybrid).
@@ -207,7 +198,7 @@ def refine_learned(target: RefineTarget, state: RefineState, renderer: Renderer,
     rng = np.random.default_rng(rng)
     pose, history, done, converged = state.cam_from_obj.copy(), list(state.history), state.iterations, False
     for _ in range(params.iterations):
-        new = _step(target, pose, renderer, nets, params, rng)
+        new = _step(query, pose, mesh, renderer, nets, params, rng)
         if new is None or not np.all(np.isfinite(new)) or new[2, 3] <= 0:
             break
         d_rot = rotation_angle_deg(pose[:3, :3], new[:3, :3])
@@ -218,6 +209,6 @@ def refine_learned(target: RefineTarget, state: RefineState, renderer: Renderer,
         if converged:
             break
     t0 = time.perf_counter()
-    agreement = _agreement(target.image_bgr, target.K, target.mask, target.mesh, pose, renderer)
+    agreement = _agreement(query.image, query.K, query.mask, mesh, pose, renderer)
     nets._tick("refine_render", t0)
     return RefineState(pose, done, converged, agreement, history)

@@ -114,13 +114,14 @@ def test_learned_refiner_improves_a_perturbed_pose(renderer, mode):
     """Over 6 rendered scenes (a procedural object over a photo / procedural background, starts 12 degrees and
     6 % of the diameter off at most), the mean pose error must fall: rotation by at least 15 %."""
     from refpose_cv.refine import RefineState
-    from refpose_cv.refine_learned import LearnedRefineParams, LearnedRefiner, RefineTarget, refine_learned
+    from refpose_cv.crop import ImageQuery
+    from refpose_cv.refine_learned import LearnedRefineParams, LearnedRefiner, refine_learned
 
     before, after = [], []
     with LearnedRefiner() as nets:
         for seed in range(6):
             mesh, img, inst, start = _scene(renderer, 100 + seed)
-            st = refine_learned(RefineTarget(img.rgb, img.K, inst.mask_visib, mesh), RefineState(start), renderer, nets,
+            st = refine_learned(ImageQuery(img.rgb, img.K, inst.mask_visib), RefineState(start), mesh, renderer, nets,
                                 LearnedRefineParams(mode=mode, iterations=5), rng=0)
             before.append(_errors(start, inst.cam_from_obj, mesh.diameter))
             after.append(_errors(st.cam_from_obj, inst.cam_from_obj, mesh.diameter))

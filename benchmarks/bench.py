@@ -1,5 +1,9 @@
 """The benchmark behind ``refpose bench``: RefPose variants against the LINE-2D peer on one synthetic BOP set.
 
+A script of the source checkout, not part of the installed package: ``refpose bench`` loads it from the
+``benchmarks/`` folder beside ``cli/`` (:func:`cli.bench.load_bench_module`), and each variant runs it as
+``python benchmarks/bench.py --worker SPEC.json``.
+
 What it does, in order:
 
 1. Makes (or reuses) a synthetic BOP dataset with :mod:`refpose_cv.synth` from meshes the pipeline was not
@@ -34,7 +38,8 @@ from typing import Callable, Literal, Optional, Sequence
 
 import numpy as np
 
-from .errors import DatasetError, InputError, RefPoseError
+from refpose_cv.constants import SYNTH_DIAMETER_RANGE_MM
+from refpose_cv.errors import DatasetError, InputError, RefPoseError
 
 __all__ = [
     "BenchError",
@@ -45,6 +50,7 @@ __all__ = [
     "available_variants",
     "make_bench_dataset",
     "run_benchmark",
+    "BenchOptions",
     "TABLE_COLUMNS",
     "STAGES",
     "DEFAULT_VARIANTS",
@@ -80,10 +86,10 @@ class BenchVariant:
         """The estimator configuration, with ``overrides`` (e.g. ``n_templates``) applied last."""
         changes = dict(self.params, **overrides)
         if self.kind == "line2d":
-            from .peers import Line2DConfig
+            from refpose_cv.peers import Line2DConfig
 
             return Line2DConfig(**changes)
-        from .config import EstimatorConfig
+        from refpose_cv.config import EstimatorConfig
 
         return EstimatorConfig().with_(**changes)
 
@@ -146,8 +152,8 @@ class BenchDatasetSpec:
 
 def _bench_objects(spec: BenchDatasetSpec, rng) -> tuple:
     """(SynthObjects, their source names) for ``spec``."""
-    from .synth import load_mesh_objects, procedural_objects, pybullet_mesh_paths
-    from .synth.sources import PYBULLET_OBJECTS
+    from refpose_cv.synth import load_mesh_objects, procedural_objects, pybullet_mesh_paths
+    from refpose_cv.synth.sources import PYBULLET_OBJECTS
 
     pyb_rng, proc_rng = rng.spawn(2)
     paths = []
@@ -165,14 +171,14 @@ def _bench_objects(spec: BenchDatasetSpec, rng) -> tuple:
         n_shapes = min(len(shapes), n_pyb - n_every)
         paths = [every[i] for i in pyb_rng.permutation(len(every))[:n_every]]
         paths += [shapes[i] for i in pyb_rng.permutation(len(shapes))[:n_shapes]]
-    objects = load_mesh_objects(paths, units="m", diameter_range=(60.0, 250.0), rng=pyb_rng,
+    objects = load_mesh_objects(paths, units="m", diameter_range=SYNTH_DIAMETER_RANGE_MM, rng=pyb_rng,
                                 argname="pybullet") if paths else []
     names = []
     for p in paths:
         rel = next((e for e in PYBULLET_OBJECTS if p.endswith(e)), None)
         names.append(f"pybullet:{rel}" if rel else f"pybullet:random_urdfs/{os.path.basename(p)}")
     n_proc = spec.objects - len(objects)
-    procs = procedural_objects(n_proc, proc_rng, diameter_range=(60.0, 250.0))
+    procs = procedural_objects(n_proc, proc_rng, diameter_range=SYNTH_DIAMETER_RANGE_MM)
     names += [o.source or f"procedural:{o.mesh.name}" for o in procs]
     return objects + procs, names
 
@@ -187,8 +193,8 @@ def make_bench_dataset(out_dir, spec: BenchDatasetSpec = BenchDatasetSpec(), *, 
     spec : BenchDatasetSpec.
     overwrite : regenerate even when a dataset of the same spec is there.
     """
-    from .atomic import write_json_atomic
-    from .synth import SynthConfig, generate_dataset
+    from refpose_cv.atomic import write_json_atomic
+    from refpose_cv.synth import SynthConfig, generate_dataset
 
     out_dir = Path(out_dir)
     info_path = out_dir / _DATASET_INFO
@@ -225,21 +231,21 @@ def _worker(spec_path: str) -> int:
     """Body of the variant process: estimate every target, write ``run.json`` beside the CSV."""
     import functools
 
-    from .atomic import write_json_atomic
-    from .bop.run import run_bop_estimation
+    from refpose_cv.atomic import write_json_atomic
+    from refpose_cv.bop.run import BopRunOptions, run_bop_estimation
 
     spec = json.loads(Path(spec_path).read_text())
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     variant = BenchVariant(spec["name"], spec["kind"], tuple(tuple(p) for p in spec["params"]))
     config = variant.config(**spec["overrides"])
     if variant.kind == "line2d":
-        from .peers import Line2DEstimator as Estimator
+        from refpose_cv.peers import Line2DEstimator as Estimator
     else:
-        from .estimator import PoseEstimator as Estimator
+        from refpose_cv.estimator import PoseEstimator as Estimator
     factory = functools.partial(Estimator.from_bop_models, config=config, cache_dir=spec["cache_dir"])
     t0 = time.perf_counter()
     report = run_bop_estimation(spec["dataset"], spec["csv"], estimator_factory=factory,
-                                max_images=spec["max_images"], progress=False)
+                                options=BopRunOptions(max_images=spec["max_images"], progress=False))
     write_json_atomic(Path(spec["csv"]).with_name("run.json"), {
         "wall_s": time.perf_counter() - t0, "peak_rss_mib": _peak_rss_mib(), "n_images": report.n_images,
         "n_targets": report.n_targets, "n_estimates": len(report.estimates), "failures": report.failures,
@@ -262,7 +268,7 @@ def _run_variant_process(variant: BenchVariant, dataset_dir: Path, folder: Path,
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     log_path = folder / "worker.log"
     with open(log_path, "w") as fh:
-        proc = subprocess.run([sys.executable, "-m", "refpose_cv.bench", "--worker", str(spec_path)],
+        proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", str(spec_path)],
                               stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=root)
     shutil.rmtree(cache, ignore_errors=True)
     if proc.returncode != 0:
@@ -307,7 +313,7 @@ class VariantResult:
 
 def _selected_targets(ds, max_images: Optional[int]) -> tuple:
     """The targets of the images ``run_bop_estimation`` estimates (its first ``max_images`` in sorted order)."""
-    from .bop.dataset import targets_from_gt
+    from refpose_cv.bop.dataset import targets_from_gt
 
     targets = ds.load_targets() if ds.targets_path.is_file() else targets_from_gt(ds)
     keys = sorted({(t.scene_id, t.im_id) for t in targets})
@@ -318,11 +324,12 @@ def _selected_targets(ds, max_images: Optional[int]) -> tuple:
 
 
 def _case_errors(ds, estimates, targets, *, n_points: int = 1000) -> list:
-    """One case per target GT instance: (MSSD / diameter or inf, scene_id, im_id, obj_id, gt, estimate or None),
-    the estimate being the target's best-scored estimate closest to that instance."""
-    from .bop.pose_error import mssd
-    from .bop.symmetry import get_symmetry_transformations
-    from .mesh import load_mesh
+    """One case per evaluated GT instance of each target: (MSSD / diameter or inf, scene_id, im_id, obj_id, gt,
+    estimate or None), estimates matched to instances as the BOP evaluation does
+    (:func:`~refpose_cv.bop.evaluate.per_instance_errors`, symmetries discretised as in BOP19)."""
+    from refpose_cv.bop.evaluate import Bop19Config, per_instance_errors
+    from refpose_cv.bop.symmetry import get_symmetry_transformations
+    from refpose_cv.mesh import load_mesh
 
     by_target: dict = {}
     for e in estimates:
@@ -337,22 +344,20 @@ def _case_errors(ds, estimates, targets, *, n_points: int = 1000) -> list:
         if t.obj_id not in pts:
             v = load_mesh(ds.model_path(t.obj_id, for_eval=True)).vertices.astype(np.float64)
             pts[t.obj_id] = v[rng.choice(len(v), min(n_points, len(v)), replace=False)]
-            syms[t.obj_id] = get_symmetry_transformations(ds.models_info[t.obj_id], 0.05)
-        diameter = ds.models_info[t.obj_id].diameter
-        gts = sorted([g for g in im.gt if g.obj_id == t.obj_id], key=lambda g: -(g.visib_fract or 0.0))
-        ests = sorted(by_target.get((t.scene_id, t.im_id, t.obj_id), []), key=lambda e: -e.score)[: t.inst_count]
-        for g in gts[: t.inst_count]:
-            errs = [mssd(e.R, e.t, g.R, g.t, pts[t.obj_id], syms[t.obj_id]) / diameter for e in ests]
-            k = int(np.argmin(errs)) if errs else -1
-            cases.append((errs[k] if errs else np.inf, t.scene_id, t.im_id, t.obj_id, g, ests[k] if errs else None))
+            syms[t.obj_id] = get_symmetry_transformations(ds.models_info[t.obj_id], Bop19Config().max_sym_disc_step)
+        ests = by_target.get((t.scene_id, t.im_id, t.obj_id), [])
+        for m in per_instance_errors(im.gt, ests, obj_id=t.obj_id, diameter=ds.models_info[t.obj_id].diameter,
+                                     pts=pts[t.obj_id], syms=syms[t.obj_id], inst_count=t.inst_count):
+            est = ests[m.estimate] if m.estimate >= 0 else None
+            cases.append((m.mssd_rel, t.scene_id, t.im_id, t.obj_id, m.gt, est))
     return cases
 
 
 def _tile(ds, renderer, case, meshes: dict, scenes: dict) -> np.ndarray:
     """The image around one case with its estimated (green) and ground-truth (blue) contours."""
-    from .geometry import make_pose
-    from .mesh import load_mesh
-    from .viz import overlay
+    from refpose_cv.geometry import make_pose
+    from refpose_cv.mesh import load_mesh
+    from refpose_cv.viz import overlay
 
     err, scene_id, im_id, obj_id, g, est = case
     if scene_id not in scenes:
@@ -375,8 +380,8 @@ def _tile(ds, renderer, case, meshes: dict, scenes: dict) -> np.ndarray:
 
 def _montage(ds, renderer, cases: list, path: Path, *, n: int) -> Optional[str]:
     """Best ``n`` cases (first row) and worst ``n`` (second row) as one PNG."""
-    from .atomic import write_image_atomic
-    from .viz import montage
+    from refpose_cv.atomic import write_image_atomic
+    from refpose_cv.viz import montage
 
     if not cases:
         return None
@@ -504,113 +509,136 @@ def code_version() -> str:
     return f"commit {commit}" + (" with uncommitted changes to tracked files" if dirty else "")
 
 
-def run_benchmark(
-    out_dir,
-    *,
-    dataset_dir=None,
-    spec: BenchDatasetSpec = BenchDatasetSpec(),
-    variants: Optional[Sequence[str]] = None,
-    max_images: Optional[int] = None,
-    n_templates: Optional[int] = None,
-    inplane_step_deg: Optional[float] = None,
-    refiner: Optional[str] = None,
-    montage_cases: int = 4,
-    command: str = "",
-    on_variant: Optional[Callable[[VariantResult], None]] = None,
-) -> BenchReport:
+@dataclass(frozen=True)
+class BenchOptions:
+    """What :func:`run_benchmark` runs, beside its output folder."""
+
+    dataset_dir: Optional[str] = None
+    """A BOP dataset to reuse; None makes the synthetic one of ``spec`` in ``OUT/dataset``."""
+    spec: BenchDatasetSpec = BenchDatasetSpec()
+    """The dataset made."""
+    variants: Optional[tuple] = None
+    """Names from :func:`available_variants`; None: :data:`DEFAULT_VARIANTS` (those available)."""
+    max_images: Optional[int] = None
+    """Estimate only the first images (sorted by scene, image); the evaluation uses the same ones."""
+    n_templates: Optional[int] = None
+    """Override N of every variant (RefPose and LINE-2D alike)."""
+    inplane_step_deg: Optional[float] = None
+    """Override the LINE-2D peer's in-plane step."""
+    refiner: Optional[str] = None
+    """Override the refiner (classical | learned | hybrid) of every RefPose variant."""
+    montage_cases: int = 4
+    """Best and worst cases drawn per variant."""
+    command: str = ""
+    """The command line, recorded in the report."""
+
+    def overrides(self, variant: BenchVariant) -> dict:
+        """Configuration fields every variant of this run changes."""
+        out = {}
+        if self.n_templates is not None:
+            out["n_templates"] = int(self.n_templates)
+        if self.inplane_step_deg is not None and variant.kind == "line2d":
+            out["inplane_step_deg"] = float(self.inplane_step_deg)
+        if self.refiner is not None and variant.kind == "refpose":
+            out["refiner"] = str(self.refiner)
+        return out
+
+
+def _variant_names(variants: Optional[Sequence[str]], known: dict) -> list:
+    if variants is None:
+        return [v for v in DEFAULT_VARIANTS if v in known]
+    names = list(dict.fromkeys(variants))
+    unknown = [v for v in names if v not in known]
+    if unknown:
+        raise InputError(f"variants: unknown {unknown}; available: {sorted(known)} (onnx-h4-m5 needs "
+                         "models_onnx/template_classifier.onnx)")
+    return names
+
+
+def _bench_dataset(out_dir: Path, options: BenchOptions) -> tuple:
+    """(dataset folder, its description, the BopDataset, the targets evaluated)."""
+    from refpose_cv.bop.dataset import read_bop_dataset
+
+    if options.dataset_dir is None:
+        dataset_dir = out_dir / "dataset"
+        info = make_bench_dataset(dataset_dir, options.spec)
+    else:
+        dataset_dir = Path(options.dataset_dir)
+        info_path = dataset_dir / _DATASET_INFO
+        info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    ds = read_bop_dataset(dataset_dir)
+    targets = _selected_targets(ds, options.max_images)
+    if not targets:
+        raise DatasetError(f"dataset {dataset_dir}: no targets to estimate")
+    info = dict(info, path=str(dataset_dir), n_images_evaluated=len({(t.scene_id, t.im_id) for t in targets}),
+                n_targets_evaluated=sum(t.inst_count for t in targets))
+    return dataset_dir, info, ds, targets
+
+
+def _score_variant(v: BenchVariant, run: dict, ds, targets, renderer, folder: Path, montage_cases: int) -> VariantResult:
+    """Evaluate one variant's results CSV, draw its montage and gather its row."""
+    from refpose_cv.atomic import write_json_atomic
+    from refpose_cv.bop.evaluate import evaluate_bop19
+    from refpose_cv.bop.results import read_bop_results
+
+    estimates = read_bop_results(folder / "results.csv") if (folder / "results.csv").is_file() else []
+    scores = evaluate_bop19(ds, estimates, targets=targets, renderer=renderer, progress=False)
+    write_json_atomic(folder / "scores.json", scores.to_dict())
+    cases = _case_errors(ds, estimates, targets)
+    picture = _montage(ds, renderer, cases, folder / "montage.png", n=montage_cases)
+    n_objects = len({t.obj_id for t in targets})
+    build = sum(t.get("templates", 0.0) for t in run["per_object_timings"]) / max(n_objects, 1)
+    return VariantResult(v, scores.to_dict(), run["stage_seconds_per_object"], run["peak_rss_mib"], run["wall_s"],
+                         run["n_estimates"], len(run["failures"]), str(folder), picture, run.get("config", {}), build)
+
+
+def run_benchmark(out_dir, options: BenchOptions = BenchOptions(), *,
+                  on_variant: Optional[Callable[[VariantResult], None]] = None) -> BenchReport:
     """Run the benchmark and write ``bench.md``, ``bench.json`` and one folder per variant into ``out_dir``.
 
     Parameters
     ----------
     out_dir : output folder.
-    dataset_dir : a BOP dataset to reuse; None makes the synthetic one of ``spec`` in ``out_dir/dataset``.
-    spec : BenchDatasetSpec of the dataset made.
-    variants : names from :func:`available_variants`; default :data:`DEFAULT_VARIANTS` (those available).
-    max_images : estimate only the first images (sorted by scene, image); the evaluation uses the same ones.
-    n_templates : override N of every variant (RefPose and LINE-2D alike).
-    inplane_step_deg : override the LINE-2D peer's in-plane step.
-    refiner : override the refiner (classical | learned | hybrid) of every RefPose variant.
-    montage_cases : best and worst cases drawn per variant.
-    command : the command line, recorded in the report.
+    options : BenchOptions.
     on_variant : called with each :class:`VariantResult` as it is done.
 
     Returns
     -------
     BenchReport; a variant whose process fails is left out of the table and named in ``errors``.
     """
-    from .atomic import write_json_atomic, write_text_atomic
-    from .bop.dataset import read_bop_dataset
-    from .bop.evaluate import evaluate_bop19
-    from .bop.results import read_bop_results
-    from .render import Renderer
+    from refpose_cv.atomic import write_json_atomic, write_text_atomic
+    from refpose_cv.render import Renderer
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     load_start = _load_average()
     known = available_variants()
-    if variants is None:
-        names = [v for v in DEFAULT_VARIANTS if v in known]
-    else:
-        names = list(dict.fromkeys(variants))
-        unknown = [v for v in names if v not in known]
-        if unknown:
-            raise InputError(f"variants: unknown {unknown}; available: {sorted(known)} (onnx-h4-m5 needs "
-                             "models_onnx/template_classifier.onnx)")
-    if dataset_dir is None:
-        dataset_dir = out_dir / "dataset"
-        info = make_bench_dataset(dataset_dir, spec)
-    else:
-        dataset_dir = Path(dataset_dir)
-        info_path = dataset_dir / _DATASET_INFO
-        info = json.loads(info_path.read_text()) if info_path.is_file() else {}
-    ds = read_bop_dataset(dataset_dir)
-    targets = _selected_targets(ds, max_images)
-    if not targets:
-        raise DatasetError(f"dataset {dataset_dir}: no targets to estimate")
-    info = dict(info, path=str(dataset_dir), n_images_evaluated=len({(t.scene_id, t.im_id) for t in targets}),
-                n_targets_evaluated=sum(t.inst_count for t in targets))
-
+    names = _variant_names(options.variants, known)
+    dataset_dir, info, ds, targets = _bench_dataset(out_dir, options)
     results, errors = [], {}
     with Renderer() as renderer:
         for name in names:
-            v = known[name]
-            overrides = {}
-            if n_templates is not None:
-                overrides["n_templates"] = int(n_templates)
-            if inplane_step_deg is not None and v.kind == "line2d":
-                overrides["inplane_step_deg"] = float(inplane_step_deg)
-            if refiner is not None and v.kind == "refpose":
-                overrides["refiner"] = str(refiner)
-            folder = out_dir / name
+            v, folder = known[name], out_dir / name
             log.info("bench: running %s", name)
             try:
-                run = _run_variant_process(v, dataset_dir, folder, max_images=max_images, overrides=overrides)
+                run = _run_variant_process(v, dataset_dir, folder, max_images=options.max_images,
+                                           overrides=options.overrides(v))
             except BenchError as exc:  # one broken variant must not lose the others' results
                 log.error("%s", exc)
                 errors[name] = str(exc)
                 continue
-            estimates = read_bop_results(folder / "results.csv") if (folder / "results.csv").is_file() else []
-            scores = evaluate_bop19(ds, estimates, targets=targets, renderer=renderer, progress=False)
-            write_json_atomic(folder / "scores.json", scores.to_dict())
-            cases = _case_errors(ds, estimates, targets)
-            picture = _montage(ds, renderer, cases, folder / "montage.png", n=montage_cases)
-            n_objects = len({t.obj_id for t in targets})
-            build = sum(t.get("templates", 0.0) for t in run["per_object_timings"]) / max(n_objects, 1)
-            res = VariantResult(v, scores.to_dict(), run["stage_seconds_per_object"], run["peak_rss_mib"],
-                                run["wall_s"], run["n_estimates"], len(run["failures"]), str(folder), picture,
-                                run.get("config", {}), build)
-            results.append(res)
+            results.append(_score_variant(v, run, ds, targets, renderer, folder, options.montage_cases))
             if on_variant is not None:
-                on_variant(res)
+                on_variant(results[-1])
     report = BenchReport(results, info, datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-                         machine_description(), command, str(out_dir), code_version(), errors,
+                         machine_description(), options.command, str(out_dir), code_version(), errors,
                          tuple(x for x in (load_start, _load_average()) if x is not None))
     write_text_atomic(out_dir / "bench.md", report.to_markdown())
     write_json_atomic(out_dir / "bench.json", report.to_dict())
     return report
 
 
-if __name__ == "__main__":  # the variant worker: python -m refpose_cv.bench --worker SPEC.json
+if __name__ == "__main__":  # the variant worker: python benchmarks/bench.py --worker SPEC.json
     if len(sys.argv) != 3 or sys.argv[1] != "--worker":
-        sys.exit("usage: python -m refpose_cv.bench --worker SPEC.json (run by refpose bench)")
+        sys.exit("usage: python benchmarks/bench.py --worker SPEC.json (run by refpose bench)")
     sys.exit(_worker(sys.argv[2]))
