@@ -196,7 +196,7 @@ def refine_learned(query: ImageQuery, state: RefineState, mesh: Mesh, renderer: 
     rng : seeds PnP sampling (hybrid).
     """
     rng = np.random.default_rng(rng)
-    pose, history, done, converged = state.cam_from_obj.copy(), list(state.history), state.iterations, False
+    pose, done, converged = state.cam_from_obj.copy(), state.iterations, False
     for _ in range(params.iterations):
         new = _step(query, pose, mesh, renderer, nets, params, rng)
         if new is None or not np.all(np.isfinite(new)) or new[2, 3] <= 0:
@@ -204,11 +204,10 @@ def refine_learned(query: ImageQuery, state: RefineState, mesh: Mesh, renderer: 
         d_rot = rotation_angle_deg(pose[:3, :3], new[:3, :3])
         d_t = np.linalg.norm(new[:3, 3] - pose[:3, 3]) / max(abs(pose[2, 3]), 1.0)
         pose, done = new, done + 1
-        history.append(pose.copy())
         converged = d_rot < params.converge_deg and d_t < params.converge_rel
         if converged:
             break
     t0 = time.perf_counter()
     agreement = _agreement(query.image, query.K, query.mask, mesh, pose, renderer)
     nets._tick("refine_render", t0)
-    return RefineState(pose, done, converged, agreement, history)
+    return RefineState(pose, done, converged, agreement)
