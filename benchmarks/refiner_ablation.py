@@ -29,7 +29,7 @@ from refpose_cv.bop.dataset import read_bop_dataset, targets_from_gt
 from refpose_cv.bop.detections import gt_detections
 from refpose_cv.bop.evaluate import evaluate_bop19
 from refpose_cv.bop.results import PoseEstimate, read_bop_results, write_bop_results
-from refpose_cv.bop.run import run_bop_estimation
+from refpose_cv.bop.run import BopRunOptions, run_bop_estimation
 from refpose_cv.config import EstimatorConfig
 from refpose_cv.errors import RefPoseError
 from refpose_cv.geometry import rotation_angle_deg
@@ -101,7 +101,7 @@ def _refine_all(ds, coarse, make_estimator) -> tuple:
     return out, float(np.mean(secs)) if secs else float("nan"), {k: float(np.mean(v)) for k, v in stages.items()}
 
 
-def run_dataset(root: Path, out: Path, *, max_images, cache_dir, models_dir: Path) -> dict:
+def run_dataset(root: Path, out: Path, *, max_images, cache_dir, models_dir: Path, only=None) -> dict:
     """All refiners on one dataset; returns {refiner: {AR, share_5_5, refine_s, stages}}."""
     ds = read_bop_dataset(root)
     targets = _targets(ds, max_images)
@@ -109,11 +109,13 @@ def run_dataset(root: Path, out: Path, *, max_images, cache_dir, models_dir: Pat
     coarse_csv = out / "coarse.csv"
     if not coarse_csv.is_file():
         cfg = EstimatorConfig(refine_iterations=0)
-        run_bop_estimation(root, coarse_csv, max_images=max_images, progress=False,
+        run_bop_estimation(root, coarse_csv, options=BopRunOptions(max_images=max_images, progress=False),
                            estimator_factory=lambda m: PoseEstimator.from_bop_models(m, config=cfg, cache_dir=cache_dir))
     coarse = read_bop_results(coarse_csv, check_times=False)
     rows = {"coarse": _scores(ds, coarse, targets, float("nan"), {})}
     for name, mode, geo in refiner_variants(models_dir):
+        if only and name not in only:
+            continue
         cfg = EstimatorConfig(refiner=mode)
 
         def make(cfg=cfg, geo=geo, mode=mode):
@@ -154,6 +156,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--max-images", type=int, default=None)
     ap.add_argument("--cache", type=Path, default=None, help="Template cache folder.")
+    ap.add_argument("--refiners", default=None, help="Comma-separated subset of the refiners (default: all).")
     args = ap.parse_args(argv)
     from models_onnx import model_path
 
@@ -162,11 +165,13 @@ def main(argv=None) -> int:
     results = {}
     for root in args.dataset:
         results[root.name] = run_dataset(root, args.out / root.name, max_images=args.max_images,
-                                         cache_dir=args.cache, models_dir=models_dir)
+                                         cache_dir=args.cache, models_dir=models_dir,
+                                         only=set(args.refiners.split(",")) if args.refiners else None)
     command = "python benchmarks/refiner_ablation.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    write_json_atomic(args.out / "refiners.json", {"command": command, "seconds": time.perf_counter() - t0,
+    stem = "refiners" if not args.refiners else "refiners-" + args.refiners.replace(",", "+")
+    write_json_atomic(args.out / f"{stem}.json", {"command": command, "seconds": time.perf_counter() - t0,
                                                     "results": results})
-    write_text_atomic(args.out / "refiners.md", _markdown(results, command))
+    write_text_atomic(args.out / f"{stem}.md", _markdown(results, command))
     print(_markdown(results, command))
     return 0
 

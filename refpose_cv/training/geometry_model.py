@@ -9,7 +9,9 @@ Layout (crop side S = 64 by default, see :data:`refpose_cv.refine_views.NET_SIZE
   features (V); the attended geometry is fused with the query's features;
 - the fused stages are carried down to 1/8 and merged; a **geo head** predicts G_q^pos and a mask logit
   at 1/8, and a **mask head** predicts RAFT's up-mask (9 x 8 x 8 weights per cell) for **convex
-  upsampling** to full resolution.
+  upsampling** to full resolution. Both are predicted as corrections of the reference (G_r^pos and its
+  mask), starting at zero: with the little training a CPU affords, the network then never does worse
+  than keeping the current pose.
 
 Ablations (paper Table 5): ``no_pe`` (raw normalised coordinates in and out instead of G^pos),
 ``bilinear`` (bilinear instead of convex upsampling), ``no_cg`` (plain self-attention on the fused
@@ -126,6 +128,10 @@ class GeometryNet(nn.Module):
         self.down = nn.ModuleList([nn.Sequential(_conv(fused[0], 32, 2), _conv(32, 32, 2)), _conv(fused[1], 32, 2)])
         self.merge = nn.Sequential(_conv(fused[2] + 64, 96), _conv(96, 96))
         self.geo_head = nn.Sequential(_conv(96, 64), nn.Conv2d(64, self.code_channels + 1, 1))
+        # The heads predict a correction of the reference (G_r^pos and its mask): zero at the start, so an
+        # untrained network returns the reference and the refiner stays where it is.
+        nn.init.zeros_(self.geo_head[-1].weight)
+        nn.init.zeros_(self.geo_head[-1].bias)
         self.mask_head = nn.Sequential(_conv(96, 96), nn.Conv2d(96, 9 * _UP * _UP, 1))
 
     def forward(self, query, reference, ref_geometry):
@@ -139,7 +145,8 @@ class GeometryNet(nn.Module):
             out = F.interpolate(coarse, scale_factor=_UP, mode="bilinear", align_corners=False)
         else:
             out = convex_upsample_torch(coarse, 0.25 * self.mask_head(x), _UP)
-        return out[:, :-1], out[:, -1:]
+        ref_mask = ref_geometry[:, -1:]
+        return ref_geometry[:, :-1] + out[:, :-1], 4.0 * (ref_mask - 0.5) + out[:, -1:]
 
 
 def geometry_loss(code, mask_logit, target_code, visible, *, mask_weight: float = 0.5) -> tuple:

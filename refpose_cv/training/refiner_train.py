@@ -45,8 +45,8 @@ class RefinerRecipe:
     """Optimiser steps."""
     batch_size: int = 24
     """Pairs per step."""
-    lr: float = 2e-3
-    """AdamW learning rate (cosine decay to 5 %)."""
+    lr: float | None = None
+    """AdamW learning rate (cosine decay to 5 %); None: 2e-3 for the geometry network, 5e-4 for relpose."""
     weight_decay: float = 1e-4
     """AdamW weight decay."""
     gamma: float = 0.8
@@ -194,7 +194,8 @@ def train_refiner_net(pairs_path, out_dir, recipe: RefinerRecipe, *, resume: boo
     val = np.flatnonzero(objs % 10 == 9) if objs.max() >= 9 else np.flatnonzero(objs == objs.max())
     train = np.setdiff1d(np.arange(len(objs)), val) if len(np.unique(objs)) > 1 else np.arange(len(objs))
     model = _make_model(recipe, size)
-    opt = torch.optim.AdamW(model.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
+    lr = recipe.lr if recipe.lr is not None else (2e-3 if recipe.net == "geometry" else 5e-4)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=recipe.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(s / max(recipe.steps, 1), 1.0))))
     step, history, rng, seconds = 0, [], np.random.default_rng(recipe.seed), 0.0

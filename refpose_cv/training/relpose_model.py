@@ -37,7 +37,8 @@ class RelPoseNet(nn.Module):
             c = w
         self.body = nn.Sequential(*layers)
         cells = (size // 2 ** len(widths)) ** 2
-        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c * cells, 256), nn.ReLU(inplace=True), nn.Linear(256, 9))
+        # LeakyReLU in the head: with ReLU a first large step left every hidden unit dead (a constant output).
+        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c * cells, 256), nn.LeakyReLU(0.1), nn.Linear(256, 9))
         nn.init.zeros_(self.fc[-1].weight)
         with torch.no_grad():
             self.fc[-1].bias.copy_(torch.tensor(_IDENTITY))
