@@ -18,10 +18,14 @@ log = logging.getLogger("refpose.estimate")
 @click.option("--meshes", "meshes_dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="Mesh folder (default: FOLDER/meshes).")
 @click.option("--no-overlay", is_flag=True, help="Do not write overlay pictures.")
+@click.option("--detections", "detections_mode", type=click.Choice(["given", "none"]), default="given",
+              show_default=True,
+              help="'given': the folder's boxes; 'none': search every mesh of the meshes folder in every image "
+                   "(LINE-2D box proposals, the best of a few by render-and-compare; detections.json not needed).")
 @estimator_options
 @fail_on_input_error
-def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refine_iterations, n_templates, refiner,
-             cache_dir, mesh_units):
+def estimate(folder, out_dir, meshes_dir, no_overlay, detections_mode, selector, hypotheses, refine_iterations,
+             n_templates, refiner, cache_dir, mesh_units):
     """Estimate the pose of every detection in FOLDER.
 
     FOLDER is MegaPose's example layout (image_rgb.png, camera_data.json, inputs/object_data.json,
@@ -37,8 +41,10 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
 
     folder = Path(folder)
     out = Path(out_dir)
-    jobs = read_folder(folder)
+    jobs = read_folder(folder, detections=detections_mode == "given")
     mdir = Path(meshes_dir) if meshes_dir else folder / "meshes"
+    if detections_mode == "none":
+        jobs = [_undetected(job, mdir) for job in jobs]
     labels = sorted({d.label for j in jobs for d in j.detections})
     meshes = {label: find_mesh(mdir, label) for label in labels}
     config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner)
@@ -59,7 +65,7 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, selector, hypotheses, refi
                 d = r.result.to_dict() if r.result is not None else {"obj_id": r.obj_id, "success": False,
                                                                       "reason": r.reason}
                 d["label"] = r.obj_id
-                d["bbox"] = r.detection.bbox.tolist()
+                d["bbox"] = None if r.detection.bbox is None else r.detection.bbox.tolist()
                 rec["objects"].append(d)
                 if r.success:
                     n_ok += 1
@@ -95,6 +101,20 @@ def _tasks(jobs) -> list:
                       tuple(ObjectRequest(d.label, fixed_detections([Detection2D(d.label, d.bbox, d.score)]))
                             for d in job.detections))
             for job in jobs]
+
+
+def _undetected(job, meshes_dir: Path):
+    """The job with one box-less detection per mesh of ``meshes_dir`` (``--detections none``)."""
+    from dataclasses import replace
+
+    from refpose_cv.errors import DatasetError
+    from refpose_cv.inputs import Detection
+
+    exts = (".ply", ".obj", ".glb", ".gltf", ".stl", ".off")
+    labels = sorted({p.stem for p in meshes_dir.iterdir() if p.suffix.lower() in exts}) if meshes_dir.is_dir() else []
+    if not labels:
+        raise DatasetError(f"--detections none: no meshes in {meshes_dir} to search for")
+    return replace(job, detections=tuple(Detection(label, None) for label in labels))
 
 
 def _fmt(v) -> str:

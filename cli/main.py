@@ -14,6 +14,7 @@ _SUBCOMMANDS = {
     "templates": ("templates", "templates"),
     "synth": ("synth", "synth"),
     "bop": ("bop", "bop"),
+    "track": ("track", "track"),
     "bench": ("bench", "bench"),
     "train": ("train", "train", ("torch", "onnx")),
 }

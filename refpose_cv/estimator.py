@@ -18,6 +18,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .constants import MAX_BOX_TO_IMAGE
 from .coarse import coarse_pose, group_hypotheses, pose_from_candidate, rank_candidates
 from .config import CoarseParams, EstimatorConfig
 from .crop import Crop, ImageQuery, bbox_from_mask, crop_image, make_crop, validate_bbox
@@ -25,6 +26,7 @@ from .errors import DetectionError, ImageError, InputTypeError
 from .flow import FlowEstimator
 from .geometry import validate_K
 from .objects import CatalogEstimator
+from .plausibility import pose_implausibility
 from .mesh import Mesh
 from .pose_result import PoseResult
 from .refine import RefineState, refine_classical
@@ -54,23 +56,59 @@ def validate_image(image, *, name: str = "image") -> np.ndarray:
     return image
 
 
+def _validate_mask(mask, image_size: tuple) -> np.ndarray:
+    """(H, W) bool of a bool/integer/float mask; NaN or a non-numeric mask raises, naming ``mask``."""
+    try:
+        mask = np.asarray(mask)
+    except (TypeError, ValueError) as exc:
+        raise InputTypeError(f"mask: expected an (H, W) bool/uint8 array, got {type(mask).__name__}") from exc
+    if mask.dtype.kind not in "biuf":
+        raise InputTypeError(f"mask: expected an (H, W) bool, integer or float array, got dtype {mask.dtype}")
+    if mask.shape != tuple(image_size):
+        raise DetectionError(f"mask: expected shape {tuple(image_size)} like the image, got {mask.shape}")
+    if mask.dtype.kind == "f" and not np.all(np.isfinite(mask)):
+        raise DetectionError("mask: contains NaN or infinite values; expected 0/1 (or bool)")
+    mask = mask.astype(bool)
+    if not mask.any():
+        raise DetectionError("mask: the mask is empty")
+    return mask
+
+
+def _check_box_against(bbox: np.ndarray, image_size: tuple, mask) -> None:
+    """Reject a box far larger than the image, and a mask with no pixel inside its box."""
+    H, W = image_size
+    x, y, w, h = bbox
+    if w > MAX_BOX_TO_IMAGE * W or h > MAX_BOX_TO_IMAGE * H:
+        raise DetectionError(
+            f"bbox: the box is {w:g} x {h:g} px, over {MAX_BOX_TO_IMAGE:g} x the {W}x{H} image; "
+            "expected [x, y, w, h] in this image's pixels"
+        )
+    if mask is not None:
+        x0, y0 = max(int(np.floor(x)), 0), max(int(np.floor(y)), 0)
+        x1, y1 = min(int(np.ceil(x + w)), W), min(int(np.ceil(y + h)), H)
+        if x1 <= x0 or y1 <= y0 or not mask[y0:y1, x0:x1].any():
+            raise DetectionError(f"mask: no pixel of the mask lies inside bbox [{x:g}, {y:g}, {w:g}, {h:g}]")
+
+
 def validate_query(image_bgr, K, bbox, mask) -> tuple:
-    """Checked (image (H, W, 3) uint8, K (3, 3), bbox (4,), mask (H, W) bool or None); errors name the argument."""
+    """Checked (image (H, W, 3) uint8, K (3, 3), bbox (4,), mask (H, W) bool or None); errors name the argument.
+
+    Besides shapes and types: K's focal lengths must be plausible for the image (see
+    :func:`~refpose_cv.geometry.validate_K`), the box at most ``MAX_BOX_TO_IMAGE`` times the image in
+    each side, a float mask free of NaN, and a mask given with a box must have pixels inside it.
+    """
     image = validate_image(image_bgr, name="image_bgr")
     H, W = image.shape[:2]
     K = validate_K(K, image_size=(H, W))
     if mask is not None:
-        mask = np.asarray(mask)
-        if mask.shape != (H, W):
-            raise DetectionError(f"mask: expected shape {(H, W)} like the image, got {mask.shape}")
-        mask = mask.astype(bool)
-        if not mask.any():
-            raise DetectionError("mask: the mask is empty")
+        mask = _validate_mask(mask, (H, W))
     if bbox is None:
         if mask is None:
             raise DetectionError("bbox: give a detection box [x, y, w, h] or a mask")
         bbox = bbox_from_mask(mask)
-    return image, K, validate_bbox(bbox, (H, W)), mask
+    bbox = validate_bbox(bbox, (H, W))
+    _check_box_against(bbox, (H, W), mask)
+    return image, K, bbox, mask
 
 
 class PoseEstimator(CatalogEstimator):
@@ -100,6 +138,7 @@ class PoseEstimator(CatalogEstimator):
         self._selector = make_selector(config.selector)
         self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=config.fb_threshold_px)
+        self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
         self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
         if config.refiner != "classical" and self._learned is None:
             from .refine_learned import LearnedRefiner
@@ -195,6 +234,16 @@ class PoseEstimator(CatalogEstimator):
             return PoseResult.failure("refinement gave no valid pose", timings=timings, obj_id=key)
         return PoseResult.from_pose(pose, score=float(best.agreement), timings=timings, obj_id=key,
                                     coarse_cam_from_obj=start)
+    def detect(self, image_bgr: np.ndarray, K, *, obj_id=None):
+        """Estimate without a detection: LINE-2D box proposals over the whole image, the pipeline on the best few,
+        the highest render-and-compare score kept. Returns a :class:`~refpose_cv.detect.Detection` (its
+        ``result`` is the PoseResult; ``chosen`` the box it came from)."""
+        from .detect import Line2DScanner
+
+        self._check_open()
+        if self._scanner is None:
+            self._scanner = Line2DScanner(self._renderer)
+        return self._scanner.estimate(self, image_bgr, K, obj_id=obj_id)
 
     # -- estimation ------------------------------------------------------------------------
     def estimate(self, image_bgr: np.ndarray, K, *, bbox=None, mask=None, obj_id=None) -> PoseResult:
@@ -206,6 +255,7 @@ class PoseEstimator(CatalogEstimator):
         K : (3, 3) camera matrix of the image.
         bbox : [x, y, w, h] detection box in pixels (BOP convention); derived from ``mask`` if omitted.
         mask : (H, W) bool/uint8 visible mask of the object (optional, improves selection and scoring).
+            With neither ``bbox`` nor ``mask`` the object is searched in the whole image (:meth:`detect`).
         obj_id : which object (needed when the estimator holds several).
 
         Returns
@@ -213,6 +263,8 @@ class PoseEstimator(CatalogEstimator):
         PoseResult; on failure it is falsy, ``success`` is False and ``reason`` says why. Bad input raises
         a ValueError/TypeError subclass naming the argument.
         """
+        if bbox is None and mask is None:
+            return self.detect(image_bgr, K, obj_id=obj_id).result
         self._check_open()
         t_start = time.perf_counter()
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
@@ -240,8 +292,9 @@ class PoseEstimator(CatalogEstimator):
         timings["total"] = time.perf_counter() - t_start
 
         pose = best.cam_from_obj
-        if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
-            return PoseResult.failure("no hypothesis gave a valid pose", timings=timings, obj_id=key)
+        reason = pose_implausibility(pose, K, bbox, mesh, self._renderer)
+        if reason:
+            return PoseResult.failure(reason, timings=timings, obj_id=key)
         return PoseResult.from_pose(pose, score=float(best.agreement), timings=timings, obj_id=key,
                                     coarse_cam_from_obj=starts[best_i])
 
