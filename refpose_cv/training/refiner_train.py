@@ -208,6 +208,7 @@ def train_refiner_net(pairs_path, out_dir, recipe: RefinerRecipe, *, resume: boo
         step, history, seconds = st["step"], st["history"], st["seconds"]
         rng.bit_generator.state = st["rng"]
     t0, model_ = time.perf_counter() - seconds, model.train()
+    t_run = time.perf_counter()  # max_seconds bounds this invocation (a resumed run gets its own budget)
     while step < recipe.steps:
         b = rng.choice(train, size=min(recipe.batch_size, len(train)), replace=False)
         loss = _step_loss(model, d, b, rng, recipe, size)
@@ -217,7 +218,7 @@ def train_refiner_net(pairs_path, out_dir, recipe: RefinerRecipe, *, resume: boo
         opt.step(), sched.step()
         step += 1
         history.append(float(loss.detach()))
-        out_of_time = max_seconds is not None and time.perf_counter() - t0 > max_seconds
+        out_of_time = max_seconds is not None and time.perf_counter() - t_run > max_seconds
         if step % recipe.checkpoint_every == 0 or step == recipe.steps or out_of_time:
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
                         "history": history, "seconds": time.perf_counter() - t0, "rng": rng.bit_generator.state,
