@@ -11,6 +11,7 @@ Typical use from an OpenCV program::
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from typing import Optional
@@ -18,6 +19,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .appearance import pose_appearance
 from .constants import MAX_BOX_TO_IMAGE
 from .coarse import coarse_pose, group_hypotheses, pose_from_candidate, rank_candidates
 from .config import CoarseParams, EstimatorConfig
@@ -26,10 +28,11 @@ from .errors import DetectionError, ImageError, InputTypeError
 from .flow import FlowEstimator
 from .geometry import validate_K
 from .objects import CatalogEstimator
+from .objmask import box_object_mask
 from .plausibility import pose_implausibility
 from .mesh import Mesh
 from .pose_result import PoseResult
-from .refine import RefineState, refine_classical
+from .refine import RefineState, projected_bbox, refine_classical
 from .render import Renderer
 from .selection import QueryCrop, inplane_angles, make_selector
 from .templates import TemplateBank, build_template_bank
@@ -135,7 +138,8 @@ class PoseEstimator(CatalogEstimator):
         self._banks: dict = {}
         self._cache_dir = cache_dir
         self._use_cache = use_cache
-        self._selector = make_selector(config.selector)
+        self._selector = make_selector(config.selector, **(
+            {"mask_query_edges": config.selector_mask_edges} if config.selector == "classical" else {}))
         self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
@@ -162,13 +166,17 @@ class PoseEstimator(CatalogEstimator):
             self._banks[key] = bank
         return bank
 
-    def _select(self, q_crop: ImageQuery, bank: TemplateBank, params: CoarseParams) -> list:
+    def _select(self, q_crop: ImageQuery, bank: TemplateBank, params: CoarseParams, trace: Optional[dict]) -> list:
         """Groups of candidates (one per hypothesis, at most k each) for the query crop, best first."""
         angles = inplane_angles(params.n_inplane)
         scores = self._selector.score(QueryCrop(q_crop.image, q_crop.mask), bank.features, angles)
         ranked = rank_candidates(scores, angles, bank, limit=params.candidate_limit)
-        return group_hypotheses(ranked, hypotheses=params.hypotheses, k=params.k,
-                                separation_deg=params.separation_deg, neighbour_deg=params.neighbour_deg)
+        groups = group_hypotheses(ranked, hypotheses=params.hypotheses, k=params.k,
+                                  separation_deg=params.separation_deg, neighbour_deg=params.neighbour_deg)
+        if trace is not None:
+            trace.update(crop_K=q_crop.K, ranked_R=np.stack([r.R for r in ranked[:16]]),
+                         seeds_R=np.stack([g[0].R for g in groups]))
+        return groups
 
     def _coarse_starts(self, q_crop: ImageQuery, groups: list, bank: TemplateBank, mesh: Mesh,
                        params: CoarseParams, rng) -> list:
@@ -179,18 +187,30 @@ class PoseEstimator(CatalogEstimator):
             starts.append(co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, q_crop.K))
         return starts
 
-    def _refine_hypotheses(self, query: ImageQuery, mesh: Mesh, starts: list, rng) -> tuple:
+    def _refine_hypotheses(self, query: ImageQuery, mesh: Mesh, starts: list, rng, trace: Optional[dict] = None,
+                           estimated_mask: bool = False) -> tuple:
         """Refine every hypothesis a little, keep the best by render-and-compare, finish it (M in all).
 
-        Returns (index of the winning start, its RefineState).
+        Returns (index of the winning start, its RefineState); ``trace`` (optional) receives each
+        hypothesis' pose and agreement after the first iterations.
         """
         c = self.config
         params = c.refine_params(with_mask=query.mask is not None)
+        if estimated_mask:  # the mask of box_mask is an estimate: its contour weighs less than a given mask's
+            params = dataclasses.replace(params, contour_weight=c.box_mask_contour_weight)
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
         flow = self._flow_fast if several else self._flow
         states = [self._refine(query, RefineState(p), mesh, flow, params, first, rng) for p in starts]
-        best_i = int(np.argmax([s.agreement for s in states]))
+        scores = [s.agreement for s in states]
+        if c.appearance_weight > 0 and several:
+            # Texture agreement tells apart hypotheses whose outlines coincide (refpose_cv.appearance).
+            scores = [a + c.appearance_weight * pose_appearance(
+                query.image, query.K, query.mask, mesh, self._renderer, s.cam_from_obj,
+                projected_bbox(mesh, s.cam_from_obj, query.K)) for a, s in zip(scores, states)]
+        best_i = int(np.argmax(scores))
+        if trace is not None:
+            trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
         best = states[best_i]
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
@@ -246,7 +266,8 @@ class PoseEstimator(CatalogEstimator):
         return self._scanner.estimate(self, image_bgr, K, obj_id=obj_id)
 
     # -- estimation ------------------------------------------------------------------------
-    def estimate(self, image_bgr: np.ndarray, K, *, bbox=None, mask=None, obj_id=None) -> PoseResult:
+    def estimate(self, image_bgr: np.ndarray, K, *, bbox=None, mask=None, obj_id=None,
+                 trace: Optional[dict] = None) -> PoseResult:
         """Estimate the 6D pose of one object.
 
         Parameters
@@ -257,6 +278,10 @@ class PoseEstimator(CatalogEstimator):
         mask : (H, W) bool/uint8 visible mask of the object (optional, improves selection and scoring).
             With neither ``bbox`` nor ``mask`` the object is searched in the whole image (:meth:`detect`).
         obj_id : which object (needed when the estimator holds several).
+        trace : optional dict that receives the intermediate results, for diagnosis
+            (:mod:`refpose_cv.diagnose`): ``crop_K`` (3, 3), ``ranked_R`` (n, 3, 3) rotations of the
+            16 best candidates, ``seeds_R`` (h, 3, 3) of the hypotheses' seeds, ``coarse`` (h, 4, 4)
+            P0 of each hypothesis, ``hypotheses`` [(pose (4, 4), agreement)] and ``best`` (index).
 
         Returns
         -------
@@ -270,6 +295,12 @@ class PoseEstimator(CatalogEstimator):
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key, mesh, bank, seconds = self._object(obj_id)
         timings = {"templates": seconds}
+        estimated_mask = mask is None and self.config.box_mask != "none"
+        if estimated_mask:
+            t0 = time.perf_counter()
+            mask = box_object_mask(image, bbox)  # None when no plausible region: box only then
+            estimated_mask = mask is not None
+            timings["box_mask"] = time.perf_counter() - t0
 
         c = self.config
         params = c.coarse_params()
@@ -277,7 +308,7 @@ class PoseEstimator(CatalogEstimator):
         q_crop = _query_crop(image, K, mask, make_crop(bbox, K, size=c.crop_size, enlarge=c.crop_enlarge))
 
         t0 = time.perf_counter()
-        groups = self._select(q_crop, bank, params)
+        groups = self._select(q_crop, bank, params, trace)
         timings["selection"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -285,7 +316,9 @@ class PoseEstimator(CatalogEstimator):
         timings["warping_pnp"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        best_i, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, starts, rng)
+        best_i, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, starts, rng, trace, estimated_mask)
+        if trace is not None:
+            trace.update(coarse=np.stack(starts), best=best_i)
         timings["refinement"] = time.perf_counter() - t0
         if self._learned is not None:
             timings.update(self._learned.pop_timings())
