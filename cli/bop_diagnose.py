@@ -44,7 +44,7 @@ def apply_settings(config, settings: tuple):
 @estimator_options
 @fail_on_input_error
 def diagnose(dataset_dir, out_dir, split, masks, max_images, settings, no_progress, selector, hypotheses,
-             refine_iterations, n_templates, cache_dir, mesh_units):
+             refine_iterations, n_templates, refiner, cache_dir, mesh_units):
     """Diagnose every target of DATASET_DIR with GT detections: hit@1/4/16 of the ranked candidates
     (within 15 degrees, counting declared symmetries), flips, the stage where a target is lost, and the
     translation error of the coarse vs the refined pose, per object. Prints the table."""
@@ -53,7 +53,7 @@ def diagnose(dataset_dir, out_dir, split, masks, max_images, settings, no_progre
     from refpose_cv.diagnose import bop_estimates, diagnose_bop, markdown_table, records_to_dicts, summarize
     from refpose_cv.estimator import PoseEstimator
 
-    config = apply_settings(make_config(selector, hypotheses, refine_iterations, n_templates), settings)
+    config = apply_settings(make_config(selector, hypotheses, refine_iterations, n_templates, refiner), settings)
     with PoseEstimator.from_bop_models(Path(dataset_dir) / "models", config=config, cache_dir=cache_dir,
                                        mesh_units=mesh_units) as est:
         records = diagnose_bop(dataset_dir, est, split=split, use_masks=masks, max_images=max_images,
