@@ -525,6 +525,8 @@ class BenchOptions:
     """Override N of every variant (RefPose and LINE-2D alike)."""
     inplane_step_deg: Optional[float] = None
     """Override the LINE-2D peer's in-plane step."""
+    refiner: Optional[str] = None
+    """Override the refiner (classical | learned | hybrid) of every RefPose variant."""
     montage_cases: int = 4
     """Best and worst cases drawn per variant."""
     command: str = ""
@@ -537,6 +539,8 @@ class BenchOptions:
             out["n_templates"] = int(self.n_templates)
         if self.inplane_step_deg is not None and variant.kind == "line2d":
             out["inplane_step_deg"] = float(self.inplane_step_deg)
+        if self.refiner is not None and variant.kind == "refpose":
+            out["refiner"] = str(self.refiner)
         return out
 
 

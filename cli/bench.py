@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from .options import fail_on_input_error, output_dir_option, templates_option
+from .options import fail_on_input_error, output_dir_option, refiner_option, templates_option
 
 
 @click.command("bench")
@@ -27,11 +27,12 @@ from .options import fail_on_input_error, output_dir_option, templates_option
                    "Names: classical-h{4,1}-m{5,0}, onnx-h4-m5 (when models_onnx/template_classifier.onnx exists), "
                    "line2d.")
 @templates_option(help="Override N (templates / viewpoints) of every variant (quick: 32).")
+@refiner_option(help="Override the refiner of every RefPose variant: classical | learned | hybrid.")
 @click.option("--quick", is_flag=True,
               help="A tiny run (2 procedural objects, 2 images of 320x240, N=32, LINE-2D in-plane step 30 degrees) "
                    "to check that everything works.")
 @fail_on_input_error
-def bench(out_dir, dataset_dir, images, objects, objects_per_image, seed, variants, n_templates, quick):
+def bench(out_dir, dataset_dir, images, objects, objects_per_image, seed, variants, n_templates, refiner, quick):
     """Benchmark RefPose variants and the LINE-2D peer with GT detections; print and write one table."""
     b = load_bench_module()
     names = [v.strip() for v in variants.split(",") if v.strip()] if variants else None
@@ -54,7 +55,8 @@ def bench(out_dir, dataset_dir, images, objects, objects_per_image, seed, varian
                    f"peak {res.peak_rss_mib:.0f} MiB", err=True)
 
     options = b.BenchOptions(dataset_dir=dataset_dir, spec=spec, variants=None if names is None else tuple(names),
-                             max_images=max_images, n_templates=n_templates, inplane_step_deg=step, command=command)
+                             max_images=max_images, n_templates=n_templates, inplane_step_deg=step, refiner=refiner,
+                             command=command)
     report = b.run_benchmark(out_dir, options, on_variant=done)
     click.echo(report.to_markdown())
     click.echo(f"wrote {out_dir}/bench.md, {out_dir}/bench.json and a montage.png per variant")

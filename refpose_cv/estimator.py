@@ -124,10 +124,13 @@ class PoseEstimator(CatalogEstimator):
     cache_dir : template cache folder (default: the user's cache dir); ``use_cache=False`` disables it.
     mesh_units : units of mesh files given by path ("mm" default, "cm", "m").
     renderer : an existing Renderer to share; otherwise one is created and owned.
+    learned_refiner : a :class:`~refpose_cv.refine_learned.LearnedRefiner` to use when ``config.refiner`` is
+        "learned" or "hybrid" (e.g. an ablation's networks); otherwise the shipped networks are opened.
     """
 
     def __init__(self, meshes, *, config: EstimatorConfig = EstimatorConfig(), cache_dir=None,
-                 use_cache: bool = True, mesh_units: str = "mm", renderer: Optional[Renderer] = None):
+                 use_cache: bool = True, mesh_units: str = "mm", renderer: Optional[Renderer] = None,
+                 learned_refiner=None):
         if not isinstance(config, EstimatorConfig):
             raise InputTypeError(f"config: expected EstimatorConfig, got {type(config).__name__}")
         self.config = config
@@ -140,6 +143,18 @@ class PoseEstimator(CatalogEstimator):
         self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
+        self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
+        if config.refiner != "classical" and self._learned is None:
+            from .refine_learned import LearnedRefiner
+
+            self._learned = LearnedRefiner()
+
+    def close(self) -> None:
+        """Free the GL context (when owned) and the learned refiner's sessions. Safe to call twice."""
+        if self._learned is not None:
+            self._learned.close()
+            self._learned = None
+        super().close()
 
     def template_bank(self, obj_id=None) -> TemplateBank:
         """The template bank of ``obj_id``, built (or read from the cache) on first use."""
@@ -186,8 +201,7 @@ class PoseEstimator(CatalogEstimator):
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
         flow = self._flow_fast if several else self._flow
-        states = [refine_classical(query, RefineState(p), mesh, self._renderer, flow, params, iterations=first, rng=rng)
-                  for p in starts]
+        states = [self._refine(query, RefineState(p), mesh, flow, params, first, rng) for p in starts]
         scores = [s.agreement for s in states]
         if c.appearance_weight > 0 and several:
             # Texture agreement tells apart hypotheses whose outlines coincide (refpose_cv.appearance).
@@ -200,9 +214,46 @@ class PoseEstimator(CatalogEstimator):
         best = states[best_i]
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
-            best = refine_classical(query, best, mesh, self._renderer, self._flow, params, iterations=rest, rng=rng)
+            best = self._refine(query, best, mesh, self._flow, params, rest, rng)
         return best_i, best
 
+    def _refine(self, query: ImageQuery, state: RefineState, mesh: Mesh, flow, params, iterations: int, rng):
+        """The configured refiner (``config.refiner``) from ``state``: a RefineState."""
+        if self.config.refiner == "classical":
+            return refine_classical(query, state, mesh, self._renderer, flow, params, iterations=iterations, rng=rng)
+        from .refine_learned import LearnedRefineParams, refine_learned
+
+        learned = LearnedRefineParams(mode=self.config.refiner, iterations=iterations,
+                                      converge_deg=params.converge_deg, converge_rel=params.converge_rel)
+        return refine_learned(query, state, mesh, self._renderer, self._learned, learned, rng=rng)
+
+    def refine(self, image_bgr: np.ndarray, K, cam_from_obj, *, bbox=None, mask=None, obj_id=None) -> PoseResult:
+        """Refine a given pose with the configured refiner (M = ``config.refine_iterations``), no coarse stage.
+
+        ``cam_from_obj`` : (4, 4) float mm, the starting pose; other arguments as :meth:`estimate` (the box
+        defaults to the projection of the object at the start). Timings: ``refinement`` and ``total``.
+        """
+        self._check_open()
+        key = self._resolve_id(obj_id)
+        mesh = self.mesh(key)  # loaded once per object, not timed
+        t0 = time.perf_counter()
+        start = np.asarray(cam_from_obj, dtype=np.float64)
+        if bbox is None and mask is None:
+            from .refine import projected_bbox
+
+            bbox = projected_bbox(mesh, start, validate_K(K))
+        image, K, _, mask = validate_query(image_bgr, K, bbox, mask)
+        _, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, [start],
+                                          np.random.default_rng(self.config.seed))
+        timings = {"refinement": time.perf_counter() - t0}
+        if self._learned is not None:
+            timings.update(self._learned.pop_timings())
+        timings["total"] = timings["refinement"]
+        pose = best.cam_from_obj
+        if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
+            return PoseResult.failure("refinement gave no valid pose", timings=timings, obj_id=key)
+        return PoseResult.from_pose(pose, score=float(best.agreement), timings=timings, obj_id=key,
+                                    coarse_cam_from_obj=start)
     def detect(self, image_bgr: np.ndarray, K, *, obj_id=None):
         """Estimate without a detection: LINE-2D box proposals over the whole image, the pipeline on the best few,
         the highest render-and-compare score kept. Returns a :class:`~refpose_cv.detect.Detection` (its
@@ -269,6 +320,8 @@ class PoseEstimator(CatalogEstimator):
         if trace is not None:
             trace.update(coarse=np.stack(starts), best=best_i)
         timings["refinement"] = time.perf_counter() - t0
+        if self._learned is not None:
+            timings.update(self._learned.pop_timings())
         timings["total"] = time.perf_counter() - t_start
 
         pose = best.cam_from_obj
