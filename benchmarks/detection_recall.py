@@ -37,7 +37,7 @@ def main(argv=None) -> dict:
     targets = ds.load_targets()
     ims = sorted({(t.scene_id, t.im_id) for t in targets})[: args.max_images]
     n_tried = DetectConfig().candidates
-    rows, rec, estimates = [], [], []
+    rec, estimates = [], []
     with PoseEstimator.from_bop_models(ds.models_dir, cache_dir=args.cache) as est:
         for scene_id, im_id in ims:
             image = ds.load_scene(scene_id).images[im_id]

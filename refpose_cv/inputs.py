@@ -25,10 +25,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-import cv2
 import numpy as np
 
-from .errors import DatasetError, ImageError, RefPoseError
+from .errors import DatasetError, RefPoseError
 from .imagefile import read_image_file
 
 log = logging.getLogger(__name__)

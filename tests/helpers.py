@@ -3,6 +3,10 @@ rotations and a synthetic query with a known pose. The fixtures built on them ar
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -11,9 +15,11 @@ import numpy as np
 from refpose_cv.geometry import make_pose
 from refpose_cv.mesh import mesh_from_arrays
 
-__all__ = ["SHARED", "textured_box", "random_rotation", "synthetic_query"]
+__all__ = ["SHARED", "ROOT", "textured_box", "random_rotation", "synthetic_query", "spawn_bop_estimate",
+           "wait_for_journal"]
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
 
 
 def textured_box(size=(80.0, 50.0, 30.0), *, seed=0):
@@ -60,3 +66,22 @@ def synthetic_query(renderer, mesh, rng, *, size=(480, 640), K=None):
     img = np.where(o.mask[..., None], o.rgb, bg).astype(np.uint8)
     img = np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
     return img, K, T, o.mask
+
+
+def spawn_bop_estimate(ds, out, cache, *args) -> subprocess.Popen:
+    """``refpose bop estimate DS --out OUT --cache CACHE ARGS...`` of this checkout, in its own process."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen([sys.executable, "-m", "cli", "bop", "estimate", str(ds), "--out", str(out), "--cache",
+                             str(cache), *args], cwd=str(ROOT), env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_journal(proc, journal: Path, n: int, timeout: float = 240.0) -> None:
+    """Wait until ``n`` images are journalled (the journal's first line holds the settings)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if journal.is_file() and len(journal.read_text().splitlines()) >= n + 1:
+            return
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.02)
+    raise AssertionError("the run did not journal its images in time")

@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -17,9 +16,10 @@ from click.testing import CliRunner
 from cli.main import cli
 from refpose_cv.errors import InputError
 
+from helpers import ROOT, spawn_bop_estimate, wait_for_journal
+
 distributed = pytest.importorskip("distributed")
 
-ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--templates", "32", "--hypotheses", "1", "--iterations", "2"]
 N_IMAGES = 6
 
@@ -78,23 +78,6 @@ def _times(csv: Path) -> dict:
     return out
 
 
-def _spawn(ds, out, cache, *extra) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen([sys.executable, "-m", "cli", "bop", "estimate", str(ds), "--out", str(out), "--cache",
-                             cache, *FAST, *extra], cwd=str(ROOT), env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-
-
-def _wait_for_images(proc, journal: Path, n: int, timeout: float = 240.0) -> None:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if journal.is_file() and len(journal.read_text().splitlines()) >= n + 1:
-            return
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.02)
-    raise AssertionError("the run did not journal its images in time")
-
-
 def test_local_cluster_gives_the_rows_of_a_serial_run(dataset, cache, serial, tmp_path):
     out = tmp_path / "dask.csv"
     res = _estimate(dataset, out, cache, "--scheduler", "local", "--workers", "2")
@@ -112,8 +95,8 @@ def test_a_worker_killed_mid_run_loses_nothing(dataset, cache, serial, cluster, 
     c, client = cluster
     before = set(client.scheduler_info()["workers"])
     out = tmp_path / "killed.csv"
-    proc = _spawn(dataset, out, cache, "--scheduler", c.scheduler_address)
-    _wait_for_images(proc, Path(str(out) + ".partial.jsonl"), 1)
+    proc = spawn_bop_estimate(dataset, out, cache, *FAST, "--scheduler", c.scheduler_address)
+    wait_for_journal(proc, Path(str(out) + ".partial.jsonl"), 1)
     busy = [w for w, tasks in client.processing().items() if tasks]
     assert busy, "no worker was estimating an image when the first one finished"
     try:
@@ -133,8 +116,8 @@ def test_a_worker_killed_mid_run_loses_nothing(dataset, cache, serial, cluster, 
 def test_a_killed_client_resumes_on_the_cluster(dataset, cache, serial, cluster, tmp_path):
     c, _ = cluster
     out = tmp_path / "res.csv"
-    proc = _spawn(dataset, out, cache, "--scheduler", c.scheduler_address)
-    _wait_for_images(proc, Path(str(out) + ".partial.jsonl"), 1)
+    proc = spawn_bop_estimate(dataset, out, cache, *FAST, "--scheduler", c.scheduler_address)
+    wait_for_journal(proc, Path(str(out) + ".partial.jsonl"), 1)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not out.exists() and Path(str(out) + ".partial").is_file()

@@ -5,12 +5,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -22,7 +18,8 @@ from cli.main import cli
 from refpose_cv.bop.detections import read_cnos_detections, rle_to_mask
 from refpose_cv.errors import DatasetError
 
-ROOT = Path(__file__).resolve().parents[1]
+from helpers import spawn_bop_estimate, wait_for_journal
+
 FAST = ["--templates", "8", "--hypotheses", "1", "--iterations", "0"]
 
 
@@ -181,30 +178,14 @@ def test_garbage_rle_string_is_a_dataset_error():
 
 
 # -- interruption and resume ------------------------------------------------------------------------
-def _spawn(ds, out, cache, *extra) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.Popen([sys.executable, "-m", "cli", "bop", "estimate", str(ds), "--out", str(out), "--cache",
-                             cache, *FAST, *extra], cwd=str(ROOT), env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-
-
-def _wait_for_images(proc, journal: Path, n: int, timeout: float = 240.0) -> None:
-    """Wait until ``n`` images are journalled (the journal's first line holds the settings)."""
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if journal.is_file() and len(journal.read_text().splitlines()) >= n + 1:
-            return
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.02)
-    raise AssertionError("the run did not journal its images in time")
 
 
 def test_sigkill_then_resume_gives_the_uninterrupted_csv(dataset, tmp_path, cache):
     ref = tmp_path / "ref.csv"
     assert _estimate(dataset, ref, cache).exit_code == 0
     out = tmp_path / "res.csv"
-    proc = _spawn(dataset, out, cache)
-    _wait_for_images(proc, Path(str(out) + ".partial.jsonl"), 1)
+    proc = spawn_bop_estimate(dataset, out, cache, *FAST)
+    wait_for_journal(proc, Path(str(out) + ".partial.jsonl"), 1)
     proc.kill()
     proc.wait()
     assert not out.exists() and Path(str(out) + ".partial").is_file()  # never a partial file under the final name
@@ -224,8 +205,8 @@ def test_sigterm_keeps_the_complete_file_and_says_how_to_resume(dataset, tmp_pat
     out = tmp_path / "res.csv"
     assert _estimate(dataset, out, cache).exit_code == 0
     before, report_before = out.read_bytes(), (tmp_path / "res.csv.report.json").read_bytes()
-    proc = _spawn(dataset, out, cache)
-    _wait_for_images(proc, Path(str(out) + ".partial.jsonl"), 1)
+    proc = spawn_bop_estimate(dataset, out, cache, *FAST)
+    wait_for_journal(proc, Path(str(out) + ".partial.jsonl"), 1)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode not in (0, None) and proc.returncode > 0, err  # exited non-zero, not killed
@@ -241,8 +222,8 @@ def test_sigterm_keeps_the_complete_file_and_says_how_to_resume(dataset, tmp_pat
 
 def test_resume_refuses_a_journal_of_other_settings(dataset, tmp_path, cache):
     out = tmp_path / "res.csv"
-    proc = _spawn(dataset, out, cache)
-    _wait_for_images(proc, Path(str(out) + ".partial.jsonl"), 1)
+    proc = spawn_bop_estimate(dataset, out, cache, *FAST)
+    wait_for_journal(proc, Path(str(out) + ".partial.jsonl"), 1)
     proc.kill()
     proc.wait()
     res = CliRunner().invoke(cli, ["bop", "estimate", str(dataset), "--out", str(out), "--cache", cache,

@@ -12,7 +12,7 @@ from refpose_cv import EstimatorConfig, PoseEstimator
 from refpose_cv.crop import bbox_from_mask
 from refpose_cv.errors import CameraError, DetectionError, ImageError, InputError, InputTypeError, MeshError
 from refpose_cv.estimator import validate_query
-from refpose_cv.geometry import make_pose, validate_K
+from refpose_cv.geometry import validate_K
 from refpose_cv.inputs import read_image
 from refpose_cv.plausibility import box_distance_mm, pose_implausibility
 

@@ -14,7 +14,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from ..errors import DatasetError
-from ..tracking import PoseTracker, TrackFrame
+from ..tracking import TrackFrame
 from .dataset import read_bop_dataset
 from .detections import gt_detections
 from .results import PoseEstimate
