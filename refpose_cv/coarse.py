@@ -100,12 +100,16 @@ class CoarseResult:
     mask: np.ndarray
 
 
-def _warp_candidate(q_norm, q_mask, cand: Candidate, bank, mesh, renderer, flow: FlowEstimator):
+def _warp_candidate(q_norm, q_mask, cand: Candidate, bank, mesh, renderer, flow: FlowEstimator, fb_check: bool):
     """G of one candidate template carried onto the (unrotated) query crop; returns (G, valid)."""
     tpl = bank.render(renderer, mesh, cand.template)
     t_norm = local_normalize(to_gray(tpl.rgb))
     q_rot = rotate_about_center(q_norm, cand.angle)
-    f, ok = flow.flow_checked(q_rot, t_norm)
+    if fb_check:
+        f, ok = flow.flow_checked(q_rot, t_norm)
+    else:
+        f = flow.flow(q_rot, t_norm)
+        ok = np.ones(f.shape[:2], bool)
     g_rot, valid_rot = warp_geometry(tpl.geometry, tpl.mask, f, ok)
     # Back to the crop's own pixel grid (nearest: 3D points are never blended).
     g = rotate_about_center(g_rot, -cand.angle, interpolation=cv2.INTER_NEAREST)
@@ -134,11 +138,12 @@ def coarse_pose(
     group : list of :class:`Candidate` (the hypothesis' top-k).
     bank, mesh, renderer : the templates, their mesh (mm) and the renderer that re-renders them.
     flow : DIS flow from the rotated query to each template.
-    params : :class:`~refpose_cv.config.CoarseParams` (``reproj_px``, ``max_points`` are used here).
+    params : :class:`~refpose_cv.config.CoarseParams` (``reproj_px``, ``max_points``, ``fb_check`` are used here).
     rng : numpy Generator of the point sampling and RANSAC.
     """
     q_norm = local_normalize(to_gray(query.image))
-    gs, vs = zip(*[_warp_candidate(q_norm, query.mask, c, bank, mesh, renderer, flow) for c in group])
+    gs, vs = zip(*[_warp_candidate(q_norm, query.mask, c, bank, mesh, renderer, flow, params.fb_check)
+                     for c in group])
     g, m = medoid_vote(np.stack(gs), np.stack(vs))
     img_pts, obj_pts = correspondences_from_map(g, m, max_points=params.max_points, rng=rng)
     pnp = solve_pnp(img_pts, obj_pts, query.K, reproj_px=params.reproj_px, rng=rng)

@@ -10,6 +10,7 @@ import numpy as np
 
 from .constants import MAX_CROP_SIZE
 from .errors import InputError
+from .flow import FLOW_METHODS
 
 __all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams"]
 
@@ -112,6 +113,19 @@ class EstimatorConfig:
     """Translation update relative to the object's distance below which refinement stops."""
     seed: int = 0
     """Seed of the random sampling inside RANSAC and point subsampling (results are repeatable)."""
+    # -- Flow method per stage and refinement speed (issue 9 item 4 and speed target; helper H4) --
+    flow_method_warp: Literal["dis", "dis_var", "deepflow", "deepflow_half"] = "dis"
+    """Optical flow of the template warping (coarse stage; :data:`refpose_cv.flow.FLOW_METHODS`): DIS at
+    ``hypothesis_flow_preset``, DIS with more variational iterations, DeepFlow, or DeepFlow at half resolution."""
+    flow_method_refine: Literal["dis", "dis_var", "deepflow", "deepflow_half"] = "dis"
+    """Optical flow of the winning hypothesis' refinement iterations (the competing hypotheses keep DIS at
+    ``hypothesis_flow_preset``); the DIS methods use ``flow_preset``."""
+    flow_refine_last_only: bool = False
+    """Use ``flow_method_refine`` only in the last refinement iteration (the earlier ones: DIS at ``flow_preset``)."""
+    refine_pnp: Literal["iterative", "sqpnp"] = "iterative"
+    """How RANSAC solves its samples in refinement (:func:`refpose_cv.pnp.solve_pnp`'s ``ransac_solver``)."""
+    warp_fb_check: bool = True
+    """Check the warping flows forward-backward (False: half the flows, every flow vector kept)."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
@@ -140,6 +154,14 @@ class EstimatorConfig:
         for name in ("flow_preset", "hypothesis_flow_preset"):
             if getattr(self, name) not in ("ultrafast", "fast", "medium"):
                 raise InputError(f"{name}: expected ultrafast|fast|medium, got {getattr(self, name)!r}")
+        for name in ("flow_method_warp", "flow_method_refine"):
+            if getattr(self, name) not in FLOW_METHODS:
+                raise InputError(f"{name}: expected {'|'.join(FLOW_METHODS)}, got {getattr(self, name)!r}")
+        for name in ("flow_refine_last_only", "warp_fb_check"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise InputError(f"{name}: expected True or False, got {getattr(self, name)!r}")
+        if self.refine_pnp not in ("iterative", "sqpnp"):
+            raise InputError(f"refine_pnp: expected 'iterative' or 'sqpnp', got {self.refine_pnp!r}")
         if self.reference_background not in ("auto", "query", "mean", "black"):
             raise InputError(f"reference_background: expected auto|query|mean|black, got {self.reference_background!r}")
 
@@ -161,7 +183,7 @@ class EstimatorConfig:
         return CoarseParams(n_inplane=self.n_inplane, candidate_limit=self.candidate_limit,
                             hypotheses=self.hypotheses, k=self.k, separation_deg=self.hypothesis_separation_deg,
                             neighbour_deg=self.neighbour_deg, reproj_px=self.pnp_reproj_px,
-                            max_points=self.max_pnp_points)
+                            max_points=self.max_pnp_points, fb_check=self.warp_fb_check)
 
     def refine_params(self, *, with_mask: bool) -> "RefineParams":
         """The parameters of refinement, for a query with a known mask (``with_mask``) or a box only."""
@@ -172,7 +194,7 @@ class EstimatorConfig:
                             max_points=self.max_pnp_points, converge_deg=self.converge_deg,
                             converge_rel=self.converge_rel,
                             contour_weight=self.contour_weight if with_mask else self.contour_weight_box,
-                            background=background)
+                            background=background, pnp_solver=self.refine_pnp)
 
 
 @dataclass(frozen=True)
@@ -223,6 +245,8 @@ class CoarseParams:
     """RANSAC inlier threshold of PnP, crop pixels."""
     max_points: int
     """Correspondences sampled for PnP."""
+    fb_check: bool = True
+    """Forward-backward check of the warping flows."""
 
 
 @dataclass(frozen=True)
@@ -251,3 +275,5 @@ class RefineParams:
     subpixel: bool = False
     """Shift each flow correspondence's image point by the rounding of its nearest-neighbour warp, so that the
     pixel and the 3D point it is paired with agree to sub-pixel precision (otherwise +-0.5 px of noise)."""
+    pnp_solver: Literal["iterative", "sqpnp"] = "iterative"
+    """How RANSAC solves its samples (:func:`refpose_cv.pnp.solve_pnp`'s ``ransac_solver``)."""

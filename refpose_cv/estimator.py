@@ -140,8 +140,14 @@ class PoseEstimator(CatalogEstimator):
         self._use_cache = use_cache
         self._selector = make_selector(config.selector, **(
             {"mask_query_edges": config.selector_mask_edges} if config.selector == "classical" else {}))
-        self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
-        self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=config.fb_threshold_px)
+        fb = config.fb_threshold_px
+        self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=fb)
+        self._flow_dis = FlowEstimator(preset=config.flow_preset, fb_threshold_px=fb)
+        # Flow method per stage (issue 9 item 4): warping the templates, and refining the winner.
+        self._flow_warp = self._flow_fast if config.flow_method_warp == "dis" else FlowEstimator(
+            preset=config.hypothesis_flow_preset, fb_threshold_px=fb, method=config.flow_method_warp)
+        self._flow = self._flow_dis if config.flow_method_refine == "dis" else FlowEstimator(
+            preset=config.flow_preset, fb_threshold_px=fb, method=config.flow_method_refine)
         self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
         self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
         if config.refiner != "classical" and self._learned is None:
@@ -183,7 +189,7 @@ class PoseEstimator(CatalogEstimator):
         """P0 (4, 4) of every hypothesis; where PnP fails, the seed candidate's rough pose."""
         starts = []
         for group in groups:
-            co = coarse_pose(q_crop, group, bank, mesh, self._renderer, self._flow_fast, params, rng=rng)
+            co = coarse_pose(q_crop, group, bank, mesh, self._renderer, self._flow_warp, params, rng=rng)
             starts.append(co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, q_crop.K))
         return starts
 
@@ -200,8 +206,10 @@ class PoseEstimator(CatalogEstimator):
             params = dataclasses.replace(params, contour_weight=c.box_mask_contour_weight)
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
-        flow = self._flow_fast if several else self._flow
-        states = [self._refine(query, RefineState(p), mesh, flow, params, first, rng) for p in starts]
+        if several:
+            states = [self._refine(query, RefineState(p), mesh, self._flow_fast, params, first, rng) for p in starts]
+        else:
+            states = [self._finish(query, RefineState(starts[0]), mesh, params, first, rng)]
         scores = [s.agreement for s in states]
         if c.appearance_weight > 0 and several:
             # Texture agreement tells apart hypotheses whose outlines coincide (refpose_cv.appearance).
@@ -214,8 +222,18 @@ class PoseEstimator(CatalogEstimator):
         best = states[best_i]
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
-            best = self._refine(query, best, mesh, self._flow, params, rest, rng)
+            best = self._finish(query, best, mesh, params, rest, rng)
         return best_i, best
+
+    def _finish(self, query: ImageQuery, state: RefineState, mesh: Mesh, params, rest: int, rng) -> RefineState:
+        """The winner's last ``rest`` iterations; with ``flow_refine_last_only`` the refinement flow method
+        runs only in the last of them (DIS at ``flow_preset`` before)."""
+        if self.config.flow_refine_last_only and rest > 1 and self._flow is not self._flow_dis:
+            state = self._refine(query, state, mesh, self._flow_dis, params, rest - 1, rng)
+            if state.converged:
+                return state
+            rest = 1
+        return self._refine(query, state, mesh, self._flow, params, rest, rng)
 
     def _refine(self, query: ImageQuery, state: RefineState, mesh: Mesh, flow, params, iterations: int, rng):
         """The configured refiner (``config.refiner``) from ``state``: a RefineState."""

@@ -1,6 +1,15 @@
-"""Dense optical flow (OpenCV DIS) with a forward-backward check, and flow-based warping of G.
+"""Dense optical flow (OpenCV DIS or DeepFlow) with a forward-backward check, and flow-based warping of G.
 
 Flow layout: (H, W, 2) float32 (dx, dy); the flow from A to B pairs A(p) with B(p + f(p)).
+
+Methods (:data:`FLOW_METHODS`), all on the locally normalised uint8 gray images the pipeline passes:
+
+- ``"dis"``: DIS at the estimator's preset (at 256x256: ultrafast 0.4 ms, fast 1.2 ms, medium 4-6 ms per pair).
+- ``"dis_var"``: the same DIS with ``VARIATIONAL_ITERATIONS`` variational refinement iterations instead of the
+  preset's (a smoother, more accurate flow inside textured regions; 2-3 x the cost).
+- ``"deepflow"``: OpenCV contrib's DeepFlow (variational with deep matching, no weights): the most robust to
+  lighting and the slowest (about 0.2 s per 256x256 pair on one core).
+- ``"deepflow_half"``: DeepFlow on the images downsampled by 2, its flow upsampled back (about 1/3 of the cost).
 """
 
 from __future__ import annotations
@@ -11,7 +20,9 @@ from typing import Literal
 import cv2
 import numpy as np
 
-__all__ = ["FlowEstimator", "warp_geometry", "sample_nearest"]
+from .errors import InputError
+
+__all__ = ["FLOW_METHODS", "FlowEstimator", "warp_geometry", "sample_nearest", "sample_bilinear"]
 
 _PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -19,25 +30,51 @@ _PRESETS = {
     "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
 }
 
+FLOW_METHODS = ("dis", "dis_var", "deepflow", "deepflow_half")
+"""Accepted values of :attr:`FlowEstimator.method`."""
+
+VARIATIONAL_ITERATIONS = 20
+"""Variational refinement iterations of ``"dis_var"`` (OpenCV's presets use 5)."""
+
 
 @dataclass
 class FlowEstimator:
-    """DIS optical flow between two uint8 gray images of the same size.
+    """Optical flow between two uint8 gray images of the same size.
 
-    preset : DIS preset (at 256x256 here: ultrafast 0.4 ms, fast 1.2 ms, medium 4 ms per pair).
+    preset : DIS preset of ``"dis"`` and ``"dis_var"`` (unused by the DeepFlow methods).
     fb_threshold_px : forward-backward error above which a pixel's flow is rejected.
+    method : one of :data:`FLOW_METHODS`.
     """
 
     preset: Literal["ultrafast", "fast", "medium"] = "medium"
     fb_threshold_px: float = 2.0
+    method: Literal["dis", "dis_var", "deepflow", "deepflow_half"] = "dis"
 
     def __post_init__(self):
-        self._dis = cv2.DISOpticalFlow_create(_PRESETS[self.preset])
-        self._dis.setUseSpatialPropagation(True)
+        if self.method not in FLOW_METHODS:
+            raise InputError(f"method: expected one of {'|'.join(FLOW_METHODS)}, got {self.method!r}")
+        if self.preset not in _PRESETS:
+            raise InputError(f"preset: expected ultrafast|fast|medium, got {self.preset!r}")
+        if self.method.startswith("deepflow"):
+            self._impl = cv2.optflow.createOptFlow_DeepFlow()
+        else:
+            self._impl = cv2.DISOpticalFlow_create(_PRESETS[self.preset])
+            self._impl.setUseSpatialPropagation(True)
+            if self.method == "dis_var":
+                self._impl.setVariationalRefinementIterations(VARIATIONAL_ITERATIONS)
 
     def flow(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Flow (H, W, 2) float32 from ``a`` to ``b`` (uint8 (H, W))."""
-        return self._dis.calc(a, b, None)
+        if self.method != "deepflow_half":
+            return self._impl.calc(a, b, None)
+        h, w = a.shape[:2]
+        half = (max(w // 2, 8), max(h // 2, 8))
+        small = self._impl.calc(cv2.resize(a, half, interpolation=cv2.INTER_AREA),
+                                cv2.resize(b, half, interpolation=cv2.INTER_AREA), None)
+        up = cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+        up[..., 0] *= w / half[0]
+        up[..., 1] *= h / half[1]
+        return up
 
     def flow_checked(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flow a -> b and a (H, W) bool mask of pixels that pass the forward-backward check."""
@@ -49,8 +86,8 @@ class FlowEstimator:
 
 
 def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    return xs, ys
+    """Pixel coordinates as broadcastable float32 arrays: xs (1, W), ys (H, 1)."""
+    return np.arange(w, dtype=np.float32)[None, :], np.arange(h, dtype=np.float32)[:, None]
 
 
 def sample_bilinear(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
@@ -60,14 +97,22 @@ def sample_bilinear(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
     return cv2.remap(image, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
-def sample_nearest(image: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``image`` sampled at the nearest pixel to p + flow(p); returns (values, inside-bounds mask (H, W) bool)."""
+def _nearest_index(flow: np.ndarray, shape: tuple) -> tuple:
+    """Integer (v, u) (H, W) of the pixel nearest to p + flow(p), clipped into ``shape``, and the inside mask."""
     h, w = flow.shape[:2]
     xs, ys = _grid(h, w)
     u = np.rint(xs + flow[..., 0]).astype(np.int64)
     v = np.rint(ys + flow[..., 1]).astype(np.int64)
-    inside = (u >= 0) & (u < image.shape[1]) & (v >= 0) & (v < image.shape[0])
-    return image[np.clip(v, 0, image.shape[0] - 1), np.clip(u, 0, image.shape[1] - 1)], inside
+    inside = (u >= 0) & (u < shape[1]) & (v >= 0) & (v < shape[0])
+    np.clip(u, 0, shape[1] - 1, out=u)
+    np.clip(v, 0, shape[0] - 1, out=v)
+    return v, u, inside
+
+
+def sample_nearest(image: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``image`` sampled at the nearest pixel to p + flow(p); returns (values, inside-bounds mask (H, W) bool)."""
+    v, u, inside = _nearest_index(flow, image.shape[:2])
+    return image[v, u], inside
 
 
 def warp_geometry(
@@ -86,8 +131,7 @@ def warp_geometry(
     -------
     (G_q (H, W, 3) float32 mm, valid (H, W) bool).
     """
-    g, inside = sample_nearest(geometry, flow)
-    m, _ = sample_nearest(mask, flow)
-    valid = flow_valid & inside & m
-    g = np.where(valid[..., None], g, 0.0).astype(np.float32)
+    v, u, inside = _nearest_index(flow, geometry.shape[:2])
+    valid = flow_valid & inside & mask[v, u]
+    g = np.where(valid[..., None], geometry[v, u], 0.0).astype(np.float32)
     return g, valid

@@ -46,6 +46,7 @@ def solve_pnp(
     initial: Optional[np.ndarray] = None,
     min_points: int = 12,
     rng=None,
+    ransac_solver: str = "iterative",
 ) -> PnPResult:
     """Robust PnP.
 
@@ -57,6 +58,9 @@ def solve_pnp(
     reproj_px : RANSAC inlier threshold, pixels.
     initial : optional (4, 4) ``cam_from_obj`` used as the starting point.
     rng : seeds OpenCV's RANSAC (cv2.setRNGSeed) for repeatable results.
+    ransac_solver : with ``initial``, how RANSAC solves its samples: ``"iterative"`` (Levenberg-Marquardt from
+        ``initial``) or ``"sqpnp"`` (closed form, no start; 3-4 x faster on thousands of points). Levenberg-Marquardt
+        on the inliers follows either way.
     """
     n = len(image_points)
     if n < min_points:
@@ -66,7 +70,9 @@ def solve_pnp(
     obj = np.ascontiguousarray(object_points, dtype=np.float64)
     img = np.ascontiguousarray(image_points, dtype=np.float64)
     kwargs = dict(iterationsCount=iterations, reprojectionError=reproj_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-    if initial is not None:
+    if initial is not None and ransac_solver == "sqpnp":
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, **{**kwargs, "flags": cv2.SOLVEPNP_SQPNP})
+    elif initial is not None:
         rvec0, tvec0 = rvec_tvec_from_pose(initial)
         ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, rvec0.copy(), tvec0.copy(),
                                                      useExtrinsicGuess=True, **{**kwargs, "flags": cv2.SOLVEPNP_ITERATIVE})

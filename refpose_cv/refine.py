@@ -198,7 +198,8 @@ def refine_classical(
         img_pts, obj_pts = _flow_correspondences(view, flow, params, rng)
         if params.contour_weight > 0:
             img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight)
-        res = solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng)
+        res = solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng,
+                        ransac_solver=params.pnp_solver)
         if not res.success:
             stop = True
             continue
