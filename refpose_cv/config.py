@@ -18,7 +18,7 @@ _LOWER_BOUNDS = {
     "n_templates": 1, "k": 1, "n_inplane": 1, "hypotheses": 1, "crop_size": 16, "max_pnp_points": 6,
     "refine_iterations": 0, "hypothesis_iterations": 0, "crop_enlarge": 1.0, "refine_enlarge": 1.0,
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
-    "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1,
+    "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1, "refine_pnp_points": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -123,7 +123,10 @@ class EstimatorConfig:
     flow_refine_last_only: bool = False
     """Use ``flow_method_refine`` only in the last refinement iteration (the earlier ones: DIS at ``flow_preset``)."""
     refine_pnp: Literal["iterative", "sqpnp"] = "iterative"
-    """How RANSAC solves its samples in refinement (:func:`refpose_cv.pnp.solve_pnp`'s ``ransac_solver``)."""
+    """How RANSAC solves its samples in refinement (:attr:`refpose_cv.pnp.RansacParams.solver`)."""
+    refine_pnp_points: int = 0
+    """RANSAC of refinement on at most this many of its correspondences, inliers then counted on all
+    (:attr:`refpose_cv.pnp.RansacParams.max_points`; 0: all)."""
     warp_fb_check: bool = True
     """Check the warping flows forward-backward (False: half the flows, every flow vector kept)."""
 
@@ -194,7 +197,8 @@ class EstimatorConfig:
                             max_points=self.max_pnp_points, converge_deg=self.converge_deg,
                             converge_rel=self.converge_rel,
                             contour_weight=self.contour_weight if with_mask else self.contour_weight_box,
-                            background=background, pnp_solver=self.refine_pnp)
+                            background=background, pnp_solver=self.refine_pnp,
+                            pnp_ransac_points=self.refine_pnp_points)
 
 
 @dataclass(frozen=True)
@@ -276,4 +280,6 @@ class RefineParams:
     """Shift each flow correspondence's image point by the rounding of its nearest-neighbour warp, so that the
     pixel and the 3D point it is paired with agree to sub-pixel precision (otherwise +-0.5 px of noise)."""
     pnp_solver: Literal["iterative", "sqpnp"] = "iterative"
-    """How RANSAC solves its samples (:func:`refpose_cv.pnp.solve_pnp`'s ``ransac_solver``)."""
+    """How RANSAC solves its samples (:attr:`refpose_cv.pnp.RansacParams.solver`)."""
+    pnp_ransac_points: int = 0
+    """RANSAC on at most this many correspondences (:attr:`refpose_cv.pnp.RansacParams.max_points`; 0: all)."""

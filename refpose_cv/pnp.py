@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import cv2
 import numpy as np
 
 from .geometry import make_pose, pose_from_rvec_tvec, rvec_tvec_from_pose
 
-__all__ = ["PnPResult", "solve_pnp", "correspondences_from_map"]
+__all__ = ["PnPResult", "RansacParams", "solve_pnp", "correspondences_from_map"]
 
 
 @dataclass(frozen=True)
@@ -36,19 +36,55 @@ def correspondences_from_map(geometry: np.ndarray, mask: np.ndarray, *, max_poin
     return np.stack([us, vs], 1).astype(np.float64), geometry[vs, us].astype(np.float64)
 
 
+@dataclass(frozen=True)
+class RansacParams:
+    """How :func:`solve_pnp` runs RANSAC.
+
+    iterations : RANSAC iterations at most.
+    min_points : fewer correspondences (or inliers) than this fail.
+    solver : with a starting pose, how samples are solved: ``"iterative"`` (Levenberg-Marquardt from the start)
+        or ``"sqpnp"`` (closed form, no start; 3-4 x faster on thousands of points).
+    max_points : RANSAC on at most this many correspondences drawn at random (0: all); the inliers of its pose
+        are then counted on all of them before the Levenberg-Marquardt refinement.
+    """
+
+    iterations: int = 150
+    min_points: int = 12
+    solver: Literal["iterative", "sqpnp"] = "iterative"
+    max_points: int = 0
+
+
+def _ransac(obj, img, K, reproj_px: float, initial, ransac: RansacParams):
+    """cv2.solvePnPRansac: (ok, rvec, tvec, inlier indices (m,) or None)."""
+    kwargs = dict(iterationsCount=ransac.iterations, reprojectionError=reproj_px, confidence=0.999,
+                  flags=cv2.SOLVEPNP_EPNP)
+    if initial is not None and ransac.solver == "sqpnp":
+        kwargs["flags"] = cv2.SOLVEPNP_SQPNP
+    elif initial is not None:
+        rvec0, tvec0 = rvec_tvec_from_pose(initial)
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, rvec0.copy(), tvec0.copy(),
+                                                     useExtrinsicGuess=True, **{**kwargs, "flags": cv2.SOLVEPNP_ITERATIVE})
+        return ok, rvec, tvec, None if inliers is None else inliers.ravel()
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, **kwargs)
+    return ok, rvec, tvec, None if inliers is None else inliers.ravel()
+
+
+def _reprojection_px(obj, img, K, rvec, tvec) -> np.ndarray:
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, None)
+    return np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+
+
 def solve_pnp(
     image_points: np.ndarray,
     object_points: np.ndarray,
     K: np.ndarray,
     *,
     reproj_px: float = 3.0,
-    iterations: int = 150,
     initial: Optional[np.ndarray] = None,
-    min_points: int = 12,
     rng=None,
-    ransac_solver: str = "iterative",
+    ransac: RansacParams = RansacParams(),
 ) -> PnPResult:
-    """Robust PnP.
+    """Robust PnP: RANSAC, then Levenberg-Marquardt on the inliers.
 
     Parameters
     ----------
@@ -57,35 +93,30 @@ def solve_pnp(
     K : (3, 3) camera of ``image_points``.
     reproj_px : RANSAC inlier threshold, pixels.
     initial : optional (4, 4) ``cam_from_obj`` used as the starting point.
-    rng : seeds OpenCV's RANSAC (cv2.setRNGSeed) for repeatable results.
-    ransac_solver : with ``initial``, how RANSAC solves its samples: ``"iterative"`` (Levenberg-Marquardt from
-        ``initial``) or ``"sqpnp"`` (closed form, no start; 3-4 x faster on thousands of points). Levenberg-Marquardt
-        on the inliers follows either way.
+    rng : seeds OpenCV's RANSAC (cv2.setRNGSeed) for repeatable results (and draws ``ransac.max_points``).
+    ransac : :class:`RansacParams`.
     """
     n = len(image_points)
-    if n < min_points:
-        return PnPResult(None, 0.0, n, f"only {n} correspondences (need {min_points})")
+    if n < ransac.min_points:
+        return PnPResult(None, 0.0, n, f"only {n} correspondences (need {ransac.min_points})")
     if rng is not None:
-        cv2.setRNGSeed(int(np.random.default_rng(rng).integers(1 << 30)))
+        rng = np.random.default_rng(rng)
+        cv2.setRNGSeed(int(rng.integers(1 << 30)))
     obj = np.ascontiguousarray(object_points, dtype=np.float64)
     img = np.ascontiguousarray(image_points, dtype=np.float64)
-    kwargs = dict(iterationsCount=iterations, reprojectionError=reproj_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-    if initial is not None and ransac_solver == "sqpnp":
-        ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, **{**kwargs, "flags": cv2.SOLVEPNP_SQPNP})
-    elif initial is not None:
-        rvec0, tvec0 = rvec_tvec_from_pose(initial)
-        ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, rvec0.copy(), tvec0.copy(),
-                                                     useExtrinsicGuess=True, **{**kwargs, "flags": cv2.SOLVEPNP_ITERATIVE})
-    else:
-        ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, **kwargs)
-    if not ok or inliers is None or len(inliers) < min_points:
+    sub = None
+    if 0 < ransac.max_points < n:
+        sub = np.sort((rng if rng is not None else np.random.default_rng(0)).choice(n, ransac.max_points, replace=False))
+    ok, rvec, tvec, idx = _ransac(obj if sub is None else obj[sub], img if sub is None else img[sub], K,
+                                  reproj_px, initial, ransac)
+    if ok and idx is not None and sub is not None:
+        idx = np.flatnonzero(_reprojection_px(obj, img, K, rvec, tvec) < reproj_px)
+    if not ok or idx is None or len(idx) < ransac.min_points:
         return PnPResult(None, 0.0, n, "RANSAC found no consistent pose")
-    idx = inliers.ravel()
     rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], K, None, rvec, tvec)
     pose = pose_from_rvec_tvec(rvec, tvec)
     if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
         return PnPResult(None, 0.0, n, "PnP gave a pose behind the camera")
     # Recount inliers at the refined pose.
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, None)
-    err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+    err = _reprojection_px(obj, img, K, rvec, tvec)
     return PnPResult(make_pose(pose[:3, :3], pose[:3, 3]), float(np.mean(err < reproj_px)), n)

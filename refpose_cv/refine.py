@@ -22,7 +22,7 @@ from .flow import FlowEstimator, warp_geometry
 from .geometry import project_points, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import local_normalize, to_gray
-from .pnp import correspondences_from_map, solve_pnp
+from .pnp import RansacParams, correspondences_from_map, solve_pnp
 from .render import Renderer, RenderOutput
 from .scoring import render_compare_score
 from .templates import TEMPLATE_LIGHT
@@ -199,7 +199,7 @@ def refine_classical(
         if params.contour_weight > 0:
             img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight)
         res = solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng,
-                        ransac_solver=params.pnp_solver)
+                        ransac=RansacParams(solver=params.pnp_solver, max_points=params.pnp_ransac_points))
         if not res.success:
             stop = True
             continue

@@ -10,7 +10,7 @@ from refpose_cv.errors import InputError
 from refpose_cv.flow import FLOW_METHODS, FlowEstimator, warp_geometry
 from refpose_cv.geometry import make_pose, rotation_angle_deg
 from refpose_cv.photometric import local_normalize
-from refpose_cv.pnp import solve_pnp
+from refpose_cv.pnp import RansacParams, solve_pnp
 from refpose_cv.refine import RefineState, _is_converged, refine_classical
 from refpose_cv.crop import ImageQuery
 
@@ -81,11 +81,13 @@ def test_other_new_choices_are_validated():
         FlowEstimator(method="farneback")
     with pytest.raises(InputError, match="refine_pnp"):
         EstimatorConfig(refine_pnp="epnp")
+    with pytest.raises(InputError, match="refine_pnp_points"):
+        EstimatorConfig(refine_pnp_points=-1)
     with pytest.raises(InputError, match="flow_refine_last_only"):
         EstimatorConfig(flow_refine_last_only="yes")
 
 
-def test_sqpnp_ransac_recovers_a_pose_with_outliers():
+def test_faster_ransac_options_recover_a_pose_with_outliers():
     rng = np.random.default_rng(5)
     K = np.array([[600.0, 0, 128], [0, 600.0, 128], [0, 0, 1]])
     T = make_pose(random_rotation(rng), np.array([10.0, -5.0, 600.0]))
@@ -94,11 +96,12 @@ def test_sqpnp_ransac_recovers_a_pose_with_outliers():
     img = (cam @ K.T)[:, :2] / cam[:, 2:]
     img[:200] += rng.uniform(-40, 40, (200, 2))  # a quarter are outliers
     start = make_pose(T[:3, :3] @ cv2.Rodrigues(np.array([0.05, 0.0, 0.03]))[0], T[:3, 3] + [5, 0, 20])
-    res = solve_pnp(img, obj, K, initial=start, rng=rng, ransac_solver="sqpnp")
-    assert res.success
-    assert rotation_angle_deg(res.cam_from_obj[:3, :3], T[:3, :3]) < 0.1
-    assert np.linalg.norm(res.cam_from_obj[:3, 3] - T[:3, 3]) < 0.5
-    assert 0.7 < res.inlier_ratio < 0.8
+    for ransac in (RansacParams(solver="sqpnp"), RansacParams(max_points=100), RansacParams(solver="sqpnp", max_points=100)):
+        res = solve_pnp(img, obj, K, initial=start, rng=rng, ransac=ransac)
+        assert res.success, ransac
+        assert rotation_angle_deg(res.cam_from_obj[:3, :3], T[:3, :3]) < 0.1, ransac
+        assert np.linalg.norm(res.cam_from_obj[:3, 3] - T[:3, 3]) < 0.5, ransac
+        assert 0.7 < res.inlier_ratio < 0.8, ransac  # counted on all 800, not on the RANSAC subset
 
 
 def test_convergence_rule_on_constructed_updates():
