@@ -59,8 +59,12 @@ def _ransac(obj, img, K, reproj_px: float, initial, ransac: RansacParams):
     kwargs = dict(iterationsCount=ransac.iterations, reprojectionError=reproj_px, confidence=0.999,
                   flags=cv2.SOLVEPNP_EPNP)
     if initial is not None and ransac.solver == "sqpnp":
-        kwargs["flags"] = cv2.SOLVEPNP_SQPNP
-    elif initial is not None:
+        try:
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, **{**kwargs, "flags": cv2.SOLVEPNP_SQPNP})
+            return ok, rvec, tvec, None if inliers is None else inliers.ravel()
+        except cv2.error:  # SQPnP asserts on a degenerate (near-collinear) sample; the iterative solver copes
+            pass
+    if initial is not None:
         rvec0, tvec0 = rvec_tvec_from_pose(initial)
         ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, rvec0.copy(), tvec0.copy(),
                                                      useExtrinsicGuess=True, **{**kwargs, "flags": cv2.SOLVEPNP_ITERATIVE})

@@ -134,3 +134,15 @@ def test_refinement_stops_at_the_truth_and_not_before_it_gets_there(renderer, bo
     full = refine_classical(query, RefineState(off), box_mesh, renderer, flow, params, iterations=5, rng=np.random.default_rng(0))
     assert full.iterations >= 2
     assert rotation_angle_deg(full.cam_from_obj[:3, :3], T[:3, :3]) < min(1.0, start_err / 3)
+
+
+def test_sqpnp_on_a_degenerate_sample_falls_back_instead_of_raising():
+    """OpenCV's SQPnP asserts on points with (almost) no spread; solve_pnp then uses the iterative solver."""
+    K = np.array([[600.0, 0, 128], [0, 600.0, 128], [0, 0, 1]])
+    obj = np.random.default_rng(0).normal(0, 1e-6, (50, 3))
+    img = 128.0 + np.random.default_rng(1).normal(0, 0.1, (50, 2))
+    with pytest.raises(cv2.error):
+        cv2.solvePnPRansac(obj, img, K, None, flags=cv2.SOLVEPNP_SQPNP)
+    start = make_pose(np.eye(3), np.array([0.0, 0.0, 500.0]))
+    res = solve_pnp(img, obj, K, initial=start, rng=0, ransac=RansacParams(solver="sqpnp"))
+    assert res.cam_from_obj is None or np.all(np.isfinite(res.cam_from_obj))
