@@ -11,13 +11,14 @@ import numpy as np
 from .constants import MAX_CROP_SIZE
 from .errors import InputError
 
-__all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams"]
+__all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams", "KeypointParams"]
 
 _LOWER_BOUNDS = {
     "n_templates": 1, "k": 1, "n_inplane": 1, "hypotheses": 1, "crop_size": 16, "max_pnp_points": 6,
     "refine_iterations": 0, "hypothesis_iterations": 0, "crop_enlarge": 1.0, "refine_enlarge": 1.0,
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
     "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1,
+    "keypoint_hypotheses": 0, "keypoint_min_inliers": 6,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -113,6 +114,19 @@ class EstimatorConfig:
     seed: int = 0
     """Seed of the random sampling inside RANSAC and point subsampling (results are repeatable)."""
 
+    # -- keypoint hypotheses (issue 9 item 3; refpose_cv.keypoints) --
+    keypoint_hypotheses: int = 0
+    """Poses from keypoints matched to the templates' (their G gives 2D-3D points, then PnP) added to the
+    template hypotheses before render-and-compare picks one; 0 disables (and extracts nothing)."""
+    keypoint_descriptor: Literal["sift", "orb", "teblid"] = "sift"
+    """Local feature of the keypoint hypotheses: SIFT, ORB, or ORB keypoints with TEBLID descriptors."""
+    keypoint_ratio: float = 0.8
+    """Ratio test of the keypoint matches (nearest / nearest of another object point), in (0, 1]."""
+    keypoint_min_inliers: int = 12
+    """A keypoint pose needs this many matches within ``keypoint_reproj_px`` of it."""
+    keypoint_reproj_px: float = 4.0
+    """RANSAC inlier threshold of the keypoint PnP, crop pixels."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -124,7 +138,7 @@ class EstimatorConfig:
         for name, low in _LOWER_BOUNDS.items():
             if getattr(self, name) < low:
                 raise InputError(f"{name}: expected >= {low:g}, got {getattr(self, name)!r}")
-        for name in ("fb_threshold_px", "pnp_reproj_px"):
+        for name in ("fb_threshold_px", "pnp_reproj_px", "keypoint_reproj_px"):
             if getattr(self, name) <= 0:
                 raise InputError(f"{name}: expected a positive number of pixels, got {getattr(self, name)!r}")
         if self.crop_size > MAX_CROP_SIZE:
@@ -142,6 +156,10 @@ class EstimatorConfig:
                 raise InputError(f"{name}: expected ultrafast|fast|medium, got {getattr(self, name)!r}")
         if self.reference_background not in ("auto", "query", "mean", "black"):
             raise InputError(f"reference_background: expected auto|query|mean|black, got {self.reference_background!r}")
+        if self.keypoint_descriptor not in ("sift", "orb", "teblid"):
+            raise InputError(f"keypoint_descriptor: expected sift|orb|teblid, got {self.keypoint_descriptor!r}")
+        if not 0.0 < self.keypoint_ratio <= 1.0:
+            raise InputError(f"keypoint_ratio: expected a ratio in (0, 1], got {self.keypoint_ratio!r}")
 
     def with_(self, **changes) -> "EstimatorConfig":
         """A copy with some fields changed (unknown names raise)."""
@@ -162,6 +180,12 @@ class EstimatorConfig:
                             hypotheses=self.hypotheses, k=self.k, separation_deg=self.hypothesis_separation_deg,
                             neighbour_deg=self.neighbour_deg, reproj_px=self.pnp_reproj_px,
                             max_points=self.max_pnp_points)
+
+    def keypoint_params(self) -> "KeypointParams":
+        """The parameters of the keypoint hypotheses (the one place they are derived)."""
+        return KeypointParams(hypotheses=self.keypoint_hypotheses, descriptor=self.keypoint_descriptor,
+                              ratio=self.keypoint_ratio, min_inliers=self.keypoint_min_inliers,
+                              reproj_px=self.keypoint_reproj_px)
 
     def refine_params(self, *, with_mask: bool) -> "RefineParams":
         """The parameters of refinement, for a query with a known mask (``with_mask``) or a box only."""
@@ -223,6 +247,26 @@ class CoarseParams:
     """RANSAC inlier threshold of PnP, crop pixels."""
     max_points: int
     """Correspondences sampled for PnP."""
+
+
+@dataclass(frozen=True)
+class KeypointParams:
+    """Parameters of the keypoint hypotheses (:func:`refpose_cv.keypoints.keypoint_hypotheses`).
+
+    Derived from :class:`EstimatorConfig` by :meth:`EstimatorConfig.keypoint_params`; see the ``keypoint_*``
+    fields there.
+    """
+
+    hypotheses: int
+    """Keypoint poses returned at most (0: none)."""
+    descriptor: Literal["sift", "orb", "teblid"]
+    """Local feature."""
+    ratio: float
+    """Ratio test threshold."""
+    min_inliers: int
+    """Matches a pose needs within ``reproj_px``."""
+    reproj_px: float
+    """RANSAC inlier threshold, crop pixels."""
 
 
 @dataclass(frozen=True)

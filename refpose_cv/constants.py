@@ -22,6 +22,16 @@ __all__ = [
     "MAX_BOX_TO_IMAGE",
     "DEPTH_RANGE",
     "MAX_CROP_SIZE",
+    "KEYPOINT_MAX_TEMPLATE",
+    "KEYPOINT_MAX_QUERY",
+    "KEYPOINT_TEMPLATE_ERODE_PX",
+    "KEYPOINT_KNN",
+    "KEYPOINT_SAME_POINT_DIAMETERS",
+    "KEYPOINT_VIEW_NEIGHBOUR_DEG",
+    "KEYPOINT_RANSAC_ITERATIONS",
+    "KEYPOINT_MIN_MATCHES",
+    "KEYPOINT_BATCH",
+    "KEYPOINT_PLANAR_RATIO",
 ]
 
 SCORE_CANNY_THRESHOLDS = (40, 100)
@@ -73,3 +83,41 @@ MAX_CROP_SIZE = 4096
 """Largest crop side (px) of :class:`~refpose_cv.config.EstimatorConfig`. Crops are rendered into GL
 renderbuffers; 4096 is within what OpenGL 3.3 drivers provide in practice (llvmpipe: 16384), and a larger
 crop is a typo rather than a wish for more detail."""
+
+
+# -- keypoint hypotheses (issue 9 item 3, refpose_cv.keypoints) ------------------------------------
+
+KEYPOINT_MAX_TEMPLATE = 300
+"""Keypoints kept per template render (the strongest; SIFT/ORB ``nfeatures``)."""
+
+KEYPOINT_MAX_QUERY = 1000
+"""Keypoints kept in the query crop."""
+
+KEYPOINT_TEMPLATE_ERODE_PX = 2
+"""Keypoints of a template closer than this to its silhouette are dropped: their descriptor sees the black
+background of the render, which a query never shows."""
+
+KEYPOINT_KNN = 8
+"""Nearest template descriptors searched per query keypoint, among which the ratio test looks for the
+nearest one of another object point."""
+
+KEYPOINT_SAME_POINT_DIAMETERS = 0.05
+"""Template keypoints closer than this (x mesh diameter) in the object frame are the same object point seen
+from neighbouring templates."""
+
+KEYPOINT_VIEW_NEIGHBOUR_DEG = 40.0
+"""Templates whose viewing directions are within this angle form the neighbourhood whose matches are solved
+together; two kept hypotheses differ by at least half of it in rotation."""
+
+KEYPOINT_RANSAC_ITERATIONS = 1000
+"""RANSAC iterations of each keypoint PnP (matches have more outliers than warped geometry)."""
+
+KEYPOINT_MIN_MATCHES = 8
+"""Fewer matches than this (or keypoints in the query) gives no keypoint hypothesis."""
+
+KEYPOINT_BATCH = 16
+"""Templates rendered per batch while extracting the bank's keypoints."""
+
+KEYPOINT_PLANAR_RATIO = 0.05
+"""Inlier object points whose smallest principal spread is under this fraction of their largest are planar,
+and the two IPPE solutions of the plane join RANSAC's pose (:func:`refpose_cv.keypoints._pnp_group`)."""

@@ -61,6 +61,8 @@ class TargetDiagnosis:
         among the hypotheses after their first refinement iterations.
     seconds : the estimate's time without first-use template building; score, cam_from_obj: its
         score and (4, 4) mm pose (None when it failed).
+    from_keypoints : the winning hypothesis came from keypoints (``keypoint_hypotheses``), not from the
+        template candidates; its seed is then its P0.
     """
 
     scene_id: int
@@ -81,6 +83,7 @@ class TargetDiagnosis:
     seconds: float
     score: float = 0.0
     cam_from_obj: Optional[np.ndarray] = None
+    from_keypoints: bool = False
 
 
 def symmetric_rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np.ndarray) -> np.ndarray:
@@ -129,7 +132,7 @@ def diagnose_trace(trace: dict, final_pose: Optional[np.ndarray], gt_pose: np.nd
     """The diagnosis fields of one estimate from its trace (see :meth:`PoseEstimator.estimate`).
 
     final_pose, gt_pose : (4, 4) ``cam_from_obj`` mm (final_pose None when the estimate failed).
-    Returns a dict with the fields of :class:`TargetDiagnosis` from ``first_hit`` to ``t_err_final``.
+    Returns a dict with the fields of :class:`TargetDiagnosis` from ``first_hit`` to ``t_err_final`` and ``from_keypoints``.
     """
     R_gt, t_gt = gt_pose[:3, :3], gt_pose[:3, 3]
     ray = ray_rotation(trace["crop_K"], crop_size)
@@ -140,17 +143,21 @@ def diagnose_trace(trace: dict, final_pose: Optional[np.ndarray], gt_pose: np.nd
     coarse = trace["coarse"][best]
     hyp_err = symmetric_rotation_errors_deg(np.stack([p[:3, :3] for p, _ in trace["hypotheses"]]), R_gt, sym_R)
     coarse_err = float(symmetric_rotation_errors_deg(coarse[:3, :3], R_gt, sym_R)[0])
+    # Hypotheses after the template ones came from keypoints (the estimator's trace "keypoint_from").
+    from_kp = best >= int(trace.get("keypoint_from", len(seed_err)))
+    chosen_seed_err = coarse_err if from_kp else float(seed_err[best])
     if final_pose is None:
         final_err, t_final = 180.0, float("inf")
     else:
         final_err = float(symmetric_rotation_errors_deg(final_pose[:3, :3], R_gt, sym_R)[0])
         t_final = float(np.linalg.norm(final_pose[:3, 3] - t_gt) / diameter)
     first_hit = int(hits[0]) if len(hits) else -1
-    return dict(first_hit=first_hit, seed_err=float(seed_err.min()), chosen_seed_err=float(seed_err[best]),
+    return dict(first_hit=first_hit, seed_err=float(seed_err.min()), chosen_seed_err=chosen_seed_err,
                 coarse_err=coarse_err, best_hyp_err=float(hyp_err.min()), final_err=final_err,
                 flip=bool(final_err >= params.flip_deg),
-                stage=_stage(final_err, first_hit, float(seed_err[best]), coarse_err, params.hit_deg),
-                t_err_coarse=float(np.linalg.norm(coarse[:3, 3] - t_gt) / diameter), t_err_final=t_final)
+                stage=_stage(final_err, first_hit, chosen_seed_err, coarse_err, params.hit_deg),
+                t_err_coarse=float(np.linalg.norm(coarse[:3, 3] - t_gt) / diameter), t_err_final=t_final,
+                from_keypoints=bool(from_kp))
 
 
 def _instances(image, obj_id: int, count: int, use_masks: bool) -> list:
@@ -237,12 +244,13 @@ def summarize(records: list, params: DiagnoseParams = DiagnoseParams()) -> dict:
     s["t_coarse_med"] = float(np.median(tc))
     s["t_final_med"] = float(np.median(tf))
     s["t_refine_better"] = float(np.mean(tf < tc))
+    s["kp_won"] = float(np.mean([r.from_keypoints for r in records]))
     s["s_per_obj"] = float(np.mean([r.seconds for r in records]))
     return s
 
 
 _COLUMNS = ("n", "hit@1", "hit@4", "hit@16", "final<15", "flip", "no_candidate", "not_chosen", "warping",
-            "refinement", "t_coarse_med", "t_final_med", "t_refine_better", "s_per_obj")
+            "refinement", "t_coarse_med", "t_final_med", "t_refine_better", "kp_won", "s_per_obj")
 
 
 def markdown_table(records: list, params: DiagnoseParams = DiagnoseParams()) -> str:

@@ -136,6 +136,7 @@ class PoseEstimator(CatalogEstimator):
         self.config = config
         self._init_catalog(meshes, mesh_units=mesh_units, renderer=renderer)
         self._banks: dict = {}
+        self._keypoints: dict = {}  # obj id -> TemplateKeypoints, extracted on first use (keypoint_hypotheses > 0)
         self._cache_dir = cache_dir
         self._use_cache = use_cache
         self._selector = make_selector(config.selector, **(
@@ -186,6 +187,26 @@ class PoseEstimator(CatalogEstimator):
             co = coarse_pose(q_crop, group, bank, mesh, self._renderer, self._flow_fast, params, rng=rng)
             starts.append(co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, q_crop.K))
         return starts
+
+    def _keypoint_starts(self, q_crop: ImageQuery, region: np.ndarray, key, bank: TemplateBank, mesh: Mesh, rng,
+                         timings: dict) -> list:
+        """P0 (4, 4) of the keypoint hypotheses (:mod:`refpose_cv.keypoints`) found in ``region`` (S, S) bool
+        of the crop. The templates' keypoints are extracted (or read from the cache) on first use and counted
+        in ``timings["templates"]``; the query's matching and PnP in ``timings["keypoints"]``."""
+        from .keypoints import cached_template_keypoints, keypoint_hypotheses
+
+        params = self.config.keypoint_params()
+        t0 = time.perf_counter()
+        tk = self._keypoints.get(key)
+        if tk is None:
+            tk = self._keypoints[key] = cached_template_keypoints(
+                bank, mesh, self._renderer, descriptor=params.descriptor, cache_dir=self._cache_dir,
+                use_cache=self._use_cache)
+            timings["templates"] = timings.get("templates", 0.0) + time.perf_counter() - t0
+        t0 = time.perf_counter()
+        found = keypoint_hypotheses(q_crop, region, tk, params, rng=rng)
+        timings["keypoints"] = time.perf_counter() - t0
+        return [h.cam_from_obj for h in found]
 
     def _refine_hypotheses(self, query: ImageQuery, mesh: Mesh, starts: list, rng, trace: Optional[dict] = None,
                            estimated_mask: bool = False) -> tuple:
@@ -281,7 +302,8 @@ class PoseEstimator(CatalogEstimator):
         trace : optional dict that receives the intermediate results, for diagnosis
             (:mod:`refpose_cv.diagnose`): ``crop_K`` (3, 3), ``ranked_R`` (n, 3, 3) rotations of the
             16 best candidates, ``seeds_R`` (h, 3, 3) of the hypotheses' seeds, ``coarse`` (h, 4, 4)
-            P0 of each hypothesis, ``hypotheses`` [(pose (4, 4), agreement)] and ``best`` (index).
+            P0 of each hypothesis, ``hypotheses`` [(pose (4, 4), agreement)] and ``best`` (index); with
+            ``keypoint_hypotheses`` also ``keypoint_from`` (the hypotheses from that index on came from keypoints).
 
         Returns
         -------
@@ -305,7 +327,8 @@ class PoseEstimator(CatalogEstimator):
         c = self.config
         params = c.coarse_params()
         rng = np.random.default_rng(c.seed)
-        q_crop = _query_crop(image, K, mask, make_crop(bbox, K, size=c.crop_size, enlarge=c.crop_enlarge))
+        crop = make_crop(bbox, K, size=c.crop_size, enlarge=c.crop_enlarge)
+        q_crop = _query_crop(image, K, mask, crop)
 
         t0 = time.perf_counter()
         groups = self._select(q_crop, bank, params, trace)
@@ -314,6 +337,11 @@ class PoseEstimator(CatalogEstimator):
         t0 = time.perf_counter()
         starts = self._coarse_starts(q_crop, groups, bank, mesh, params, rng)
         timings["warping_pnp"] = time.perf_counter() - t0
+        if c.keypoint_hypotheses > 0:  # keypoint poses join the template hypotheses (refpose_cv.keypoints)
+            kp_starts = self._keypoint_starts(q_crop, _object_region(q_crop, crop, bbox), key, bank, mesh, rng, timings)
+            if trace is not None:
+                trace["keypoint_from"] = len(starts)  # starts[keypoint_from:] came from keypoints
+            starts = starts + kp_starts
 
         t0 = time.perf_counter()
         best_i, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, starts, rng, trace, estimated_mask)
@@ -330,6 +358,16 @@ class PoseEstimator(CatalogEstimator):
             return PoseResult.failure(reason, timings=timings, obj_id=key)
         return PoseResult.from_pose(pose, score=float(best.agreement), timings=timings, obj_id=key,
                                     coarse_cam_from_obj=starts[best_i])
+
+
+def _object_region(q_crop: ImageQuery, crop: Crop, bbox: np.ndarray) -> np.ndarray:
+    """(S, S) bool: where the object may be in the query crop, its (given or estimated) mask, else its box."""
+    from .keypoints import box_region
+
+    if q_crop.mask is not None:
+        return q_crop.mask
+    x, y, w, h = bbox
+    return box_region(crop.size, crop.to_crop([[x - 0.5, y - 0.5], [x + w - 0.5, y + h - 0.5]]).ravel())
 
 
 def _query_crop(image: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], crop: Crop) -> ImageQuery:

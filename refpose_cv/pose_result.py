@@ -32,7 +32,7 @@ class PoseResult:
         attributes (``R``, ``t``, ``rvec``, ``tvec``, ``cam_from_obj``) raise :class:`FailedEstimateError`.
     reason : str, why the estimate failed ("" on success).
     score : float in [0, 1], the method's agreement of the pose with the image (higher is better; 0 on failure).
-    timings : dict stage -> seconds (templates, selection, warping_pnp, refinement, total).
+    timings : dict stage -> seconds (templates, selection, warping_pnp, [keypoints,] refinement, total).
     obj_id : the object's id or label.
     coarse_cam_from_obj : (4, 4) float64 mm, the pose before refinement (the winning hypothesis' P0), or None.
 
