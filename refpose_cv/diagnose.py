@@ -63,6 +63,7 @@ class TargetDiagnosis:
         score and (4, 4) mm pose (None when it failed).
     from_keypoints : the winning hypothesis came from keypoints (``keypoint_hypotheses``), not from the
         template candidates; its seed is then its P0.
+    keypoint_err : smallest error among the keypoint hypotheses' P0 (180 when there was none).
     """
 
     scene_id: int
@@ -84,6 +85,7 @@ class TargetDiagnosis:
     score: float = 0.0
     cam_from_obj: Optional[np.ndarray] = None
     from_keypoints: bool = False
+    keypoint_err: float = 180.0
 
 
 def symmetric_rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np.ndarray) -> np.ndarray:
@@ -132,7 +134,8 @@ def diagnose_trace(trace: dict, final_pose: Optional[np.ndarray], gt_pose: np.nd
     """The diagnosis fields of one estimate from its trace (see :meth:`PoseEstimator.estimate`).
 
     final_pose, gt_pose : (4, 4) ``cam_from_obj`` mm (final_pose None when the estimate failed).
-    Returns a dict with the fields of :class:`TargetDiagnosis` from ``first_hit`` to ``t_err_final`` and ``from_keypoints``.
+    Returns a dict with the fields of :class:`TargetDiagnosis` from ``first_hit`` to ``t_err_final``,
+    ``from_keypoints`` and ``keypoint_err``.
     """
     R_gt, t_gt = gt_pose[:3, :3], gt_pose[:3, 3]
     ray = ray_rotation(trace["crop_K"], crop_size)
@@ -146,6 +149,8 @@ def diagnose_trace(trace: dict, final_pose: Optional[np.ndarray], gt_pose: np.nd
     # Hypotheses after the template ones came from keypoints (the estimator's trace "keypoint_from").
     from_kp = best >= int(trace.get("keypoint_from", len(seed_err)))
     chosen_seed_err = coarse_err if from_kp else float(seed_err[best])
+    kp_P0 = trace["coarse"][int(trace.get("keypoint_from", len(trace["coarse"]))):]
+    kp_err = float(symmetric_rotation_errors_deg(kp_P0[:, :3, :3], R_gt, sym_R).min()) if len(kp_P0) else 180.0
     if final_pose is None:
         final_err, t_final = 180.0, float("inf")
     else:
@@ -157,7 +162,7 @@ def diagnose_trace(trace: dict, final_pose: Optional[np.ndarray], gt_pose: np.nd
                 flip=bool(final_err >= params.flip_deg),
                 stage=_stage(final_err, first_hit, chosen_seed_err, coarse_err, params.hit_deg),
                 t_err_coarse=float(np.linalg.norm(coarse[:3, 3] - t_gt) / diameter), t_err_final=t_final,
-                from_keypoints=bool(from_kp))
+                from_keypoints=bool(from_kp), keypoint_err=kp_err)
 
 
 def _instances(image, obj_id: int, count: int, use_masks: bool) -> list:
@@ -244,13 +249,14 @@ def summarize(records: list, params: DiagnoseParams = DiagnoseParams()) -> dict:
     s["t_coarse_med"] = float(np.median(tc))
     s["t_final_med"] = float(np.median(tf))
     s["t_refine_better"] = float(np.mean(tf < tc))
+    s["kp_hit"] = float(np.mean([r.keypoint_err < params.hit_deg for r in records]))
     s["kp_won"] = float(np.mean([r.from_keypoints for r in records]))
     s["s_per_obj"] = float(np.mean([r.seconds for r in records]))
     return s
 
 
 _COLUMNS = ("n", "hit@1", "hit@4", "hit@16", "final<15", "flip", "no_candidate", "not_chosen", "warping",
-            "refinement", "t_coarse_med", "t_final_med", "t_refine_better", "kp_won", "s_per_obj")
+            "refinement", "t_coarse_med", "t_final_med", "t_refine_better", "kp_hit", "kp_won", "s_per_obj")
 
 
 def markdown_table(records: list, params: DiagnoseParams = DiagnoseParams()) -> str:
