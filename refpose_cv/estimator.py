@@ -26,6 +26,7 @@ from .config import CoarseParams, EstimatorConfig
 from .crop import Crop, ImageQuery, bbox_from_mask, crop_image, make_crop, validate_bbox
 from .errors import DetectionError, ImageError, InputTypeError
 from .flow import FlowEstimator
+from .keypoints import box_region, cached_template_keypoints, keypoint_hypotheses
 from .geometry import validate_K
 from .objects import CatalogEstimator
 from .objmask import box_object_mask
@@ -193,8 +194,6 @@ class PoseEstimator(CatalogEstimator):
         """P0 (4, 4) of the keypoint hypotheses (:mod:`refpose_cv.keypoints`) found in ``region`` (S, S) bool
         of the crop. The templates' keypoints are extracted (or read from the cache) on first use and counted
         in ``timings["templates"]``; the query's matching and PnP in ``timings["keypoints"]``."""
-        from .keypoints import cached_template_keypoints, keypoint_hypotheses
-
         params = self.config.keypoint_params()
         t0 = time.perf_counter()
         tk = self._keypoints.get(key)
@@ -338,10 +337,10 @@ class PoseEstimator(CatalogEstimator):
         starts = self._coarse_starts(q_crop, groups, bank, mesh, params, rng)
         timings["warping_pnp"] = time.perf_counter() - t0
         if c.keypoint_hypotheses > 0:  # keypoint poses join the template hypotheses (refpose_cv.keypoints)
-            kp_starts = self._keypoint_starts(q_crop, _object_region(q_crop, crop, bbox), key, bank, mesh, rng, timings)
             if trace is not None:
                 trace["keypoint_from"] = len(starts)  # starts[keypoint_from:] came from keypoints
-            starts = starts + kp_starts
+            starts = starts + self._keypoint_starts(q_crop, _object_region(q_crop, crop, bbox), key, bank, mesh, rng,
+                                                    timings)
 
         t0 = time.perf_counter()
         best_i, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, starts, rng, trace, estimated_mask)
@@ -362,8 +361,6 @@ class PoseEstimator(CatalogEstimator):
 
 def _object_region(q_crop: ImageQuery, crop: Crop, bbox: np.ndarray) -> np.ndarray:
     """(S, S) bool: where the object may be in the query crop, its (given or estimated) mask, else its box."""
-    from .keypoints import box_region
-
     if q_crop.mask is not None:
         return q_crop.mask
     x, y, w, h = bbox

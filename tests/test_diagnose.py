@@ -126,3 +126,28 @@ def test_bop_diagnose_command(tmp_path):
     assert res.exit_code != 0 and "--set" in res.output
     res = CliRunner().invoke(cli, ["bop", "diagnose", str(ds), "--out", str(out), "--set", "appearance_weight=abc"])
     assert res.exit_code != 0 and "appearance_weight" in res.output
+
+
+def test_a_winning_keypoint_hypothesis_is_marked_and_is_its_own_seed():
+    """Hypotheses after ``keypoint_from`` came from keypoints: they have no seed candidate, so the winner's
+    P0 stands for its seed, and the best keypoint P0 is reported."""
+    rng = np.random.default_rng(6)
+    R_gt = random_rotation(rng)
+    sym = np.eye(3)[None]
+    K = np.array([[600.0, 0, 127.5], [0, 600.0, 127.5], [0, 0, 1]])
+    wrong = [R for R in (random_rotation(rng) for _ in range(20))
+             if symmetric_rotation_errors_deg(R, R_gt, sym)[0] > 40.0][:12]
+    near = R_gt @ _rot([0, 1, 0], 4.0)
+    gt = make_pose(R_gt, [0.0, 0.0, 520.0])
+    tr = _trace(R_gt, wrong[:10], wrong[:2], wrong[:2] + [near], wrong[:2] + [near], 2, K)
+    tr["keypoint_from"] = 2
+    d = diagnose_trace(tr, tr["coarse"][2], gt, sym, 100.0, crop_size=256)
+    assert d["from_keypoints"] and d["keypoint_err"] == pytest.approx(4.0, abs=1e-3)
+    assert d["chosen_seed_err"] == pytest.approx(4.0, abs=1e-3) and d["stage"] == "ok"
+    tr["best"] = 0  # a template hypothesis wins, the keypoint one is still reported
+    d = diagnose_trace(tr, tr["coarse"][0], gt, sym, 100.0, crop_size=256)
+    assert not d["from_keypoints"] and d["keypoint_err"] == pytest.approx(4.0, abs=1e-3)
+    del tr["keypoint_from"]  # no keypoints: nothing is reported
+    tr["coarse"], tr["hypotheses"] = tr["coarse"][:2], tr["hypotheses"][:2]
+    d = diagnose_trace(tr, tr["coarse"][0], gt, sym, 100.0, crop_size=256)
+    assert not d["from_keypoints"] and d["keypoint_err"] == 180.0
