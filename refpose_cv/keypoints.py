@@ -195,14 +195,17 @@ def cached_template_keypoints(bank, mesh: Mesh, renderer: Renderer, *, descripto
     if use_cache and path.is_file():
         try:
             with np.load(path, allow_pickle=False) as z:
-                return TemplateKeypoints(z["descriptors"], z["points"], z["template"],
+                desc = z["descriptors"].astype(np.float32) if descriptor == "sift" else z["descriptors"]
+                return TemplateKeypoints(desc, z["points"], z["template"],
                                          _view_dirs(bank.cam_from_obj, mesh.center), descriptor, float(mesh.diameter))
         except (OSError, ValueError, KeyError) as exc:
             log.warning("keypoint cache %s unreadable (%s); extracting again", path, exc)
     tk = template_keypoints(bank, mesh, renderer, descriptor=descriptor)
     if use_cache:
         buf = io.BytesIO()
-        np.savez(buf, descriptors=tk.descriptors, points=tk.points, template=tk.template)
+        # OpenCV's SIFT descriptors are whole numbers in 0..255: stored as uint8, a quarter of the size, exactly.
+        desc = tk.descriptors.astype(np.uint8) if descriptor == "sift" else tk.descriptors
+        np.savez(buf, descriptors=desc, points=tk.points, template=tk.template)
         try:
             write_bytes_atomic(path, buf.getvalue())
         except OSError as exc:

@@ -118,8 +118,14 @@ def test_estimator_with_keypoints_times_them_and_marks_them_in_the_trace(estimat
     assert rotation_angle_deg(res.R, T[:3, :3]) < ROT_TOL_DEG
 
 
-def test_template_keypoints_are_cached_by_value(estimator, renderer, printed_box, tmp_path):
+def test_template_keypoints_are_cached_by_value(estimator, renderer, printed_box, tk, tmp_path):
     bank = estimator.template_bank()
+    estimator.estimate(*synthetic_query(renderer, printed_box, np.random.default_rng(14))[:2],
+                       bbox=[300, 200, 60, 60])  # the estimator extracts its SIFT keypoints into its cache
+    sift = cached_template_keypoints(bank, printed_box, renderer, cache_dir=estimator._cache_dir)
+    assert sift.descriptors.dtype == np.float32  # stored as uint8, exactly
+    np.testing.assert_array_equal(sift.descriptors, tk.descriptors)
+    np.testing.assert_array_equal(sift.template, tk.template)
     first = cached_template_keypoints(bank, printed_box, renderer, descriptor="orb", cache_dir=tmp_path)
     assert len(list(tmp_path.glob("printed_box-kp-*.npz"))) == 1 and first.descriptors.dtype == np.uint8
     again = cached_template_keypoints(bank, printed_box, renderer, descriptor="orb", cache_dir=tmp_path)
