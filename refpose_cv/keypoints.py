@@ -4,9 +4,10 @@ correspondences and a direct PnP pose (issue 9, "evidence that sees appearance")
 The silhouette/edge selector (:mod:`refpose_cv.selection`) cannot tell apart views whose outlines agree; the
 printing of a textured object can. Every template's keypoints (SIFT by default) carry the object point of G
 under them, so a query keypoint matched to a template keypoint is a 2D-3D correspondence, whatever the view
-and the in-plane angle. Matches are pooled over all templates and grouped by the viewing direction of the
-template they hit; PnP/RANSAC on each group gives a pose, kept when enough matches agree with it. An
-untextured object gives few distinctive keypoints, so few matches survive and no hypothesis is returned.
+and the in-plane angle. Matches are pooled over all templates; PnP/RANSAC on all of them, and on the groups of
+matches whose templates share a viewing direction, gives poses (with both IPPE solutions when the inliers are
+planar), kept when enough matches agree with them. An untextured object gives few distinctive keypoints, so
+few matches survive and no hypothesis is returned.
 
 The poses are *hypotheses*: the estimator refines them beside the template hypotheses and keeps the one that
 render-and-compare prefers (:meth:`refpose_cv.estimator.PoseEstimator._refine_hypotheses`).
