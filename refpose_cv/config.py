@@ -12,13 +12,14 @@ from .constants import MAX_CROP_SIZE
 from .errors import InputError
 from .flow import FLOW_METHODS
 
-__all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams"]
+__all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams", "KeypointParams"]
 
 _LOWER_BOUNDS = {
     "n_templates": 1, "k": 1, "n_inplane": 1, "hypotheses": 1, "crop_size": 16, "max_pnp_points": 6,
     "refine_iterations": 0, "hypothesis_iterations": 0, "crop_enlarge": 1.0, "refine_enlarge": 1.0,
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
-    "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1, "refine_pnp_points": 0,
+    "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1,
+    "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -130,6 +131,19 @@ class EstimatorConfig:
     warp_fb_check: bool = True
     """Check the warping flows forward-backward (False: half the flows, every flow vector kept)."""
 
+    # -- keypoint hypotheses (issue 9 item 3; refpose_cv.keypoints) --
+    keypoint_hypotheses: int = 0
+    """Poses from keypoints matched to the templates' (their G gives 2D-3D points, then PnP) added to the
+    template hypotheses before render-and-compare picks one; 0 disables (and extracts nothing)."""
+    keypoint_descriptor: Literal["sift", "orb", "teblid"] = "sift"
+    """Local feature of the keypoint hypotheses: SIFT, ORB, or ORB keypoints with TEBLID descriptors."""
+    keypoint_ratio: float = 0.8
+    """Ratio test of the keypoint matches (nearest / nearest of another object point), in (0, 1]."""
+    keypoint_min_inliers: int = 12
+    """A keypoint pose needs this many matches within ``keypoint_reproj_px`` of it."""
+    keypoint_reproj_px: float = 4.0
+    """RANSAC inlier threshold of the keypoint PnP, crop pixels."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -141,7 +155,7 @@ class EstimatorConfig:
         for name, low in _LOWER_BOUNDS.items():
             if getattr(self, name) < low:
                 raise InputError(f"{name}: expected >= {low:g}, got {getattr(self, name)!r}")
-        for name in ("fb_threshold_px", "pnp_reproj_px"):
+        for name in ("fb_threshold_px", "pnp_reproj_px", "keypoint_reproj_px"):
             if getattr(self, name) <= 0:
                 raise InputError(f"{name}: expected a positive number of pixels, got {getattr(self, name)!r}")
         if self.crop_size > MAX_CROP_SIZE:
@@ -167,6 +181,10 @@ class EstimatorConfig:
             raise InputError(f"refine_pnp: expected 'iterative' or 'sqpnp', got {self.refine_pnp!r}")
         if self.reference_background not in ("auto", "query", "mean", "black"):
             raise InputError(f"reference_background: expected auto|query|mean|black, got {self.reference_background!r}")
+        if self.keypoint_descriptor not in ("sift", "orb", "teblid"):
+            raise InputError(f"keypoint_descriptor: expected sift|orb|teblid, got {self.keypoint_descriptor!r}")
+        if not 0.0 < self.keypoint_ratio <= 1.0:
+            raise InputError(f"keypoint_ratio: expected a ratio in (0, 1], got {self.keypoint_ratio!r}")
 
     def with_(self, **changes) -> "EstimatorConfig":
         """A copy with some fields changed (unknown names raise)."""
@@ -187,6 +205,12 @@ class EstimatorConfig:
                             hypotheses=self.hypotheses, k=self.k, separation_deg=self.hypothesis_separation_deg,
                             neighbour_deg=self.neighbour_deg, reproj_px=self.pnp_reproj_px,
                             max_points=self.max_pnp_points, fb_check=self.warp_fb_check)
+
+    def keypoint_params(self) -> "KeypointParams":
+        """The parameters of the keypoint hypotheses (the one place they are derived)."""
+        return KeypointParams(hypotheses=self.keypoint_hypotheses, descriptor=self.keypoint_descriptor,
+                              ratio=self.keypoint_ratio, min_inliers=self.keypoint_min_inliers,
+                              reproj_px=self.keypoint_reproj_px)
 
     def refine_params(self, *, with_mask: bool) -> "RefineParams":
         """The parameters of refinement, for a query with a known mask (``with_mask``) or a box only."""
@@ -251,6 +275,26 @@ class CoarseParams:
     """Correspondences sampled for PnP."""
     fb_check: bool = True
     """Forward-backward check of the warping flows."""
+
+
+@dataclass(frozen=True)
+class KeypointParams:
+    """Parameters of the keypoint hypotheses (:func:`refpose_cv.keypoints.keypoint_hypotheses`).
+
+    Derived from :class:`EstimatorConfig` by :meth:`EstimatorConfig.keypoint_params`; see the ``keypoint_*``
+    fields there.
+    """
+
+    hypotheses: int
+    """Keypoint poses returned at most (0: none)."""
+    descriptor: Literal["sift", "orb", "teblid"]
+    """Local feature."""
+    ratio: float
+    """Ratio test threshold."""
+    min_inliers: int
+    """Matches a pose needs within ``reproj_px``."""
+    reproj_px: float
+    """RANSAC inlier threshold, crop pixels."""
 
 
 @dataclass(frozen=True)
