@@ -1,0 +1,146 @@
+"""A frozen ImageNet encoder (MobileNetV2's first 14 blocks) run by onnxruntime on the CPU.
+
+``models_onnx/appearance_encoder.onnx`` (made once by :mod:`refpose_cv.training.appearance_encoder`; card
+``models_onnx/appearance_encoder.md``) maps BGR images to two feature maps: ``feat8`` (32 channels at 1/8 of
+the input side) and ``feat16`` (96 channels at 1/16). The graph normalises its input itself, so crops are
+passed as the project keeps them (uint8 BGR). No torch here.
+
+Typical use::
+
+    with AppearanceEncoder() as enc:            # one session per estimator, closed with it
+        f = enc.encode(crops_bgr)               # (B, S, S, 3) uint8 -> (B, 96, s/16, s/16) float32
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from .errors import ClosedError, ImageError, InputError
+
+__all__ = ["AppearanceEncoder", "EncoderNotFoundError", "default_encoder_path", "file_digest"]
+
+_OUTPUTS = {"feat8": (32, 8), "feat16": (96, 16)}  # name -> (channels, stride)
+
+
+class EncoderNotFoundError(InputError):
+    """The encoder's ONNX file is missing or unreadable."""
+
+
+def default_encoder_path() -> Path:
+    """The installed ``models_onnx/appearance_encoder.onnx``."""
+    from models_onnx import model_path
+
+    return model_path("appearance_encoder.onnx")
+
+
+def file_digest(path) -> str:
+    """First 16 hex digits of the SHA-1 of a file (what cache keys record of a model file)."""
+    h = hashlib.sha1()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+class AppearanceEncoder:
+    """Feature maps of BGR crops from the frozen ImageNet encoder.
+
+    Parameters
+    ----------
+    model_path : ONNX file; default the shipped ``models_onnx/appearance_encoder.onnx``.
+    output : "feat16" (96 channels, stride 16) or "feat8" (32 channels, stride 8).
+    input_size : side s, in pixels, the crops are area-resized to before encoding (a multiple of 16).
+    intra_op_num_threads : onnxruntime threads (2: the project's CPU budget).
+    batch : images per onnxruntime call (bounds the memory of large batches).
+
+    The session is created here and freed by :meth:`close` (or ``with``).
+    """
+
+    def __init__(self, model_path=None, *, output: Literal["feat8", "feat16"] = "feat16", input_size: int = 128,
+                 intra_op_num_threads: int = 2, batch: int = 64):
+        path = Path(model_path) if model_path is not None else default_encoder_path()
+        if output not in _OUTPUTS:
+            raise InputError(f"output: expected 'feat8' or 'feat16', got {output!r}")
+        if isinstance(input_size, bool) or not isinstance(input_size, (int, np.integer)) or input_size < 16 \
+                or input_size % 16:
+            raise InputError(f"input_size: expected a positive multiple of 16 pixels, got {input_size!r}")
+        for name, value in (("intra_op_num_threads", intra_op_num_threads), ("batch", batch)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise InputError(f"{name}: expected an integer >= 1, got {value!r}")
+        if not path.is_file():
+            raise EncoderNotFoundError(
+                f"model_path: the appearance encoder {path} does not exist; export it with "
+                "'python -m refpose_cv.training.appearance_encoder' (extra 'train')")
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(intra_op_num_threads)
+        opts.inter_op_num_threads = 1
+        try:
+            self._session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
+            raise EncoderNotFoundError(f"model_path: {path} is not a readable ONNX model: {exc}") from exc
+        self.model_path = path
+        self.output = output
+        self.input_size = int(input_size)
+        self.batch = int(batch)
+        self.channels, self.stride = _OUTPUTS[output]
+        self.digest = file_digest(path)
+
+    # -- resources -------------------------------------------------------------------------
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        """Free the onnxruntime session. Safe to call twice."""
+        self._session = None
+
+    @property
+    def closed(self) -> bool:
+        return self._session is None
+
+    @property
+    def feature_size(self) -> int:
+        """Side h = w of the feature maps: ``input_size // stride``."""
+        return self.input_size // self.stride
+
+    def cache_params(self) -> dict:
+        """What features computed by this encoder depend on (for cache keys)."""
+        return {"encoder": self.digest, "output": self.output, "input_size": self.input_size}
+
+    # -- encoding --------------------------------------------------------------------------
+    def encode(self, crops_bgr: np.ndarray) -> np.ndarray:
+        """Feature maps of a batch of crops.
+
+        Parameters
+        ----------
+        crops_bgr : (B, S, S, 3) uint8 BGR, any S >= 16 (area-resized to ``input_size``).
+
+        Returns
+        -------
+        (B, C, h, w) float32, C = ``channels``, h = w = ``feature_size``; B may be 0.
+        """
+        if self._session is None:
+            raise ClosedError("AppearanceEncoder: used after close()")
+        x = np.asarray(crops_bgr)
+        if x.ndim != 4 or x.shape[-1] != 3 or x.shape[1] != x.shape[2] or x.shape[1] < 16:
+            raise ImageError(f"crops_bgr: expected (B, S, S, 3) uint8 BGR with S >= 16, got shape {x.shape}")
+        if x.dtype != np.uint8:
+            raise ImageError(f"crops_bgr: expected dtype uint8, got {x.dtype}")
+        s = self.input_size
+        out = np.empty((len(x), self.channels, s // self.stride, s // self.stride), np.float32)
+        for i in range(0, len(x), self.batch):
+            chunk = x[i:i + self.batch]
+            if chunk.shape[1] != s:
+                chunk = np.stack([cv2.resize(c, (s, s), interpolation=cv2.INTER_AREA) for c in chunk])
+            images = np.ascontiguousarray(chunk.transpose(0, 3, 1, 2), dtype=np.float32)
+            out[i:i + len(chunk)] = self._session.run([self.output], {"images": images})[0]
+        return out
