@@ -11,13 +11,17 @@ import numpy as np
 from .constants import MAX_CROP_SIZE
 from .errors import InputError
 
-__all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams"]
+__all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams", "SELECTOR_NAMES"]
+
+SELECTOR_NAMES = ("classical", "onnx", "encoder", "combined")
+"""The template selectors :func:`refpose_cv.selection.make_selector` builds."""
 
 _LOWER_BOUNDS = {
     "n_templates": 1, "k": 1, "n_inplane": 1, "hypotheses": 1, "crop_size": 16, "max_pnp_points": 6,
     "refine_iterations": 0, "hypothesis_iterations": 0, "crop_enlarge": 1.0, "refine_enlarge": 1.0,
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
     "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1,
+    "encoder_input_size": 16, "encoder_classical_weight": 0.0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -63,8 +67,9 @@ class EstimatorConfig:
     to ``crop_size``, so it changes only their perspective)."""
     refine_enlarge: float = 1.25
     """Crop side / projected-silhouette box side during refinement."""
-    selector: Literal["classical", "onnx"] = "classical"
-    """Template selector: the classical score or the learned ONNX classifier."""
+    selector: Literal["classical", "onnx", "encoder", "combined"] = "classical"
+    """Template selector: the classical score, the learned ONNX classifier, the frozen-encoder feature similarity
+    (``encoder``, :mod:`refpose_cv.selection.encoder_selector`) or that plus the classical score (``combined``)."""
     refiner: Literal["classical", "learned", "hybrid"] = "classical"
     """Refinement: classical (DIS flow + PnP), learned (geometry network + relative-pose network, M steps) or
     hybrid (geometry network + PnP); the learned ones run models_onnx/geometry_net.onnx, relpose_net.onnx."""
@@ -98,6 +103,17 @@ class EstimatorConfig:
     box_mask_contour_weight: float = 0.5
     """``contour_weight`` when the mask is the estimate of ``box_mask`` (less trusted than a given mask;
     2.0 measured worse on ycbv-mini, 0.308 vs 0.396, and about the same on the synthetic set)."""
+    # -- appearance-aware selection from a frozen ImageNet encoder (issue 9, item 3; selector "encoder"/"combined")
+    encoder_output: Literal["feat8", "feat16"] = "feat16"
+    """Encoder feature map compared by the encoder selector: stride 16 (96 channels) or stride 8 (32 channels)."""
+    encoder_input_size: int = 128
+    """Side, in pixels, crops are resized to before encoding (a multiple of 16)."""
+    encoder_outside_weight: float = 0.5
+    """Weight of the query's feature cells outside its (given or estimated) mask, in [0, 1] (1: mask ignored)."""
+    encoder_black_background: bool = False
+    """With a (given or estimated) query mask, black out the query outside it before encoding (templates are on black)."""
+    encoder_classical_weight: float = 1.0
+    """``combined`` selector: weight of the standardised classical score added to the standardised encoder score."""
     max_pnp_points: int = 1500
     """Correspondences sampled for each PnP."""
     hypothesis_separation_deg: float = 25.0
@@ -131,8 +147,14 @@ class EstimatorConfig:
             raise InputError(f"crop_size: {self.crop_size} px is above the off-screen render limit of {MAX_CROP_SIZE} px")
         if not self.template_distance > 0.5:
             raise InputError(f"template_distance: expected more than 0.5 diameters, got {self.template_distance!r}")
-        if self.selector not in ("classical", "onnx"):
-            raise InputError(f"selector: expected 'classical' or 'onnx', got {self.selector!r}")
+        if self.selector not in SELECTOR_NAMES:
+            raise InputError(f"selector: expected one of {', '.join(map(repr, SELECTOR_NAMES))}, got {self.selector!r}")
+        if self.encoder_output not in ("feat8", "feat16"):
+            raise InputError(f"encoder_output: expected 'feat8' or 'feat16', got {self.encoder_output!r}")
+        if self.encoder_input_size % 16:
+            raise InputError(f"encoder_input_size: expected a multiple of 16 pixels, got {self.encoder_input_size!r}")
+        if not 0.0 <= self.encoder_outside_weight <= 1.0:
+            raise InputError(f"encoder_outside_weight: expected a weight in [0, 1], got {self.encoder_outside_weight!r}")
         if self.refiner not in ("classical", "learned", "hybrid"):
             raise InputError(f"refiner: expected 'classical', 'learned' or 'hybrid', got {self.refiner!r}")
         if self.box_mask not in ("none", "grabcut"):

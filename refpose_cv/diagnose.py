@@ -60,7 +60,7 @@ class TargetDiagnosis:
         of the winning hypothesis' seed, its P0 and the final pose. best_hyp_err: smallest error
         among the hypotheses after their first refinement iterations.
     seconds : the estimate's time without first-use template building; score, cam_from_obj: its
-        score and (4, 4) mm pose (None when it failed).
+        score and (4, 4) mm pose (None when it failed). selection_seconds: the template selection's share.
     """
 
     scene_id: int
@@ -81,6 +81,7 @@ class TargetDiagnosis:
     seconds: float
     score: float = 0.0
     cam_from_obj: Optional[np.ndarray] = None
+    selection_seconds: float = 0.0
 
 
 def symmetric_rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np.ndarray) -> np.ndarray:
@@ -190,7 +191,8 @@ def _diagnose_image(est, ds, image, targets, use_masks, params, sym_cache) -> li
                                     sym_cache[t.obj_id], info.diameter, crop_size=est.config.crop_size, params=params)
             out.append(TargetDiagnosis(t.scene_id, t.im_id, t.obj_id, mask is not None, bool(res.success),
                                        seconds=seconds, score=float(res.score),
-                                       cam_from_obj=res.cam_from_obj if res.success else None, **fields))
+                                       cam_from_obj=res.cam_from_obj if res.success else None,
+                                       selection_seconds=res.timings.get("selection", 0.0), **fields))
     return out
 
 
@@ -238,11 +240,12 @@ def summarize(records: list, params: DiagnoseParams = DiagnoseParams()) -> dict:
     s["t_final_med"] = float(np.median(tf))
     s["t_refine_better"] = float(np.mean(tf < tc))
     s["s_per_obj"] = float(np.mean([r.seconds for r in records]))
+    s["sel_s_per_obj"] = float(np.mean([r.selection_seconds for r in records]))
     return s
 
 
 _COLUMNS = ("n", "hit@1", "hit@4", "hit@16", "final<15", "flip", "no_candidate", "not_chosen", "warping",
-            "refinement", "t_coarse_med", "t_final_med", "t_refine_better", "s_per_obj")
+            "refinement", "t_coarse_med", "t_final_med", "t_refine_better", "s_per_obj", "sel_s_per_obj")
 
 
 def markdown_table(records: list, params: DiagnoseParams = DiagnoseParams()) -> str:

@@ -34,7 +34,7 @@ from .mesh import Mesh
 from .pose_result import PoseResult
 from .refine import RefineState, projected_bbox, refine_classical
 from .render import Renderer
-from .selection import QueryCrop, inplane_angles, make_selector
+from .selection import QueryCrop, inplane_angles, selector_from_config
 from .templates import TemplateBank, build_template_bank
 
 __all__ = ["PoseEstimator", "PoseResult", "validate_image", "validate_query"]
@@ -138,8 +138,7 @@ class PoseEstimator(CatalogEstimator):
         self._banks: dict = {}
         self._cache_dir = cache_dir
         self._use_cache = use_cache
-        self._selector = make_selector(config.selector, **(
-            {"mask_query_edges": config.selector_mask_edges} if config.selector == "classical" else {}))
+        self._selector = selector_from_config(config)
         self._flow = FlowEstimator(preset=config.flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=config.fb_threshold_px)
         self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
@@ -150,7 +149,9 @@ class PoseEstimator(CatalogEstimator):
             self._learned = LearnedRefiner()
 
     def close(self) -> None:
-        """Free the GL context (when owned) and the learned refiner's sessions. Safe to call twice."""
+        """Free the GL context (when owned), the selector's and the learned refiner's sessions. Safe to call twice."""
+        if hasattr(self._selector, "close"):
+            self._selector.close()
         if self._learned is not None:
             self._learned.close()
             self._learned = None

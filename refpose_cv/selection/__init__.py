@@ -1,12 +1,15 @@
-"""Template selectors: the classical score and the learned ONNX classifier."""
+"""Template selectors: the classical score, the learned ONNX classifier and the frozen-encoder similarity."""
 
 from .base import QueryCrop, TemplateSelector, inplane_angles, rotate_about_center
 
-__all__ = ["QueryCrop", "TemplateSelector", "inplane_angles", "rotate_about_center", "make_selector"]
+__all__ = ["QueryCrop", "TemplateSelector", "inplane_angles", "rotate_about_center", "make_selector",
+           "selector_from_config"]
 
 
 def make_selector(name: str, **kwargs) -> TemplateSelector:
-    """A selector by name: ``"classical"`` or ``"onnx"`` (the learned template classifier)."""
+    """A selector by name: ``"classical"``, ``"onnx"`` (the learned template classifier), ``"encoder"`` (frozen
+    ImageNet features) or ``"combined"`` (encoder + classical); ``kwargs`` go to its constructor."""
+    from ..config import SELECTOR_NAMES
     from ..errors import InputError
 
     if name == "classical":
@@ -17,4 +20,31 @@ def make_selector(name: str, **kwargs) -> TemplateSelector:
         from .onnx_classifier import OnnxSelector
 
         return OnnxSelector(**kwargs)
-    raise InputError(f"selector: expected 'classical' or 'onnx', got {name!r}")
+    if name == "encoder":
+        from .encoder_selector import EncoderSelector
+
+        return EncoderSelector(**kwargs)
+    if name == "combined":
+        from .encoder_selector import CombinedSelector
+
+        return CombinedSelector(**kwargs)
+    raise InputError(f"selector: expected one of {', '.join(map(repr, SELECTOR_NAMES))}, got {name!r}")
+
+
+def selector_from_config(config) -> TemplateSelector:
+    """The selector an :class:`~refpose_cv.config.EstimatorConfig` names, with its options from the config."""
+    from .classical import ClassicalSelector
+
+    classical = ClassicalSelector(mask_query_edges=config.selector_mask_edges)
+    if config.selector == "classical":
+        return classical
+    if config.selector in ("encoder", "combined"):
+        from .encoder_selector import CombinedSelector, EncoderSelector
+
+        enc = EncoderSelector(output=config.encoder_output, input_size=config.encoder_input_size,
+                              outside_weight=config.encoder_outside_weight,
+                              black_background=config.encoder_black_background)
+        if config.selector == "encoder":
+            return enc
+        return CombinedSelector(enc, classical, classical_weight=config.encoder_classical_weight)
+    return make_selector(config.selector)
