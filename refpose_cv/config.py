@@ -21,7 +21,7 @@ _LOWER_BOUNDS = {
     "refine_iterations": 0, "hypothesis_iterations": 0, "crop_enlarge": 1.0, "refine_enlarge": 1.0,
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
     "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1,
-    "encoder_input_size": 16, "encoder_classical_weight": 0.0,
+    "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -112,6 +112,8 @@ class EstimatorConfig:
     """Weight of the query's feature cells outside its (given or estimated) mask, in [0, 1] (1: mask ignored)."""
     encoder_black_background: bool = False
     """With a (given or estimated) query mask, black out the query outside it before encoding (templates are on black)."""
+    encoder_angle_stride: int = 1
+    """Encode the query at every n-th in-plane angle only (the others take the nearest encoded angle's score)."""
     encoder_classical_weight: float = 1.0
     """``combined`` selector: weight of the standardised classical score added to the standardised encoder score."""
     max_pnp_points: int = 1500

@@ -81,6 +81,8 @@ class AppearanceEncoder:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(intra_op_num_threads)
         opts.inter_op_num_threads = 1
+        # No busy-waiting between the small per-batch kernels: the CPU is shared with flow, PnP and rendering.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self._session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types for corrupt files

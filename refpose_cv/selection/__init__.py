@@ -43,7 +43,8 @@ def selector_from_config(config) -> TemplateSelector:
 
         enc = EncoderSelector(output=config.encoder_output, input_size=config.encoder_input_size,
                               outside_weight=config.encoder_outside_weight,
-                              black_background=config.encoder_black_background)
+                              black_background=config.encoder_black_background,
+                              angle_stride=config.encoder_angle_stride)
         if config.selector == "encoder":
             return enc
         return CombinedSelector(enc, classical, classical_weight=config.encoder_classical_weight)

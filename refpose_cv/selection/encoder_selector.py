@@ -60,6 +60,9 @@ class EncoderSelector:
     output, input_size : passed to the encoder when it is opened here.
     outside_weight : weight, in [0, 1], of query feature cells outside the query's mask (when it has one);
         1 ignores the mask.
+    angle_stride : encode the query at every ``angle_stride``-th of the A angles only; each other angle takes the
+        score of the nearest encoded one (cost / ``angle_stride``; the combined score's classical part still
+        resolves every angle).
     black_background : with a query mask, set the query's pixels outside the (slightly dilated) mask to black
         before encoding, as the templates are rendered, so clutter does not reach the features at all.
     """
@@ -68,12 +71,15 @@ class EncoderSelector:
 
     def __init__(self, encoder: Optional[AppearanceEncoder] = None, *,
                  output: Literal["feat8", "feat16"] = "feat16", input_size: int = 128, outside_weight: float = 0.5,
-                 black_background: bool = False):
+                 black_background: bool = False, angle_stride: int = 1):
         if not 0.0 <= float(outside_weight) <= 1.0:
             raise InputError(f"outside_weight: expected a weight in [0, 1], got {outside_weight!r}")
         self.encoder = encoder if encoder is not None else AppearanceEncoder(output=output, input_size=input_size)
         self.outside_weight = float(outside_weight)
         self.black_background = bool(black_background)
+        if isinstance(angle_stride, bool) or not isinstance(angle_stride, (int, np.integer)) or angle_stride < 1:
+            raise InputError(f"angle_stride: expected an integer >= 1, got {angle_stride!r}")
+        self.angle_stride = int(angle_stride)
 
     def __enter__(self):
         return self
@@ -122,15 +128,21 @@ class EncoderSelector:
         """Scores (A, N) float32: weighted mean cosine similarity over each template's silhouette cells."""
         if _FEAT not in features:
             raise InputError(f"features: no '{_FEAT}' entry; the template bank was built by another selector")
-        q, weight = self.query_features(query, angles)
-        A = len(q)
-        qw = (q * weight[:, None, :]).reshape(A, -1)
+        angles = np.asarray(angles, np.float64)
+        coded = angles[::self.angle_stride]
+        q, weight = self.query_features(query, coded)
+        qw = (q * weight[:, None, :]).reshape(len(coded), -1)
         t = np.asarray(features[_FEAT], np.float32)
         if t.shape[1] != qw.shape[1]:
             raise InputError(f"features: template features of length {t.shape[1]} do not match the encoder's "
                              f"{qw.shape[1]}; the bank was built with another encoder setting")
         m = features[_MASK]
-        return (qw @ t.T / np.maximum(m.sum(1), 1e-6)[None]).astype(np.float32)
+        scores = (qw @ t.T / np.maximum(m.sum(1), 1e-6)[None]).astype(np.float32)
+        if len(coded) == len(angles):
+            return scores
+        # Every angle takes the row of the nearest encoded angle (circular distance).
+        gap = np.abs(np.angle(np.exp(1j * (angles[:, None] - coded[None, :]))))
+        return scores[np.argmin(gap, axis=1)]
 
 
 class CombinedSelector:
