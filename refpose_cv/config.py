@@ -104,8 +104,9 @@ class EstimatorConfig:
     """``contour_weight`` when the mask is the estimate of ``box_mask`` (less trusted than a given mask;
     2.0 measured worse on ycbv-mini, 0.308 vs 0.396, and about the same on the synthetic set)."""
     # -- appearance-aware selection from a frozen ImageNet encoder (issue 9, item 3; selector "encoder"/"combined")
-    encoder_output: Literal["feat8", "feat16"] = "feat16"
-    """Encoder feature map compared by the encoder selector: stride 16 (96 channels) or stride 8 (32 channels)."""
+    encoder_output: Literal["feat8", "feat16", "both"] = "feat16"
+    """Encoder feature map compared by the encoder selector: stride 16 (96 channels), stride 8 (32 channels) or
+    the mean of both similarities (the graph computes both in one run)."""
     encoder_input_size: int = 128
     """Side, in pixels, crops are resized to before encoding (a multiple of 16)."""
     encoder_outside_weight: float = 0.5
@@ -151,8 +152,8 @@ class EstimatorConfig:
             raise InputError(f"template_distance: expected more than 0.5 diameters, got {self.template_distance!r}")
         if self.selector not in SELECTOR_NAMES:
             raise InputError(f"selector: expected one of {', '.join(map(repr, SELECTOR_NAMES))}, got {self.selector!r}")
-        if self.encoder_output not in ("feat8", "feat16"):
-            raise InputError(f"encoder_output: expected 'feat8' or 'feat16', got {self.encoder_output!r}")
+        if self.encoder_output not in ("feat8", "feat16", "both"):
+            raise InputError(f"encoder_output: expected 'feat8', 'feat16' or 'both', got {self.encoder_output!r}")
         if self.encoder_input_size % 16:
             raise InputError(f"encoder_input_size: expected a multiple of 16 pixels, got {self.encoder_input_size!r}")
         if not 0.0 <= self.encoder_outside_weight <= 1.0:

@@ -130,19 +130,38 @@ class AppearanceEncoder:
         -------
         (B, C, h, w) float32, C = ``channels``, h = w = ``feature_size``; B may be 0.
         """
+        return self.encode_maps(crops_bgr, (self.output,))[self.output]
+
+    def encode_maps(self, crops_bgr: np.ndarray, names=("feat8", "feat16")) -> dict:
+        """Several feature maps of the same crops from one run of the graph (it computes both anyway).
+
+        Parameters
+        ----------
+        crops_bgr : (B, S, S, 3) uint8 BGR, as :meth:`encode`.
+        names : outputs wanted, among "feat8" and "feat16".
+
+        Returns
+        -------
+        dict name -> (B, C, input_size // stride, input_size // stride) float32.
+        """
         if self._session is None:
             raise ClosedError("AppearanceEncoder: used after close()")
+        names = tuple(names)
+        if not names or any(n not in _OUTPUTS for n in names):
+            raise InputError(f"names: expected outputs among 'feat8', 'feat16', got {names!r}")
         x = np.asarray(crops_bgr)
         if x.ndim != 4 or x.shape[-1] != 3 or x.shape[1] != x.shape[2] or x.shape[1] < 16:
             raise ImageError(f"crops_bgr: expected (B, S, S, 3) uint8 BGR with S >= 16, got shape {x.shape}")
         if x.dtype != np.uint8:
             raise ImageError(f"crops_bgr: expected dtype uint8, got {x.dtype}")
         s = self.input_size
-        out = np.empty((len(x), self.channels, s // self.stride, s // self.stride), np.float32)
+        out = {n: np.empty((len(x), _OUTPUTS[n][0], s // _OUTPUTS[n][1], s // _OUTPUTS[n][1]), np.float32)
+               for n in names}
         for i in range(0, len(x), self.batch):
             chunk = x[i:i + self.batch]
             if chunk.shape[1] != s:
                 chunk = np.stack([cv2.resize(c, (s, s), interpolation=cv2.INTER_AREA) for c in chunk])
             images = np.ascontiguousarray(chunk.transpose(0, 3, 1, 2), dtype=np.float32)
-            out[i:i + len(chunk)] = self._session.run([self.output], {"images": images})[0]
+            for n, f in zip(names, self._session.run(list(names), {"images": images})):
+                out[n][i:i + len(chunk)] = f
         return out

@@ -164,3 +164,24 @@ def test_shipped_onnx_matches_torch():
 
     images = np.random.default_rng(1).uniform(0, 255, (4, 3, 160, 160)).astype(np.float32)
     assert max_abs_difference(load_trunk(), default_encoder_path(), images) < 1e-4
+
+
+def test_both_maps_average_the_two_similarities():
+    rng = np.random.default_rng(3)
+    rgbs = rng.integers(0, 256, (4, 128, 128, 3), dtype=np.uint8)
+    masks = np.zeros((4, 128, 128), bool)
+    masks[:, 20:110, 30:100] = True
+    q, angles = QueryCrop(rgbs[1], masks[1]), inplane_angles(6)
+    with EncoderSelector(output="both") as both, EncoderSelector(output="feat8") as e8, \
+            EncoderSelector(output="feat16") as e16:
+        feats = both.template_features(rgbs, masks)
+        assert feats["enc_feat_feat8"].shape == (4, 32 * 16 * 16) and feats["enc_mask_feat16"].shape == (4, 64)
+        s = both.score(q, feats, angles)
+        np.testing.assert_allclose(s, 0.5 * (e8.score(q, feats, angles) + e16.score(q, feats, angles)), atol=1e-5)
+        assert np.argmax(s[0]) == 1  # the template the query is, unrotated
+        with EncoderSelector(output="both", angle_stride=2) as strided:
+            st = strided.score(q, feats, angles)
+        np.testing.assert_allclose(st[::2], s[::2], atol=1e-5)
+        np.testing.assert_array_equal(st[1], st[0])
+    with pytest.raises(InputError, match="output"):
+        EncoderSelector(output="feat4")

@@ -29,8 +29,8 @@ from .classical import ClassicalSelector
 
 __all__ = ["EncoderSelector", "CombinedSelector", "standardize"]
 
-_FEAT = "enc_feat"  # (N, C*h*w) float16: unit feature vectors times the template's silhouette fraction
-_MASK = "enc_mask"  # (N, h*w) float32: the template's silhouette fraction per feature cell
+_FEAT = "enc_feat"  # + "_<map>": (N, C*h*w) float16, unit feature vectors times the template's silhouette fraction
+_MASK = "enc_mask"  # + "_<map>": (N, h*w) float32, the template's silhouette fraction per feature cell
 
 
 def _unit(features: np.ndarray) -> np.ndarray:
@@ -56,29 +56,35 @@ class EncoderSelector:
     Parameters
     ----------
     encoder : an open :class:`~refpose_cv.encoder.AppearanceEncoder` (owned by this selector and closed with
-        it), or None to open the shipped one with ``output`` and ``input_size``.
-    output, input_size : passed to the encoder when it is opened here.
+        it), or None to open the shipped one with ``input_size``.
+    output : the feature map compared: "feat16" (stride 16), "feat8" (stride 8) or "both" (the mean of the two
+        similarities; one run of the graph gives both). None: the given encoder's output ("feat16" otherwise).
+    input_size : passed to the encoder when it is opened here.
     outside_weight : weight, in [0, 1], of query feature cells outside the query's mask (when it has one);
         1 ignores the mask.
+    black_background : with a query mask, set the query's pixels outside the (slightly dilated) mask to black
+        before encoding, as the templates are rendered, so clutter does not reach the features at all.
     angle_stride : encode the query at every ``angle_stride``-th of the A angles only; each other angle takes the
         score of the nearest encoded one (cost / ``angle_stride``; the combined score's classical part still
         resolves every angle).
-    black_background : with a query mask, set the query's pixels outside the (slightly dilated) mask to black
-        before encoding, as the templates are rendered, so clutter does not reach the features at all.
     """
 
     name = "encoder"
 
     def __init__(self, encoder: Optional[AppearanceEncoder] = None, *,
-                 output: Literal["feat8", "feat16"] = "feat16", input_size: int = 128, outside_weight: float = 0.5,
-                 black_background: bool = False, angle_stride: int = 1):
+                 output: Optional[Literal["feat8", "feat16", "both"]] = None, input_size: int = 128,
+                 outside_weight: float = 0.5, black_background: bool = False, angle_stride: int = 1):
+        if output not in (None, "feat8", "feat16", "both"):
+            raise InputError(f"output: expected 'feat8', 'feat16' or 'both', got {output!r}")
         if not 0.0 <= float(outside_weight) <= 1.0:
             raise InputError(f"outside_weight: expected a weight in [0, 1], got {outside_weight!r}")
-        self.encoder = encoder if encoder is not None else AppearanceEncoder(output=output, input_size=input_size)
-        self.outside_weight = float(outside_weight)
-        self.black_background = bool(black_background)
         if isinstance(angle_stride, bool) or not isinstance(angle_stride, (int, np.integer)) or angle_stride < 1:
             raise InputError(f"angle_stride: expected an integer >= 1, got {angle_stride!r}")
+        single = output if output in ("feat8", "feat16") else "feat16"
+        self.encoder = encoder if encoder is not None else AppearanceEncoder(output=single, input_size=input_size)
+        self.maps = ("feat8", "feat16") if output == "both" else ((output or self.encoder.output),)
+        self.outside_weight = float(outside_weight)
+        self.black_background = bool(black_background)
         self.angle_stride = int(angle_stride)
 
     def __enter__(self):
@@ -92,21 +98,26 @@ class EncoderSelector:
         self.encoder.close()
 
     def cache_params(self) -> dict:
-        """What the cached template features depend on: the encoder file's hash, its output and input size."""
-        return {**self.encoder.cache_params(), "version": 1}
+        """What the cached template features depend on: the encoder file's hash, its input size, the maps kept."""
+        return {**self.encoder.cache_params(), "maps": list(self.maps), "version": 2}
 
     def template_features(self, rgbs: np.ndarray, masks: np.ndarray) -> dict:
-        """Unit feature maps of N templates kept inside their silhouettes, flattened: see the module's keys."""
+        """Per map: unit feature vectors times the silhouette fraction ``enc_feat_<map>`` (N, C*h*w) float16,
+        and the silhouette fraction per cell ``enc_mask_<map>`` (N, h*w) float32."""
         rgbs, masks = np.asarray(rgbs), np.asarray(masks)
         if rgbs.ndim != 4 or masks.shape != rgbs.shape[:3]:
             raise InputError(f"rgbs, masks: expected (N, S, S, 3) and (N, S, S), got {rgbs.shape} and {masks.shape}")
-        f = _unit(self.encoder.encode(rgbs))
-        m = _cells(masks, f.shape[-1])
-        kept = f.reshape(len(f), f.shape[1], -1) * m[:, None, :]
-        return {_FEAT: kept.reshape(len(f), -1).astype(np.float16), _MASK: m}
+        out = {}
+        for name, f in self.encoder.encode_maps(rgbs, self.maps).items():
+            f = _unit(f)
+            m = _cells(masks, f.shape[-1])
+            kept = f.reshape(len(f), f.shape[1], -1) * m[:, None, :]
+            out[f"{_FEAT}_{name}"] = kept.reshape(len(f), -1).astype(np.float16)
+            out[f"{_MASK}_{name}"] = m
+        return out
 
-    def query_features(self, query: QueryCrop, angles: np.ndarray) -> tuple:
-        """Unit features (A, C*h*w) float32 of the query rotated by each angle, and their cell weights (A, h*w)."""
+    def query_features(self, query: QueryCrop, angles: np.ndarray) -> dict:
+        """Per map: unit features (A, C, h*w) float32 of the query rotated by each angle, and cell weights (A, h*w)."""
         rgb = query.rgb
         if query.mask is not None and self.black_background:
             # A margin of ~2 % of the crop keeps the silhouette's edge (the templates' edges are rendered).
@@ -114,30 +125,35 @@ class EncoderSelector:
             near = cv2.dilate(query.mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2))
             rgb = np.where(near[..., None] > 0, rgb, 0).astype(np.uint8)
         crops = np.stack([rotate_about_center(rgb, float(a)) for a in angles])
-        f = _unit(self.encoder.encode(crops))
-        A, C, h, w = f.shape
-        if query.mask is None or self.outside_weight >= 1.0:
-            weight = np.ones((A, h * w), np.float32)
-        else:
-            masks = np.stack([rotate_about_center(query.mask, float(a), interpolation=cv2.INTER_NEAREST)
-                              for a in angles])
-            weight = self.outside_weight + (1.0 - self.outside_weight) * _cells(masks, h)
-        return f.reshape(A, C, h * w), weight
+        masks = None if query.mask is None or self.outside_weight >= 1.0 else np.stack(
+            [rotate_about_center(query.mask, float(a), interpolation=cv2.INTER_NEAREST) for a in angles])
+        out = {}
+        for name, f in self.encoder.encode_maps(crops, self.maps).items():
+            A, C, h, w = f.shape
+            weight = np.ones((A, h * w), np.float32) if masks is None else \
+                self.outside_weight + (1.0 - self.outside_weight) * _cells(masks, h)
+            out[name] = (_unit(f).reshape(A, C, h * w), weight)
+        return out
 
     def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
-        """Scores (A, N) float32: weighted mean cosine similarity over each template's silhouette cells."""
-        if _FEAT not in features:
-            raise InputError(f"features: no '{_FEAT}' entry; the template bank was built by another selector")
+        """Scores (A, N) float32: weighted mean cosine similarity over each template's silhouette cells
+        (averaged over the maps)."""
+        for name in self.maps:
+            if f"{_FEAT}_{name}" not in features:
+                raise InputError(f"features: no '{_FEAT}_{name}' entry; the template bank was built by another "
+                                 "selector or encoder setting")
         angles = np.asarray(angles, np.float64)
         coded = angles[::self.angle_stride]
-        q, weight = self.query_features(query, coded)
-        qw = (q * weight[:, None, :]).reshape(len(coded), -1)
-        t = np.asarray(features[_FEAT], np.float32)
-        if t.shape[1] != qw.shape[1]:
-            raise InputError(f"features: template features of length {t.shape[1]} do not match the encoder's "
-                             f"{qw.shape[1]}; the bank was built with another encoder setting")
-        m = features[_MASK]
-        scores = (qw @ t.T / np.maximum(m.sum(1), 1e-6)[None]).astype(np.float32)
+        scores = 0.0
+        for name, (q, weight) in self.query_features(query, coded).items():
+            qw = (q * weight[:, None, :]).reshape(len(coded), -1)
+            t = np.asarray(features[f"{_FEAT}_{name}"], np.float32)
+            if t.shape[1] != qw.shape[1]:
+                raise InputError(f"features: template features of length {t.shape[1]} do not match the encoder's "
+                                 f"{qw.shape[1]}; the bank was built with another encoder setting")
+            m = features[f"{_MASK}_{name}"]
+            scores = scores + qw @ t.T / np.maximum(m.sum(1), 1e-6)[None]
+        scores = (scores / len(self.maps)).astype(np.float32)
         if len(coded) == len(angles):
             return scores
         # Every angle takes the row of the nearest encoded angle (circular distance).
