@@ -26,6 +26,12 @@ def _check_range(ctx, param, value):
                    "--procedural: 60 250; --meshes are not rescaled unless given).")
 @click.option("--procedural", type=click.IntRange(min=0), default=0, show_default=True,
               help="Number of procedural objects (boxes, cylinders, tori, blobs, ...).")
+@click.option("--procedural-shapes", default=None, metavar="SHAPE[,SHAPE...]",
+              help="Shapes the --procedural objects cycle through, comma-separated (box, cylinder, cone, torus, "
+                   "capsule, lathe, blob, extrusion; default: all).")
+@click.option("--procedural-appearance", type=click.Choice(["random", "texture", "uniform", "field"]),
+              default="random", show_default=True,
+              help="Appearance of the --procedural objects: a texture, one colour, a colour field, or random.")
 @click.option("--pybullet", type=click.IntRange(min=0), default=0, show_default=True,
               help="Number of pybullet_data meshes (needs the optional pybullet package).")
 @click.option("--pybullet-subset", type=click.Choice(["all", "objects", "random_urdfs"]), default="all",
@@ -48,8 +54,8 @@ def _check_range(ctx, param, value):
                    "(every object in every frame; one K of the mean focal length; --scenes, --objects-per-image, "
                    "--distractors, --fixed-camera and --split do not apply).")
 @fail_on_input_error
-def synth(out_dir, meshes, mesh_units, diameter_range, procedural, pybullet, pybullet_subset, images, scenes,
-          objects_per_image, distractors, width, height, focal_range, fixed_camera, split, seed, overwrite, sequence):
+def synth(out_dir, meshes, mesh_units, diameter_range, procedural, procedural_shapes, procedural_appearance, pybullet,
+          pybullet_subset, images, scenes, objects_per_image, distractors, width, height, focal_range, fixed_camera, split, seed, overwrite, sequence):
     """Generate a synthetic BOP dataset in OUT_DIR: camera.json, models/, SPLIT/SCENE/{rgb,depth,mask,mask_visib}."""
     import numpy as np
     from tqdm import tqdm
@@ -84,7 +90,12 @@ def synth(out_dir, meshes, mesh_units, diameter_range, procedural, pybullet, pyb
         except RefPoseError as exc:
             raise click.BadParameter(str(exc), param_hint="'--pybullet'") from exc
     if procedural:
-        objects += procedural_objects(procedural, proc_rng, diameter_range=diameter_range or SYNTH_DIAMETER_RANGE_MM)
+        shapes = {} if procedural_shapes is None else {"shapes": [s.strip() for s in procedural_shapes.split(",")]}
+        try:
+            objects += procedural_objects(procedural, proc_rng, diameter_range=diameter_range or SYNTH_DIAMETER_RANGE_MM,
+                                          appearance=procedural_appearance, **shapes)
+        except RefPoseError as exc:
+            raise click.BadParameter(str(exc), param_hint="'--procedural-shapes'") from exc
 
     if sequence:
         from refpose_cv.synth.sequence import SequenceConfig, generate_sequence

@@ -17,7 +17,7 @@ _LOWER_BOUNDS = {
     "n_templates": 1, "k": 1, "n_inplane": 1, "hypotheses": 1, "crop_size": 16, "max_pnp_points": 6,
     "refine_iterations": 0, "hypothesis_iterations": 0, "crop_enlarge": 1.0, "refine_enlarge": 1.0,
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
-    "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1,
+    "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1, "flip_hypotheses": 1,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -95,6 +95,18 @@ class EstimatorConfig:
     (0: agreement alone)."""
     selector_mask_edges: bool = False
     """Classical selector: with a (given or estimated) mask, ignore the query's edges outside it."""
+    # -- flip-aware final score (issue 9, item 3: refpose_cv.flips) --
+    flip_measure: Literal["none", "chroma", "lncc", "census", "mi", "gradient"] = "none"
+    """After the hypotheses' first iterations: the ``flip_hypotheses`` best and their 180-degree flips about the
+    object's principal axes that keep their outline (IoU >= ``flip_min_iou``) are rated agreement + appearance
+    by this measure (:data:`refpose_cv.flips.MEASURES`, :func:`refpose_cv.flips.choose_flip`); the best replaces
+    the winner when rated more than ``flip_margin`` above it. "none": no flip check."""
+    flip_margin: float = 0.05
+    """How much a candidate's rating must beat the winner's to replace it."""
+    flip_min_iou: float = 0.85
+    """Silhouette IoU with the winner's render a flip needs to be compared (it keeps the outline)."""
+    flip_hypotheses: int = 2
+    """How many of the best hypotheses are compared with their flips."""
     box_mask_contour_weight: float = 0.5
     """``contour_weight`` when the mask is the estimate of ``box_mask`` (less trusted than a given mask;
     2.0 measured worse on ycbv-mini, 0.308 vs 0.396, and about the same on the synthetic set)."""
@@ -140,6 +152,11 @@ class EstimatorConfig:
         for name in ("flow_preset", "hypothesis_flow_preset"):
             if getattr(self, name) not in ("ultrafast", "fast", "medium"):
                 raise InputError(f"{name}: expected ultrafast|fast|medium, got {getattr(self, name)!r}")
+        if self.flip_measure != "none":
+            self.flip_params()  # FlipParams checks the measure, margin and IoU
+        elif not (0.0 <= self.flip_min_iou <= 1.0 and self.flip_margin >= 0):
+            raise InputError(f"flip_min_iou, flip_margin: expected [0, 1] and >= 0, got {self.flip_min_iou!r}, "
+                             f"{self.flip_margin!r}")
         if self.reference_background not in ("auto", "query", "mean", "black"):
             raise InputError(f"reference_background: expected auto|query|mean|black, got {self.reference_background!r}")
 
@@ -162,6 +179,13 @@ class EstimatorConfig:
                             hypotheses=self.hypotheses, k=self.k, separation_deg=self.hypothesis_separation_deg,
                             neighbour_deg=self.neighbour_deg, reproj_px=self.pnp_reproj_px,
                             max_points=self.max_pnp_points)
+
+    def flip_params(self) -> "FlipParams":
+        """The parameters of the flip check (:func:`refpose_cv.flips.choose_flip`); ``flip_measure`` not "none"."""
+        from .flips import FlipParams
+
+        return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
+                          hypotheses=self.flip_hypotheses)
 
     def refine_params(self, *, with_mask: bool) -> "RefineParams":
         """The parameters of refinement, for a query with a known mask (``with_mask``) or a box only."""

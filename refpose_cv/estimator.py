@@ -212,10 +212,24 @@ class PoseEstimator(CatalogEstimator):
         if trace is not None:
             trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
         best = states[best_i]
+        if c.flip_measure != "none" and several:
+            best_i, best = self._flip_check(query, mesh, states, scores, trace)
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._refine(query, best, mesh, self._flow, params, rest, rng)
         return best_i, best
+
+    def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict]) -> tuple:
+        """(index, RefineState) of the hypothesis, or silhouette-keeping flip of one, whose appearance explains
+        the query best (:func:`refpose_cv.flips.choose_flip`); a flip goes on from its hypothesis' iterations."""
+        from .flips import choose_flip
+
+        pose, h, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer,
+                                    [s.cam_from_obj for s in states], scores, self.config.flip_params())
+        if trace is not None:
+            trace["flip"] = (h, flip)
+        state = states[h]
+        return h, state if flip == 0 else RefineState(pose, state.iterations, False, state.agreement)
 
     def _refine(self, query: ImageQuery, state: RefineState, mesh: Mesh, flow, params, iterations: int, rng):
         """The configured refiner (``config.refiner``) from ``state``: a RefineState."""

@@ -383,16 +383,21 @@ def procedural_object(
                        source=f"procedural:{shape}")
 
 
-def procedural_objects(n: int, rng, **kwargs) -> list:
-    """``n`` procedural objects cycling through :data:`SHAPES` from a random start (variety even for small n).
+def procedural_objects(n: int, rng, *, shapes: Sequence[str] = SHAPES, **kwargs) -> list:
+    """``n`` procedural objects cycling through ``shapes`` (default :data:`SHAPES`) from a random start
+    (variety even for small n).
 
     Keyword arguments are those of :func:`procedural_object` (except ``shape``).
     """
     rng = np.random.default_rng(rng)
     if n < 0:
         raise InputError(f"n: expected a non-negative number of objects, got {n}")
-    order = rng.permutation(len(SHAPES))
-    return [procedural_object(rng, shape=SHAPES[order[i % len(SHAPES)]], **kwargs) for i in range(n)]
+    shapes = tuple(shapes)
+    bad = [s for s in shapes if s not in SHAPES]
+    if not shapes or bad:
+        raise InputError(f"shapes: expected a non-empty selection of {SHAPES}, got {shapes!r}")
+    order = rng.permutation(len(shapes))
+    return [procedural_object(rng, shape=shapes[order[i % len(shapes)]], **kwargs) for i in range(n)]
 
 
 def _shape_function(shape: str):

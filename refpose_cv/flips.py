@@ -1,0 +1,364 @@
+"""Telling a pose from its flip: silhouette-keeping flips of an object and appearance measures that survive lighting.
+
+A box turned 180 degrees about one of its axes, or a can turned end over end, casts the same outline: edge and
+silhouette scores (:mod:`refpose_cv.scoring`) rate a pose and its flip alike, and on such objects most final
+errors are flips (150-180 degrees). The printing inside the outline differs. This module
+
+* lists an object's candidate flips: rotations by 180 degrees about its principal (and object-frame) axes
+  through its bounding-box centre (:func:`flip_transforms`), which are symmetries of a box's or a cylinder's
+  shape;
+* renders a pose and its flips on one crop of the query, keeps the flips whose silhouette matches the pose's
+  (:func:`flip_candidates`), and
+* rates each render against the query with an appearance measure (:data:`MEASURES`) chosen to survive the
+  render/photo gap: log-chromaticity correlation (per-channel gains and Lambertian shading cancel in colour
+  ratios), multi-scale local NCC of gray, census-transform agreement, mutual information, or the gradient
+  correlation of :mod:`refpose_cv.appearance`.
+
+Frames: ``cam_from_obj`` (4, 4) float64, mm; ``obj_from_flipped`` (4, 4) maps the flipped object's points into
+the object frame, so the flipped pose is ``cam_from_obj @ obj_from_flipped``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Optional, Sequence
+
+import cv2
+import numpy as np
+
+from .appearance import gradient_ncc
+from .crop import crop_image, make_crop
+from .errors import InputError, InputTypeError
+from .mesh import Mesh
+from .photometric import to_gray
+from .render import Renderer
+from .templates import TEMPLATE_LIGHT
+
+__all__ = ["MEASURES", "FlipParams", "flip_transforms", "flip_candidates", "appearance_measure",
+           "rate_poses", "choose_flip"]
+
+#: Appearance measures :func:`appearance_measure` knows.
+MEASURES = ("chroma", "lncc", "census", "mi", "gradient")
+
+Measure = Literal["chroma", "lncc", "census", "mi", "gradient"]
+
+
+@dataclass(frozen=True)
+class FlipParams:
+    """How a refined pose is compared with its flips.
+
+    measure : the appearance measure (:data:`MEASURES`).
+    size : side of the crop the pose and its flips are rendered and compared on, pixels.
+    min_iou : a flip is a candidate only if its silhouette's IoU with the pose's is at least this (it keeps
+        the outline, so edges and silhouette cannot tell them apart).
+    margin : a candidate replaces the best hypothesis only if rated more than this above it.
+    min_pixels : fewer compared pixels than this: no decision (the pose is kept).
+    hypotheses : how many of the best hypotheses (by agreement) are compared with their flips.
+    weight : weight of appearance against the outline agreement in a candidate's rating.
+    """
+
+    measure: Measure = "chroma"
+    size: int = 128
+    min_iou: float = 0.85
+    margin: float = 0.05
+    min_pixels: int = 200
+    hypotheses: int = 2
+    weight: float = 1.0
+
+    def __post_init__(self):
+        if self.measure not in MEASURES:
+            raise InputError(f"measure: expected one of {MEASURES}, got {self.measure!r}")
+        if not (isinstance(self.size, (int, np.integer)) and 16 <= self.size <= 1024):
+            raise InputError(f"size: expected an int in [16, 1024] pixels, got {self.size!r}")
+        if not 0.0 <= self.min_iou <= 1.0:
+            raise InputError(f"min_iou: expected a value in [0, 1], got {self.min_iou!r}")
+        if not np.isfinite(self.margin) or self.margin < 0:
+            raise InputError(f"margin: expected a finite value >= 0, got {self.margin!r}")
+        if not (isinstance(self.hypotheses, (int, np.integer)) and self.hypotheses >= 1):
+            raise InputError(f"hypotheses: expected an int >= 1, got {self.hypotheses!r}")
+        if not np.isfinite(self.weight) or self.weight < 0:
+            raise InputError(f"weight: expected a finite value >= 0, got {self.weight!r}")
+
+
+def _principal_axes(mesh: Mesh) -> np.ndarray:
+    """(3, 3) rows: the principal axes of the mesh surface (area-weighted triangle centroids), object frame."""
+    v, f = mesh.vertices.astype(np.float64), mesh.faces
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    cen = (a + b + c) / 3.0
+    w = area / max(area.sum(), 1e-12)
+    mu = w @ cen
+    d = cen - mu
+    cov = (d * w[:, None]).T @ d
+    _, vecs = np.linalg.eigh(cov)
+    return vecs.T
+
+
+def _flip_axes(mesh: Mesh) -> np.ndarray:
+    """(n, 3) unit axes, 3 <= n <= 6: the principal axes, then those object-frame axes not already among them.
+
+    The object frame's axes are kept as well because two nearly equal principal moments (a box with a square
+    section, a can) leave the principal axes in that plane arbitrary, while meshes are usually modelled
+    aligned with their symmetry axes.
+    """
+    axes = list(_principal_axes(mesh))
+    for e in np.eye(3):
+        if max(abs(float(a @ e)) for a in axes) < np.cos(np.radians(10.0)):
+            axes.append(e)
+    return np.stack(axes)
+
+
+def flip_transforms(mesh: Mesh) -> np.ndarray:
+    """The 180-degree rotations about the mesh's principal axes (and object-frame axes not among them) through
+    its bounding-box centre.
+
+    Returns
+    -------
+    (n, 4, 4) float64, 3 <= n <= 6: ``obj_from_flipped`` for each axis (a point x goes to R (x - c) + c, c the
+    box centre, mm).
+    """
+    if not isinstance(mesh, Mesh):
+        raise InputTypeError(f"mesh: expected a refpose_cv Mesh, got {type(mesh).__name__}")
+    c = 0.5 * (np.asarray(mesh.bbox_min, np.float64) + np.asarray(mesh.bbox_max, np.float64))
+    axes = _flip_axes(mesh)
+    out = np.tile(np.eye(4), (len(axes), 1, 1))
+    for i, axis in enumerate(axes):
+        R = 2.0 * np.outer(axis, axis) - np.eye(3)  # rotation by pi about a unit axis
+        out[i, :3, :3] = R
+        out[i, :3, 3] = c - R @ c
+    return out
+
+
+# -- appearance measures ------------------------------------------------------------------------------------
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> float:
+    """Zero-mean normalised correlation of two equally shaped float arrays (0 when either is flat)."""
+    a = a - a.mean(axis=0)
+    b = b - b.mean(axis=0)
+    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
+    return float((a * b).sum() / den) if den > 1e-9 else 0.0
+
+
+def _log_chroma(bgr: np.ndarray, sigma: float) -> tuple:
+    """(log(R/G), log(B/G)) (H, W, 2) float32 of a blurred uint8 BGR image, and its brightness (H, W) in [0, 1]."""
+    x = cv2.GaussianBlur(bgr.astype(np.float32), (0, 0), sigma) + 4.0
+    lc = np.stack([np.log(x[..., 2] / x[..., 1]), np.log(x[..., 0] / x[..., 1])], axis=-1)
+    return lc, x.mean(axis=-1) / 255.0
+
+
+#: Spread of log-chromaticity (natural-log units) below which a colour layout counts as flat: a one-colour
+#: object's chroma is noise, and dividing by its own spread would turn that noise into a correlation.
+CHROMA_FLOOR = 0.05
+
+
+def _floored_correlation(a: np.ndarray, b: np.ndarray, floor: float) -> float:
+    """Correlation of (n, c) samples whose spreads are floored at ``floor`` (flat inputs give about 0)."""
+    a = a - a.mean(axis=0)
+    b = b - b.mean(axis=0)
+    n = len(a)
+    sa = max(float(np.sqrt((a * a).sum() / n)), floor)
+    sb = max(float(np.sqrt((b * b).sum() / n)), floor)
+    return float((a * b).sum() / n / (sa * sb))
+
+
+def _chroma(q_bgr, r_bgr, region) -> float:
+    # Colour ratios cancel per-channel gains (white balance) and shading, which multiplies all channels alike.
+    scores = []
+    for sigma in (2.0, 5.0):  # the coarser scale tolerates the misalignment of a pose a few degrees off
+        lq, bq = _log_chroma(q_bgr, sigma)
+        lr, br = _log_chroma(r_bgr, sigma)
+        # Dark or blown-out pixels have no reliable colour.
+        ok = region & (bq > 0.06) & (bq < 0.97) & (br > 0.06) & (br < 0.97)
+        if ok.sum() < 50:
+            return 0.0
+        scores.append(_floored_correlation(lq[ok], lr[ok], CHROMA_FLOOR))
+    return float(np.mean(scores))
+
+
+def _local_ncc_map(a: np.ndarray, b: np.ndarray, sigma: float) -> tuple:
+    """Windowed NCC (H, W) of two float32 images (Gaussian window ``sigma``) and its weight sqrt(var_a var_b)."""
+    ma, mb = cv2.GaussianBlur(a, (0, 0), sigma), cv2.GaussianBlur(b, (0, 0), sigma)
+    va = np.maximum(cv2.GaussianBlur(a * a, (0, 0), sigma) - ma * ma, 0.0)
+    vb = np.maximum(cv2.GaussianBlur(b * b, (0, 0), sigma) - mb * mb, 0.0)
+    cov = cv2.GaussianBlur(a * b, (0, 0), sigma) - ma * mb
+    den = np.sqrt(va * vb)
+    return cov / (den + 1e-6), den
+
+
+def _lncc(q_gray, r_gray, region) -> float:
+    # Local windows absorb lighting that varies across the object; several scales tolerate misalignment.
+    scores = []
+    for level in range(3):
+        f = 0.5 ** level
+        a = cv2.resize(q_gray, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if level else q_gray
+        b = cv2.resize(r_gray, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if level else r_gray
+        m = cv2.resize(region.astype(np.uint8), (a.shape[1], a.shape[0]), interpolation=cv2.INTER_NEAREST) > 0
+        if m.sum() < 20:
+            break
+        ncc, w = _local_ncc_map(a, b, 3.0)
+        w = w[m]
+        scores.append(float((ncc[m] * w).sum() / max(w.sum(), 1e-9)))
+    return float(np.mean(scores)) if scores else 0.0
+
+
+def _census(gray: np.ndarray) -> np.ndarray:
+    """(H, W, 24) bool: is each neighbour of the 5x5 window brighter than the centre (blurred image)."""
+    g = cv2.GaussianBlur(gray, (0, 0), 1.0)
+    p = np.pad(g, 2, mode="edge")
+    H, W = g.shape
+    bits = [p[2 + dy:2 + dy + H, 2 + dx:2 + dx + W] > g for dy in range(-2, 3) for dx in range(-2, 3) if dy or dx]
+    return np.stack(bits, axis=-1)
+
+
+def _census_score(q_gray, r_gray, region) -> float:
+    # Only the order of intensities counts: any monotonic change of brightness or contrast leaves it unchanged.
+    agree = (_census(q_gray) == _census(r_gray)).mean(axis=-1)
+    return float(2.0 * agree[region].mean() - 1.0)
+
+
+def _mutual_information(q_gray, r_gray, region, bins: int = 16) -> float:
+    a = np.clip((q_gray[region] * bins).astype(np.int64), 0, bins - 1)
+    b = np.clip((r_gray[region] * bins).astype(np.int64), 0, bins - 1)
+    joint = np.bincount(a * bins + b, minlength=bins * bins).reshape(bins, bins).astype(np.float64)
+    joint /= joint.sum()
+    pa, pb = joint.sum(1, keepdims=True), joint.sum(0, keepdims=True)
+    nz = joint > 0
+    mi = float((joint[nz] * np.log(joint[nz] / (pa @ pb)[nz])).sum())
+    h = -float((pb[pb > 0] * np.log(pb[pb > 0])).sum())
+    return mi / h if h > 1e-9 else 0.0  # normalised by the render's entropy
+
+
+def appearance_measure(query_bgr: np.ndarray, render_bgr: np.ndarray, region: np.ndarray,
+                       measure: Measure = "chroma", *, min_pixels: int = 50) -> float:
+    """How well a render's appearance matches the query inside ``region``; higher is better (about [-1, 1]).
+
+    Parameters
+    ----------
+    query_bgr, render_bgr : (S, S, 3) uint8 BGR on the same pixel grid.
+    region : (S, S) bool, the pixels compared (the render's inner silhouette, with a query mask).
+    measure : one of :data:`MEASURES`.
+    min_pixels : with fewer pixels in ``region`` the measure is 0 (nothing to compare).
+    """
+    if measure not in MEASURES:
+        raise InputError(f"measure: expected one of {MEASURES}, got {measure!r}")
+    for name, img in (("query_bgr", query_bgr), ("render_bgr", render_bgr)):
+        if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise InputError(f"{name}: expected an (S, S, 3) uint8 BGR image, got "
+                             f"{getattr(img, 'dtype', type(img).__name__)} {getattr(img, 'shape', '')}")
+    region = np.asarray(region)
+    if query_bgr.shape != render_bgr.shape or region.shape != query_bgr.shape[:2] or region.dtype != bool:
+        raise InputError(f"region: expected a bool mask of shape {query_bgr.shape[:2]} with images of equal shape, "
+                         f"got {region.dtype} {region.shape} and images {query_bgr.shape}, {render_bgr.shape}")
+    if int(region.sum()) < min_pixels:
+        return 0.0
+    if measure == "chroma":
+        return _chroma(query_bgr, render_bgr, region)
+    q, r = to_gray(query_bgr), to_gray(render_bgr)
+    if measure == "lncc":
+        return _lncc(q, r, region)
+    if measure == "census":
+        return _census_score(q, r, region)
+    if measure == "mi":
+        return _mutual_information(q, r, region)
+    return gradient_ncc(q, r, region, min_pixels=min_pixels)
+
+
+# -- poses and their flips on one crop ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Rendered:
+    """Renders of several poses on one crop: query (S, S, 3) uint8, renders [RenderOutput], query mask or None."""
+
+    query: np.ndarray
+    renders: list
+    mask: Optional[np.ndarray]
+
+
+def _render_on_crop(image_bgr, K, mask, mesh, renderer, poses, bbox_xywh, size) -> _Rendered:
+    crop = make_crop(bbox_xywh, K, size=size, enlarge=1.1)
+    renders = renderer.render_many(mesh, list(poses), crop.K, (size, size), light=TEMPLATE_LIGHT)
+    q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST)
+    return _Rendered(crop_image(image_bgr, crop), renders, q_mask)
+
+
+def _region(render_mask: np.ndarray, q_mask: Optional[np.ndarray]) -> np.ndarray:
+    region = cv2.erode(render_mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    return region if q_mask is None else region & q_mask
+
+
+def rate_poses(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], mesh: Mesh, renderer: Renderer,
+               poses: Sequence[np.ndarray], bbox_xywh, params: FlipParams = FlipParams()) -> tuple:
+    """Appearance of each pose against the query, all rendered on one crop around ``bbox_xywh``.
+
+    Parameters
+    ----------
+    image_bgr : (H, W, 3) uint8 query image; K : (3, 3) its camera; mask : (H, W) bool object mask or None.
+    poses : n (4, 4) ``cam_from_obj``, mm; ``bbox_xywh`` : the crop's region [x, y, w, h], pixels.
+
+    Returns
+    -------
+    (scores (n,) float64, iou (n,) float64 of each silhouette with the first pose's, pixels (n,) int compared)
+    """
+    r = _render_on_crop(image_bgr, K, mask, mesh, renderer, poses, bbox_xywh, params.size)
+    first = r.renders[0].mask
+    scores, ious, pixels = [], [], []
+    for out in r.renders:
+        region = _region(out.mask, r.mask)
+        scores.append(appearance_measure(r.query, out.rgb, region, params.measure, min_pixels=params.min_pixels))
+        ious.append((first & out.mask).sum() / max((first | out.mask).sum(), 1))
+        pixels.append(int(region.sum()))
+    return np.array(scores, np.float64), np.array(ious, np.float64), np.array(pixels)
+
+
+def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh) -> np.ndarray:
+    """(1 + n, 4, 4): the pose itself, then its n flips (``cam_from_obj @ obj_from_flipped``, :func:`flip_transforms`)."""
+    pose = np.asarray(cam_from_obj, np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise InputError(f"cam_from_obj: expected a finite (4, 4) pose, got shape {pose.shape}")
+    return np.concatenate([pose[None], pose[None] @ flip_transforms(mesh)])
+
+
+def choose_flip(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], mesh: Mesh, renderer: Renderer,
+                poses: Sequence[np.ndarray], agreements: Sequence[float], params: FlipParams = FlipParams()) -> tuple:
+    """Among refined hypotheses and their silhouette-keeping flips, the one whose appearance best explains the query.
+
+    Each of the ``params.hypotheses`` best hypotheses (by agreement) and its flips that keep its outline
+    (IoU >= ``params.min_iou``) are rated ``agreement of the hypothesis + params.weight * appearance``: a flip
+    inherits its hypothesis' outline agreement, and appearance tells them apart. The best hypothesis is replaced
+    only by a candidate rated more than ``params.margin`` above it.
+
+    Parameters
+    ----------
+    image_bgr : (H, W, 3) uint8; K : (3, 3); mask : (H, W) bool object mask or None.
+    poses : n >= 1 (4, 4) ``cam_from_obj`` hypotheses, mm; agreements : their n render-and-compare scores.
+
+    Returns
+    -------
+    (pose (4, 4) float64 mm, index of its hypothesis, flip: 0 for the hypothesis itself, i >= 1 its flip by
+    ``flip_transforms(mesh)[i - 1]``)
+    """
+    from .refine import projected_bbox
+
+    agreements = np.asarray(agreements, np.float64)
+    if len(poses) == 0 or agreements.shape != (len(poses),) or not np.all(np.isfinite(agreements)):
+        raise InputError(f"agreements: expected {len(poses)} finite scores, one per pose (at least one), "
+                         f"got shape {agreements.shape}")
+    order = np.argsort(-agreements, kind="stable")[: params.hypotheses]
+    best = (-np.inf, int(order[0]), 0, np.asarray(poses[order[0]], np.float64))
+    base = None
+    for h in order:
+        family = flip_candidates(poses[h], mesh)
+        scores, ious, pixels = rate_poses(image_bgr, K, mask, mesh, renderer, family,
+                                          projected_bbox(mesh, family[0], K), params)
+        rated = agreements[h] + params.weight * scores
+        rated[(ious < params.min_iou) | (pixels < params.min_pixels)] = -np.inf
+        if base is None:  # the best hypothesis as it stands: what a candidate must beat
+            base = rated[0] if pixels[0] >= params.min_pixels else np.inf
+        i = int(np.argmax(rated))
+        if rated[i] > best[0]:
+            best = (rated[i], int(h), i, family[i])
+    if not best[0] > base + params.margin:
+        return np.asarray(poses[order[0]], np.float64), int(order[0]), 0
+    return best[3], best[1], best[2]

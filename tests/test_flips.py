@@ -1,0 +1,130 @@
+"""Flip-aware final score: a textured box whose outline is symmetric, rendered under other lighting."""
+
+import cv2
+import numpy as np
+import pytest
+
+from refpose_cv.errors import InputError, InputTypeError
+from refpose_cv.flips import FlipParams, appearance_measure, choose_flip, flip_candidates, flip_transforms, rate_poses
+from refpose_cv.geometry import make_pose, rotation_angle_deg
+from refpose_cv.refine import projected_bbox
+from refpose_cv.render import Light
+from refpose_cv.synth.procedural import procedural_object
+
+from helpers import random_rotation
+
+
+@pytest.fixture(scope="module")
+def printed_box():
+    """A procedural box with a texture on its faces (UV-mapped, as a printed carton is)."""
+    return procedural_object(np.random.default_rng(3), shape="box", appearance="texture", diameter_range=(150, 160),
+                             texture_size=256).mesh
+
+
+def _photo_like_query(renderer, mesh, rng):
+    """The mesh at a random pose, lit from the side, with a white-balance shift and noise, over a photo."""
+    from skimage import data
+
+    K = np.array([[600.0, 0, 320.0], [0, 600.0, 240.0], [0, 0, 1]])
+    T = make_pose(random_rotation(rng), np.array([rng.uniform(-40, 40), rng.uniform(-30, 30), rng.uniform(500, 600)]))
+    light = Light(direction_cam=(0.6, 0.3, 0.75), ambient=0.3, diffuse=0.8, specular=0.2)
+    o = renderer.render(mesh, T, K, (480, 640), light=light)
+    gain = np.array([0.85, 1.0, 1.15])  # B, G, R: a warmer camera than the renderer
+    fg = np.clip(o.rgb * gain + rng.normal(0, 3, o.rgb.shape), 0, 255)
+    bg = cv2.resize(cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR), (640, 480))
+    return np.where(o.mask[..., None], fg, bg).astype(np.uint8), K, T, o.mask
+
+
+def test_flip_transforms_are_half_turns_that_keep_a_box_outline(renderer, printed_box):
+    flips = flip_transforms(printed_box)
+    centre = 0.5 * (printed_box.bbox_min + printed_box.bbox_max)
+    for F in flips:
+        R = F[:3, :3]
+        assert np.allclose(R @ R, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(R), 1.0)
+        assert np.isclose(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))), 180.0)
+        assert np.allclose(R @ centre + F[:3, 3], centre)
+    img, K, T, mask = _photo_like_query(renderer, printed_box, np.random.default_rng(0))
+    _, iou, _ = rate_poses(img, K, mask, printed_box, renderer, flip_candidates(T, printed_box),
+                           projected_bbox(printed_box, T, K))
+    assert iou[0] == 1.0 and np.all(iou[1:] > 0.9)  # every half-turn of a box keeps its outline
+
+
+def test_chroma_ranks_the_truth_above_its_flips(renderer, printed_box):
+    """Measured margins (truth minus best flip) on these 5 queries: 0.14-0.81 (truth 0.64-0.84); the test asks for
+    0.1. Gray measures fail here: under the side light the faces' shading changes, and the gradient correlation
+    of the truth itself is -0.73 to 0.34 (the chroma ratios cancel shading and the white-balance shift)."""
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        img, K, T, mask = _photo_like_query(renderer, printed_box, rng)
+        scores, iou, _ = rate_poses(img, K, mask, printed_box, renderer, flip_candidates(T, printed_box),
+                                    projected_bbox(printed_box, T, K), FlipParams(measure="chroma"))
+        assert scores[0] > 0.5
+        assert scores[0] > scores[1:].max() + 0.1
+
+
+def test_choose_flip_turns_a_flipped_pose_back(renderer, printed_box):
+    rng = np.random.default_rng(4)
+    for axis in range(3):
+        img, K, T, mask = _photo_like_query(renderer, printed_box, rng)
+        flipped = T @ flip_transforms(printed_box)[axis]
+        assert rotation_angle_deg(flipped[:3, :3], T[:3, :3]) > 170.0
+        pose, h, flip = choose_flip(img, K, mask, printed_box, renderer, [flipped], [0.5])
+        assert (h, flip) == (0, axis + 1) and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
+        # From the truth itself nothing changes; a flip ranked second (lower outline agreement) still wins.
+        pose, h, flip = choose_flip(img, K, mask, printed_box, renderer, [T], [0.5])
+        assert (h, flip) == (0, 0) and np.array_equal(pose, T)
+        pose, h, flip = choose_flip(img, K, mask, printed_box, renderer, [flipped, T], [0.55, 0.5])
+        assert h == 1 and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
+
+
+def test_no_decision_without_printing_or_pixels(renderer, box_mesh, printed_box):
+    """A one-colour object cannot tell its flips apart: the pose is kept (margin); too few pixels: kept too."""
+    from refpose_cv.mesh import mesh_from_arrays
+
+    plain = mesh_from_arrays(box_mesh.vertices, box_mesh.faces, vertex_colors=np.full((len(box_mesh.vertices), 3), 0.6))
+    img, K, T, mask = _photo_like_query(renderer, plain, np.random.default_rng(2))
+    flipped = T @ flip_transforms(plain)[0]
+    pose, h, flip = choose_flip(img, K, mask, plain, renderer, [flipped], [0.5])
+    assert (h, flip) == (0, 0) and np.array_equal(pose, flipped)
+    img, K, T, _ = _photo_like_query(renderer, printed_box, np.random.default_rng(2))
+    tiny = np.zeros(img.shape[:2], bool)
+    tiny[240:243, 320:323] = True
+    flipped = T @ flip_transforms(printed_box)[0]
+    assert choose_flip(img, K, tiny, printed_box, renderer, [flipped], [0.5])[1:] == (0, 0)
+
+
+def test_bad_inputs_raise_naming_the_argument(box_mesh):
+    img = np.zeros((32, 32, 3), np.uint8)
+    with pytest.raises(InputError, match="measure"):
+        appearance_measure(img, img, np.ones((32, 32), bool), "sift")
+    with pytest.raises(InputError, match="region"):
+        appearance_measure(img, img, np.ones((16, 16), bool))
+    with pytest.raises(InputError, match="render_bgr"):
+        appearance_measure(img, img[..., 0], np.ones((32, 32), bool))
+    with pytest.raises(InputError, match="measure"):
+        FlipParams(measure="nope")
+    with pytest.raises(InputError, match="min_iou"):
+        FlipParams(min_iou=1.5)
+    with pytest.raises(InputError, match="cam_from_obj"):
+        flip_candidates(np.full((4, 4), np.nan), box_mesh)
+    with pytest.raises(InputError, match="agreements"):
+        choose_flip(img, np.eye(3), None, box_mesh, None, [np.eye(4)], [0.5, 0.2])
+    with pytest.raises(InputTypeError, match="mesh"):
+        flip_transforms("box.ply")
+    from refpose_cv import EstimatorConfig
+
+    with pytest.raises(InputError, match="measure"):
+        EstimatorConfig(flip_measure="colour")
+
+
+def test_estimator_flip_check_with_a_trace(renderer, printed_box, tmp_path):
+    """The estimator with the flip check on: a valid pose within 10 degrees and the check's choice traced."""
+    from refpose_cv import EstimatorConfig, PoseEstimator
+
+    img, K, T, mask = _photo_like_query(renderer, printed_box, np.random.default_rng(5))
+    with PoseEstimator(printed_box, renderer=renderer, cache_dir=tmp_path,
+                       config=EstimatorConfig(flip_measure="chroma", n_templates=64)) as est:
+        trace = {}
+        res = est.estimate(img, K, mask=mask, trace=trace)
+    assert res.success and trace["flip"][1] in (0, 1, 2, 3)
+    assert rotation_angle_deg(T[:3, :3], res.R) < 10.0
