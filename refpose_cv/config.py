@@ -107,6 +107,9 @@ class EstimatorConfig:
     """Silhouette IoU with the winner's render a flip needs to be compared (it keeps the outline)."""
     flip_hypotheses: int = 2
     """How many of the best hypotheses are compared with their flips."""
+    flip_recheck: bool = True
+    """With ``flip_measure``: compare the finally refined pose with its flips once more (it is aligned better
+    than the hypotheses were); a flip that wins is refined M iterations."""
     box_mask_contour_weight: float = 0.5
     """``contour_weight`` when the mask is the estimate of ``box_mask`` (less trusted than a given mask;
     2.0 measured worse on ycbv-mini, 0.308 vs 0.396, and about the same on the synthetic set)."""

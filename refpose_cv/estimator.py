@@ -217,11 +217,13 @@ class PoseEstimator(CatalogEstimator):
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._refine(query, best, mesh, self._flow, params, rest, rng)
+        if c.flip_measure != "none" and c.flip_recheck and several:
+            best = self._flip_recheck(query, mesh, best, params, rng, trace)
         return best_i, best
 
     def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict]) -> tuple:
         """(index, RefineState) of the hypothesis, or silhouette-keeping flip of one, whose appearance explains
-        the query best (:func:`refpose_cv.flips.choose_flip`); a flip goes on from its hypothesis' iterations."""
+        the query best (:func:`refpose_cv.flips.choose_flip`); a flip is a new start and gets all M iterations."""
         from .flips import choose_flip
 
         pose, h, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer,
@@ -229,7 +231,21 @@ class PoseEstimator(CatalogEstimator):
         if trace is not None:
             trace["flip"] = (h, flip)
         state = states[h]
-        return h, state if flip == 0 else RefineState(pose, state.iterations, False, state.agreement)
+        return h, state if flip == 0 else RefineState(pose, 0, False, state.agreement)
+
+    def _flip_recheck(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
+                      trace: Optional[dict]) -> RefineState:
+        """The refined pose, or its flip refined M iterations when that one's appearance explains the query better:
+        the refined pose is aligned better than the hypotheses were, so appearance is surer of it."""
+        from .flips import choose_flip
+
+        pose, _, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer, [state.cam_from_obj],
+                                    [state.agreement], self.config.flip_params())
+        if trace is not None:
+            trace["flip_recheck"] = flip
+        if flip == 0:
+            return state
+        return self._refine(query, RefineState(pose), mesh, self._flow, params, self.config.refine_iterations, rng)
 
     def _refine(self, query: ImageQuery, state: RefineState, mesh: Mesh, flow, params, iterations: int, rng):
         """The configured refiner (``config.refiner``) from ``state``: a RefineState."""

@@ -6,7 +6,8 @@ errors are flips (150-180 degrees). The printing inside the outline differs. Thi
 
 * lists an object's candidate flips: rotations by 180 degrees about its principal (and object-frame) axes
   through its bounding-box centre (:func:`flip_transforms`), which are symmetries of a box's or a cylinder's
-  shape;
+  shape, and about the camera ray through that centre, which keeps any point-symmetric outline
+  (:func:`flip_candidates`);
 * renders a pose and its flips on one crop of the query, keeps the flips whose silhouette matches the pose's
   (:func:`flip_candidates`), and
 * rates each render against the query with an appearance measure (:data:`MEASURES`) chosen to survive the
@@ -120,13 +121,7 @@ def flip_transforms(mesh: Mesh) -> np.ndarray:
     if not isinstance(mesh, Mesh):
         raise InputTypeError(f"mesh: expected a refpose_cv Mesh, got {type(mesh).__name__}")
     c = 0.5 * (np.asarray(mesh.bbox_min, np.float64) + np.asarray(mesh.bbox_max, np.float64))
-    axes = _flip_axes(mesh)
-    out = np.tile(np.eye(4), (len(axes), 1, 1))
-    for i, axis in enumerate(axes):
-        R = 2.0 * np.outer(axis, axis) - np.eye(3)  # rotation by pi about a unit axis
-        out[i, :3, :3] = R
-        out[i, :3, 3] = c - R @ c
-    return out
+    return np.stack([_half_turn(axis, c) for axis in _flip_axes(mesh)])
 
 
 # -- appearance measures ------------------------------------------------------------------------------------
@@ -312,12 +307,30 @@ def rate_poses(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray],
     return np.array(scores, np.float64), np.array(ious, np.float64), np.array(pixels)
 
 
+def _half_turn(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(4, 4) rotation by 180 degrees about the unit ``axis`` through ``centre`` (object frame, mm)."""
+    R = 2.0 * np.outer(axis, axis) - np.eye(3)
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, centre - R @ centre
+    return out
+
+
 def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh) -> np.ndarray:
-    """(1 + n, 4, 4): the pose itself, then its n flips (``cam_from_obj @ obj_from_flipped``, :func:`flip_transforms`)."""
+    """(2 (1 + n), 4, 4): the pose, its n flips (:func:`flip_transforms`), then the same turned 180 degrees about
+    the camera ray through the object's centre (``cam_from_obj @ obj_from_flipped``, mm).
+
+    The turn about the viewing ray keeps the outline of any shape whose projection is point-symmetric (a box's
+    always is, nearly, at the distances of a photograph); composed with the object's own flips it gives the
+    other outline-keeping candidates.
+    """
     pose = np.asarray(cam_from_obj, np.float64)
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
         raise InputError(f"cam_from_obj: expected a finite (4, 4) pose, got shape {pose.shape}")
-    return np.concatenate([pose[None], pose[None] @ flip_transforms(mesh)])
+    own = np.concatenate([np.eye(4)[None], flip_transforms(mesh)])
+    c = 0.5 * (np.asarray(mesh.bbox_min, np.float64) + np.asarray(mesh.bbox_max, np.float64))
+    ray_cam = pose[:3, :3] @ c + pose[:3, 3]
+    ray = _half_turn(pose[:3, :3].T @ (ray_cam / max(np.linalg.norm(ray_cam), 1e-9)), c)
+    return pose[None] @ np.concatenate([own, ray[None] @ own])
 
 
 def choose_flip(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], mesh: Mesh, renderer: Renderer,
@@ -336,8 +349,8 @@ def choose_flip(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray]
 
     Returns
     -------
-    (pose (4, 4) float64 mm, index of its hypothesis, flip: 0 for the hypothesis itself, i >= 1 its flip by
-    ``flip_transforms(mesh)[i - 1]``)
+    (pose (4, 4) float64 mm, index of its hypothesis, flip: 0 for the hypothesis itself, i >= 1 its candidate
+    ``flip_candidates(pose, mesh)[i]``)
     """
     from .refine import projected_bbox
 

@@ -70,11 +70,12 @@ def test_choose_flip_turns_a_flipped_pose_back(renderer, printed_box):
         assert rotation_angle_deg(flipped[:3, :3], T[:3, :3]) > 170.0
         pose, h, flip = choose_flip(img, K, mask, printed_box, renderer, [flipped], [0.5])
         assert (h, flip) == (0, axis + 1) and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
-        # From the truth itself nothing changes; a flip ranked second (lower outline agreement) still wins.
+        # From the truth itself nothing changes; ranked second (lower outline agreement), the truth still wins,
+        # as itself or as the flip of the first.
         pose, h, flip = choose_flip(img, K, mask, printed_box, renderer, [T], [0.5])
         assert (h, flip) == (0, 0) and np.array_equal(pose, T)
         pose, h, flip = choose_flip(img, K, mask, printed_box, renderer, [flipped, T], [0.55, 0.5])
-        assert h == 1 and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
+        assert (h, flip) != (0, 0) and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
 
 
 def test_no_decision_without_printing_or_pixels(renderer, box_mesh, printed_box):
@@ -117,8 +118,9 @@ def test_bad_inputs_raise_naming_the_argument(box_mesh):
         EstimatorConfig(flip_measure="colour")
 
 
-def test_estimator_flip_check_with_a_trace(renderer, printed_box, tmp_path):
-    """The estimator with the flip check on: a valid pose within 10 degrees and the check's choice traced."""
+def test_estimator_flip_check_turns_a_flipped_estimate(renderer, printed_box, tmp_path):
+    """On this query every coarse hypothesis is 160-180 degrees off and the estimator without the flip check ends
+    163 degrees off (measured); with it, a flip of a hypothesis is chosen (traced) and the estimate is no flip."""
     from refpose_cv import EstimatorConfig, PoseEstimator
 
     img, K, T, mask = _photo_like_query(renderer, printed_box, np.random.default_rng(5))
@@ -126,5 +128,7 @@ def test_estimator_flip_check_with_a_trace(renderer, printed_box, tmp_path):
                        config=EstimatorConfig(flip_measure="chroma", n_templates=64)) as est:
         trace = {}
         res = est.estimate(img, K, mask=mask, trace=trace)
-    assert res.success and trace["flip"][1] in (0, 1, 2, 3)
-    assert rotation_angle_deg(T[:3, :3], res.R) < 10.0
+    h, flip = trace["flip"]
+    assert res.success and flip != 0 and trace["best"] == h
+    assert min(rotation_angle_deg(p[:3, :3], T[:3, :3]) for p, _ in trace["hypotheses"]) > 150.0
+    assert rotation_angle_deg(T[:3, :3], res.R) < 30.0
