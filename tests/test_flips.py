@@ -46,7 +46,11 @@ def test_flip_transforms_are_half_turns_that_keep_a_box_outline(renderer, printe
     img, K, T, mask = _photo_like_query(renderer, printed_box, np.random.default_rng(0))
     _, iou, _ = rate_poses(img, K, mask, printed_box, renderer, flip_candidates(T, printed_box),
                            projected_bbox(printed_box, T, K))
-    assert iou[0] == 1.0 and np.all(iou[1:] > 0.9)  # every half-turn of a box keeps its outline
+    n = len(flips)
+    assert len(iou) == 2 * (1 + n) and iou[0] == 1.0
+    assert np.all(iou[1:n + 1] > 0.9)  # every half-turn of a box about its axes keeps its outline
+    # About the viewing ray only up to perspective (measured 0.754 on this 131 mm box at 540 mm).
+    assert np.all(iou[n + 1:] > 0.7) and np.all(iou[n + 1:] < 0.95)
 
 
 def test_chroma_ranks_the_truth_above_its_flips(renderer, printed_box):
