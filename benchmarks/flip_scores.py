@@ -26,14 +26,14 @@ from refpose_cv.bop.dataset import read_bop_dataset
 from refpose_cv.bop.symmetry import get_symmetry_transformations
 from refpose_cv.crop import bbox_from_mask
 from refpose_cv.diagnose import symmetric_rotation_errors_deg
-from refpose_cv.flips import MEASURES, FlipParams, flip_transforms, rate_poses
+from refpose_cv.flips import MEASURES, FlipParams, flip_transforms, rate_poses, render_on_crop
 from refpose_cv.mesh import load_mesh
 from refpose_cv.refine import projected_bbox
 from refpose_cv.render import Renderer
 
 
 def perturb(pose: np.ndarray, deg: float, rel: float, rng) -> np.ndarray:
-    """``pose`` (4, 4) rotated by ``deg`` about a random axis (object centre fixed) and shifted by ``rel`` of its distance."""
+    """``pose`` (4, 4) rotated by ``deg`` about a random axis (object centre fixed), shifted by ``rel`` of its distance."""
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
     dR, _ = cv2.Rodrigues(axis * np.radians(deg))
@@ -81,15 +81,37 @@ def instance_rows(ds_dir: str, use_masks: bool, args, renderer, rng) -> list:
                                             poses, bbox, FlipParams(measure=m, size=args.size))
                     row["seconds"][m] = time.perf_counter() - t0
                     row["scores"][m] = s.tolist()
+                if args.encoder is not None:
+                    t0 = time.perf_counter()
+                    row["scores"]["encoder"] = encoder_scores(args.encoder, (rgb, image.K, mask if use_masks else None),
+                                                              meshes[g.obj_id], renderer, poses, bbox, args.size)
+                    row["seconds"]["encoder"] = time.perf_counter() - t0
                 row["flip_ok"] = [bool(i >= args.min_iou and e > 15.0) for i, e in zip(iou[1:], err)]
                 if any(row["flip_ok"]):
                     rows.append(row)
     return rows
 
 
+def encoder_scores(encoder, query: tuple, mesh, renderer, poses, bbox, size) -> list:
+    """Mean cosine similarity of the frozen encoder's feature cells (query crop vs each render), weighted by how
+    much of each cell the render's silhouette (and the query mask) covers."""
+    rgb, K, mask = query  # (H, W, 3) uint8, (3, 3), (H, W) bool or None
+    r = render_on_crop(rgb, K, mask, mesh, renderer, poses, bbox, size)
+    feats = encoder.encode(np.stack([r.query] + [o.rgb for o in r.renders]))
+    feats /= np.linalg.norm(feats, axis=1, keepdims=True) + 1e-6
+    h = feats.shape[-1]
+    out = []
+    for i, o in enumerate(r.renders):
+        region = o.mask if r.mask is None else o.mask & r.mask
+        w = cv2.resize(region.astype(np.float32), (h, h), interpolation=cv2.INTER_AREA)
+        cos = (feats[0] * feats[1 + i]).sum(axis=0)
+        out.append(float((cos * w).sum() / max(w.sum(), 1e-6)))
+    return out
+
+
 def summarize(rows: list) -> dict:
     out = {}
-    for m in MEASURES:
+    for m in list(MEASURES) + (["encoder"] if rows and "encoder" in rows[0]["scores"] else []):
         margins = [r["scores"][m][0] - max(s for s, ok in zip(r["scores"][m][1:], r["flip_ok"]) if ok) for r in rows]
         out[m] = {"n": len(rows), "gt_wins": float(np.mean(np.array(margins) > 0)) if rows else float("nan"),
                   "median_margin": float(np.median(margins)) if rows else float("nan"),
@@ -106,8 +128,14 @@ def main() -> None:
     p.add_argument("--min-iou", type=float, default=0.85)
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--encoder", choices=["feat8", "feat16"], default=None,
+                   help="Also rate with the frozen encoder's feature maps (refpose_cv.encoder).")
     p.add_argument("--out")
     args = p.parse_args()
+    if args.encoder is not None:
+        from refpose_cv.encoder import AppearanceEncoder
+
+        args.encoder = AppearanceEncoder(output=args.encoder, input_size=args.size)
     rng = np.random.default_rng(args.seed)
     report = {}
     with Renderer() as renderer:

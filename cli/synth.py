@@ -55,7 +55,8 @@ def _check_range(ctx, param, value):
                    "--distractors, --fixed-camera and --split do not apply).")
 @fail_on_input_error
 def synth(out_dir, meshes, mesh_units, diameter_range, procedural, procedural_shapes, procedural_appearance, pybullet,
-          pybullet_subset, images, scenes, objects_per_image, distractors, width, height, focal_range, fixed_camera, split, seed, overwrite, sequence):
+          pybullet_subset, images, scenes, objects_per_image, distractors, width, height, focal_range, fixed_camera,
+          split, seed, overwrite, sequence):
     """Generate a synthetic BOP dataset in OUT_DIR: camera.json, models/, SPLIT/SCENE/{rgb,depth,mask,mask_visib}."""
     import numpy as np
     from tqdm import tqdm
@@ -92,7 +93,8 @@ def synth(out_dir, meshes, mesh_units, diameter_range, procedural, procedural_sh
     if procedural:
         shapes = {} if procedural_shapes is None else {"shapes": [s.strip() for s in procedural_shapes.split(",")]}
         try:
-            objects += procedural_objects(procedural, proc_rng, diameter_range=diameter_range or SYNTH_DIAMETER_RANGE_MM,
+            objects += procedural_objects(procedural, proc_rng,
+                                          diameter_range=diameter_range or SYNTH_DIAMETER_RANGE_MM,
                                           appearance=procedural_appearance, **shapes)
         except RefPoseError as exc:
             raise click.BadParameter(str(exc), param_hint="'--procedural-shapes'") from exc

@@ -36,7 +36,7 @@ from .render import Renderer
 from .templates import TEMPLATE_LIGHT
 
 __all__ = ["MEASURES", "FlipParams", "flip_transforms", "flip_candidates", "appearance_measure",
-           "rate_poses", "choose_flip"]
+           "render_on_crop", "rate_poses", "choose_flip"]
 
 #: Appearance measures :func:`appearance_measure` knows.
 MEASURES = ("chroma", "lncc", "census", "mi", "gradient")
@@ -271,7 +271,9 @@ class _Rendered:
     mask: Optional[np.ndarray]
 
 
-def _render_on_crop(image_bgr, K, mask, mesh, renderer, poses, bbox_xywh, size) -> _Rendered:
+def render_on_crop(image_bgr, K, mask, mesh, renderer, poses, bbox_xywh, size: int) -> _Rendered:
+    """The query crop (size, size, 3) around ``bbox_xywh`` (enlarged 1.1), the renders of ``poses`` on it
+    (RenderOutput each) and the cropped mask ((size, size) bool or None)."""
     crop = make_crop(bbox_xywh, K, size=size, enlarge=1.1)
     renders = renderer.render_many(mesh, list(poses), crop.K, (size, size), light=TEMPLATE_LIGHT)
     q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST)
@@ -296,7 +298,7 @@ def rate_poses(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray],
     -------
     (scores (n,) float64, iou (n,) float64 of each silhouette with the first pose's, pixels (n,) int compared)
     """
-    r = _render_on_crop(image_bgr, K, mask, mesh, renderer, poses, bbox_xywh, params.size)
+    r = render_on_crop(image_bgr, K, mask, mesh, renderer, poses, bbox_xywh, params.size)
     first = r.renders[0].mask
     scores, ious, pixels = [], [], []
     for out in r.renders:

@@ -136,3 +136,17 @@ def test_estimator_flip_check_turns_a_flipped_estimate(renderer, printed_box, tm
     assert res.success and flip != 0 and trace["best"] == h
     assert min(rotation_angle_deg(p[:3, :3], T[:3, :3]) for p, _ in trace["hypotheses"]) > 150.0
     assert rotation_angle_deg(T[:3, :3], res.R) < 30.0
+
+
+def test_the_flip_set_generator_makes_only_the_shapes_asked_for():
+    """``refpose synth --procedural-shapes box,cylinder --procedural-appearance texture`` (the flip set)."""
+    from refpose_cv.synth.procedural import procedural_objects
+
+    objs = procedural_objects(4, np.random.default_rng(0), shapes=("box", "cylinder"), appearance="texture",
+                              texture_size=64)
+    assert sorted(o.source for o in objs) == ["procedural:box"] * 2 + ["procedural:cylinder"] * 2
+    assert all(o.mesh.is_textured and not o.symmetries_discrete and not o.symmetries_continuous for o in objs)
+    with pytest.raises(InputError, match="shapes"):
+        procedural_objects(2, np.random.default_rng(0), shapes=("box", "pyramid"))
+    with pytest.raises(InputError, match="shapes"):
+        procedural_objects(2, np.random.default_rng(0), shapes=())
