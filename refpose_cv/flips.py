@@ -157,11 +157,15 @@ def _floored_correlation(a: np.ndarray, b: np.ndarray, floor: float) -> float:
     return float((a * b).sum() / n / (sa * sb))
 
 
-def _chroma(q_bgr, r_bgr, region) -> float:
+_CHROMA_SIGMAS = (2.0, 5.0)  # blur scales, pixels; the coarser tolerates the misalignment of a pose a few degrees off
+
+
+def _chroma(q_bgr, r_bgr, region, query_chroma: Optional[list] = None) -> float:
     # Colour ratios cancel per-channel gains (white balance) and shading, which multiplies all channels alike.
     scores = []
-    for sigma in (2.0, 5.0):  # the coarser scale tolerates the misalignment of a pose a few degrees off
-        lq, bq = _log_chroma(q_bgr, sigma)
+    if query_chroma is None:
+        query_chroma = [_log_chroma(q_bgr, sigma) for sigma in _CHROMA_SIGMAS]
+    for sigma, (lq, bq) in zip(_CHROMA_SIGMAS, query_chroma):
         lr, br = _log_chroma(r_bgr, sigma)
         # Dark or blown-out pixels have no reliable colour.
         ok = region & (bq > 0.06) & (bq < 0.97) & (br > 0.06) & (br < 0.97)
@@ -286,13 +290,15 @@ def _region(render_mask: np.ndarray, q_mask: Optional[np.ndarray]) -> np.ndarray
 
 
 def rate_poses(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], mesh: Mesh, renderer: Renderer,
-               poses: Sequence[np.ndarray], bbox_xywh, params: FlipParams = FlipParams()) -> tuple:
+               poses: Sequence[np.ndarray], bbox_xywh, params: FlipParams = FlipParams(), *,
+               min_iou: float = 0.0) -> tuple:
     """Appearance of each pose against the query, all rendered on one crop around ``bbox_xywh``.
 
     Parameters
     ----------
     image_bgr : (H, W, 3) uint8 query image; K : (3, 3) its camera; mask : (H, W) bool object mask or None.
     poses : n (4, 4) ``cam_from_obj``, mm; ``bbox_xywh`` : the crop's region [x, y, w, h], pixels.
+    min_iou : poses whose silhouette's IoU with the first pose's is below this are not rated (score NaN).
 
     Returns
     -------
@@ -300,13 +306,20 @@ def rate_poses(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray],
     """
     r = render_on_crop(image_bgr, K, mask, mesh, renderer, poses, bbox_xywh, params.size)
     first = r.renders[0].mask
-    scores, ious, pixels = [], [], []
-    for out in r.renders:
-        region = _region(out.mask, r.mask)
-        scores.append(appearance_measure(r.query, out.rgb, region, params.measure, min_pixels=params.min_pixels))
-        ious.append((first & out.mask).sum() / max((first | out.mask).sum(), 1))
-        pixels.append(int(region.sum()))
-    return np.array(scores, np.float64), np.array(ious, np.float64), np.array(pixels)
+    ious = np.array([(first & o.mask).sum() / max((first | o.mask).sum(), 1) for o in r.renders], np.float64)
+    regions = [_region(o.mask, r.mask) for o in r.renders]
+    pixels = np.array([int(g.sum()) for g in regions])
+    # The query's colour ratios are the same for every pose: computed once.
+    q_chroma = [_log_chroma(r.query, sigma) for sigma in _CHROMA_SIGMAS] if params.measure == "chroma" else None
+    scores = np.full(len(poses), np.nan)
+    for i, (out, region) in enumerate(zip(r.renders, regions)):
+        if ious[i] < min_iou:
+            continue
+        if q_chroma is not None and pixels[i] >= params.min_pixels:
+            scores[i] = _chroma(r.query, out.rgb, region, q_chroma)
+        else:
+            scores[i] = appearance_measure(r.query, out.rgb, region, params.measure, min_pixels=params.min_pixels)
+    return scores, ious, pixels
 
 
 def _half_turn(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -366,7 +379,7 @@ def choose_flip(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray]
     for h in order:
         family = flip_candidates(poses[h], mesh)
         scores, ious, pixels = rate_poses(image_bgr, K, mask, mesh, renderer, family,
-                                          projected_bbox(mesh, family[0], K), params)
+                                          projected_bbox(mesh, family[0], K), params, min_iou=params.min_iou)
         rated = agreements[h] + params.weight * scores
         rated[(ious < params.min_iou) | (pixels < params.min_pixels)] = -np.inf
         if base is None:  # the best hypothesis as it stands: what a candidate must beat
