@@ -8,8 +8,8 @@ errors are flips (150-180 degrees). The printing inside the outline differs. Thi
   through its bounding-box centre (:func:`flip_transforms`), which are symmetries of a box's or a cylinder's
   shape, and about the camera ray through that centre, which keeps any point-symmetric outline
   (:func:`flip_candidates`);
-* renders a pose and its flips on one crop of the query, keeps the flips whose silhouette matches the pose's
-  (:func:`flip_candidates`), and
+* renders a pose and its flips on one crop of the query (:func:`rate_poses`) and keeps the flips whose
+  silhouette matches the pose's (:func:`choose_flip`), and
 * rates each render against the query with an appearance measure (:data:`MEASURES`) chosen to survive the
   render/photo gap: log-chromaticity correlation (per-channel gains and Lambertian shading cancel in colour
   ratios), multi-scale local NCC of gray, census-transform agreement, mutual information, or the gradient
@@ -125,14 +125,6 @@ def flip_transforms(mesh: Mesh) -> np.ndarray:
 
 
 # -- appearance measures ------------------------------------------------------------------------------------
-
-
-def _ncc(a: np.ndarray, b: np.ndarray) -> float:
-    """Zero-mean normalised correlation of two equally shaped float arrays (0 when either is flat)."""
-    a = a - a.mean(axis=0)
-    b = b - b.mean(axis=0)
-    den = float(np.sqrt((a * a).sum() * (b * b).sum()))
-    return float((a * b).sum() / den) if den > 1e-9 else 0.0
 
 
 def _log_chroma(bgr: np.ndarray, sigma: float) -> tuple:
