@@ -54,7 +54,7 @@ def test_flip_transforms_are_half_turns_that_keep_a_box_outline(renderer, printe
 
 
 def test_chroma_ranks_the_truth_above_its_flips(renderer, printed_box):
-    """Measured margins (truth minus best flip) on these 5 queries: 0.14-0.81 (truth 0.64-0.84); the test asks for
+    """Measured margins (truth minus best flip) on these 5 queries: 0.14-0.49 (truth 0.64-0.84); the test asks for
     0.1. Gray measures fail here: under the side light the faces' shading changes, and the gradient correlation
     of the truth itself is -0.73 to 0.34 (the chroma ratios cancel shading and the white-balance shift)."""
     rng = np.random.default_rng(11)
