@@ -84,9 +84,9 @@ class TargetDiagnosis:
     seconds: float
     score: float = 0.0
     cam_from_obj: Optional[np.ndarray] = None
+    selection_seconds: float = 0.0
     from_keypoints: bool = False
     keypoint_err: float = 180.0
-    selection_seconds: float = 0.0
 
 
 def symmetric_rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np.ndarray) -> np.ndarray:
