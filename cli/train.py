@@ -85,11 +85,14 @@ def classifier(out_dir, pairs, epochs, smoke, resume, seed, workers, threads, de
 @click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Processes rendering pairs.")
 @click.option("--threads", type=click.IntRange(min=1), default=2, show_default=True, help="Torch CPU threads.")
+@click.option("--warp", is_flag=True, help="Geometry network: predict a flow warping G_r^pos, with flow supervision.")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="AdamW learning rate [default: 2e-3 geometry, 5e-4 relpose].")
 @click.option("--install", is_flag=True, help="Also copy the ONNX file into models_onnx/ (geometry_net.onnx, "
                                                "relpose_net.onnx, or geometry_net_ABLATION.onnx).")
 @fail_on_input_error
 def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, smoke, resume, seed, workers,
-            threads, install):
+            threads, warp, lr, install):
     """Render refinement pairs, train one network of the learned refiner, export OUT/NET.onnx."""
     try:
         from refpose_cv.training.refine_data import RefinePairConfig, prepare_refine_pairs, smoke_pair_config
@@ -98,7 +101,7 @@ def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, 
         raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
     import dataclasses
 
-    recipe = RefinerRecipe(net=net, ablation=ablation, seed=seed)
+    recipe = RefinerRecipe(net=net, ablation=ablation, seed=seed, warp=warp and net == "geometry", lr=lr)
     if smoke:
         recipe = dataclasses.replace(recipe, steps=2, batch_size=4, checkpoint_every=1)
     changes = {k: v for k, v in dict(steps=steps, batch_size=batch_size).items() if v is not None}

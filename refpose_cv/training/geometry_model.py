@@ -13,6 +13,14 @@ Layout (crop side S = 64 by default, see :data:`refpose_cv.refine_views.NET_SIZE
   mask), starting at zero: with the little training a CPU affords, the network then never does worse
   than keeping the current pose.
 
+**Warp mode** (``warp=True``, added after the 220-step nets learned nothing): the geo head also predicts a
+2D flow from each query pixel to the reference at 1/8; it is convex-upsampled like RAFT's flow, and the
+output is G_r^pos and the reference mask *sampled along that flow* plus the predicted correction. Each
+attention level also hands on its soft-argmax flow (the attention-weighted reference position minus the
+query position). Zero flow and zero correction are still "return the reference", but the network now
+only has to learn a smooth 2-channel field to move it, and the flow gets its own supervision
+(:func:`flow_targets`).
+
 Ablations (paper Table 5): ``no_pe`` (raw normalised coordinates in and out instead of G^pos),
 ``bilinear`` (bilinear instead of convex upsampling), ``no_cg`` (plain self-attention on the fused
 query / reference / geometry features instead of correlation-guided attention).
@@ -22,11 +30,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["ABLATIONS", "GeometryNet", "posenc_torch", "convex_upsample_torch", "geometry_loss"]
+__all__ = ["ABLATIONS", "GeometryNet", "posenc_torch", "convex_upsample_torch", "geometry_loss", "warp_by_flow",
+           "flow_targets"]
 
 ABLATIONS = ("none", "no_pe", "bilinear", "no_cg")
 _UP = 8
@@ -81,9 +92,9 @@ class _Pyramid(nn.Module):
 class _CGAttention(nn.Module):
     """softmax(Q_q . K_r / sqrt(d)) weighs V from G_r^pos features (``guided``), or plain self-attention."""
 
-    def __init__(self, c_img, c_geo, d, guided: bool):
+    def __init__(self, c_img, c_geo, d, guided: bool, stride: int = 8, flow_out: bool = False):
         super().__init__()
-        self.guided = guided
+        self.guided, self.stride, self.flow_out = guided, stride, flow_out
         if guided:
             self.q, self.k = nn.Conv2d(c_img, d, 1), nn.Conv2d(c_img, d, 1)
             self.v = nn.Conv2d(c_geo, c_geo, 1)
@@ -101,8 +112,53 @@ class _CGAttention(nn.Module):
             q, k, v = self.q(z), self.k(z), self.v(z)
         corr = torch.einsum("bdn,bdm->bnm", q.flatten(2), k.flatten(2)) * self.scale  # the correlation volume
         att = torch.softmax(corr, dim=2)
-        out = torch.einsum("bnm,bcm->bcn", att, v.flatten(2))
-        return out.view(B, -1, h, w)
+        out = torch.einsum("bnm,bcm->bcn", att, v.flatten(2)).view(B, -1, h, w)
+        if not self.flow_out:
+            return out
+        # Soft-argmax flow: expected reference position of each query cell minus its own, in units of 8 px.
+        pos = _cell_positions(h, w, self.stride, fq)  # (n, 2) full-resolution pixels
+        flow = (torch.einsum("bnm,mk->bnk", att, pos) - pos).transpose(1, 2).reshape(B, 2, h, w)
+        return torch.cat([out, flow / _UP], 1)
+
+
+def _cell_positions(h, w, stride, like):
+    ys = (torch.arange(h, dtype=like.dtype, device=like.device) + 0.5) * stride - 0.5
+    xs = (torch.arange(w, dtype=like.dtype, device=like.device) + 0.5) * stride - 0.5
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx.flatten(), gy.flatten()], 1)
+
+
+def warp_by_flow(x: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """Sample (B, C, S, S) ``x`` at pixel + ``flow`` (B, 2, S, S; x then y, pixels), bilinear, zeros outside."""
+    B, _, H, W = x.shape
+    pos = _cell_positions(H, W, 1, x).view(H, W, 2)
+    p = pos.unsqueeze(0) + flow.permute(0, 2, 3, 1)
+    scale = torch.tensor([2.0 / W, 2.0 / H], dtype=x.dtype, device=x.device)
+    grid = (p + 0.5) * scale - 1.0
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def flow_targets(q_u, q_visible, r_u, r_mask, max_dist: float = 0.06) -> tuple:
+    """Query-to-reference flow from the coordinate maps: each visible query pixel goes to the reference
+    pixel with the nearest object coordinates (normalised u, max distance ``max_dist``).
+
+    (N, S, S, 3) float u maps and (N, S, S) bool masks -> flow (N, 2, S, S) float32 pixels (x, y) and
+    valid (N, S, S) bool (visible in the query and matched within ``max_dist``).
+    """
+    N, S = q_u.shape[:2]
+    pos = _cell_positions(S, S, 1, torch.zeros(1))  # (S*S, 2)
+    flow, valid = torch.zeros(N, 2, S * S), torch.zeros(N, S * S, dtype=torch.bool)
+    for i in range(N):
+        qi = torch.from_numpy(np.flatnonzero(q_visible[i]))
+        ri = torch.from_numpy(np.flatnonzero(r_mask[i]))
+        if len(qi) == 0 or len(ri) == 0:
+            continue
+        qu = torch.as_tensor(q_u[i].reshape(-1, 3)[qi.numpy()], dtype=torch.float32)
+        ru = torch.as_tensor(r_u[i].reshape(-1, 3)[ri.numpy()], dtype=torch.float32)
+        dmin, j = torch.cdist(qu, ru).min(1)
+        flow[i, :, qi] = (pos[ri[j]] - pos[qi]).T
+        valid[i, qi] = dmin < max_dist
+    return flow.view(N, 2, S, S), valid.view(N, S, S)
 
 
 class GeometryNet(nn.Module):
@@ -113,21 +169,23 @@ class GeometryNet(nn.Module):
     and ``mask_logit`` (B, 1, S, S). S must be a multiple of 8.
     """
 
-    def __init__(self, ablation: str = "none", n_freq: int = 5, widths=(16, 32, 48), geo_widths=(16, 24, 32)):
+    def __init__(self, ablation: str = "none", n_freq: int = 5, widths=(16, 32, 48), geo_widths=(16, 24, 32),
+                 warp: bool = False):
         super().__init__()
         if ablation not in ABLATIONS:
             raise ValueError(f"ablation: expected one of {ABLATIONS}, got {ablation!r}")
-        self.ablation = ablation
+        self.ablation, self.warp = ablation, warp
+        extra = 2 if warp else 0
         self.code_channels = 3 if ablation == "no_pe" else 6 * n_freq
         self.image_enc = _Pyramid(4, widths)
         self.geo_enc = _Pyramid(self.code_channels + 1, geo_widths)
         # Attention at 1/4 and 1/8 only: at 1/2 the (S/2)^4 correlation volume costs more than the CPU budget.
-        self.attn = nn.ModuleList(_CGAttention(wi, wg, 16, ablation != "no_cg")
-                                  for wi, wg in zip(widths[1:], geo_widths[1:]))
-        fused = [widths[0] + geo_widths[0]] + [wi + wg for wi, wg in zip(widths[1:], geo_widths[1:])]
+        self.attn = nn.ModuleList(_CGAttention(wi, wg, 16, ablation != "no_cg", stride, warp)
+                                  for wi, wg, stride in zip(widths[1:], geo_widths[1:], (4, 8)))
+        fused = [widths[0] + geo_widths[0]] + [wi + wg + extra for wi, wg in zip(widths[1:], geo_widths[1:])]
         self.down = nn.ModuleList([nn.Sequential(_conv(fused[0], 32, 2), _conv(32, 32, 2)), _conv(fused[1], 32, 2)])
         self.merge = nn.Sequential(_conv(fused[2] + 64, 96), _conv(96, 96))
-        self.geo_head = nn.Sequential(_conv(96, 64), nn.Conv2d(64, self.code_channels + 1, 1))
+        self.geo_head = nn.Sequential(_conv(96, 64), nn.Conv2d(64, self.code_channels + 1 + extra, 1))
         # The heads predict a correction of the reference (G_r^pos and its mask): zero at the start, so an
         # untrained network returns the reference and the refiner stays where it is.
         nn.init.zeros_(self.geo_head[-1].weight)
@@ -135,6 +193,11 @@ class GeometryNet(nn.Module):
         self.mask_head = nn.Sequential(_conv(96, 96), nn.Conv2d(96, 9 * _UP * _UP, 1))
 
     def forward(self, query, reference, ref_geometry):
+        code, mask_logit, _ = self.forward_with_flow(query, reference, ref_geometry)
+        return code, mask_logit
+
+    def forward_with_flow(self, query, reference, ref_geometry):
+        """(code, mask_logit, flow or None); flow (B, 2, S, S) pixels, query to reference."""
         fq, fr, fg = self.image_enc(query), self.image_enc(reference), self.geo_enc(ref_geometry)
         # The finest level has no attention: its query features travel with the reference's geometry features.
         fused = [torch.cat([fq[0], fg[0]], 1)]
@@ -145,8 +208,13 @@ class GeometryNet(nn.Module):
             out = F.interpolate(coarse, scale_factor=_UP, mode="bilinear", align_corners=False)
         else:
             out = convex_upsample_torch(coarse, 0.25 * self.mask_head(x), _UP)
-        ref_mask = ref_geometry[:, -1:]
-        return ref_geometry[:, :-1] + out[:, :-1], 4.0 * (ref_mask - 0.5) + out[:, -1:]
+        if not self.warp:
+            ref_mask = ref_geometry[:, -1:]
+            return ref_geometry[:, :-1] + out[:, :-1], 4.0 * (ref_mask - 0.5) + out[:, -1:], None
+        flow = out[:, -2:]
+        warped = warp_by_flow(ref_geometry, flow)
+        c = self.code_channels
+        return warped[:, :-1] + out[:, :c], 4.0 * (warped[:, -1:] - 0.5) + out[:, c:c + 1], flow
 
 
 def geometry_loss(code, mask_logit, target_code, visible, *, mask_weight: float = 0.5) -> tuple:

@@ -25,7 +25,7 @@ import torch
 
 from ..photometric import local_normalize, to_gray
 from ..refine_views import bbox_grid
-from .geometry_model import GeometryNet, geometry_loss, posenc_torch
+from .geometry_model import GeometryNet, flow_targets, geometry_loss, posenc_torch
 from .relpose_model import RelPoseNet, apply_delta_torch, grid_losses, sequence_loss
 
 __all__ = ["RefinerRecipe", "train_refiner_net", "export_refiner_onnx", "load_refine_pairs"]
@@ -57,6 +57,11 @@ class RefinerRecipe:
     """Seeds the batches and the initial weights."""
     checkpoint_every: int = 100
     """Steps between checkpoints."""
+    warp: bool = False
+    """Geometry network: predict a flow that warps G_r^pos, supervised by :func:`flow_targets` (see
+    :mod:`refpose_cv.training.geometry_model`). Off for the 220-step networks of the first session."""
+    flow_weight: float = 0.05
+    """Weight of the flow L1 (pixels) in the geometry loss when ``warp``."""
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -85,15 +90,68 @@ def _code(u, mask, pe: bool):
     return torch.cat([c * m, m], 1)
 
 
-def _geometry_batch(d, idx, rng, pe: bool):
+def _geometry_batch(d, idx, rng, pe: bool, recipe_warp: bool = False):
     q, r = _t(d["q_img"][idx]), _t(d["r_img"][idx])
     ref = _code(d["r_u"][idx], d["r_mask"][idx], pe)
     target = _code(d["q_u"][idx], d["q_mask"][idx], pe)[:, :-1]
     vis = _t(d["q_visible"][idx])
-    if rng is not None and rng.random() < 0.5:
-        # A joint mirror keeps every pixel's correspondence (the object coordinates move with the pixels).
-        q, r, ref, target, vis = (x.flip(-1) for x in (q, r, ref, target, vis))
-    return q, r, ref, target, vis
+    flow = d["flow"][idx].clone() if "flow" in d else torch.zeros(len(idx), 2, *vis.shape[1:])
+    fvalid = d["flow_valid"][idx] if "flow" in d else torch.zeros(vis.shape, dtype=torch.bool)
+    out = [q, r, ref, target, vis, flow, fvalid]
+    if rng is not None:
+        out = _dihedral(out, rng, more=recipe_warp)
+    return tuple(out)
+
+
+def _dihedral(arrays, rng, more: bool):
+    """Joint mirror (and, with ``more``, vertical flip and transpose) of every map of a batch: each keeps
+    every pixel's correspondence (the object coordinates move with the pixels); the flow's components follow.
+    The flow map is ``arrays[5]``."""
+    if rng.random() < 0.5:
+        arrays = [x.flip(-1) for x in arrays]
+        arrays[5][:, 0] = -arrays[5][:, 0]
+    if more and rng.random() < 0.5:
+        arrays = [x.flip(-2) for x in arrays]
+        arrays[5][:, 1] = -arrays[5][:, 1]
+    if more and rng.random() < 0.5:
+        arrays = [x.transpose(-1, -2) for x in arrays]
+        arrays[5] = arrays[5].flip(1)
+    return [x.contiguous() for x in arrays]
+
+
+def _geometry_loss(model, batch, recipe):
+    """(total, l1, code, mask_logit, flow) of one geometry batch."""
+    q, r, ref, target, vis, flow_gt, fvalid = batch
+    code, ml, flow = model.forward_with_flow(q, r, ref)
+    total, l1, _ = geometry_loss(code, ml, target, vis)
+    if flow is not None:
+        v = fvalid.unsqueeze(1).float()
+        total = total + recipe.flow_weight * ((flow - flow_gt).abs() * v).sum() / (2 * v.sum()).clamp(min=1.0)
+    return total, l1, code, ml, flow
+
+
+def _band0_u(code):
+    """Normalised coordinates (B, 3, S, S) from the lowest PE band (sin, cos of pi/2 u: invertible on [-1, 1])."""
+    return torch.atan2(code[:, 0:3], code[:, 3:6]) * (2.0 / np.pi)
+
+
+def _geometry_val(model, d, b, recipe) -> dict:
+    batch = _geometry_batch(d, b, None, recipe.ablation != "no_pe")
+    q, r, ref, target, vis, flow_gt, fvalid = batch
+    _, l1, code, ml, flow = _geometry_loss(model, batch, recipe)
+    pred, v = ml[:, 0] > 0, vis.bool()
+    iou = ((pred & v).sum((1, 2)).float() / (pred | v).sum((1, 2)).clamp(min=1).float()).mean()
+    _, copy_l1, _ = geometry_loss(ref[:, :-1], ref[:, -1:], target, vis)
+    out = {"l1": float(l1), "copy_l1": float(copy_l1), "mask_iou": float(iou)}
+    if recipe.ablation != "no_pe":  # median |u - u_gt| on visible pixels that both cover, net vs copy
+        both = (v & pred & (ref[:, -1] > 0.5)).unsqueeze(1).expand(-1, 3, -1, -1)
+        gt = _band0_u(target)
+        out["med_u_err"] = float((_band0_u(code) - gt).abs()[both].median()) if both.any() else float("nan")
+        out["copy_med_u_err"] = float((_band0_u(ref[:, :-1]) - gt).abs()[both].median()) if both.any() else float("nan")
+    if flow is not None and fvalid.any():
+        out["flow_epe_px"] = float((flow - flow_gt).norm(dim=1)[fvalid].mean())
+        out["zero_flow_epe_px"] = float(flow_gt.norm(dim=1)[fvalid].mean())
+    return out
 
 
 def _holes(mask: np.ndarray, rng) -> np.ndarray:
@@ -143,12 +201,7 @@ def _validate(model, d, idx, recipe, bs=48) -> dict:
         for i in range(0, len(idx), bs):
             b = idx[i:i + bs]
             if recipe.net == "geometry":
-                q, r, ref, target, vis = _geometry_batch(d, b, None, recipe.ablation != "no_pe")
-                code, ml = model(q, r, ref)
-                _, l1, _ = geometry_loss(code, ml, target, vis)
-                pred, v = ml[:, 0] > 0, vis.bool()
-                iou = ((pred & v).sum((1, 2)).float() / (pred | v).sum((1, 2)).clamp(min=1).float()).mean()
-                vals = {"l1": float(l1), "mask_iou": float(iou)}
+                vals = _geometry_val(model, d, b, recipe)
             else:
                 batch = _relpose_batch(d, b, None)
                 loss, R, t = _relpose_loss(model, batch, recipe, size)
@@ -163,22 +216,28 @@ def _validate(model, d, idx, recipe, bs=48) -> dict:
     return {k: v / max(len(idx), 1) for k, v in acc.items()}
 
 
+def _log_validation(path, step, seconds, model, d, val, recipe):
+    """Append the validation metrics at ``step`` to ``path`` (one JSON line)."""
+    vals = _validate(model, d, val, recipe)
+    log.info("step %d: val %s", step, vals)
+    with open(path, "a") as f:
+        f.write(json.dumps({"step": step, "seconds": round(seconds, 1), **vals}) + "\n")
+
+
 def _without_steps(recipe_json: str) -> dict:
-    d = json.loads(recipe_json)
+    d = asdict(RefinerRecipe(**json.loads(recipe_json)))  # fields added later take their defaults
     d.pop("steps", None)
     return d
 
 
 def _make_model(recipe, size):
     torch.manual_seed(recipe.seed)
-    return GeometryNet(recipe.ablation) if recipe.net == "geometry" else RelPoseNet(size=size)
+    return GeometryNet(recipe.ablation, warp=recipe.warp) if recipe.net == "geometry" else RelPoseNet(size=size)
 
 
 def _step_loss(model, d, b, rng, recipe, size):
     if recipe.net == "geometry":
-        q, r, ref, target, vis = _geometry_batch(d, b, rng, recipe.ablation != "no_pe")
-        code, ml = model(q, r, ref)
-        return geometry_loss(code, ml, target, vis)[0]
+        return _geometry_loss(model, _geometry_batch(d, b, rng, recipe.ablation != "no_pe", recipe.warp), recipe)[0]
     return _relpose_loss(model, _relpose_batch(d, b, rng), recipe, size)[0]
 
 
@@ -189,6 +248,8 @@ def train_refiner_net(pairs_path, out_dir, recipe: RefinerRecipe, *, resume: boo
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     d = load_refine_pairs(pairs_path)
+    if recipe.net == "geometry" and recipe.warp:
+        d["flow"], d["flow_valid"] = flow_targets(d["q_u"], d["q_visible"], d["r_u"], d["r_mask"])
     size = d["q_rgb"].shape[1]
     objs = d["object"]
     val = np.flatnonzero(objs % 10 == 9) if objs.max() >= 9 else np.flatnonzero(objs == objs.max())
@@ -225,6 +286,7 @@ def train_refiner_net(pairs_path, out_dir, recipe: RefinerRecipe, *, resume: boo
                         "recipe": recipe.to_json()}, ckpt)
             if on_log:
                 on_log(step, float(np.mean(history[-recipe.checkpoint_every:])))
+            _log_validation(out_dir / "val_log.jsonl", step, time.perf_counter() - t0, model, d, val, recipe)
         if out_of_time:
             break
     del model_
