@@ -139,6 +139,58 @@ def test_hybrid_refiner_keeps_a_perturbed_pose(renderer):
     assert max(steps) >= 1 and {"refine_render", "refine_geometry_net", "refine_pose_step"} <= set(timings)
 
 
+def _heldout_scenes(renderer, n, rot_deg=10.0, trans_rel=0.03):
+    """n rendered scenes of held-out objects (procedural stream 1, never trained on: a blob, an extrusion and a
+    textured box) at a known pose, each with a
+    start rotated exactly ``rot_deg`` about a random axis and shifted ``trans_rel`` of the diameter."""
+    import cv2
+
+    from refpose_cv.synth import SynthConfig, render_image
+    from refpose_cv.training.data import object_set
+
+    # Shapes without rotational symmetry (a torus, cone or capsule would make the rotation error ambiguous).
+    objs = [o for o in object_set("heldout", n_procedural=6, n_urdf=0, seed=0)
+            if o.source in ("procedural:blob", "procedural:extrusion", "procedural:box")]
+    assert len(objs) == 3
+    for i in range(n):
+        rng = np.random.default_rng(300 + i)
+        obj = objs[i % len(objs)]
+        img = render_image(renderer, [obj], SynthConfig(objects_per_image=1, size_fraction=(0.3, 0.4)), rng)
+        inst = img.instances[0]
+        axis, shift = rng.normal(size=3), rng.normal(size=3)
+        start = inst.cam_from_obj.copy()
+        start[:3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(rot_deg))[0] @ start[:3, :3]
+        start[:3, 3] += shift / np.linalg.norm(shift) * trans_rel * obj.mesh.diameter
+        yield obj.mesh, img, inst, start
+
+
+def _refine_heldout(renderer, mode, n):
+    from refpose_cv.crop import ImageQuery
+    from refpose_cv.refine import RefineState
+    from refpose_cv.refine_learned import LearnedRefineParams, LearnedRefiner, refine_learned
+
+    before, after = [], []
+    with LearnedRefiner() as nets:
+        for mesh, img, inst, start in _heldout_scenes(renderer, n):
+            st = refine_learned(ImageQuery(img.rgb, img.K, inst.mask_visib), RefineState(start), mesh, renderer, nets,
+                                LearnedRefineParams(mode=mode, iterations=5), rng=0)
+            before.append(_errors(start, inst.cam_from_obj, mesh.diameter))
+            after.append(_errors(st.cam_from_obj, inst.cam_from_obj, mesh.diameter))
+    return np.array(before), np.array(after)
+
+
+@needs_models
+def test_hybrid_refiner_improves_a_perturbed_pose(renderer):
+    """Tolerance, fixed before measuring: over 6 held-out objects rendered at a known pose and started 10 degrees
+    and 3 % of the diameter off, the hybrid refiner (shipped geometry network + PnP, M = 5) ends with a mean
+    rotation error at most half the start's (<= 5 degrees) and a mean translation error at most 1.25 times the
+    start's. (The classical refiner on the same scenes: 10 -> 4.2 degrees, 3.0 -> 3.6 % of the diameter.)"""
+    before, after = _refine_heldout(renderer, "hybrid", 6)
+    np.testing.assert_allclose(before[:, 0], 10.0, atol=1e-6)
+    assert after[:, 0].mean() <= 0.5 * before[:, 0].mean(), (before, after)
+    assert after[:, 1].mean() <= 1.25 * before[:, 1].mean(), (before, after)
+
+
 @needs_models
 def test_learned_refiner_runs_its_loop(renderer):
     """The relative-pose loop runs M steps with a re-render each and returns valid poses. It does not improve

@@ -17,7 +17,8 @@ Layout (crop side S = 64 by default, see :data:`refpose_cv.refine_views.NET_SIZE
 2D flow from each query pixel to the reference at 1/8; it is convex-upsampled like RAFT's flow, and the
 output is G_r^pos and the reference mask *sampled along that flow* plus the predicted correction. Each
 attention level also hands on its soft-argmax flow (the attention-weighted reference position minus the
-query position). Zero flow and zero correction are still "return the reference", but the network now
+query position), and every level gets a local correlation volume (:func:`local_correlation`, radius 3 at
+1/2 and 1/4, 2 at 1/8). Zero flow and zero correction are still "return the reference", but the network now
 only has to learn a smooth 2-channel field to move it, and the flow gets its own supervision
 (:func:`flow_targets`).
 
@@ -37,7 +38,7 @@ from torch import nn
 from torch.nn import functional as F
 
 __all__ = ["ABLATIONS", "GeometryNet", "posenc_torch", "convex_upsample_torch", "geometry_loss", "warp_by_flow",
-           "flow_targets"]
+           "flow_targets", "local_correlation"]
 
 ABLATIONS = ("none", "no_pe", "bilinear", "no_cg")
 _UP = 8
@@ -128,6 +129,17 @@ def _cell_positions(h, w, stride, like):
     return torch.stack([gx.flatten(), gy.flatten()], 1)
 
 
+def local_correlation(fq: torch.Tensor, fr: torch.Tensor, radius: int) -> torch.Tensor:
+    """Cosine similarity of each query feature with the reference's at offsets (dy, dx) in [-r, r]^2.
+
+    (B, C, h, w) twice -> (B, (2 r + 1)^2, h, w), offsets row-major (dy outer); zero outside the map.
+    """
+    fq, fr = F.normalize(fq, dim=1), F.normalize(fr, dim=1)
+    h, w, n = fq.shape[2], fq.shape[3], 2 * radius + 1
+    p = F.pad(fr, (radius, radius, radius, radius))
+    return torch.stack([(fq * p[:, :, dy:dy + h, dx:dx + w]).sum(1) for dy in range(n) for dx in range(n)], 1)
+
+
 def warp_by_flow(x: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     """Sample (B, C, S, S) ``x`` at pixel + ``flow`` (B, 2, S, S; x then y, pixels), bilinear, zeros outside."""
     B, _, H, W = x.shape
@@ -176,13 +188,18 @@ class GeometryNet(nn.Module):
             raise ValueError(f"ablation: expected one of {ABLATIONS}, got {ablation!r}")
         self.ablation, self.warp = ablation, warp
         extra = 2 if warp else 0
+        # Warp mode: a local correlation volume (cosine similarity of query and reference features over a
+        # (2 r + 1)^2 window of reference positions) at each level, as RAFT/PWC-Net give their flow decoders.
+        self.corr_radius = (3, 3, 2) if warp else (0, 0, 0)
+        corr = [(2 * r + 1) ** 2 if warp else 0 for r in self.corr_radius]
         self.code_channels = 3 if ablation == "no_pe" else 6 * n_freq
         self.image_enc = _Pyramid(4, widths)
         self.geo_enc = _Pyramid(self.code_channels + 1, geo_widths)
         # Attention at 1/4 and 1/8 only: at 1/2 the (S/2)^4 correlation volume costs more than the CPU budget.
         self.attn = nn.ModuleList(_CGAttention(wi, wg, 16, ablation != "no_cg", stride, warp)
                                   for wi, wg, stride in zip(widths[1:], geo_widths[1:], (4, 8)))
-        fused = [widths[0] + geo_widths[0]] + [wi + wg + extra for wi, wg in zip(widths[1:], geo_widths[1:])]
+        fused = [widths[0] + geo_widths[0] + corr[0]] + [wi + wg + extra + c for wi, wg, c in
+                                                         zip(widths[1:], geo_widths[1:], corr[1:])]
         self.down = nn.ModuleList([nn.Sequential(_conv(fused[0], 32, 2), _conv(32, 32, 2)), _conv(fused[1], 32, 2)])
         self.merge = nn.Sequential(_conv(fused[2] + 64, 96), _conv(96, 96))
         self.geo_head = nn.Sequential(_conv(96, 64), nn.Conv2d(64, self.code_channels + 1 + extra, 1))
@@ -202,6 +219,9 @@ class GeometryNet(nn.Module):
         # The finest level has no attention: its query features travel with the reference's geometry features.
         fused = [torch.cat([fq[0], fg[0]], 1)]
         fused += [torch.cat([q, a(q, r, g)], 1) for q, r, g, a in zip(fq[1:], fr[1:], fg[1:], self.attn)]
+        if self.warp:
+            fused = [torch.cat([f, local_correlation(q, r, rad)], 1)
+                     for f, q, r, rad in zip(fused, fq, fr, self.corr_radius)]
         x = self.merge(torch.cat([fused[2], self.down[1](fused[1]), self.down[0](fused[0])], 1))
         coarse = self.geo_head(x)
         if self.ablation == "bilinear":

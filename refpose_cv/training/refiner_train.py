@@ -60,7 +60,7 @@ class RefinerRecipe:
     warp: bool = False
     """Geometry network: predict a flow that warps G_r^pos, supervised by :func:`flow_targets` (see
     :mod:`refpose_cv.training.geometry_model`). Off for the 220-step networks of the first session."""
-    flow_weight: float = 0.05
+    flow_weight: float = 0.1
     """Weight of the flow L1 (pixels) in the geometry loss when ``warp``."""
 
     def to_json(self) -> str:
