@@ -9,7 +9,8 @@ depth exists), the share of targets within 5 degrees and 5 % of the diameter (no
 ``benchmarks/pose_accuracy.py``), and the mean refinement time per object. Writes ``OUT/refiners.md`` and
 ``OUT/refiners.json``, and one BOP CSV per dataset and refiner.
 
-The ablation networks are ``models_onnx/geometry_net_{no_pe,bilinear,no_cg}.onnx``; each runs in the
+The ablation networks are ``models_onnx/geometry_net_{no_pe,bilinear,no_cg}.onnx``, and
+``geometry_net_warp.onnx`` is the longer-trained flow-warp variant (see its model card); each runs in the
 learned and the hybrid mode with the shipped relative-pose network.
 """
 
@@ -35,7 +36,7 @@ from refpose_cv.errors import RefPoseError
 from refpose_cv.geometry import rotation_angle_deg
 from refpose_cv.refine_learned import LearnedRefiner
 
-ABLATIONS = ("no_pe", "bilinear", "no_cg")
+ABLATIONS = ("no_pe", "bilinear", "no_cg", "warp")
 
 
 def refiner_variants(models_dir: Path) -> list:

@@ -89,7 +89,8 @@ def classifier(out_dir, pairs, epochs, smoke, resume, seed, workers, threads, de
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
               help="AdamW learning rate [default: 2e-3 geometry, 5e-4 relpose].")
 @click.option("--install", is_flag=True, help="Also copy the ONNX file into models_onnx/ (geometry_net.onnx, "
-                                               "relpose_net.onnx, or geometry_net_ABLATION.onnx).")
+                                               "geometry_net_warp.onnx, relpose_net.onnx, or "
+                                               "geometry_net_ABLATION.onnx).")
 @fail_on_input_error
 def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, smoke, resume, seed, workers,
             threads, warp, lr, install):
@@ -115,7 +116,9 @@ def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, 
     summary = train_refiner_net(pairs_path, out_dir, recipe, resume=resume, threads=threads,
                                 max_seconds=None if max_minutes is None else 60.0 * max_minutes,
                                 on_log=lambda s, loss: click.echo(f"step {s}: loss {loss:.4f}", err=True))
-    name = "relpose_net" if net == "relpose" else ("geometry_net" if ablation == "none" else f"geometry_net_{ablation}")
+    variant = "warp" if recipe.warp and ablation == "none" else ("none" if ablation == "none" else
+                                                                 ablation + ("_warp" if recipe.warp else ""))
+    name = "relpose_net" if net == "relpose" else ("geometry_net" if variant == "none" else f"geometry_net_{variant}")
     onnx_path, err = export_refiner_onnx(out_dir / "checkpoint.pt", out_dir / f"{name}.onnx",
                                          metadata={"hardware": summary["hardware"],
                                                    "train_seconds": f"{summary['seconds']:.0f}",
