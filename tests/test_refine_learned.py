@@ -180,9 +180,10 @@ def _refine_heldout(renderer, mode, n, geometry_path=None):
 
 
 @needs_models
-@pytest.mark.xfail(strict=True, reason="not met by any shipped geometry network (measured 2026-12-13, mean "
-                   "rotation error 10 -> 10.0 deg with geometry_net.onnx, 10 -> XXW deg with geometry_net_warp.onnx); "
-                   "see models_onnx/geometry_net_warp.md. Strict: a network that meets it turns this red.")
+@pytest.mark.xfail(strict=True, reason="not met by any shipped geometry network (measured 2026-12-13, mean rotation "
+                   "error 10 -> 10.0 deg with geometry_net.onnx; 10 -> 7.8 deg and 3.0 -> 4.2 % of the diameter "
+                   "with geometry_net_warp.onnx); see models_onnx/geometry_net_warp.md. Strict: a network that "
+                   "meets it turns this red.")
 @pytest.mark.parametrize("geometry", ["geometry_net.onnx", "geometry_net_warp.onnx"])
 def test_hybrid_refiner_improves_a_perturbed_pose(renderer, geometry):
     """Tolerance, fixed before measuring: over 6 held-out objects rendered at a known pose and started 10 degrees
@@ -255,8 +256,8 @@ def test_smoke_training_and_onnx_export_match_torch(tmp_path):
     summary = json.loads((tmp_path / "g" / "summary.json").read_text())
     assert summary["steps"] == 2 and summary["onnx_max_abs_diff"] < 1e-4
     # The warp mode (flow head, grid sampling, local correlation) exports too, and logs its validation.
-    res = runner.invoke(cli, ["train", "refiner", "--net", "geometry", "--warp", "--smoke", "--out", str(tmp_path / "w"),
-                              "--pairs", str(tmp_path / "g" / "refine_pairs.npz")])
+    res = runner.invoke(cli, ["train", "refiner", "--net", "geometry", "--warp", "--smoke",
+                              "--out", str(tmp_path / "w"), "--pairs", str(tmp_path / "g" / "refine_pairs.npz")])
     assert res.exit_code == 0, res.output
     summary = json.loads((tmp_path / "w" / "summary.json").read_text())
     assert summary["recipe"]["warp"] and summary["onnx_max_abs_diff"] < 1e-4
