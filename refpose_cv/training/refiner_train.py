@@ -3,8 +3,10 @@
 ``train_refiner_net`` trains the geometry network (L1 on G_q^pos inside the object + mask BCE) or the
 relative-pose network (sequence loss of grid-matching + grid-distance losses) on
 ``refine_pairs.npz`` (:mod:`refpose_cv.training.refine_data`). Whole objects are held out for validation.
-``OUT/checkpoint.pt`` is written every ``checkpoint_every`` steps and at the end; ``resume=True``
-continues from it. A wall-clock limit stops the run early (the summary says how many steps ran).
+``OUT/checkpoint.pt`` is written every ``checkpoint_every`` steps and at the end, and the validation
+metrics are appended to ``OUT/val_log.jsonl`` (with the copy-the-reference and zero-flow baselines); ``resume=True``
+continues from it. ``RefinerRecipe.warp`` trains the flow-warp geometry network (flow L1 to
+:func:`~refpose_cv.training.geometry_model.flow_targets` added to the loss, flips and transposes as augmentation). A wall-clock limit stops the run early (the summary says how many steps ran).
 
 The relative-pose network is trained with M = 1 (one step from the perturbed reference; its input is
 the true G_q^pos with noise and occlusion-like holes): iterating with a re-render inside training is
