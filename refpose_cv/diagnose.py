@@ -60,7 +60,7 @@ class TargetDiagnosis:
         of the winning hypothesis' seed, its P0 and the final pose. best_hyp_err: smallest error
         among the hypotheses after their first refinement iterations.
     seconds : the estimate's time without first-use template building; score, cam_from_obj: its
-        score and (4, 4) mm pose (None when it failed).
+        score and (4, 4) mm pose (None when it failed). selection_seconds: the template selection's share.
     from_keypoints : the winning hypothesis came from keypoints (``keypoint_hypotheses``), not from the
         template candidates; its seed is then its P0.
     keypoint_err : smallest error among the keypoint hypotheses' P0 (180 when there was none).
@@ -84,6 +84,7 @@ class TargetDiagnosis:
     seconds: float
     score: float = 0.0
     cam_from_obj: Optional[np.ndarray] = None
+    selection_seconds: float = 0.0
     from_keypoints: bool = False
     keypoint_err: float = 180.0
 
@@ -202,7 +203,8 @@ def _diagnose_image(est, ds, image, targets, use_masks, params, sym_cache) -> li
                                     sym_cache[t.obj_id], info.diameter, crop_size=est.config.crop_size, params=params)
             out.append(TargetDiagnosis(t.scene_id, t.im_id, t.obj_id, mask is not None, bool(res.success),
                                        seconds=seconds, score=float(res.score),
-                                       cam_from_obj=res.cam_from_obj if res.success else None, **fields))
+                                       cam_from_obj=res.cam_from_obj if res.success else None,
+                                       selection_seconds=res.timings.get("selection", 0.0), **fields))
     return out
 
 
@@ -252,11 +254,13 @@ def summarize(records: list, params: DiagnoseParams = DiagnoseParams()) -> dict:
     s["kp_hit"] = float(np.mean([r.keypoint_err < params.hit_deg for r in records]))
     s["kp_won"] = float(np.mean([r.from_keypoints for r in records]))
     s["s_per_obj"] = float(np.mean([r.seconds for r in records]))
+    s["sel_s_per_obj"] = float(np.mean([r.selection_seconds for r in records]))
     return s
 
 
 _COLUMNS = ("n", "hit@1", "hit@4", "hit@16", "final<15", "flip", "no_candidate", "not_chosen", "warping",
-            "refinement", "t_coarse_med", "t_final_med", "t_refine_better", "kp_hit", "kp_won", "s_per_obj")
+            "refinement", "t_coarse_med", "t_final_med", "t_refine_better", "kp_hit", "kp_won", "s_per_obj",
+            "sel_s_per_obj")
 
 
 def markdown_table(records: list, params: DiagnoseParams = DiagnoseParams()) -> str:

@@ -35,7 +35,7 @@ from .mesh import Mesh
 from .pose_result import PoseResult
 from .refine import RefineState, projected_bbox, refine_classical
 from .render import Renderer
-from .selection import QueryCrop, inplane_angles, make_selector
+from .selection import QueryCrop, inplane_angles, selector_from_config
 from .templates import TemplateBank, build_template_bank
 
 __all__ = ["PoseEstimator", "PoseResult", "validate_image", "validate_query"]
@@ -140,8 +140,7 @@ class PoseEstimator(CatalogEstimator):
         self._keypoints: dict = {}  # obj id -> TemplateKeypoints, extracted on first use (keypoint_hypotheses > 0)
         self._cache_dir = cache_dir
         self._use_cache = use_cache
-        self._selector = make_selector(config.selector, **(
-            {"mask_query_edges": config.selector_mask_edges} if config.selector == "classical" else {}))
+        self._selector = selector_from_config(config)
         fb = config.fb_threshold_px
         self._flow_fast = FlowEstimator(preset=config.hypothesis_flow_preset, fb_threshold_px=fb)
         self._flow_dis = FlowEstimator(preset=config.flow_preset, fb_threshold_px=fb)
@@ -158,7 +157,9 @@ class PoseEstimator(CatalogEstimator):
             self._learned = LearnedRefiner()
 
     def close(self) -> None:
-        """Free the GL context (when owned) and the learned refiner's sessions. Safe to call twice."""
+        """Free the GL context (when owned), the selector's and the learned refiner's sessions. Safe to call twice."""
+        if hasattr(self._selector, "close"):
+            self._selector.close()
         if self._learned is not None:
             self._learned.close()
             self._learned = None
@@ -240,9 +241,13 @@ class PoseEstimator(CatalogEstimator):
         if trace is not None:
             trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
         best = states[best_i]
+        if c.flip_measure != "none" and several:
+            best_i, best = self._flip_check(query, mesh, states, scores, trace)
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
+        if c.flip_measure != "none" and c.flip_recheck and several:
+            best = self._flip_recheck(query, mesh, best, params, rng, trace)
         return best_i, best
 
     def _finish(self, query: ImageQuery, state: RefineState, mesh: Mesh, params, rest: int, rng) -> RefineState:
@@ -254,6 +259,32 @@ class PoseEstimator(CatalogEstimator):
                 return state
             rest = 1
         return self._refine(query, state, mesh, self._flow, params, rest, rng)
+
+    def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict]) -> tuple:
+        """(index, RefineState) of the hypothesis, or silhouette-keeping flip of one, whose appearance explains
+        the query best (:func:`refpose_cv.flips.choose_flip`); a flip is a new start and gets all M iterations."""
+        from .flips import choose_flip
+
+        pose, h, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer,
+                                    [s.cam_from_obj for s in states], scores, self.config.flip_params())
+        if trace is not None:
+            trace["flip"] = (h, flip)
+        state = states[h]
+        return h, state if flip == 0 else RefineState(pose, 0, False, state.agreement)
+
+    def _flip_recheck(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
+                      trace: Optional[dict]) -> RefineState:
+        """The refined pose, or its flip refined M iterations when that one's appearance explains the query better:
+        the refined pose is aligned better than the hypotheses were, so appearance is surer of it."""
+        from .flips import choose_flip
+
+        pose, _, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer, [state.cam_from_obj],
+                                    [state.agreement], self.config.flip_params())
+        if trace is not None:
+            trace["flip_recheck"] = flip
+        if flip == 0:
+            return state
+        return self._refine(query, RefineState(pose), mesh, self._flow, params, self.config.refine_iterations, rng)
 
     def _refine(self, query: ImageQuery, state: RefineState, mesh: Mesh, flow, params, iterations: int, rng):
         """The configured refiner (``config.refiner``) from ``state``: a RefineState."""
