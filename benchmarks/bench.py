@@ -61,7 +61,9 @@ log = logging.getLogger(__name__)
 
 STAGES = ("templates", "selection", "warping_pnp", "refinement", "total")
 TABLE_COLUMNS = ("variant", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", *(f"{s} s/obj" for s in STAGES), "peak RSS MiB")
-DEFAULT_VARIANTS = ("classical-h4-m5", "classical-h1-m5", "classical-h4-m0", "classical-h1-m0", "onnx-h4-m5", "line2d")
+DEFAULT_VARIANTS = (
+    "default-h4-m5", "classical-h4-m5", "classical-h1-m5", "classical-h4-m0", "classical-h1-m0", "onnx-h4-m5", "line2d",
+)
 QUICK_VARIANTS = ("classical-h1-m0", "line2d")
 _DATASET_INFO = "bench_dataset.json"
 
@@ -106,18 +108,20 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     """Variants by name: the classical selector with 1 or 4 hypotheses and M = 0 or 5 refinement iterations,
     the ONNX selector (default settings; only when ``models_onnx/template_classifier.onnx`` exists, or when
     ``include_onnx`` is True), and the LINE-2D peer."""
-    out = {}
+    out = {"default-h4-m5": BenchVariant("default-h4-m5", "refpose", (("hypotheses", 4), ("refine_iterations", 5)),
+                                         "RefPose defaults: encoder selector, keypoint hypotheses, flip check, "
+                                         "4 hypotheses, M=5 (the default)")}
+    # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check.
+    classical = (("selector", "classical"), ("keypoint_hypotheses", 0), ("flip_measure", "none"))
     for h in (4, 1):
         for m in (5, 0):
             name = f"classical-h{h}-m{m}"
-            default = " (the default)" if (h, m) == (4, 5) else ""
             hyp = "hypothesis" if h == 1 else "hypotheses"
-            out[name] = BenchVariant(name, "refpose", (("selector", "classical"), ("hypotheses", h),
-                                                       ("refine_iterations", m)),
-                                     f"RefPose, classical selector, {h} {hyp}, M={m}{default}")
+            out[name] = BenchVariant(name, "refpose", classical + (("hypotheses", h), ("refine_iterations", m)),
+                                     f"RefPose, classical selector, no keypoints or flip check, {h} {hyp}, M={m}")
     if include_onnx or (include_onnx is None and _onnx_model_available()):
-        out["onnx-h4-m5"] = BenchVariant("onnx-h4-m5", "refpose", (("selector", "onnx"), ("hypotheses", 4),
-                                                                    ("refine_iterations", 5)),
+        onnx = classical[1:] + (("selector", "onnx"), ("hypotheses", 4), ("refine_iterations", 5))
+        out["onnx-h4-m5"] = BenchVariant("onnx-h4-m5", "refpose", onnx,
                                          "RefPose, ONNX template classifier, 4 hypotheses, M=5")
     out["line2d"] = BenchVariant("line2d", "line2d", (), "LINE-2D peer (cv2.linemod.getDefaultLINE): N views x "
                                                          "in-plane steps (default 128 x 30), 4 scales, mask; "

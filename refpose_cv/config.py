@@ -70,9 +70,12 @@ class EstimatorConfig:
     to ``crop_size``, so it changes only their perspective)."""
     refine_enlarge: float = 1.25
     """Crop side / projected-silhouette box side during refinement."""
-    selector: Literal["classical", "onnx", "encoder", "combined"] = "classical"
+    selector: Literal["classical", "onnx", "encoder", "combined"] = "encoder"
     """Template selector: the classical score, the learned ONNX classifier, the frozen-encoder feature similarity
-    (``encoder``, :mod:`refpose_cv.selection.encoder_selector`) or that plus the classical score (``combined``)."""
+    (``encoder``, :mod:`refpose_cv.selection.encoder_selector`) or that plus the classical score (``combined``).
+    Default "encoder" (with keypoint_hypotheses=2 and flip_measure="chroma") on the decision data, AR vs the
+    classical default: synthetic masks 0.382 -> 0.425, boxes 0.346 -> 0.415; ycbv-mini masks 0.433 -> 0.583,
+    boxes 0.396 -> 0.338 (benchmarks/RESULTS.md, "Defaults of 2026-12-13")."""
     refiner: Literal["classical", "learned", "hybrid"] = "classical"
     """Refinement: classical (DIS flow + PnP), learned (geometry network + relative-pose network, M steps) or
     hybrid (geometry network + PnP); the learned ones run models_onnx/geometry_net.onnx, relpose_net.onnx."""
@@ -104,7 +107,7 @@ class EstimatorConfig:
     selector_mask_edges: bool = False
     """Classical selector: with a (given or estimated) mask, ignore the query's edges outside it."""
     # -- flip-aware final score (issue 9, item 3: refpose_cv.flips) --
-    flip_measure: Literal["none", "chroma", "lncc", "census", "mi", "gradient"] = "none"
+    flip_measure: Literal["none", "chroma", "lncc", "census", "mi", "gradient"] = "chroma"
     """After the hypotheses' first iterations: the ``flip_hypotheses`` best and their 180-degree flips about the
     object's principal axes that keep their outline (IoU >= ``flip_min_iou``) are rated agreement + appearance
     by this measure (:data:`refpose_cv.flips.MEASURES`, :func:`refpose_cv.flips.choose_flip`); the best replaces
@@ -168,7 +171,7 @@ class EstimatorConfig:
     """Check the warping flows forward-backward (False: half the flows, every flow vector kept)."""
 
     # -- keypoint hypotheses (issue 9 item 3; refpose_cv.keypoints) --
-    keypoint_hypotheses: int = 0
+    keypoint_hypotheses: int = 2
     """Poses from keypoints matched to the templates' (their G gives 2D-3D points, then PnP) added to the
     template hypotheses before render-and-compare picks one; 0 disables (and extracts nothing)."""
     keypoint_descriptor: Literal["sift", "orb", "teblid"] = "sift"
