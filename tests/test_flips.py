@@ -124,12 +124,14 @@ def test_bad_inputs_raise_naming_the_argument(box_mesh):
 
 def test_estimator_flip_check_turns_a_flipped_estimate(renderer, printed_box, tmp_path):
     """On this query every coarse hypothesis is 160-180 degrees off and the estimator without the flip check ends
-    163 degrees off (measured); with it, a flip of a hypothesis is chosen (traced) and the estimate is no flip."""
+    163 degrees off (measured); with it, a flip of a hypothesis is chosen (traced) and the estimate is no flip.
+    The classical selector without keypoint hypotheses makes that all-flipped case (the defaults find the truth)."""
     from refpose_cv import EstimatorConfig, PoseEstimator
 
     img, K, T, mask = _photo_like_query(renderer, printed_box, np.random.default_rng(5))
     with PoseEstimator(printed_box, renderer=renderer, cache_dir=tmp_path,
-                       config=EstimatorConfig(flip_measure="chroma", n_templates=64)) as est:
+                       config=EstimatorConfig(flip_measure="chroma", n_templates=64, selector="classical",
+                                              keypoint_hypotheses=0)) as est:
         trace = {}
         res = est.estimate(img, K, mask=mask, trace=trace)
     h, flip = trace["flip"]
