@@ -13,7 +13,6 @@ Typical use::
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Literal
 
@@ -21,8 +20,9 @@ import cv2
 import numpy as np
 
 from .errors import ClosedError, ImageError, InputError
+from .onnx_session import cpu_session, file_digest
 
-__all__ = ["AppearanceEncoder", "EncoderNotFoundError", "default_encoder_path", "file_digest"]
+__all__ = ["AppearanceEncoder", "EncoderNotFoundError", "default_encoder_path"]
 
 _OUTPUTS = {"feat8": (32, 8), "feat16": (96, 16)}  # name -> (channels, stride)
 
@@ -36,15 +36,6 @@ def default_encoder_path() -> Path:
     from models_onnx import model_path
 
     return model_path("appearance_encoder.onnx")
-
-
-def file_digest(path) -> str:
-    """First 16 hex digits of the SHA-1 of a file (what cache keys record of a model file)."""
-    h = hashlib.sha1()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
 
 
 class AppearanceEncoder:
@@ -76,15 +67,9 @@ class AppearanceEncoder:
             raise EncoderNotFoundError(
                 f"model_path: the appearance encoder {path} does not exist; export it with "
                 "'python -m refpose_cv.training.appearance_encoder' (extra 'train')")
-        import onnxruntime as ort
-
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(intra_op_num_threads)
-        opts.inter_op_num_threads = 1
-        # No busy-waiting between the small per-batch kernels: the CPU is shared with flow, PnP and rendering.
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
-            self._session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+            # No busy-waiting between the small per-batch kernels: the CPU is shared with flow, PnP and rendering.
+            self._session = cpu_session(path, threads=intra_op_num_threads, allow_spinning=False)
         except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
             raise EncoderNotFoundError(f"model_path: {path} is not a readable ONNX model: {exc}") from exc
         self.model_path = path

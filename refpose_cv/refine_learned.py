@@ -27,6 +27,7 @@ from .crop import ImageQuery, crop_image
 from .errors import InputError
 from .geometry import rotation_angle_deg
 from .mesh import Mesh
+from .onnx_session import cpu_session
 from .photometric import local_normalize, to_gray
 from .pnp import correspondences_from_map, solve_pnp
 from .posenc import decode_posenc, denormalize_coords, posenc
@@ -72,16 +73,11 @@ def default_model_paths() -> tuple:
 
 
 def _session(path: Path, threads: int):
-    import onnxruntime as ort
-
     from .selection.onnx_classifier import ModelNotFoundError
 
     if not Path(path).is_file():
         raise ModelNotFoundError(f"model: {path} not found (train it with `refpose train refiner`)")
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = int(threads)
-    opts.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    return cpu_session(path, threads=threads)
 
 
 class LearnedRefiner:

@@ -26,7 +26,6 @@ No torch here: only numpy, OpenCV and onnxruntime.
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Optional
 
@@ -34,6 +33,7 @@ import cv2
 import numpy as np
 
 from ..errors import ClosedError, InputError
+from ..onnx_session import cpu_session, file_digest
 from ..photometric import local_normalize, to_gray
 from .base import QueryCrop, rotate_about_center
 from .classical import ClassicalSelector
@@ -75,14 +75,6 @@ def network_input(rgb: np.ndarray, angle: float, size: int, *, normalized: Optio
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
-def _file_digest(path: Path) -> str:
-    h = hashlib.sha1()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
-
-
 class OnnxSelector:
     """Template selector backed by the learned ONNX classifier.
 
@@ -111,13 +103,8 @@ class OnnxSelector:
             raise InputError(f"top_p: expected a positive number of pairs, got {top_p!r}")
         if int(intra_op_num_threads) < 1:
             raise InputError(f"intra_op_num_threads: expected >= 1, got {intra_op_num_threads!r}")
-        import onnxruntime as ort
-
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(intra_op_num_threads)
-        opts.inter_op_num_threads = 1
         try:
-            self._session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+            self._session = cpu_session(path, threads=intra_op_num_threads)
         except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
             raise ModelNotFoundError(f"model_path: {path} is not a readable ONNX model: {exc}") from exc
         meta = self._session.get_modelmeta().custom_metadata_map
@@ -126,7 +113,7 @@ class OnnxSelector:
         self.top_p = int(top_p)
         self.classical_weight = float(classical_weight)
         self.classical = classical if classical is not None else ClassicalSelector()
-        self._digest = _file_digest(path)
+        self._digest = file_digest(path)
 
     # -- resources ---------------------------------------------------------------------
     def __enter__(self):
