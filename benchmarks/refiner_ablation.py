@@ -158,10 +158,13 @@ def main(argv=None) -> int:
     ap.add_argument("--max-images", type=int, default=None)
     ap.add_argument("--cache", type=Path, default=None, help="Template cache folder.")
     ap.add_argument("--refiners", default=None, help="Comma-separated subset of the refiners (default: all).")
+    ap.add_argument("--models-dir", type=Path, default=None,
+                    help="Folder of the geometry_net*.onnx files (default: models_onnx/; a candidate network can be "
+                         "benchmarked before it is shipped).")
     args = ap.parse_args(argv)
     from models_onnx import model_path
 
-    models_dir = model_path("geometry_net.onnx").parent
+    models_dir = args.models_dir or model_path("geometry_net.onnx").parent
     t0 = time.perf_counter()
     results = {}
     for root in args.dataset:

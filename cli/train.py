@@ -72,8 +72,9 @@ def classifier(out_dir, pairs, epochs, smoke, resume, seed, workers, threads, de
               help="The geometry estimation network or the relative-pose network.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="Run folder: refine_pairs.npz, checkpoint.pt, NET.onnx, summary.json.")
-@click.option("--pairs", "pairs_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Use this refine_pairs.npz instead of generating OUT/refine_pairs.npz.")
+@click.option("--pairs", "pairs_path", type=click.Path(dir_okay=False, path_type=Path), multiple=True,
+              help="Use this refine_pairs.npz instead of generating OUT/refine_pairs.npz. Repeat it to train on "
+                   "the union; the validation pairs are then the first file's.")
 @click.option("--ablation", type=click.Choice(["none", "no_pe", "bilinear", "no_cg"]), default="none",
               show_default=True, help="Geometry-network ablation (paper Table 5).")
 @click.option("--steps", type=click.IntRange(min=1), default=None, help="Optimiser steps [default: 1500].")
@@ -108,6 +109,7 @@ def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, 
     changes = {k: v for k, v in dict(steps=steps, batch_size=batch_size).items() if v is not None}
     recipe = dataclasses.replace(recipe, **changes)
     t0 = time.perf_counter()
+    pairs_path = list(pairs_path) or None
     if pairs_path is None:
         cfg = smoke_pair_config(seed) if smoke else RefinePairConfig(seed=seed)
         pairs_path = prepare_refine_pairs(out_dir, cfg, workers=workers,
@@ -123,7 +125,8 @@ def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, 
                                          metadata={"hardware": summary["hardware"],
                                                    "train_seconds": f"{summary['seconds']:.0f}",
                                                    "steps": str(summary["steps"])})
-    summary.update(data_seconds=t_data, onnx=str(onnx_path), onnx_max_abs_diff=err, pairs=str(pairs_path))
+    summary.update(data_seconds=t_data, onnx=str(onnx_path), onnx_max_abs_diff=err,
+                   pairs=[str(p) for p in pairs_path] if isinstance(pairs_path, list) else str(pairs_path))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     if install:
         from models_onnx import model_path

@@ -38,7 +38,8 @@ from .render import Renderer
 from .scoring import render_compare_score
 from .templates import TEMPLATE_LIGHT
 
-__all__ = ["LearnedRefiner", "LearnedRefineParams", "refine_learned", "default_model_paths"]
+__all__ = ["LearnedRefiner", "LearnedRefineParams", "refine_learned", "default_model_paths", "hybrid_pose",
+           "iterate_steps"]
 
 
 @dataclass(frozen=True)
@@ -171,11 +172,42 @@ def _step(query: ImageQuery, pose, mesh, renderer, nets: LearnedRefiner, params:
         return apply_delta(pose, nets.delta(q_code.astype(np.float32),
                                             geometry_channels(ref.geometry, ref.mask, mesh, pe=True)), crop.K, nets.size)
     t0 = time.perf_counter()
-    g = denormalize_coords(u, mesh.bbox_min, mesh.bbox_max)
-    img_pts, obj_pts = correspondences_from_map(g, m, max_points=params.max_points, rng=rng)
-    res = solve_pnp(img_pts, obj_pts, crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng)
+    out = hybrid_pose(u, m, mesh, crop.K, pose, params, rng)
     nets._tick("refine_pose_step", t0)
+    return out
+
+
+def hybrid_pose(u: np.ndarray, mask: np.ndarray, mesh: Mesh, K_crop: np.ndarray, pose: np.ndarray,
+                params: LearnedRefineParams, rng) -> "np.ndarray | None":
+    """The hybrid's pose step: PnP/RANSAC (from ``pose``) on an estimated query geometry, or None on failure.
+
+    ``u`` (S, S, 3) float normalised object coordinates and ``mask`` (S, S) bool of the pixels to use, in the
+    crop with camera ``K_crop`` (3, 3); ``pose`` (4, 4) mm, cam_from_obj. Also what
+    ``benchmarks/refiner_oracle.py`` feeds with the true geometry.
+    """
+    g = denormalize_coords(u, mesh.bbox_min, mesh.bbox_max)
+    img_pts, obj_pts = correspondences_from_map(g, mask, max_points=params.max_points, rng=rng)
+    res = solve_pnp(img_pts, obj_pts, K_crop, reproj_px=params.reproj_px, initial=pose, rng=rng)
     return res.cam_from_obj if res.success else None
+
+
+def iterate_steps(pose: np.ndarray, step, params: LearnedRefineParams) -> tuple:
+    """Up to ``params.iterations`` updates ``pose = step(pose)`` (stop on None, an invalid pose or convergence).
+
+    Returns (pose (4, 4), steps taken, converged).
+    """
+    pose, done, converged = pose.copy(), 0, False
+    for _ in range(params.iterations):
+        new = step(pose)
+        if new is None or not np.all(np.isfinite(new)) or new[2, 3] <= 0:
+            break
+        d_rot = rotation_angle_deg(pose[:3, :3], new[:3, :3])
+        d_t = np.linalg.norm(new[:3, 3] - pose[:3, 3]) / max(abs(pose[2, 3]), 1.0)
+        pose, done = new, done + 1
+        converged = d_rot < params.converge_deg and d_t < params.converge_rel
+        if converged:
+            break
+    return pose, done, converged
 
 
 def refine_learned(query: ImageQuery, state: RefineState, mesh: Mesh, renderer: Renderer, nets: LearnedRefiner,
@@ -192,17 +224,9 @@ def refine_learned(query: ImageQuery, state: RefineState, mesh: Mesh, renderer: 
     rng : seeds PnP sampling (hybrid).
     """
     rng = np.random.default_rng(rng)
-    pose, done, converged = state.cam_from_obj.copy(), state.iterations, False
-    for _ in range(params.iterations):
-        new = _step(query, pose, mesh, renderer, nets, params, rng)
-        if new is None or not np.all(np.isfinite(new)) or new[2, 3] <= 0:
-            break
-        d_rot = rotation_angle_deg(pose[:3, :3], new[:3, :3])
-        d_t = np.linalg.norm(new[:3, 3] - pose[:3, 3]) / max(abs(pose[2, 3]), 1.0)
-        pose, done = new, done + 1
-        converged = d_rot < params.converge_deg and d_t < params.converge_rel
-        if converged:
-            break
+    pose, done, converged = iterate_steps(
+        state.cam_from_obj, lambda p: _step(query, p, mesh, renderer, nets, params, rng), params)
+    done += state.iterations
     t0 = time.perf_counter()
     agreement = _agreement(query.image, query.K, query.mask, mesh, pose, renderer)
     nets._tick("refine_render", t0)

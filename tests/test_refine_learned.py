@@ -139,29 +139,13 @@ def test_hybrid_refiner_keeps_a_perturbed_pose(renderer):
     assert max(steps) >= 1 and {"refine_render", "refine_geometry_net", "refine_pose_step"} <= set(timings)
 
 
-def _heldout_scenes(renderer, n, rot_deg=10.0, trans_rel=0.03):
-    """n rendered scenes of held-out objects (procedural stream 1, never trained on: a blob, an extrusion and a
-    textured box) at a known pose, each with a
-    start rotated exactly ``rot_deg`` about a random axis and shifted ``trans_rel`` of the diameter."""
-    import cv2
+def _heldout_scenes(renderer, n):
+    """The held-out scenes of ``refine_data.heldout_refine_scenes`` (blob, extrusion, box; 10 degrees, 3 % off)."""
+    from refpose_cv.training.refine_data import heldout_refine_scenes
 
-    from refpose_cv.synth import SynthConfig, render_image
-    from refpose_cv.training.data import object_set
-
-    # Shapes without rotational symmetry (a torus, cone or capsule would make the rotation error ambiguous).
-    objs = [o for o in object_set("heldout", n_procedural=6, n_urdf=0, seed=0)
-            if o.source in ("procedural:blob", "procedural:extrusion", "procedural:box")]
-    assert len(objs) == 3
-    for i in range(n):
-        rng = np.random.default_rng(300 + i)
-        obj = objs[i % len(objs)]
-        img = render_image(renderer, [obj], SynthConfig(objects_per_image=1, size_fraction=(0.3, 0.4)), rng)
-        inst = img.instances[0]
-        axis, shift = rng.normal(size=3), rng.normal(size=3)
-        start = inst.cam_from_obj.copy()
-        start[:3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(rot_deg))[0] @ start[:3, :3]
-        start[:3, 3] += shift / np.linalg.norm(shift) * trans_rel * obj.mesh.diameter
-        yield obj.mesh, img, inst, start
+    scenes = list(heldout_refine_scenes(renderer, n))
+    assert len({id(m) for m, *_ in scenes}) == min(n, 3)
+    return scenes
 
 
 def _refine_heldout(renderer, mode, n, geometry_path=None):
@@ -276,6 +260,43 @@ def test_smoke_training_and_onnx_export_match_torch(tmp_path):
                               "--pairs", str(tmp_path / "g" / "refine_pairs.npz"), "--steps", "6", "--resume",
                               "--batch-size", "3"])
     assert res.exit_code != 0 and "another recipe" in str(res.exception)
+
+
+def _fake_pairs(path, sources, per_object, rng):
+    """A refine_pairs.npz of random 8 x 8 crops (the keys ``make_pairs`` writes), ``per_object`` pairs per source."""
+    n, S = len(sources) * per_object, 8
+    d = {"q_rgb": rng.integers(0, 255, (n, S, S, 3), dtype=np.uint8), "r_rgb": rng.integers(0, 255, (n, S, S, 3), dtype=np.uint8),
+         "q_u": rng.uniform(-1, 1, (n, S, S, 3)).astype(np.float16), "r_u": rng.uniform(-1, 1, (n, S, S, 3)).astype(np.float16),
+         "q_visible": np.ones((n, S, S), bool), "q_mask": np.ones((n, S, S), bool), "r_mask": np.ones((n, S, S), bool),
+         "gt_pose": np.tile(np.eye(4), (n, 1, 1)), "ref_pose": np.tile(np.eye(4), (n, 1, 1)), "K": np.tile(np.eye(3), (n, 1, 1)),
+         "bbox_min": -np.ones((n, 3), np.float32), "bbox_max": np.ones((n, 3), np.float32),
+         "diameter": np.ones(n, np.float32), "object": np.repeat(np.arange(len(sources)), per_object),
+         "object_source": np.array(sources), "data_key": np.array("{}")}
+    np.savez(path, **d)
+    return d
+
+
+def test_union_of_pair_files_keeps_the_first_files_validation(tmp_path):
+    """Training on several pair files (``--pairs A --pairs B``): the validation pairs stay exactly those of A
+    (objects 9 mod 10), B's pairs all become training pairs, and B's pairs of a mesh validated in A (the same
+    pybullet mesh under another install prefix) are dropped."""
+    pytest.importorskip("torch")
+    from refpose_cv.training.refiner_train import _val_objects, load_refine_pairs_union
+
+    rng = np.random.default_rng(0)
+    a_src = [f"procedural:box{i}" for i in range(9)] + ["/x/pybullet_data/random_urdfs/491/491.obj", "procedural:cone"]
+    b_src = ["/y/pybullet_data/random_urdfs/491/491.obj"] + [f"/y/pybullet_data/random_urdfs/{i}/{i}.obj" for i in range(10)]
+    a = _fake_pairs(tmp_path / "a.npz", a_src, 2, rng)
+    b = _fake_pairs(tmp_path / "b.npz", b_src, 3, rng)
+    d = load_refine_pairs_union([tmp_path / "a.npz", tmp_path / "b.npz"])
+    val = _val_objects(d["object"])
+    np.testing.assert_array_equal(val, _val_objects(a["object"]))  # pairs 18, 19: object 9 of A
+    np.testing.assert_array_equal(d["q_rgb"][val], a["q_rgb"][val])
+    assert len(d["object"]) == 22 + 33 - 3 and not np.any(d["object"][22:] % 10 == 9)
+    np.testing.assert_array_equal(d["q_rgb"][22:], b["q_rgb"][3:])  # B's first object (491) dropped
+    assert d["q_img"].shape == (52, 4, 8, 8)
+    single = load_refine_pairs_union(tmp_path / "a.npz")
+    np.testing.assert_array_equal(single["object"], a["object"])
 
 
 def test_flow_targets_warp_and_augmentation_agree():

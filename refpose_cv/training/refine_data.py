@@ -33,7 +33,8 @@ from ..synth import SynthConfig, load_photos, procedural_objects, render_image
 from ..crop import crop_image
 from .data import object_set
 
-__all__ = ["BENCH_EVERYDAY", "RefinePairConfig", "perturb_pose", "make_pairs", "prepare_refine_pairs", "smoke_pair_config"]
+__all__ = ["BENCH_EVERYDAY", "RefinePairConfig", "perturb_pose", "make_pairs", "prepare_refine_pairs", "smoke_pair_config",
+           "heldout_refine_scenes"]
 
 #: Everyday meshes the benchmark draws (``refpose bench``, seed 50): never trained on.
 BENCH_EVERYDAY = ("bunny.obj", "torus/torus_textured.obj")
@@ -178,3 +179,26 @@ def prepare_refine_pairs(out_dir, cfg: RefinePairConfig, *, workers: int = 1, on
         np.savez(fh, **data)
     os.replace(tmp, path)
     return path
+
+
+def heldout_refine_scenes(renderer, n: int, *, rot_deg: float = 10.0, trans_rel: float = 0.03):
+    """n rendered scenes of held-out objects, each with a start pose a known distance from the truth.
+
+    The objects are procedural stream 1 (never trained on): a blob, an extrusion and a textured box,
+    shapes without rotational symmetry. Scene i is seeded 300 + i; its start is the GT pose rotated exactly
+    ``rot_deg`` degrees about a random axis and shifted ``trans_rel`` of the diameter. Yields
+    (mesh, SynthImage, its instance (``cam_from_obj`` (4, 4) mm, ``mask_visib``), start (4, 4) mm).
+    Used by ``tests/test_refine_learned.py`` and ``benchmarks/refiner_oracle.py``.
+    """
+    objs = [o for o in object_set("heldout", n_procedural=6, n_urdf=0, seed=0)
+            if o.source in ("procedural:blob", "procedural:extrusion", "procedural:box")]
+    for i in range(n):
+        rng = np.random.default_rng(300 + i)
+        obj = objs[i % len(objs)]
+        img = render_image(renderer, [obj], SynthConfig(objects_per_image=1, size_fraction=(0.3, 0.4)), rng)
+        inst = img.instances[0]
+        axis, shift = rng.normal(size=3), rng.normal(size=3)
+        start = inst.cam_from_obj.copy()
+        start[:3, :3] = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(rot_deg))[0] @ start[:3, :3]
+        start[:3, 3] += shift / np.linalg.norm(shift) * trans_rel * obj.mesh.diameter
+        yield obj.mesh, img, inst, start

@@ -30,7 +30,7 @@ from ..refine_views import bbox_grid
 from .geometry_model import GeometryNet, flow_targets, geometry_loss, posenc_torch
 from .relpose_model import RelPoseNet, apply_delta_torch, grid_losses, sequence_loss
 
-__all__ = ["RefinerRecipe", "train_refiner_net", "export_refiner_onnx", "load_refine_pairs"]
+__all__ = ["RefinerRecipe", "train_refiner_net", "export_refiner_onnx", "load_refine_pairs", "load_refine_pairs_union"]
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +78,44 @@ def load_refine_pairs(path) -> dict:
         g = np.stack([local_normalize(to_gray(x)) for x in rgb])[..., None]
         d[f"{side}_img"] = (np.concatenate([g, rgb], -1).astype(np.float32) / 255.0 - 0.5).transpose(0, 3, 1, 2).astype(np.float16)
     return d
+
+
+def _mesh_key(source: str) -> str:
+    """An object's source without the install prefix (the same pybullet mesh under two venvs is one object)."""
+    s = str(source)
+    return s.split("pybullet_data/", 1)[1] if "pybullet_data/" in s else s
+
+
+def _val_objects(objs: np.ndarray) -> np.ndarray:
+    """Pair indices of the validation objects (object index = 9 mod 10, or the last object of a small set)."""
+    return np.flatnonzero(objs % 10 == 9) if objs.max() >= 9 else np.flatnonzero(objs == objs.max())
+
+
+def load_refine_pairs_union(paths) -> dict:
+    """The pairs of several ``refine_pairs.npz`` files; validation stays that of the first file.
+
+    Pairs of later files become training pairs (object indices 10 k, never 9 mod 10), except those of a
+    mesh among the first file's validation objects, which are dropped (procedural shapes are drawn per
+    seed and never shared). So the validation pairs, and the curves of ``val_log.jsonl``, stay comparable.
+    """
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    first = load_refine_pairs(paths[0])
+    if len(paths) == 1:
+        return first
+    src0 = first["object_source"]
+    held = {_mesh_key(src0[i]) for i in np.unique(first["object"][_val_objects(first["object"])])}
+    held = {h for h in held if not h.startswith("procedural:")}
+    parts, next_id = [first], 10 * (int(first["object"].max()) // 10 + 1)
+    for p in paths[1:]:
+        d = load_refine_pairs(p)
+        keep = np.array([_mesh_key(d["object_source"][o]) not in held for o in d["object"]])
+        ids = {o: next_id + 10 * k for k, o in enumerate(np.unique(d["object"]))}
+        next_id += 10 * len(ids)
+        d["object"] = np.array([ids[o] for o in d["object"]], np.int64)
+        parts.append({k: v[keep] for k, v in d.items() if isinstance(v, np.ndarray) and v.ndim and len(v) == len(keep)})
+    n = len(first["object"])
+    keys = [k for k, v in first.items() if isinstance(v, np.ndarray) and v.ndim and len(v) == n]
+    return {k: np.concatenate([q[k] for q in parts]) for k in keys}
 
 
 def _t(a, dtype=torch.float32):
@@ -245,16 +283,20 @@ def _step_loss(model, d, b, rng, recipe, size):
 
 def train_refiner_net(pairs_path, out_dir, recipe: RefinerRecipe, *, resume: bool = False, threads: int = 2,
                       max_seconds: float | None = None, on_log=None) -> dict:
-    """Train one network; returns the summary (steps run, seconds, hardware, validation metrics, history)."""
+    """Train one network; returns the summary (steps run, seconds, hardware, validation metrics, history).
+
+    ``pairs_path`` is one ``refine_pairs.npz`` or a list of them (:func:`load_refine_pairs_union`: the
+    validation pairs are the first file's).
+    """
     torch.set_num_threads(threads)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    d = load_refine_pairs(pairs_path)
+    d = load_refine_pairs_union(pairs_path)
     if recipe.net == "geometry" and recipe.warp:
         d["flow"], d["flow_valid"] = flow_targets(d["q_u"], d["q_visible"], d["r_u"], d["r_mask"])
     size = d["q_rgb"].shape[1]
     objs = d["object"]
-    val = np.flatnonzero(objs % 10 == 9) if objs.max() >= 9 else np.flatnonzero(objs == objs.max())
+    val = _val_objects(objs)
     train = np.setdiff1d(np.arange(len(objs)), val) if len(np.unique(objs)) > 1 else np.arange(len(objs))
     model = _make_model(recipe, size)
     lr = recipe.lr if recipe.lr is not None else (2e-3 if recipe.net == "geometry" else 5e-4)
