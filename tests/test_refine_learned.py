@@ -165,8 +165,9 @@ def _refine_heldout(renderer, mode, n, geometry_path=None):
 
 @needs_models
 @pytest.mark.xfail(strict=True, reason="not met by any shipped geometry network (measured 2026-12-13, mean rotation "
-                   "error 10 -> 10.0 deg with geometry_net.onnx; 10 -> 7.8 deg and 3.0 -> 4.2 % of the diameter "
-                   "with geometry_net_warp.onnx); see models_onnx/geometry_net_warp.md. Strict: a network that "
+                   "error 10 -> 10.0 deg with geometry_net.onnx; 10 -> 7.8 deg and 3.0 -> 3.5 % of the diameter "
+                   "with the 3,900-step geometry_net_warp.onnx); see models_onnx/geometry_net_warp.md and "
+                   "benchmarks/refiner_oracle.py (PnP on the true G_q meets it exactly). Strict: a network that "
                    "meets it turns this red.")
 @pytest.mark.parametrize("geometry", ["geometry_net.onnx", "geometry_net_warp.onnx"])
 def test_hybrid_refiner_improves_a_perturbed_pose(renderer, geometry):
