@@ -124,6 +124,17 @@ class EstimatorConfig:
     box_mask_contour_weight: float = 0.5
     """``contour_weight`` when the mask is the estimate of ``box_mask`` (less trusted than a given mask;
     2.0 measured worse on ycbv-mini, 0.308 vs 0.396, and about the same on the synthetic set)."""
+    # -- box-only final choice: the mask iterated from the first hypotheses, encoder evidence (issue 9 item 2/3;
+    #    refpose_cv.box_evidence). Box-only queries only; a given mask is never replaced.
+    mask_iterate: Literal["none", "grabcut", "silhouette"] = "none"
+    """With a box and no mask, after the hypotheses' first iterations: estimate the object's mask again from the
+    best hypothesis' rendered silhouette ("grabcut": GrabCut re-seeded by it; "silhouette": the silhouette cut by
+    the first estimate), then compare the hypotheses on it and finish the winner with it. "none": keep the mask
+    of ``box_mask``."""
+    final_encoder_weight: float = 0.0
+    """With a box and no mask: weight of the frozen encoder's feature similarity between the query and each
+    hypothesis' render (inside its silhouette; the encoder selector's session) added to the hypotheses'
+    agreement when they are compared. 0: agreement alone."""
     # -- appearance-aware selection from a frozen ImageNet encoder (issue 9, item 3; selector "encoder"/"combined")
     encoder_output: Literal["feat8", "feat16", "both"] = "feat16"
     """Encoder feature map compared by the encoder selector: stride 16 (96 channels), stride 8 (32 channels) or
@@ -212,6 +223,10 @@ class EstimatorConfig:
                 f"encoder_outside_weight: expected a weight in [0, 1], got {self.encoder_outside_weight!r}")
         if self.refiner not in ("classical", "learned", "hybrid"):
             raise InputError(f"refiner: expected 'classical', 'learned' or 'hybrid', got {self.refiner!r}")
+        if self.mask_iterate not in ("none", "grabcut", "silhouette"):
+            raise InputError(f"mask_iterate: expected 'none', 'grabcut' or 'silhouette', got {self.mask_iterate!r}")
+        if self.final_encoder_weight < 0:
+            raise InputError(f"final_encoder_weight: expected a weight >= 0, got {self.final_encoder_weight!r}")
         if self.box_mask not in ("none", "grabcut"):
             raise InputError(f"box_mask: expected 'none' or 'grabcut', got {self.box_mask!r}")
         for name in ("flow_preset", "hypothesis_flow_preset"):

@@ -151,6 +151,7 @@ class PoseEstimator(CatalogEstimator):
             preset=config.flow_preset, fb_threshold_px=fb, method=config.flow_method_refine)
         self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
         self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
+        self._final_encoder = self._own_encoder = None  # final_encoder_weight's encoder (the selector's if it has one)
         if config.refiner != "classical" and self._learned is None:
             from .refine_learned import LearnedRefiner
 
@@ -160,6 +161,9 @@ class PoseEstimator(CatalogEstimator):
         """Free the GL context (when owned), the selector's and the learned refiner's sessions. Safe to call twice."""
         if hasattr(self._selector, "close"):
             self._selector.close()
+        if self._own_encoder is not None:
+            self._own_encoder.close()
+            self._own_encoder = self._final_encoder = None
         if self._learned is not None:
             self._learned.close()
             self._learned = None
@@ -215,11 +219,12 @@ class PoseEstimator(CatalogEstimator):
         return [h.cam_from_obj for h in found]
 
     def _refine_hypotheses(self, query: ImageQuery, mesh: Mesh, starts: list, rng, trace: Optional[dict] = None,
-                           estimated_mask: bool = False) -> tuple:
+                           estimated_mask: bool = False, box: Optional[np.ndarray] = None) -> tuple:
         """Refine every hypothesis a little, keep the best by render-and-compare, finish it (M in all).
 
         Returns (index of the winning start, its RefineState); ``trace`` (optional) receives each
-        hypothesis' pose and agreement after the first iterations.
+        hypothesis' pose and agreement after the first iterations. ``box`` [x, y, w, h]: the detection box of
+        a query without a given mask (the box-only evidence of ``mask_iterate`` / ``final_encoder_weight``).
         """
         c = self.config
         params = c.refine_params(with_mask=query.mask is not None)
@@ -232,6 +237,8 @@ class PoseEstimator(CatalogEstimator):
         else:
             states = [self._finish(query, RefineState(starts[0]), mesh, params, first, rng)]
         scores = [s.agreement for s in states]
+        if box is not None and several and (c.mask_iterate != "none" or c.final_encoder_weight > 0):
+            query, states, scores, params = self._box_evidence(query, mesh, states, box, params, rng)
         if c.appearance_weight > 0 and several:
             # Texture agreement tells apart hypotheses whose outlines coincide (refpose_cv.appearance).
             scores = [a + c.appearance_weight * pose_appearance(
@@ -249,6 +256,39 @@ class PoseEstimator(CatalogEstimator):
         if c.flip_measure != "none" and c.flip_recheck and several:
             best = self._flip_recheck(query, mesh, best, params, rng, trace)
         return best_i, best
+
+    def _box_evidence(self, query: ImageQuery, mesh: Mesh, states: list, box: np.ndarray, params, rng) -> tuple:
+        """Box-only evidence (:mod:`refpose_cv.box_evidence`) after the hypotheses' first iterations: the mask
+        estimated again from the best one's silhouette (``mask_iterate``; the hypotheses' agreement measured
+        again on it) and the encoder similarity (``final_encoder_weight``). Returns (query, states, scores, params)."""
+        from .box_evidence import encoder_of, encoder_similarity, iterated_mask
+
+        c = self.config
+        if c.mask_iterate != "none":
+            best = states[int(np.argmax([s.agreement for s in states]))]
+            mask = iterated_mask(query.image, query.K, box, mesh, self._renderer, best.cam_from_obj, query.mask,
+                                 c.mask_iterate)
+            if mask is not None:
+                query = ImageQuery(query.image, query.K, mask)
+                params = dataclasses.replace(c.refine_params(with_mask=True), contour_weight=c.box_mask_contour_weight)
+                states = [dataclasses.replace(s, agreement=refine_classical(
+                    query, s, mesh, self._renderer, self._flow_fast, params, iterations=0, rng=rng).agreement)
+                    for s in states]
+        scores = [s.agreement for s in states]
+        if c.final_encoder_weight > 0:
+            if self._final_encoder is None:
+                self._final_encoder = encoder_of(self._selector) or self._open_encoder()
+            sim = encoder_similarity(self._final_encoder, query.image, query.K, mesh, self._renderer,
+                                     [s.cam_from_obj for s in states], box)
+            scores = [a + c.final_encoder_weight * float(e) for a, e in zip(scores, sim)]
+        return query, states, scores, params
+
+    def _open_encoder(self):
+        """An encoder of its own for ``final_encoder_weight`` when the selector holds none (closed with the estimator)."""
+        from .encoder import AppearanceEncoder
+
+        self._own_encoder = AppearanceEncoder(input_size=self.config.encoder_input_size)
+        return self._own_encoder
 
     def _finish(self, query: ImageQuery, state: RefineState, mesh: Mesh, params, rest: int, rng) -> RefineState:
         """The winner's last ``rest`` iterations; with ``flow_refine_last_only`` the refinement flow method
@@ -365,6 +405,7 @@ class PoseEstimator(CatalogEstimator):
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key, mesh, bank, seconds = self._object(obj_id)
         timings = {"templates": seconds}
+        given_mask = mask
         estimated_mask = mask is None and self.config.box_mask != "none"
         if estimated_mask:
             t0 = time.perf_counter()
@@ -392,7 +433,8 @@ class PoseEstimator(CatalogEstimator):
                                                     timings)
 
         t0 = time.perf_counter()
-        best_i, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, starts, rng, trace, estimated_mask)
+        best_i, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, starts, rng, trace, estimated_mask,
+                                               box=bbox if given_mask is None else None)
         if trace is not None:
             trace.update(coarse=np.stack(starts), best=best_i)
         timings["refinement"] = time.perf_counter() - t0

@@ -21,7 +21,7 @@ import numpy as np
 from .crop import crop_image, make_crop, validate_bbox
 from .errors import InputError
 
-__all__ = ["BoxMaskParams", "box_object_mask"]
+__all__ = ["BoxMaskParams", "box_object_mask", "iterate_box_mask", "silhouette_in_image"]
 
 
 @dataclass(frozen=True)
@@ -94,6 +94,90 @@ def box_object_mask(image_bgr: np.ndarray, bbox, *, params: BoxMaskParams = BoxM
         return None
     fg = _largest_components(fg, params.keep_component)
     # Back to the image, bilinear on the 0/1 map and thresholded: smooth edges when the crop was downscaled.
+    full = cv2.warpAffine(fg.astype(np.float32), crop.crop_from_image[:2], (W, H),
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0.0)
+    return full >= 0.5
+
+
+# -- the mask iterated from a rendered hypothesis (issue 9 item 2, "mask_iterate") ----------------------------
+
+
+def _box_in_crop(box: np.ndarray, crop, size: int) -> tuple:
+    """(x0, y0, x1, y1) int: the box's pixels in the crop, one pixel in from the crop's border."""
+    (x0, y0), (x1, y1) = crop.to_crop(np.array([[box[0], box[1]], [box[0] + box[2], box[1] + box[3]]]))
+    x0, y0 = max(int(np.floor(x0)), 1), max(int(np.floor(y0)), 1)
+    x1, y1 = min(int(np.ceil(x1)), size - 1), min(int(np.ceil(y1)), size - 1)
+    return x0, y0, x1, y1
+
+
+def silhouette_in_image(renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarray, image_size: tuple, bbox,
+                        *, size: int = 128, enlarge: float = 1.4) -> np.ndarray:
+    """(H, W) bool silhouette of ``mesh`` at ``cam_from_obj`` (4, 4) mm in the image of camera K (3, 3),
+    rendered on the ``size`` crop around ``bbox`` [x, y, w, h] px (enlarged ``enlarge``) and mapped back;
+    the silhouette is cut at that crop (the box's surroundings are all that matter here)."""
+    H, W = image_size
+    crop = make_crop(validate_bbox(bbox, (H, W)), K, size=size, enlarge=enlarge)
+    sil = renderer.render(mesh, cam_from_obj, crop.K, (size, size), color=False).mask
+    full = cv2.warpAffine(sil.astype(np.float32), crop.crop_from_image[:2], (W, H),
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0.0)
+    return full >= 0.5
+
+
+def iterate_box_mask(image_bgr: np.ndarray, bbox, silhouette: np.ndarray, *, erode: float = 0.15,
+                     dilate: float = 0.1, params: BoxMaskParams = BoxMaskParams()) -> Optional[np.ndarray]:
+    """GrabCut re-seeded by a hypothesis' rendered silhouette: the object's mask inside a box, once more.
+
+    Seeds on the crop GrabCut runs on: outside the box background; inside it "probably background"; the
+    silhouette dilated by ``dilate`` times its size "probably object"; the silhouette eroded by ``erode``
+    times its size "object". A hypothesis a little off in pose still seeds the right colours, and the graph
+    cut moves the boundary onto the image's edges.
+
+    Parameters
+    ----------
+    image_bgr : (H, W, 3) uint8 BGR image; bbox : [x, y, w, h] px; silhouette : (H, W) bool, the rendered
+        hypothesis (:func:`silhouette_in_image`).
+    erode, dilate : fractions of the silhouette's size (the square root of its area in crop pixels).
+    params : :class:`BoxMaskParams` (its size, enlarge, iterations, min_fraction, keep_component and seed).
+
+    Returns
+    -------
+    (H, W) bool mask, or None when the silhouette has no pixel in the box or GrabCut keeps under
+    ``params.min_fraction`` of the box.
+    """
+    H, W = image_bgr.shape[:2]
+    box = validate_bbox(bbox, (H, W))
+    silhouette = np.asarray(silhouette)
+    if silhouette.shape != (H, W) or silhouette.dtype != bool:
+        raise InputError(f"silhouette: expected an ({H}, {W}) bool mask like the image, got "
+                         f"{silhouette.dtype} {silhouette.shape}")
+    crop = make_crop(box, np.eye(3), size=params.size, enlarge=params.enlarge)
+    rgb = crop_image(image_bgr, crop)
+    x0, y0, x1, y1 = _box_in_crop(box, crop, params.size)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return None
+    inside = np.zeros((params.size, params.size), bool)
+    inside[y0:y1, x0:x1] = True
+    sil = crop_image(silhouette.astype(np.uint8), crop, interpolation=cv2.INTER_NEAREST).astype(bool) & inside
+    if sil.sum() < 16:
+        return None
+    side = float(np.sqrt(sil.sum()))
+    gc = np.where(inside, cv2.GC_PR_BGD, cv2.GC_BGD).astype(np.uint8)
+    d = max(int(round(dilate * side)), 1)
+    grown = cv2.dilate(sil.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * d + 1,) * 2))
+    gc[(grown > 0) & inside] = cv2.GC_PR_FGD
+    e = max(int(round(erode * side)), 1)
+    core = cv2.erode(sil.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * e + 1,) * 2)) > 0
+    gc[core] = cv2.GC_FGD
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.setRNGSeed(int(params.seed))
+    try:
+        cv2.grabCut(rgb, gc, None, bgd, fgd, params.iterations, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return None
+    fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+    if fg.sum() < params.min_fraction * (x1 - x0) * (y1 - y0):
+        return None
+    fg = _largest_components(fg, params.keep_component)
     full = cv2.warpAffine(fg.astype(np.float32), crop.crop_from_image[:2], (W, H),
                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0.0)
     return full >= 0.5
