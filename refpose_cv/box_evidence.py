@@ -81,7 +81,7 @@ def _unit(f: np.ndarray) -> np.ndarray:
 
 
 def encoder_similarity(encoder, image_bgr: np.ndarray, K: np.ndarray, mesh: Mesh, renderer: Renderer,
-                       poses: Sequence[np.ndarray], bbox) -> np.ndarray:
+                       poses: Sequence[np.ndarray], bbox, *, mask: Optional[np.ndarray] = None) -> np.ndarray:
     """Mean cosine similarity of encoder features between the query and each pose's render, inside its silhouette.
 
     All poses are rendered on one crop around ``bbox`` (enlarged 1.1) at the encoder's input size, on a black
@@ -91,6 +91,8 @@ def encoder_similarity(encoder, image_bgr: np.ndarray, K: np.ndarray, mesh: Mesh
     ----------
     encoder : an open :class:`~refpose_cv.encoder.AppearanceEncoder`.
     image_bgr : (H, W, 3) uint8; K : (3, 3); poses : n (4, 4) ``cam_from_obj``, mm; bbox : [x, y, w, h] px.
+    mask : (H, W) bool estimate of the object's mask, or None; given, the query's pixels farther than ~2 % of
+        the crop from it are set to black (as a render's background) before encoding.
 
     Returns
     -------
@@ -99,8 +101,13 @@ def encoder_similarity(encoder, image_bgr: np.ndarray, K: np.ndarray, mesh: Mesh
     import cv2
 
     size = int(encoder.input_size)
-    r = render_on_crop(image_bgr, K, None, mesh, renderer, list(poses), bbox, size)
-    crops = np.stack([r.query] + [o.rgb for o in r.renders])
+    r = render_on_crop(image_bgr, K, mask, mesh, renderer, list(poses), bbox, size)
+    query = r.query
+    if r.mask is not None:
+        k = 2 * max(1, size // 48) + 1
+        near = cv2.dilate(r.mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+        query = np.where(near[..., None], query, 0).astype(np.uint8)
+    crops = np.stack([query] + [o.rgb for o in r.renders])
     f = _unit(encoder.encode_maps(crops, (encoder.output,))[encoder.output])
     n, C, h, w = f.shape
     f = f.reshape(n, C, h * w)

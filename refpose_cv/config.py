@@ -24,7 +24,7 @@ _LOWER_BOUNDS = {
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
     "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1, "flip_hypotheses": 1,
     "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
-    "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0,
+    "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -131,10 +131,18 @@ class EstimatorConfig:
     best hypothesis' rendered silhouette ("grabcut": GrabCut re-seeded by it; "silhouette": the silhouette cut by
     the first estimate), then compare the hypotheses on it and finish the winner with it. "none": keep the mask
     of ``box_mask``."""
+    mask_iterate_refine: int = 0
+    """With ``mask_iterate``: iterations every hypothesis gets on the iterated mask before they are compared
+    (counted in its M; 0: their agreement is only measured again on it)."""
+    mask_iterate_rank_only: bool = False
+    """With ``mask_iterate``: the iterated mask (and ``mask_iterate_refine``'s iterations) only rank the hypotheses;
+    the winner is finished from its state before them, on the first mask."""
     final_encoder_weight: float = 0.0
     """With a box and no mask: weight of the frozen encoder's feature similarity between the query and each
     hypothesis' render (inside its silhouette; the encoder selector's session) added to the hypotheses'
     agreement when they are compared. 0: agreement alone."""
+    final_encoder_black: bool = False
+    """With ``final_encoder_weight``: the query is blacked out away from the (estimated) mask before encoding."""
     # -- appearance-aware selection from a frozen ImageNet encoder (issue 9, item 3; selector "encoder"/"combined")
     encoder_output: Literal["feat8", "feat16", "both"] = "feat16"
     """Encoder feature map compared by the encoder selector: stride 16 (96 channels), stride 8 (32 channels) or
@@ -235,7 +243,8 @@ class EstimatorConfig:
         for name in ("flow_method_warp", "flow_method_refine"):
             if getattr(self, name) not in FLOW_METHODS:
                 raise InputError(f"{name}: expected {'|'.join(FLOW_METHODS)}, got {getattr(self, name)!r}")
-        for name in ("flow_refine_last_only", "warp_fb_check"):
+        for name in ("flow_refine_last_only", "warp_fb_check", "final_encoder_black",
+                     "mask_iterate_rank_only"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InputError(f"{name}: expected True or False, got {getattr(self, name)!r}")
         if self.refine_pnp not in ("iterative", "sqpnp"):

@@ -264,6 +264,7 @@ class PoseEstimator(CatalogEstimator):
         from .box_evidence import encoder_of, encoder_similarity, iterated_mask
 
         c = self.config
+        first = (query, states, params)
         if c.mask_iterate != "none":
             best = states[int(np.argmax([s.agreement for s in states]))]
             mask = iterated_mask(query.image, query.K, box, mesh, self._renderer, best.cam_from_obj, query.mask,
@@ -271,16 +272,21 @@ class PoseEstimator(CatalogEstimator):
             if mask is not None:
                 query = ImageQuery(query.image, query.K, mask)
                 params = dataclasses.replace(c.refine_params(with_mask=True), contour_weight=c.box_mask_contour_weight)
-                states = [dataclasses.replace(s, agreement=refine_classical(
-                    query, s, mesh, self._renderer, self._flow_fast, params, iterations=0, rng=rng).agreement)
-                    for s in states]
+                extra = min(c.mask_iterate_refine, max(c.refine_iterations - max(s.iterations for s in states), 0))
+                states = [self._refine(query, s, mesh, self._flow_fast, params, extra, rng) if extra else
+                          dataclasses.replace(s, agreement=refine_classical(
+                              query, s, mesh, self._renderer, self._flow_fast, params, iterations=0, rng=rng).agreement)
+                          for s in states]
         scores = [s.agreement for s in states]
         if c.final_encoder_weight > 0:
             if self._final_encoder is None:
                 self._final_encoder = encoder_of(self._selector) or self._open_encoder()
             sim = encoder_similarity(self._final_encoder, query.image, query.K, mesh, self._renderer,
-                                     [s.cam_from_obj for s in states], box)
+                                     [s.cam_from_obj for s in states], box,
+                                     mask=query.mask if c.final_encoder_black else None)
             scores = [a + c.final_encoder_weight * float(e) for a, e in zip(scores, sim)]
+        if c.mask_iterate_rank_only:
+            query, states, params = first
         return query, states, scores, params
 
     def _open_encoder(self):
