@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import Literal, Optional, Sequence
 
+import cv2
 import numpy as np
 
 from .errors import InputError
@@ -32,8 +33,8 @@ MaskMode = Literal["grabcut", "silhouette"]
 
 
 def iterated_mask(image_bgr: np.ndarray, K: np.ndarray, bbox, mesh: Mesh, renderer: Renderer,
-                  cam_from_obj: np.ndarray, first_mask: Optional[np.ndarray], mode: MaskMode = "grabcut",
-                  *, params: BoxMaskParams = BoxMaskParams()) -> Optional[np.ndarray]:
+                  cam_from_obj: np.ndarray, first_mask: Optional[np.ndarray],
+                  mode: MaskMode = "grabcut") -> Optional[np.ndarray]:
     """The object's mask in the box, estimated again from a hypothesis' rendered silhouette.
 
     Parameters
@@ -43,6 +44,7 @@ def iterated_mask(image_bgr: np.ndarray, K: np.ndarray, bbox, mesh: Mesh, render
     first_mask : (H, W) bool, the mask estimated from the box alone, or None.
     mode : "grabcut": GrabCut seeded by the silhouette (:func:`refpose_cv.objmask.iterate_box_mask`);
         "silhouette": the silhouette inside the box, cut by ``first_mask`` where they overlap by half or more.
+        Both work on the crop of :class:`~refpose_cv.objmask.BoxMaskParams` (defaults).
 
     Returns
     -------
@@ -50,6 +52,7 @@ def iterated_mask(image_bgr: np.ndarray, K: np.ndarray, bbox, mesh: Mesh, render
     """
     if mode not in ("grabcut", "silhouette"):
         raise InputError(f"mode: expected 'grabcut' or 'silhouette', got {mode!r}")
+    params = BoxMaskParams()
     H, W = image_bgr.shape[:2]
     sil = silhouette_in_image(renderer, mesh, cam_from_obj, K, (H, W), bbox, size=params.size,
                               enlarge=params.enlarge)
@@ -98,8 +101,6 @@ def encoder_similarity(encoder, image_bgr: np.ndarray, K: np.ndarray, mesh: Mesh
     -------
     (n,) float64 in [-1, 1]; 0 for a pose whose silhouette misses the crop.
     """
-    import cv2
-
     size = int(encoder.input_size)
     r = render_on_crop(image_bgr, K, mask, mesh, renderer, list(poses), bbox, size)
     query = r.query

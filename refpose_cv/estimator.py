@@ -411,7 +411,6 @@ class PoseEstimator(CatalogEstimator):
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key, mesh, bank, seconds = self._object(obj_id)
         timings = {"templates": seconds}
-        given_mask = mask
         estimated_mask = mask is None and self.config.box_mask != "none"
         if estimated_mask:
             t0 = time.perf_counter()
@@ -440,7 +439,7 @@ class PoseEstimator(CatalogEstimator):
 
         t0 = time.perf_counter()
         best_i, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, starts, rng, trace, estimated_mask,
-                                               box=bbox if given_mask is None else None)
+                                               box=bbox if mask is None or estimated_mask else None)
         if trace is not None:
             trace.update(coarse=np.stack(starts), best=best_i)
         timings["refinement"] = time.perf_counter() - t0
