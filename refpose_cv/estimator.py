@@ -280,7 +280,8 @@ class PoseEstimator(CatalogEstimator):
         scores = [s.agreement for s in states]
         if c.final_encoder_weight > 0:
             if self._final_encoder is None:
-                self._final_encoder = encoder_of(self._selector) or self._open_encoder()
+                enc = encoder_of(self._selector)
+                self._final_encoder = enc if enc is not None else self._open_encoder()
             sim = encoder_similarity(self._final_encoder, query.image, query.K, mesh, self._renderer,
                                      [s.cam_from_obj for s in states], box,
                                      mask=query.mask if c.final_encoder_black else None)
