@@ -183,6 +183,12 @@ class EstimatorConfig:
     keypoint_reproj_px: float = 4.0
     """RANSAC inlier threshold of the keypoint PnP, crop pixels."""
 
+    # -- speed of the default (issue 9's speed target; helper H2) --
+    hypothesis_refine_size: int = 0
+    """Side, pixels, of the refinement crops while the competing hypotheses get their first
+    ``hypothesis_iterations`` (renders, flows and correspondences cost about its square); the winner is finished
+    at ``crop_size``. The PnP inlier threshold is scaled with it. 0: ``crop_size``."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -197,6 +203,9 @@ class EstimatorConfig:
         for name in ("fb_threshold_px", "pnp_reproj_px", "keypoint_reproj_px"):
             if getattr(self, name) <= 0:
                 raise InputError(f"{name}: expected a positive number of pixels, got {getattr(self, name)!r}")
+        if self.hypothesis_refine_size and not 16 <= self.hypothesis_refine_size <= self.crop_size:
+            raise InputError(f"hypothesis_refine_size: expected 0 or a side in [16, crop_size={self.crop_size}] "
+                             f"pixels, got {self.hypothesis_refine_size!r}")
         if self.crop_size > MAX_CROP_SIZE:
             raise InputError(f"crop_size: {self.crop_size} px is above the off-screen render limit of {MAX_CROP_SIZE} px")
         if not self.template_distance > 0.5:
@@ -269,6 +278,14 @@ class EstimatorConfig:
         return KeypointParams(hypotheses=self.keypoint_hypotheses, descriptor=self.keypoint_descriptor,
                               ratio=self.keypoint_ratio, min_inliers=self.keypoint_min_inliers,
                               reproj_px=self.keypoint_reproj_px)
+
+    def hypothesis_refine_params(self, params: "RefineParams") -> "RefineParams":
+        """``params`` (of :meth:`refine_params`) for the competing hypotheses' first iterations: at
+        ``hypothesis_refine_size`` pixels, the inlier threshold scaled alike (the same angle on the object)."""
+        size = self.hypothesis_refine_size or params.size
+        if size == params.size:
+            return params
+        return replace(params, size=size, reproj_px=params.reproj_px * size / params.size)
 
     def refine_params(self, *, with_mask: bool) -> "RefineParams":
         """The parameters of refinement, for a query with a known mask (``with_mask``) or a box only."""

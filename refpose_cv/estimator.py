@@ -228,7 +228,8 @@ class PoseEstimator(CatalogEstimator):
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
         if several:
-            states = [self._refine(query, RefineState(p), mesh, self._flow_fast, params, first, rng) for p in starts]
+            first_params = c.hypothesis_refine_params(params)
+            states = [self._refine(query, RefineState(p), mesh, self._flow_fast, first_params, first, rng) for p in starts]
         else:
             states = [self._finish(query, RefineState(starts[0]), mesh, params, first, rng)]
         scores = [s.agreement for s in states]

@@ -8,7 +8,7 @@ once the update falls below the convergence thresholds.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional
 
 import cv2
@@ -38,12 +38,16 @@ class RefineState:
     iterations : updates applied so far.
     converged : the last update was below the thresholds.
     agreement : render-and-compare score in [0, 1] at ``cam_from_obj`` (:func:`~refpose_cv.scoring.render_compare_score`).
+    view : the query crop and reference render at ``cam_from_obj`` that measured ``agreement`` (set by
+        :func:`refine_classical`), with the query and parameters it was made for; a later
+        :func:`refine_classical` from this state reuses it instead of rendering the same pose again.
     """
 
     cam_from_obj: np.ndarray
     iterations: int = 0
     converged: bool = False
     agreement: float = 0.0
+    view: Optional["_ViewMemo"] = field(default=None, repr=False, compare=False)
 
 
 def projected_bbox(mesh: Mesh, cam_from_obj: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -96,6 +100,23 @@ class _View:
     norm: np.ndarray
     mask: Optional[np.ndarray]
     ref: RenderOutput
+
+
+@dataclass(frozen=True)
+class _ViewMemo:
+    """A :class:`_View` with what it was made from: the query (by identity), the mesh, the pose and the crop."""
+
+    view: _View
+    query: ImageQuery
+    mesh: Mesh
+    pose: np.ndarray
+    size: int
+    enlarge: float
+
+    def matches(self, query: ImageQuery, mesh: Mesh, pose: np.ndarray, params: RefineParams) -> bool:
+        """Whether ``_view_at(query, pose, mesh, ., params)`` would make this very view (same inputs)."""
+        return (self.query is query and self.mesh is mesh and self.size == params.size
+                and self.enlarge == params.enlarge and np.array_equal(self.pose, pose))
 
 
 def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer, params: RefineParams) -> _View:
@@ -188,12 +209,15 @@ def refine_classical(
     """
     pose = state.cam_from_obj.copy()
     done, converged, stop, agreement = state.iterations, False, False, state.agreement
+    memo = state.view if state.view is not None and state.view.matches(query, mesh, pose, params) else None
     for it in range(iterations + 1):
-        view = _view_at(query, pose, mesh, renderer, params)
+        # The state's own measuring render is the first view when it was made at this pose for this query.
+        view = memo.view if it == 0 and memo is not None else _view_at(query, pose, mesh, renderer, params)
         if it == iterations or converged or stop:
             # The last pass only measures how well the render at the final pose explains the query.
             agreement = render_compare_score(view.norm, local_normalize(to_gray(view.ref.rgb)), view.ref.mask,
                                              view.mask)
+            memo = _ViewMemo(view, query, mesh, pose.copy(), params.size, params.enlarge)
             break
         img_pts, obj_pts = _flow_correspondences(view, flow, params, rng)
         if params.contour_weight > 0:
@@ -206,4 +230,4 @@ def refine_classical(
         converged = _is_converged(pose, res.cam_from_obj, params)
         pose = res.cam_from_obj
         done += 1
-    return RefineState(pose, done, converged, agreement)
+    return RefineState(pose, done, converged, agreement, view=memo)
