@@ -47,13 +47,16 @@ class AppearanceEncoder:
     output : "feat16" (96 channels, stride 16) or "feat8" (32 channels, stride 8).
     input_size : side s, in pixels, the crops are area-resized to before encoding (a multiple of 16).
     intra_op_num_threads : onnxruntime threads (2: the project's CPU budget).
-    batch : images per onnxruntime call (bounds the memory of large batches).
+    batch : images per onnxruntime call. Small batches are faster on the CPU and bound the memory: the 36
+        rotated 128-px query crops took 0.11 s of CPU in batches of 4 against 0.19 s in one batch, and encoding
+        128 templates raised the peak RSS by ~90 MB in batches of 16 against ~360 MB in batches of 64
+        (onnxruntime's arena keeps its largest allocation); the features are identical (checked bit for bit).
 
     The session is created here and freed by :meth:`close` (or ``with``).
     """
 
     def __init__(self, model_path=None, *, output: Literal["feat8", "feat16"] = "feat16", input_size: int = 128,
-                 intra_op_num_threads: int = 2, batch: int = 64):
+                 intra_op_num_threads: int = 2, batch: int = 4):
         path = Path(model_path) if model_path is not None else default_encoder_path()
         if output not in _OUTPUTS:
             raise InputError(f"output: expected 'feat8' or 'feat16', got {output!r}")

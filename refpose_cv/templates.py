@@ -39,6 +39,7 @@ __all__ = ["TemplateBank", "build_template_bank", "cache_key", "default_cache_di
 log = logging.getLogger(__name__)
 
 _RENDER_MEMO = 24  # template renders kept per bank (about 1 MB each)
+_BUILD_BATCH = 16  # templates rendered at a time when a bank is built (bounds the peak memory)
 TEMPLATE_LIGHT = Light(direction_cam=(0.3, 0.5, 1.0), ambient=0.5, diffuse=0.55, specular=0.05)
 
 
@@ -166,15 +167,26 @@ def build_template_bank(
     distance = float(params.distance_diameters) * mesh.diameter
     poses = template_poses(int(params.n_templates), mesh.center, distance)
     Ks = _template_crops(mesh, poses, size=size, enlarge=params.enlarge)
-    renders = renderer.render_many(mesh, list(poses), Ks, (size, size), light=TEMPLATE_LIGHT)
-    rgbs = np.stack([r.rgb for r in renders])
-    masks = np.stack([r.mask for r in renders])
+    rgbs, masks = _render_templates(mesh, renderer, poses, Ks, size)
     feats = selector.template_features(rgbs, masks)
     bank = TemplateBank(poses, Ks, size, feats, selector.name, mesh.content_hash,
                         build_seconds=time.perf_counter() - t0)
     if use_cache:
         _save_atomic(path, bank)
     return bank
+
+
+def _render_templates(mesh: Mesh, renderer: Renderer, poses: np.ndarray, Ks: np.ndarray, size: int) -> tuple:
+    """RGB (N, S, S, 3) uint8 and masks (N, S, S) bool of the templates, rendered ``_BUILD_BATCH`` at a time:
+    a render also holds G and depth (about 1 MB at 256 px), which the features do not need."""
+    rgbs = np.empty((len(poses), size, size, 3), np.uint8)
+    masks = np.empty((len(poses), size, size), bool)
+    for start in range(0, len(poses), _BUILD_BATCH):
+        stop = min(start + _BUILD_BATCH, len(poses))
+        for i, r in enumerate(renderer.render_many(mesh, list(poses[start:stop]), Ks[start:stop], (size, size),
+                                                   light=TEMPLATE_LIGHT), start):
+            rgbs[i], masks[i] = r.rgb, r.mask
+    return rgbs, masks
 
 
 def _save_atomic(path: Path, bank: TemplateBank) -> None:

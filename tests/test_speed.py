@@ -86,3 +86,30 @@ def test_hypothesis_refine_size_scales_the_crop_and_the_inlier_threshold():
     for bad in (8, 512, -1):
         with pytest.raises(InputError, match="hypothesis_refine_size"):
             EstimatorConfig(hypothesis_refine_size=bad)
+
+
+def test_encoder_batches_do_not_change_the_features():
+    """Encoding in small batches (the default, for speed and memory) gives the features of one big batch."""
+    from refpose_cv.encoder import AppearanceEncoder
+
+    crops = np.random.default_rng(5).integers(0, 256, (9, 96, 96, 3), dtype=np.uint8)
+    with AppearanceEncoder(batch=64) as one, AppearanceEncoder() as small:
+        assert small.batch < len(crops)
+        big, parts = one.encode_maps(crops), small.encode_maps(crops)
+    for name in big:
+        assert np.array_equal(big[name], parts[name])
+
+
+def test_bank_rendered_in_batches_has_the_features_of_one_batch(renderer, box_mesh):
+    """Templates are rendered a few at a time when a bank is built; the features equal those of all at once."""
+    from refpose_cv.selection.classical import ClassicalSelector
+    from refpose_cv.templates import TEMPLATE_LIGHT, _BUILD_BATCH, TemplateParams, build_template_bank
+
+    params = TemplateParams(n_templates=_BUILD_BATCH + 5, size=96)
+    selector = ClassicalSelector()
+    bank = build_template_bank(box_mesh, renderer, selector, params, use_cache=False)
+    renders = renderer.render_many(box_mesh, list(bank.cam_from_obj), bank.K, (96, 96), light=TEMPLATE_LIGHT)
+    whole = selector.template_features(np.stack([r.rgb for r in renders]), np.stack([r.mask for r in renders]))
+    assert set(whole) == set(bank.features)
+    for name, value in whole.items():
+        assert np.array_equal(value, bank.features[name]), name
