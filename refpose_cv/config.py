@@ -24,7 +24,7 @@ _LOWER_BOUNDS = {
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
     "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1, "flip_hypotheses": 1,
     "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
-    "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0,
+    "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "refine_ransac_iterations": 1,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -188,6 +188,9 @@ class EstimatorConfig:
     """Side, pixels, of the refinement crops while the competing hypotheses get their first
     ``hypothesis_iterations`` (renders, flows and correspondences cost about its square); the winner is finished
     at ``crop_size``. The PnP inlier threshold is scaled with it. 0: ``crop_size``."""
+    refine_ransac_iterations: int = 150
+    """RANSAC iterations at most of each refinement PnP (:attr:`refpose_cv.pnp.RansacParams.iterations`; its
+    consensus, thousands of flow and repeated silhouette correspondences, is recounted at every iteration)."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
@@ -297,7 +300,8 @@ class EstimatorConfig:
                             converge_rel=self.converge_rel,
                             contour_weight=self.contour_weight if with_mask else self.contour_weight_box,
                             background=background, pnp_solver=self.refine_pnp,
-                            pnp_ransac_points=self.refine_pnp_points)
+                            pnp_ransac_points=self.refine_pnp_points,
+                            pnp_ransac_iterations=self.refine_ransac_iterations)
 
 
 @dataclass(frozen=True)
@@ -402,3 +406,5 @@ class RefineParams:
     """How RANSAC solves its samples (:attr:`refpose_cv.pnp.RansacParams.solver`)."""
     pnp_ransac_points: int = 0
     """RANSAC on at most this many correspondences (:attr:`refpose_cv.pnp.RansacParams.max_points`; 0: all)."""
+    pnp_ransac_iterations: int = 150
+    """RANSAC iterations at most (:attr:`refpose_cv.pnp.RansacParams.iterations`)."""

@@ -223,7 +223,8 @@ def refine_classical(
         if params.contour_weight > 0:
             img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight)
         res = solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng,
-                        ransac=RansacParams(solver=params.pnp_solver, max_points=params.pnp_ransac_points))
+                        ransac=RansacParams(iterations=params.pnp_ransac_iterations, solver=params.pnp_solver,
+                                            max_points=params.pnp_ransac_points))
         if not res.success:
             stop = True
             continue

@@ -88,6 +88,13 @@ def test_hypothesis_refine_size_scales_the_crop_and_the_inlier_threshold():
             EstimatorConfig(hypothesis_refine_size=bad)
 
 
+def test_refine_ransac_iterations_reach_the_refinement_params():
+    assert EstimatorConfig().refine_params(with_mask=True).pnp_ransac_iterations == 150  # RansacParams' default
+    assert EstimatorConfig(refine_ransac_iterations=40).refine_params(with_mask=False).pnp_ransac_iterations == 40
+    with pytest.raises(InputError, match="refine_ransac_iterations"):
+        EstimatorConfig(refine_ransac_iterations=0)
+
+
 def test_encoder_batches_do_not_change_the_features():
     """Encoding in small batches (the default, for speed and memory) gives the features of one big batch."""
     from refpose_cv.encoder import AppearanceEncoder
