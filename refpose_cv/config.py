@@ -25,6 +25,7 @@ _LOWER_BOUNDS = {
     "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1, "flip_hypotheses": 1,
     "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
+    "refine_ransac_iterations": 1,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -202,6 +203,15 @@ class EstimatorConfig:
     keypoint_reproj_px: float = 4.0
     """RANSAC inlier threshold of the keypoint PnP, crop pixels."""
 
+    # -- speed of the default (issue 9's speed target; helper H2) --
+    hypothesis_refine_size: int = 0
+    """Side, pixels, of the refinement crops while the competing hypotheses get their first
+    ``hypothesis_iterations`` (renders, flows and correspondences cost about its square); the winner is finished
+    at ``crop_size``. The PnP inlier threshold is scaled with it. 0: ``crop_size``."""
+    refine_ransac_iterations: int = 150
+    """RANSAC iterations at most of each refinement PnP (:attr:`refpose_cv.pnp.RansacParams.iterations`; its
+    consensus, thousands of flow and repeated silhouette correspondences, is recounted at every iteration)."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -216,6 +226,9 @@ class EstimatorConfig:
         for name in ("fb_threshold_px", "pnp_reproj_px", "keypoint_reproj_px"):
             if getattr(self, name) <= 0:
                 raise InputError(f"{name}: expected a positive number of pixels, got {getattr(self, name)!r}")
+        if self.hypothesis_refine_size and not 16 <= self.hypothesis_refine_size <= self.crop_size:
+            raise InputError(f"hypothesis_refine_size: expected 0 or a side in [16, crop_size={self.crop_size}] "
+                             f"pixels, got {self.hypothesis_refine_size!r}")
         if self.crop_size > MAX_CROP_SIZE:
             raise InputError(f"crop_size: {self.crop_size} px is above the off-screen render limit of {MAX_CROP_SIZE} px")
         if not self.template_distance > 0.5:
@@ -294,6 +307,14 @@ class EstimatorConfig:
                               ratio=self.keypoint_ratio, min_inliers=self.keypoint_min_inliers,
                               reproj_px=self.keypoint_reproj_px)
 
+    def hypothesis_refine_params(self, params: "RefineParams") -> "RefineParams":
+        """``params`` (of :meth:`refine_params`) for the competing hypotheses' first iterations: at
+        ``hypothesis_refine_size`` pixels, the inlier threshold scaled alike (the same angle on the object)."""
+        size = self.hypothesis_refine_size or params.size
+        if size == params.size:
+            return params
+        return replace(params, size=size, reproj_px=params.reproj_px * size / params.size)
+
     def refine_params(self, *, with_mask: bool) -> "RefineParams":
         """The parameters of refinement, for a query with a known mask (``with_mask``) or a box only."""
         background = self.reference_background
@@ -304,7 +325,8 @@ class EstimatorConfig:
                             converge_rel=self.converge_rel,
                             contour_weight=self.contour_weight if with_mask else self.contour_weight_box,
                             background=background, pnp_solver=self.refine_pnp,
-                            pnp_ransac_points=self.refine_pnp_points)
+                            pnp_ransac_points=self.refine_pnp_points,
+                            pnp_ransac_iterations=self.refine_ransac_iterations)
 
 
 @dataclass(frozen=True)
@@ -409,3 +431,5 @@ class RefineParams:
     """How RANSAC solves its samples (:attr:`refpose_cv.pnp.RansacParams.solver`)."""
     pnp_ransac_points: int = 0
     """RANSAC on at most this many correspondences (:attr:`refpose_cv.pnp.RansacParams.max_points`; 0: all)."""
+    pnp_ransac_iterations: int = 150
+    """RANSAC iterations at most (:attr:`refpose_cv.pnp.RansacParams.iterations`)."""
