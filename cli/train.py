@@ -132,3 +132,68 @@ def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, 
     click.echo(f"{name}: {summary['steps']} steps in {summary['seconds']:.0f} s ({summary['hardware']}), "
                f"val {json.dumps({k: round(v, 4) for k, v in summary['val'].items()})}, "
                f"|onnx - torch| {err:.1e} -> {onnx_path}")
+
+
+@train.command("head")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Run folder: head_data.npz (+ .parts/), checkpoint.pt, best.pt, selection_head.onnx, summary.json.")
+@click.option("--queries-per-object", type=click.IntRange(min=1), default=None,
+              help="Rendered queries per training object [default: 40].")
+@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Training epochs [default: 15].")
+@click.option("--max-data-minutes", type=click.FloatRange(min=0.0), default=None,
+              help="Start no new object's queries after this wall time (the rest: a later run).")
+@click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
+              help="Stop training after this wall time [default: 60].")
+@click.option("--smoke", is_flag=True, help="2 procedural objects, 3 queries each, 16 templates, 1 epoch: seconds.")
+@click.option("--resume", is_flag=True, help="Continue training from OUT/checkpoint.pt (same options); the data "
+                                             "always continues from OUT/head_data.npz.parts/.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Torch and onnxruntime CPU threads.")
+@click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/selection_head.onnx.")
+@fail_on_input_error
+def head(out_dir, queries_per_object, epochs, max_data_minutes, max_minutes, smoke, resume, seed, threads, install):
+    """Render queries, run the frozen encoder once, train the selection head, export OUT/selection_head.onnx."""
+    try:
+        from refpose_cv.training.head_data import HeadDataConfig, generate_head_data
+        from refpose_cv.training.head_train import HeadRecipe, export_head_onnx, train_head
+    except ModuleNotFoundError as exc:
+        raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
+    import dataclasses
+
+    data_cfg = HeadDataConfig(seed=seed)
+    recipe = HeadRecipe(seed=seed)
+    if smoke:
+        data_cfg = dataclasses.replace(data_cfg, n_objects_procedural=2, n_objects_urdf=0, everyday=False,
+                                       queries_per_object=3, n_templates=16, top_k=8)
+        recipe = dataclasses.replace(recipe, epochs=1, val_fraction=0.5)
+    if queries_per_object is not None:
+        data_cfg = dataclasses.replace(data_cfg, queries_per_object=queries_per_object)
+    changes = {k: v for k, v in dict(epochs=epochs, max_seconds=None if max_minutes is None else 60.0 * max_minutes)
+               .items() if v is not None}
+    recipe = dataclasses.replace(recipe, **changes)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    data_path = generate_head_data(out_dir / "head_data.npz", data_cfg, threads=threads,
+                                   max_seconds=None if max_data_minutes is None else 60.0 * max_data_minutes,
+                                   on_object=lambda d, n, s: click.echo(f"queries: object {d}/{n} ({s:.1f} s)",
+                                                                        err=True))
+    t_data = time.perf_counter() - t0
+    summary = train_head(data_path, out_dir, recipe, resume=resume, threads=threads,
+                         on_epoch=lambda e, h: click.echo(
+                             f"epoch {e}: loss {h['train_loss']:.4f}, val hit@1 {h['val']['head_hit@1']:.3f} "
+                             f"(training-free {h['val']['base_hit@1']:.3f}), hit@4 {h['val']['head_hit@4']:.3f} "
+                             f"({h['val']['base_hit@4']:.3f})", err=True))
+    onnx_path, err = export_head_onnx(out_dir / "best.pt", out_dir / "selection_head.onnx",
+                                      metadata={"hardware": summary["hardware"],
+                                                "train_seconds": f"{summary['seconds']:.0f}",
+                                                "data": json.dumps(dataclasses.asdict(data_cfg))})
+    summary.update(data_seconds=t_data, data=dataclasses.asdict(data_cfg), onnx=str(onnx_path), onnx_max_abs_diff=err)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    if install:
+        from models_onnx import model_path
+
+        shutil.copyfile(onnx_path, model_path("selection_head.onnx"))
+    click.echo(f"selection head: {summary['epochs']} epochs in {summary['seconds']:.0f} s ({summary['hardware']}) on "
+               f"{summary['n_train_queries']} queries, data {t_data:.0f} s, best val {json.dumps(summary['best_val'])}, "
+               f"|onnx - torch| {err:.1e} -> {onnx_path}")

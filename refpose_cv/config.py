@@ -15,7 +15,7 @@ from .flow import FLOW_METHODS
 __all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams", "KeypointParams",
            "SELECTOR_NAMES"]
 
-SELECTOR_NAMES = ("classical", "onnx", "encoder", "combined")
+SELECTOR_NAMES = ("classical", "onnx", "encoder", "combined", "encoder_head")
 """The template selectors :func:`refpose_cv.selection.make_selector` builds."""
 
 _LOWER_BOUNDS = {
@@ -24,6 +24,7 @@ _LOWER_BOUNDS = {
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
     "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1, "flip_hypotheses": 1,
     "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
+    "head_top_k": 1, "head_prior_weight": 0.0,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
@@ -70,7 +71,7 @@ class EstimatorConfig:
     to ``crop_size``, so it changes only their perspective)."""
     refine_enlarge: float = 1.25
     """Crop side / projected-silhouette box side during refinement."""
-    selector: Literal["classical", "onnx", "encoder", "combined"] = "encoder"
+    selector: Literal["classical", "onnx", "encoder", "combined", "encoder_head"] = "encoder"
     """Template selector: the classical score, the learned ONNX classifier, the frozen-encoder feature similarity
     (``encoder``, :mod:`refpose_cv.selection.encoder_selector`) or that plus the classical score (``combined``).
     Default "encoder" (with keypoint_hypotheses=2 and flip_measure="chroma") on the decision data, AR vs the
@@ -139,6 +140,11 @@ class EstimatorConfig:
     """Encode the query at every n-th in-plane angle only (the others take the nearest encoded angle's score)."""
     encoder_classical_weight: float = 1.0
     """``combined`` selector: weight of the standardised classical score added to the standardised encoder score."""
+    # -- learned selection head re-ranking the encoder selector's best pairs (issue 9, item 3a; "encoder_head")
+    head_top_k: int = 32
+    """``encoder_head`` selector: training-free top-K pairs the head re-ranks."""
+    head_prior_weight: float = 0.0
+    """``encoder_head`` selector: weight of the standardised training-free score added to the head's logit."""
     max_pnp_points: int = 1500
     """Correspondences sampled for each PnP."""
     hypothesis_separation_deg: float = 25.0

@@ -8,7 +8,8 @@ __all__ = ["QueryCrop", "TemplateSelector", "inplane_angles", "rotate_about_cent
 
 def make_selector(name: str, **kwargs) -> TemplateSelector:
     """A selector by name: ``"classical"``, ``"onnx"`` (the learned template classifier), ``"encoder"`` (frozen
-    ImageNet features) or ``"combined"`` (encoder + classical); ``kwargs`` go to its constructor."""
+    ImageNet features), ``"combined"`` (encoder + classical) or ``"encoder_head"`` (the encoder's best pairs
+    re-ranked by the learned selection head); ``kwargs`` go to its constructor."""
     from ..config import SELECTOR_NAMES
     from ..errors import InputError
 
@@ -28,6 +29,10 @@ def make_selector(name: str, **kwargs) -> TemplateSelector:
         from .encoder_selector import CombinedSelector
 
         return CombinedSelector(**kwargs)
+    if name == "encoder_head":
+        from .encoder_head import EncoderHeadSelector
+
+        return EncoderHeadSelector(**kwargs)
     raise InputError(f"selector: expected one of {', '.join(map(repr, SELECTOR_NAMES))}, got {name!r}")
 
 
@@ -38,7 +43,7 @@ def selector_from_config(config) -> TemplateSelector:
     classical = ClassicalSelector(mask_query_edges=config.selector_mask_edges)
     if config.selector == "classical":
         return classical
-    if config.selector in ("encoder", "combined"):
+    if config.selector in ("encoder", "combined", "encoder_head"):
         from .encoder_selector import CombinedSelector, EncoderSelector
 
         enc = EncoderSelector(output=config.encoder_output, input_size=config.encoder_input_size,
@@ -47,5 +52,9 @@ def selector_from_config(config) -> TemplateSelector:
                               angle_stride=config.encoder_angle_stride)
         if config.selector == "encoder":
             return enc
+        if config.selector == "encoder_head":
+            from .encoder_head import EncoderHeadSelector
+
+            return EncoderHeadSelector(enc, top_k=config.head_top_k, prior_weight=config.head_prior_weight)
         return CombinedSelector(enc, classical, classical_weight=config.encoder_classical_weight)
     return make_selector(config.selector)

@@ -144,21 +144,26 @@ class EncoderSelector:
                                  "selector or encoder setting")
         angles = np.asarray(angles, np.float64)
         coded = angles[::self.angle_stride]
+        scores = self.score_query_features(self.query_features(query, coded), features)
+        if len(coded) == len(angles):
+            return scores
+        # Every angle takes the row of the nearest encoded angle (circular distance).
+        gap = np.abs(np.angle(np.exp(1j * (angles[:, None] - coded[None, :]))))
+        return scores[np.argmin(gap, axis=1)]
+
+    def score_query_features(self, query_features: dict, features: dict) -> np.ndarray:
+        """Scores (A', N) float32 of :meth:`query_features`' output (A' encoded angles) against the templates'
+        ``features`` (averaged over the maps)."""
         scores = 0.0
-        for name, (q, weight) in self.query_features(query, coded).items():
-            qw = (q * weight[:, None, :]).reshape(len(coded), -1)
+        for name, (q, weight) in query_features.items():
+            qw = (q * weight[:, None, :]).reshape(len(q), -1)
             t = np.asarray(features[f"{_FEAT}_{name}"], np.float32)
             if t.shape[1] != qw.shape[1]:
                 raise InputError(f"features: template features of length {t.shape[1]} do not match the encoder's "
                                  f"{qw.shape[1]}; the bank was built with another encoder setting")
             m = features[f"{_MASK}_{name}"]
             scores = scores + qw @ t.T / np.maximum(m.sum(1), 1e-6)[None]
-        scores = (scores / len(self.maps)).astype(np.float32)
-        if len(coded) == len(angles):
-            return scores
-        # Every angle takes the row of the nearest encoded angle (circular distance).
-        gap = np.abs(np.angle(np.exp(1j * (angles[:, None] - coded[None, :]))))
-        return scores[np.argmin(gap, axis=1)]
+        return (scores / len(query_features)).astype(np.float32)
 
 
 class CombinedSelector:

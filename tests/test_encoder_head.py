@@ -1,0 +1,111 @@
+"""The learned selection head on the frozen encoder (real ONNX sessions, real EGL renders)."""
+
+import numpy as np
+import pytest
+
+from helpers import random_rotation
+from refpose_cv.config import EstimatorConfig, TemplateParams
+from refpose_cv.errors import ClosedError, InputError
+from refpose_cv.selection import QueryCrop, inplane_angles, selector_from_config
+from refpose_cv.selection.encoder_head import (EncoderHeadSelector, HeadNotFoundError, default_head_path,
+                                               pair_inputs, pair_prior, rerank, top_pairs)
+from refpose_cv.selection.encoder_selector import EncoderSelector
+from refpose_cv.templates import build_template_bank
+
+
+def _unit(x, axis):
+    return x / np.linalg.norm(x, axis=axis, keepdims=True)
+
+
+def test_pair_inputs_are_the_local_correlation_volume():
+    rng = np.random.default_rng(0)
+    A, N, C, s = 3, 4, 6, 5
+    q = _unit(rng.normal(size=(A, C, s * s)), 1).astype(np.float32)
+    w = rng.uniform(0.5, 1.0, (A, s * s)).astype(np.float32)
+    t = _unit(rng.normal(size=(N, C, s, s)), 1)
+    m = rng.uniform(0, 1, (N, s * s)).astype(np.float32)
+    tf = (t * m.reshape(N, 1, s, s)).reshape(N, -1).astype(np.float16)
+    x = pair_inputs(q, w, tf, m, np.array([2, 0]), np.array([1, 3]), side=s, radius=1)
+    assert x.shape == (2, 11, s, s) and x.dtype == np.float32
+    qa, tn = q[2].reshape(C, s, s), tf[1].astype(np.float32).reshape(C, s, s)
+    # Channel 4 of the 3 x 3 window is offset (0, 0); channel 5 is (0, +1): the template cell to the right.
+    np.testing.assert_allclose(x[0, 4], (qa * tn).sum(0), atol=1e-5)
+    np.testing.assert_allclose(x[0, 5, :, :-1], (qa[:, :, :-1] * tn[:, :, 1:]).sum(0), atol=1e-5)
+    assert np.all(x[0, 5, :, -1] == 0)  # beyond the map's edge: zero padding
+    np.testing.assert_allclose(x[1, 9].ravel(), m[3])
+    np.testing.assert_allclose(x[1, 10].ravel(), w[0])
+    with pytest.raises(InputError, match="angle_idx"):
+        pair_inputs(q, w, tf, m, np.array([0, 1]), np.array([0]), side=s)
+
+
+def test_top_pairs_and_rerank_order():
+    rng = np.random.default_rng(1)
+    base = rng.normal(size=(6, 10)).astype(np.float32)
+    top = top_pairs(base, 5)
+    assert np.all(np.diff(base.ravel()[top]) <= 0) and len(top) == 5
+    assert len(top_pairs(base, 1000)) == 60
+    head = np.array([0.1, 3.0, -2.0, 0.5, 1.0])
+    out = rerank(base, top, head)
+    order = np.argsort(-out.ravel(), kind="stable")
+    np.testing.assert_array_equal(order[:5], top[np.argsort(-head)])  # the re-ranked pairs first, by the head
+    rest = order[5:]
+    assert np.all(np.diff(base.ravel()[rest]) <= 0)  # then the others in the training-free order
+    np.testing.assert_allclose(pair_prior(np.array([[4.0, 3.5, 1.0]])), [[0.0, -0.5, -3.0]])
+
+
+def test_head_selector_errors(tmp_path):
+    with pytest.raises(HeadNotFoundError, match="model_path"):
+        EncoderHeadSelector(model_path=tmp_path / "missing.onnx")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(HeadNotFoundError, match="not a readable ONNX model"):
+        EncoderHeadSelector(model_path=bad)
+    with pytest.raises(InputError, match="top_k"):
+        EncoderHeadSelector(top_k=0)
+    with pytest.raises(InputError, match="prior_weight"):
+        EncoderHeadSelector(prior_weight=-1.0)
+    with pytest.raises(InputError, match="feat16"):
+        EncoderHeadSelector(EncoderSelector(output="feat8"))
+    with pytest.raises(InputError, match="head_top_k"):
+        EstimatorConfig(head_top_k=0)
+    sel = EncoderHeadSelector()
+    with pytest.raises(InputError, match="inputs"):
+        sel.head_logits(np.zeros((2, 5, 8, 8), np.float32), np.zeros(2))
+    with pytest.raises(InputError, match="prior"):
+        sel.head_logits(np.zeros((2, 27, 8, 8), np.float32), np.zeros(3))
+    assert sel.head_logits(np.zeros((0, 27, 8, 8), np.float32), np.zeros(0)).shape == (0,)
+    sel.close()
+    sel.close()
+    with pytest.raises(ClosedError):
+        sel.head_logits(np.zeros((1, 27, 8, 8), np.float32), np.zeros(1))
+
+
+def test_head_selector_from_the_config():
+    with selector_from_config(EstimatorConfig(selector="encoder_head", head_top_k=12, head_prior_weight=0.5)) as sel:
+        assert isinstance(sel, EncoderHeadSelector) and sel.top_k == 12 and sel.prior_weight == 0.5
+        assert sel.name == "encoder_head" and sel.cache_params() == sel.encoder.cache_params()
+        assert sel.model_path == default_head_path()
+
+
+def test_exported_head_matches_torch(tmp_path):
+    """Where torch and onnx are installed (extra 'train'): a head with random (non-zero) weights exports to an
+    ONNX graph whose logits agree with torch to 1e-4, and the runtime selector runs that file."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from refpose_cv.training.head_train import HeadRecipe, SelectionHead, export_head_onnx
+
+    torch.manual_seed(3)
+    model = SelectionHead(HeadRecipe().width)
+    torch.nn.init.normal_(model.fc[-1].weight, std=0.5)
+    ck = tmp_path / "best.pt"
+    torch.save({"model": model.state_dict(), "recipe": {"width": HeadRecipe().width}, "epoch": 0}, ck)
+    path, err = export_head_onnx(ck, tmp_path / "head.onnx")
+    assert err <= 1e-4
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(5, 27, 8, 8)).astype(np.float32)
+    prior = -rng.uniform(0, 2, 5).astype(np.float32)
+    with torch.no_grad():
+        ref = model.eval()(torch.from_numpy(x), torch.from_numpy(prior)).numpy()
+    with EncoderHeadSelector(model_path=path) as sel:
+        got = sel.head_logits(x, prior)
+    assert np.abs(got - ref).max() <= 1e-4 and np.ptp(ref) > 1e-2  # the correction is not zero
