@@ -26,7 +26,7 @@ __all__ = [
 ]
 
 MESH_UNITS = click.Choice(["mm", "cm", "m"])
-SELECTORS = click.Choice(["classical", "onnx", "encoder", "combined"])
+SELECTORS = click.Choice(["classical", "onnx", "encoder", "combined", "encoder_head"])
 N_TEMPLATES = click.IntRange(8, 2048)
 
 

@@ -142,6 +142,8 @@ def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, 
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="Training epochs [default: 15].")
 @click.option("--max-data-minutes", type=click.FloatRange(min=0.0), default=None,
               help="Start no new object's queries after this wall time (the rest: a later run).")
+@click.option("--objects", "max_objects", type=click.IntRange(min=1), default=None,
+              help="Use the first N training objects only [default: all 74].")
 @click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
               help="Stop training after this wall time [default: 60].")
 @click.option("--smoke", is_flag=True, help="2 procedural objects, 3 queries each, 16 templates, 1 epoch: seconds.")
@@ -152,7 +154,8 @@ def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, 
               help="Torch and onnxruntime CPU threads.")
 @click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/selection_head.onnx.")
 @fail_on_input_error
-def head(out_dir, queries_per_object, epochs, max_data_minutes, max_minutes, smoke, resume, seed, threads, install):
+def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed, threads,
+         install):
     """Render queries, run the frozen encoder once, train the selection head, export OUT/selection_head.onnx."""
     try:
         from refpose_cv.training.head_data import HeadDataConfig, generate_head_data
@@ -176,6 +179,7 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_minutes, smo
     t0 = time.perf_counter()
     data_path = generate_head_data(out_dir / "head_data.npz", data_cfg, threads=threads,
                                    max_seconds=None if max_data_minutes is None else 60.0 * max_data_minutes,
+                                   max_objects=max_objects,
                                    on_object=lambda d, n, s: click.echo(f"queries: object {d}/{n} ({s:.1f} s)",
                                                                         err=True))
     t_data = time.perf_counter() - t0

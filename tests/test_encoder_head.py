@@ -109,3 +109,63 @@ def test_exported_head_matches_torch(tmp_path):
     with EncoderHeadSelector(model_path=path) as sel:
         got = sel.head_logits(x, prior)
     assert np.abs(got - ref).max() <= 1e-4 and np.ptp(ref) > 1e-2  # the correction is not zero
+
+
+@pytest.mark.parametrize("axis, flip", [("x", -1), ("y", -2)])
+def test_training_mirror_is_the_inputs_of_mirrored_maps(axis, flip):
+    """The training augmentation equals :func:`pair_inputs` of mirrored query and template maps (extra 'train')."""
+    torch = pytest.importorskip("torch")
+    from refpose_cv.training.head_train import _mirror
+
+    rng = np.random.default_rng(2)
+    C, s = 4, 8
+    q, t = rng.normal(size=(2, 1, C, s, s)).astype(np.float32)
+    w, m = rng.random((2, 1, s, s)).astype(np.float32)
+
+    def inputs(q, w, t, m):
+        f = [np.ascontiguousarray(a).reshape(1, -1) for a in (w, t, m)]
+        return pair_inputs(np.ascontiguousarray(q).reshape(1, C, -1), f[0], f[1], f[2], np.array([0]), np.array([0]),
+                           side=s)
+
+    x = inputs(q, w, t, m)
+    mirrored = inputs(*(np.flip(a, flip) for a in (q, w, t, m)))
+    got = _mirror(torch.from_numpy(x)[None], axis)[0].numpy()
+    np.testing.assert_allclose(got, mirrored, atol=1e-6)
+    assert np.abs(got - x).max() > 1e-2
+
+
+@pytest.fixture(scope="module")
+def head_bank(renderer, box_mesh):
+    with EncoderHeadSelector() as sel:
+        yield build_template_bank(box_mesh, renderer, sel, TemplateParams(n_templates=128), use_cache=False)
+
+
+@pytest.mark.parametrize("seed, with_mask", [(7, True), (7, False), (10, True)])
+def test_head_fixes_a_wrong_training_free_first_pair(renderer, box_mesh, head_bank, seed, with_mask):
+    """The textured box (symmetric shape, asymmetric printing) over a photograph, on queries where the
+    training-free encoder score ranks a pair 15 degrees or more off first (asserted: the case is hard): the
+    shipped head ranks a pair within 15 degrees first. The box is not among the head's training objects."""
+    from test_encoder import _photo_query
+
+    from refpose_cv.geometry import rotation_about_z, rotation_angle_deg
+
+    rng = np.random.default_rng(seed)
+    rgb, mask, R = _photo_query(renderer, box_mesh, random_rotation(rng), rng.uniform(0.5, 5.5))
+    q, angles = QueryCrop(rgb, mask if with_mask else None), inplane_angles(36)
+
+    def first_error(scores):
+        a, n = np.divmod(int(np.argmax(scores)), scores.shape[1])
+        return rotation_angle_deg(R, rotation_about_z(angles[a]) @ head_bank.cam_from_obj[n, :3, :3])
+
+    with EncoderHeadSelector() as sel:
+        base = sel.encoder.score(q, head_bank.features, angles)
+        scores = sel.score(q, head_bank.features, angles)
+    assert scores.shape == base.shape == (36, head_bank.n) and scores.dtype == np.float32
+    assert first_error(base) >= 15.0
+    assert first_error(scores) < 15.0
+    # Outside the re-ranked top-K the training-free order is kept.
+    top = top_pairs(base, sel.top_k)
+    rest = np.setdiff1d(np.arange(base.size), top)
+    assert scores.ravel()[rest].max() < scores.ravel()[top].min()
+    order = np.argsort(-scores.ravel()[rest], kind="stable")
+    assert np.all(np.diff(base.ravel()[rest][order]) <= 1e-6)  # (up to float32 rounding of the standardisation)

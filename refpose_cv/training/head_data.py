@@ -166,14 +166,14 @@ def _save_npz(path: Path, arrays: dict) -> None:
 
 
 def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=None, threads: int = 1,
-                       max_seconds: Optional[float] = None) -> Path:
+                       max_seconds: Optional[float] = None, max_objects: Optional[int] = None) -> Path:
     """Render every training object's queries and write them to ``path`` (.npz), resuming object by object.
 
     Each object's queries go to ``<path>.parts/obj_XXXX.npz`` as they are done, so an interrupted run
     continues where it stopped; the parts are then concatenated into ``path`` with ``query_object`` (Q,).
     ``objects`` defaults to ``object_set("train", ...)`` with the config's counts; ``on_object(done, total,
     seconds)`` reports progress. With ``max_seconds``, no new object is started after that much wall time
-    (the objects done so far are written; a later call goes on).
+    (the objects done so far are written; a later call goes on). ``max_objects`` keeps the first objects only.
     """
     from .data import object_set
 
@@ -181,6 +181,7 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
     if objects is None:
         objects = object_set("train", n_procedural=config.n_objects_procedural, n_urdf=config.n_objects_urdf,
                              everyday=config.everyday, seed=config.seed)
+    objects = list(objects)[:max_objects]
     parts = path.with_name(path.name + ".parts")
     parts.mkdir(parents=True, exist_ok=True)
     # Parts of another configuration must not be mixed in.

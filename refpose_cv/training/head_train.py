@@ -71,6 +71,8 @@ class HeadRecipe:
     width: int = 32
     positive_deg: float = 15.0
     listwise_weight: float = 1.0
+    mirror: bool = True
+    """Augment by mirroring the pair inputs left-right and up-down (each with probability 0.5)."""
     val_fraction: float = 0.12
     """Fraction of the training objects held back (whole objects) for validation."""
     seed: int = 0
@@ -147,6 +149,16 @@ def _start(out_dir: Path, recipe: HeadRecipe, resume: bool) -> tuple:
     return model, opt, state
 
 
+def _mirror(x: torch.Tensor, axis: str) -> torch.Tensor:
+    """Pair inputs (B, K, 27, h, w) as if query and template were both mirrored left-right ("x") or up-down
+    ("y"): the cells flip and the window offsets (dy, dx) become (dy, -dx) or (-dy, dx); the label is kept."""
+    w = 2 * HEAD_RADIUS + 1
+    dy, dx = np.divmod(np.arange(w * w), w)
+    perm = (dy * w + (w - 1 - dx)) if axis == "x" else ((w - 1 - dy) * w + dx)
+    order = torch.from_numpy(np.concatenate([perm, [w * w, w * w + 1]]))
+    return x[:, :, order].flip(-1 if axis == "x" else -2)
+
+
 def _epoch(model, opt, data: dict, train_idx: np.ndarray, recipe: HeadRecipe, rng) -> float:
     model.train()
     losses = []
@@ -154,6 +166,9 @@ def _epoch(model, opt, data: dict, train_idx: np.ndarray, recipe: HeadRecipe, rn
     for i in range(0, len(order), recipe.batch_queries):
         b = np.sort(order[i:i + recipe.batch_queries])
         x = torch.from_numpy(data["inputs"][b].astype(np.float32))
+        for axis in ("x", "y"):
+            if recipe.mirror and rng.random() < 0.5:
+                x = _mirror(x, axis)
         y = torch.from_numpy((data["err"][b] < recipe.positive_deg).astype(np.float32))
         prior = torch.from_numpy(data["prior"][b].astype(np.float32))
         loss = _loss(model, x, prior, y, recipe.listwise_weight)
