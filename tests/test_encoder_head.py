@@ -169,3 +169,28 @@ def test_head_fixes_a_wrong_training_free_first_pair(renderer, box_mesh, head_ba
     assert scores.ravel()[rest].max() < scores.ravel()[top].min()
     order = np.argsort(-scores.ravel()[rest], kind="stable")
     assert np.all(np.diff(base.ravel()[rest][order]) <= 1e-6)  # (up to float32 rounding of the standardisation)
+
+
+def test_smoke_training_runs_resumes_and_exports(tmp_path):
+    """``refpose train head --smoke`` (extra 'train'): queries rendered and resumed from their parts, a head
+    trained, exported, and run by the runtime selector."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from click.testing import CliRunner
+
+    from cli.main import cli
+
+    out = tmp_path / "run"
+    res = CliRunner().invoke(cli, ["train", "head", "--smoke", "--out", str(out), "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    with np.load(out / "head_data.npz") as z:
+        assert z["inputs"].shape == (6, 8, 27, 8, 8) and z["inputs"].dtype == np.float16
+        assert z["err"].shape == (6, 8) and np.all((z["err"] >= 0) & (z["err"] <= 180))
+    # Resume: the parts are reused (no object rendered again) and the finished checkpoint re-exported.
+    parts = sorted((out / "head_data.npz.parts").glob("obj_*.npz"))
+    stamps = [p.stat().st_mtime_ns for p in parts]
+    res = CliRunner().invoke(cli, ["train", "head", "--smoke", "--out", str(out), "--threads", "1", "--resume"])
+    assert res.exit_code == 0, res.output
+    assert len(parts) == 2 and [p.stat().st_mtime_ns for p in parts] == stamps
+    with EncoderHeadSelector(model_path=out / "selection_head.onnx", top_k=4) as sel:
+        assert sel.head_logits(np.zeros((3, 27, 8, 8), np.float32), np.zeros(3)).shape == (3,)
