@@ -1,0 +1,196 @@
+"""The learned selection head on the frozen encoder (real ONNX sessions, real EGL renders)."""
+
+import numpy as np
+import pytest
+
+from helpers import random_rotation
+from refpose_cv.config import EstimatorConfig, TemplateParams
+from refpose_cv.errors import ClosedError, InputError
+from refpose_cv.selection import QueryCrop, inplane_angles, selector_from_config
+from refpose_cv.selection.encoder_head import (EncoderHeadSelector, HeadNotFoundError, default_head_path,
+                                               pair_inputs, pair_prior, rerank, top_pairs)
+from refpose_cv.selection.encoder_selector import EncoderSelector
+from refpose_cv.templates import build_template_bank
+
+
+def _unit(x, axis):
+    return x / np.linalg.norm(x, axis=axis, keepdims=True)
+
+
+def test_pair_inputs_are_the_local_correlation_volume():
+    rng = np.random.default_rng(0)
+    A, N, C, s = 3, 4, 6, 5
+    q = _unit(rng.normal(size=(A, C, s * s)), 1).astype(np.float32)
+    w = rng.uniform(0.5, 1.0, (A, s * s)).astype(np.float32)
+    t = _unit(rng.normal(size=(N, C, s, s)), 1)
+    m = rng.uniform(0, 1, (N, s * s)).astype(np.float32)
+    tf = (t * m.reshape(N, 1, s, s)).reshape(N, -1).astype(np.float16)
+    x = pair_inputs(q, w, tf, m, np.array([2, 0]), np.array([1, 3]), side=s, radius=1)
+    assert x.shape == (2, 11, s, s) and x.dtype == np.float32
+    qa, tn = q[2].reshape(C, s, s), tf[1].astype(np.float32).reshape(C, s, s)
+    # Channel 4 of the 3 x 3 window is offset (0, 0); channel 5 is (0, +1): the template cell to the right.
+    np.testing.assert_allclose(x[0, 4], (qa * tn).sum(0), atol=1e-5)
+    np.testing.assert_allclose(x[0, 5, :, :-1], (qa[:, :, :-1] * tn[:, :, 1:]).sum(0), atol=1e-5)
+    assert np.all(x[0, 5, :, -1] == 0)  # beyond the map's edge: zero padding
+    np.testing.assert_allclose(x[1, 9].ravel(), m[3])
+    np.testing.assert_allclose(x[1, 10].ravel(), w[0])
+    with pytest.raises(InputError, match="angle_idx"):
+        pair_inputs(q, w, tf, m, np.array([0, 1]), np.array([0]), side=s)
+
+
+def test_top_pairs_and_rerank_order():
+    rng = np.random.default_rng(1)
+    base = rng.normal(size=(6, 10)).astype(np.float32)
+    top = top_pairs(base, 5)
+    assert np.all(np.diff(base.ravel()[top]) <= 0) and len(top) == 5
+    assert len(top_pairs(base, 1000)) == 60
+    head = np.array([0.1, 3.0, -2.0, 0.5, 1.0])
+    out = rerank(base, top, head)
+    order = np.argsort(-out.ravel(), kind="stable")
+    np.testing.assert_array_equal(order[:5], top[np.argsort(-head)])  # the re-ranked pairs first, by the head
+    rest = order[5:]
+    assert np.all(np.diff(base.ravel()[rest]) <= 0)  # then the others in the training-free order
+    np.testing.assert_allclose(pair_prior(np.array([[4.0, 3.5, 1.0]])), [[0.0, -0.5, -3.0]])
+
+
+def test_head_selector_errors(tmp_path):
+    with pytest.raises(HeadNotFoundError, match="model_path"):
+        EncoderHeadSelector(model_path=tmp_path / "missing.onnx")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(HeadNotFoundError, match="not a readable ONNX model"):
+        EncoderHeadSelector(model_path=bad)
+    with pytest.raises(InputError, match="top_k"):
+        EncoderHeadSelector(top_k=0)
+    with pytest.raises(InputError, match="prior_weight"):
+        EncoderHeadSelector(prior_weight=-1.0)
+    with pytest.raises(InputError, match="feat16"):
+        EncoderHeadSelector(EncoderSelector(output="feat8"))
+    with pytest.raises(InputError, match="head_top_k"):
+        EstimatorConfig(head_top_k=0)
+    sel = EncoderHeadSelector()
+    with pytest.raises(InputError, match="inputs"):
+        sel.head_logits(np.zeros((2, 5, 8, 8), np.float32), np.zeros(2))
+    with pytest.raises(InputError, match="prior"):
+        sel.head_logits(np.zeros((2, 27, 8, 8), np.float32), np.zeros(3))
+    assert sel.head_logits(np.zeros((0, 27, 8, 8), np.float32), np.zeros(0)).shape == (0,)
+    sel.close()
+    sel.close()
+    with pytest.raises(ClosedError):
+        sel.head_logits(np.zeros((1, 27, 8, 8), np.float32), np.zeros(1))
+
+
+def test_head_selector_from_the_config():
+    with selector_from_config(EstimatorConfig(selector="encoder_head", head_top_k=12, head_prior_weight=0.5)) as sel:
+        assert isinstance(sel, EncoderHeadSelector) and sel.top_k == 12 and sel.prior_weight == 0.5
+        assert sel.name == "encoder_head" and sel.cache_params() == sel.encoder.cache_params()
+        assert sel.model_path == default_head_path()
+
+
+def test_exported_head_matches_torch(tmp_path):
+    """Where torch and onnx are installed (extra 'train'): a head with random (non-zero) weights exports to an
+    ONNX graph whose logits agree with torch to 1e-4, and the runtime selector runs that file."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from refpose_cv.training.head_train import HeadRecipe, SelectionHead, export_head_onnx
+
+    torch.manual_seed(3)
+    model = SelectionHead(HeadRecipe().width)
+    torch.nn.init.normal_(model.fc[-1].weight, std=0.5)
+    ck = tmp_path / "best.pt"
+    torch.save({"model": model.state_dict(), "recipe": {"width": HeadRecipe().width}, "epoch": 0}, ck)
+    path, err = export_head_onnx(ck, tmp_path / "head.onnx")
+    assert err <= 1e-4
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(5, 27, 8, 8)).astype(np.float32)
+    prior = -rng.uniform(0, 2, 5).astype(np.float32)
+    with torch.no_grad():
+        ref = model.eval()(torch.from_numpy(x), torch.from_numpy(prior)).numpy()
+    with EncoderHeadSelector(model_path=path) as sel:
+        got = sel.head_logits(x, prior)
+    assert np.abs(got - ref).max() <= 1e-4 and np.ptp(ref) > 1e-2  # the correction is not zero
+
+
+@pytest.mark.parametrize("axis, flip", [("x", -1), ("y", -2)])
+def test_training_mirror_is_the_inputs_of_mirrored_maps(axis, flip):
+    """The training augmentation equals :func:`pair_inputs` of mirrored query and template maps (extra 'train')."""
+    torch = pytest.importorskip("torch")
+    from refpose_cv.training.head_train import _mirror
+
+    rng = np.random.default_rng(2)
+    C, s = 4, 8
+    q, t = rng.normal(size=(2, 1, C, s, s)).astype(np.float32)
+    w, m = rng.random((2, 1, s, s)).astype(np.float32)
+
+    def inputs(q, w, t, m):
+        f = [np.ascontiguousarray(a).reshape(1, -1) for a in (w, t, m)]
+        return pair_inputs(np.ascontiguousarray(q).reshape(1, C, -1), f[0], f[1], f[2], np.array([0]), np.array([0]),
+                           side=s)
+
+    x = inputs(q, w, t, m)
+    mirrored = inputs(*(np.flip(a, flip) for a in (q, w, t, m)))
+    got = _mirror(torch.from_numpy(x)[None], axis)[0].numpy()
+    np.testing.assert_allclose(got, mirrored, atol=1e-6)
+    assert np.abs(got - x).max() > 1e-2
+
+
+@pytest.fixture(scope="module")
+def head_bank(renderer, box_mesh):
+    with EncoderHeadSelector() as sel:
+        yield build_template_bank(box_mesh, renderer, sel, TemplateParams(n_templates=128), use_cache=False)
+
+
+@pytest.mark.parametrize("seed, with_mask", [(7, True), (7, False), (10, True)])
+def test_head_fixes_a_wrong_training_free_first_pair(renderer, box_mesh, head_bank, seed, with_mask):
+    """The textured box (symmetric shape, asymmetric printing) over a photograph, on queries where the
+    training-free encoder score ranks a pair 15 degrees or more off first (asserted: the case is hard): the
+    shipped head ranks a pair within 15 degrees first. The box is not among the head's training objects."""
+    from test_encoder import _photo_query
+
+    from refpose_cv.geometry import rotation_about_z, rotation_angle_deg
+
+    rng = np.random.default_rng(seed)
+    rgb, mask, R = _photo_query(renderer, box_mesh, random_rotation(rng), rng.uniform(0.5, 5.5))
+    q, angles = QueryCrop(rgb, mask if with_mask else None), inplane_angles(36)
+
+    def first_error(scores):
+        a, n = np.divmod(int(np.argmax(scores)), scores.shape[1])
+        return rotation_angle_deg(R, rotation_about_z(angles[a]) @ head_bank.cam_from_obj[n, :3, :3])
+
+    with EncoderHeadSelector() as sel:
+        base = sel.encoder.score(q, head_bank.features, angles)
+        scores = sel.score(q, head_bank.features, angles)
+    assert scores.shape == base.shape == (36, head_bank.n) and scores.dtype == np.float32
+    assert first_error(base) >= 15.0
+    assert first_error(scores) < 15.0
+    # Outside the re-ranked top-K the training-free order is kept.
+    top = top_pairs(base, sel.top_k)
+    rest = np.setdiff1d(np.arange(base.size), top)
+    assert scores.ravel()[rest].max() < scores.ravel()[top].min()
+    order = np.argsort(-scores.ravel()[rest], kind="stable")
+    assert np.all(np.diff(base.ravel()[rest][order]) <= 1e-6)  # (up to float32 rounding of the standardisation)
+
+
+def test_smoke_training_runs_resumes_and_exports(tmp_path):
+    """``refpose train head --smoke`` (extra 'train'): queries rendered and resumed from their parts, a head
+    trained, exported, and run by the runtime selector."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from click.testing import CliRunner
+
+    from cli.main import cli
+
+    out = tmp_path / "run"
+    res = CliRunner().invoke(cli, ["train", "head", "--smoke", "--out", str(out), "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    with np.load(out / "head_data.npz") as z:
+        assert z["inputs"].shape == (6, 8, 27, 8, 8) and z["inputs"].dtype == np.float16
+        assert z["err"].shape == (6, 8) and np.all((z["err"] >= 0) & (z["err"] <= 180))
+    # Resume: the parts are reused (no object rendered again) and the finished checkpoint re-exported.
+    parts = sorted((out / "head_data.npz.parts").glob("obj_*.npz"))
+    stamps = [p.stat().st_mtime_ns for p in parts]
+    res = CliRunner().invoke(cli, ["train", "head", "--smoke", "--out", str(out), "--threads", "1", "--resume"])
+    assert res.exit_code == 0, res.output
+    assert len(parts) == 2 and [p.stat().st_mtime_ns for p in parts] == stamps
+    with EncoderHeadSelector(model_path=out / "selection_head.onnx", top_k=4) as sel:
+        assert sel.head_logits(np.zeros((3, 27, 8, 8), np.float32), np.zeros(3)).shape == (3,)
