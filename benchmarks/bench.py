@@ -112,7 +112,8 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
                                          "RefPose defaults: encoder selector, keypoint hypotheses, flip check, "
                                          "4 hypotheses, M=5 (the default)")}
     # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check.
-    classical = (("selector", "classical"), ("keypoint_hypotheses", 0), ("flip_measure", "none"))
+    classical = (("selector", "classical"), ("keypoint_hypotheses", 0), ("flip_measure", "none"),
+                 ("final_encoder_weight", 0.0))
     for h in (4, 1):
         for m in (5, 0):
             name = f"classical-h{h}-m{m}"

@@ -139,10 +139,12 @@ class EstimatorConfig:
     mask_iterate_rank_only: bool = False
     """With ``mask_iterate``: the iterated mask (and ``mask_iterate_refine``'s iterations) only rank the hypotheses;
     the winner is finished from its state before them, on the first mask."""
-    final_encoder_weight: float = 0.0
+    final_encoder_weight: float = 1.0
     """With a box and no mask: weight of the frozen encoder's feature similarity between the query and each
     hypothesis' render (inside its silhouette; the encoder selector's session) added to the hypotheses'
-    agreement when they are compared. 0: agreement alone."""
+    agreement when they are compared. 0: agreement alone. Default 1.0 (third session) on the decision data,
+    box only, AR 0 -> 1.0: h6-syn 0.415 -> 0.413, ycbv-mini 0.338 -> 0.371 (with masks unchanged), for about
+    0.05 s of CPU per object (benchmarks/RESULTS.md, "Box only: a mask iterated ...")."""
     final_encoder_black: bool = False
     """With ``final_encoder_weight``: the query is blacked out away from the (estimated) mask before encoding."""
     # -- appearance-aware selection from a frozen ImageNet encoder (issue 9, item 3; selector "encoder"/"combined")
