@@ -76,30 +76,40 @@ def box_object_mask(image_bgr: np.ndarray, bbox, *, params: BoxMaskParams = BoxM
     box = validate_bbox(bbox, (H, W))
     crop = make_crop(box, np.eye(3), size=params.size, enlarge=params.enlarge)
     rgb = crop_image(image_bgr, crop)
-    (x0, y0), (x1, y1) = crop.to_crop(np.array([[box[0], box[1]], [box[0] + box[2], box[1] + box[3]]]))
-    x0, y0 = max(int(np.floor(x0)), 1), max(int(np.floor(y0)), 1)
-    x1, y1 = min(int(np.ceil(x1)), params.size - 1), min(int(np.ceil(y1)), params.size - 1)
+    x0, y0, x1, y1 = _box_in_crop(box, crop, params.size)
     if x1 - x0 < 4 or y1 - y0 < 4:
         return None
     gc = np.zeros((params.size, params.size), np.uint8)
+    return _grabcut_to_image(rgb, gc, (x0, y0, x1 - x0, y1 - y0), crop, (H, W), params)
+
+
+# -- the mask iterated from a rendered hypothesis (issue 9 item 2, "mask_iterate") ----------------------------
+
+
+def _grabcut_to_image(rgb: np.ndarray, gc: np.ndarray, rect: tuple, crop, image_hw: tuple, params: BoxMaskParams,
+                      seeded: bool = False) -> Optional[np.ndarray]:
+    """Run GrabCut on the (S, S, 3) uint8 crop from the box ``rect`` = (x, y, w, h) in crop pixels (``seeded``:
+    from the labels already in the (S, S) uint8 ``gc`` instead), keep its largest components and map them back
+    to an ``image_hw`` bool mask; None when it keeps under ``params.min_fraction`` of the box."""
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     # GrabCut initialises its colour models with k-means on OpenCV's global RNG: seed it for repeatable masks.
     cv2.setRNGSeed(int(params.seed))
     try:
-        cv2.grabCut(rgb, gc, (x0, y0, x1 - x0, y1 - y0), bgd, fgd, params.iterations, cv2.GC_INIT_WITH_RECT)
+        if seeded:
+            cv2.grabCut(rgb, gc, None, bgd, fgd, params.iterations, cv2.GC_INIT_WITH_MASK)
+        else:
+            cv2.grabCut(rgb, gc, rect, bgd, fgd, params.iterations, cv2.GC_INIT_WITH_RECT)
     except cv2.error:
         return None  # degenerate colour statistics (e.g. a flat box)
     fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
-    if fg.sum() < params.min_fraction * (x1 - x0) * (y1 - y0):
+    if fg.sum() < params.min_fraction * rect[2] * rect[3]:
         return None
     fg = _largest_components(fg, params.keep_component)
     # Back to the image, bilinear on the 0/1 map and thresholded: smooth edges when the crop was downscaled.
+    H, W = image_hw
     full = cv2.warpAffine(fg.astype(np.float32), crop.crop_from_image[:2], (W, H),
                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0.0)
     return full >= 0.5
-
-
-# -- the mask iterated from a rendered hypothesis (issue 9 item 2, "mask_iterate") ----------------------------
 
 
 def _box_in_crop(box: np.ndarray, crop, size: int) -> tuple:
@@ -168,16 +178,4 @@ def iterate_box_mask(image_bgr: np.ndarray, bbox, silhouette: np.ndarray, *, ero
     e = max(int(round(erode * side)), 1)
     core = cv2.erode(sil.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * e + 1,) * 2)) > 0
     gc[core] = cv2.GC_FGD
-    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    cv2.setRNGSeed(int(params.seed))
-    try:
-        cv2.grabCut(rgb, gc, None, bgd, fgd, params.iterations, cv2.GC_INIT_WITH_MASK)
-    except cv2.error:
-        return None
-    fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
-    if fg.sum() < params.min_fraction * (x1 - x0) * (y1 - y0):
-        return None
-    fg = _largest_components(fg, params.keep_component)
-    full = cv2.warpAffine(fg.astype(np.float32), crop.crop_from_image[:2], (W, H),
-                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0.0)
-    return full >= 0.5
+    return _grabcut_to_image(rgb, gc, (x0, y0, x1 - x0, y1 - y0), crop, (H, W), params, seeded=True)

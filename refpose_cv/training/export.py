@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
@@ -11,6 +10,7 @@ import torch
 
 from .labels import EPE_PX, MIN_COVISIBLE
 from .model import PairScorer, TemplateClassifier
+from .onnx_metadata import write_metadata
 
 __all__ = ["export_onnx"]
 
@@ -25,7 +25,6 @@ def export_onnx(checkpoint, onnx_path, *, input_size: int = 64, metadata: dict |
     P are dynamic. ``metadata`` (str -> str) goes into the model's metadata_props with the input size
     and the label definition.
     """
-    import onnx
     import onnxruntime as ort
 
     onnx_path = Path(onnx_path)
@@ -48,16 +47,9 @@ def export_onnx(checkpoint, onnx_path, *, input_size: int = 64, metadata: dict |
         dynamic_axes={"query_images": {0: "B"}, "template_features": {0: "N"}, "pair_query": {0: "P"},
                       "pair_template": {0: "P"}, "logits": {0: "P"}, "query_features": {0: "B"}},
     )
-    m = onnx.load(str(onnx_path))
-    meta = {"input_size": str(s), "input_channels": "local_normalize(gray), B, G, R; float32 0..255",
-            "label": f"median DIS EPE < {EPE_PX:g} px at 256 and covisible >= {MIN_COVISIBLE:g}",
-            "producer": "refpose_cv.training"}
-    meta.update({k: (v if isinstance(v, str) else json.dumps(v)) for k, v in (metadata or {}).items()})
-    for k, v in meta.items():
-        entry = m.metadata_props.add()
-        entry.key, entry.value = k, v
-    onnx.checker.check_model(m)
-    onnx.save(m, str(onnx_path))
+    write_metadata(onnx_path, {"input_size": str(s), "input_channels": "local_normalize(gray), B, G, R; float32 0..255",
+                               "label": f"median DIS EPE < {EPE_PX:g} px at 256 and covisible >= {MIN_COVISIBLE:g}",
+                               "producer": "refpose_cv.training"}, metadata)
     # The exported graph must agree with torch.
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     logits, feats = sess.run(None, {"query_images": q.numpy(), "template_features": tf.numpy(),

@@ -29,6 +29,7 @@ from torch.nn import functional as F
 
 from ..selection.encoder_head import HEAD_RADIUS, pair_prior
 from .train import split_objects
+from .onnx_metadata import write_metadata
 
 __all__ = ["SelectionHead", "HeadRecipe", "train_head", "export_head_onnx", "hits_at"]
 
@@ -222,7 +223,6 @@ def export_head_onnx(checkpoint, onnx_path, *, metadata: dict | None = None) -> 
     """Write ``onnx_path`` (inputs ``pairs`` (B, 27, 8, 8) and ``prior`` (B,) float32, output ``logit`` (B,), B
     dynamic) from a
     checkpoint, and return (path, max |onnx - torch|) on a random batch; raises when it is above 1e-4."""
-    import onnx
     import onnxruntime as ort
 
     onnx_path = Path(onnx_path)
@@ -237,15 +237,9 @@ def export_head_onnx(checkpoint, onnx_path, *, metadata: dict | None = None) -> 
     torch.onnx.export(model, (x, prior), str(onnx_path), dynamo=False, opset_version=17,
                       input_names=["pairs", "prior"], output_names=["logit"],
                       dynamic_axes={"pairs": {0: "B"}, "prior": {0: "B"}, "logit": {0: "B"}})
-    m = onnx.load(str(onnx_path))
-    meta = {"producer": "refpose_cv.training.head_train", "input": "refpose_cv.selection.encoder_head.pair_inputs",
-            "recipe": json.dumps(state["recipe"]), "epochs": str(state["epoch"])}
-    meta.update({k: (v if isinstance(v, str) else json.dumps(v)) for k, v in (metadata or {}).items()})
-    for k, v in meta.items():
-        entry = m.metadata_props.add()
-        entry.key, entry.value = k, v
-    onnx.checker.check_model(m)
-    onnx.save(m, str(onnx_path))
+    write_metadata(onnx_path, {"producer": "refpose_cv.training.head_train",
+                               "input": "refpose_cv.selection.encoder_head.pair_inputs",
+                               "recipe": json.dumps(state["recipe"]), "epochs": str(state["epoch"])}, metadata)
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     with torch.no_grad():
         ref = model(x, prior).numpy()

@@ -29,6 +29,7 @@ from ..photometric import local_normalize, to_gray
 from ..refine_views import bbox_grid
 from .geometry_model import GeometryNet, flow_targets, geometry_loss, posenc_torch
 from .relpose_model import RelPoseNet, apply_delta_torch, grid_losses, sequence_loss
+from .onnx_metadata import write_metadata
 
 __all__ = ["RefinerRecipe", "train_refiner_net", "export_refiner_onnx", "load_refine_pairs", "load_refine_pairs_union"]
 
@@ -344,7 +345,6 @@ def train_refiner_net(pairs_path, out_dir, recipe: RefinerRecipe, *, resume: boo
 
 def export_refiner_onnx(checkpoint, onnx_path, *, size: int = 64, metadata: dict | None = None) -> tuple:
     """Write ``onnx_path`` from a checkpoint and compare onnxruntime with torch on a batch of 3; (path, max diff)."""
-    import onnx
     import onnxruntime as ort
 
     st = torch.load(checkpoint, map_location="cpu", weights_only=False)
@@ -365,15 +365,8 @@ def export_refiner_onnx(checkpoint, onnx_path, *, size: int = 64, metadata: dict
     onnx_path.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(model, args, str(onnx_path), dynamo=False, opset_version=17, input_names=names,
                       output_names=outs, dynamic_axes={n: {0: "B"} for n in names + outs})
-    m = onnx.load(str(onnx_path))
-    meta = {"net": recipe.net, "ablation": recipe.ablation, "size": str(size), "recipe": recipe.to_json(),
-            "producer": "refpose_cv.training"}
-    meta.update({k: (v if isinstance(v, str) else json.dumps(v)) for k, v in (metadata or {}).items()})
-    for k, v in meta.items():
-        e = m.metadata_props.add()
-        e.key, e.value = k, v
-    onnx.checker.check_model(m)
-    onnx.save(m, str(onnx_path))
+    write_metadata(onnx_path, {"net": recipe.net, "ablation": recipe.ablation, "size": str(size),
+                               "recipe": recipe.to_json(), "producer": "refpose_cv.training"}, metadata)
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     got = sess.run(None, {n: a.numpy() for n, a in zip(names, args)})
     with torch.no_grad():
