@@ -45,6 +45,8 @@ def _check_range(ctx, param, value):
 @click.option("--height", type=click.IntRange(min=16, max=8192), default=480, show_default=True)
 @click.option("--focal-range", nargs=2, type=float, default=(500.0, 700.0), show_default=True, metavar="MIN MAX",
               help="Focal length range, pixels.")
+@click.option("--size-range", nargs=2, type=float, default=(0.15, 0.45), show_default=True, metavar="MIN MAX",
+              help="Projected object diameter as a fraction of the image height (small objects: e.g. 0.08 0.2).")
 @click.option("--fixed-camera", is_flag=True, help="One K for the whole dataset (default: a K per image).")
 @split_option(help="Split folder (test, val, train_pbr, ...).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Same seed, identical files.")
@@ -55,8 +57,8 @@ def _check_range(ctx, param, value):
                    "--distractors, --fixed-camera and --split do not apply).")
 @fail_on_input_error
 def synth(out_dir, meshes, mesh_units, diameter_range, procedural, procedural_shapes, procedural_appearance, pybullet,
-          pybullet_subset, images, scenes, objects_per_image, distractors, width, height, focal_range, fixed_camera,
-          split, seed, overwrite, sequence):
+          pybullet_subset, images, scenes, objects_per_image, distractors, width, height, focal_range, size_range,
+          fixed_camera, split, seed, overwrite, sequence):
     """Generate a synthetic BOP dataset in OUT_DIR: camera.json, models/, SPLIT/SCENE/{rgb,depth,mask,mask_visib}."""
     import numpy as np
     from tqdm import tqdm
@@ -73,7 +75,8 @@ def synth(out_dir, meshes, mesh_units, diameter_range, procedural, procedural_sh
     try:
         config = SynthConfig(width=width, height=height, n_scenes=scenes, images_per_scene=images,
                              objects_per_image=objects_per_image, distractors=distractors, split=split,
-                             focal_range=(lo, hi), focal_per_image=not fixed_camera)
+                             focal_range=(lo, hi), focal_per_image=not fixed_camera,
+                             size_fraction=tuple(size_range))
     except RefPoseError as exc:
         raise click.BadParameter(str(exc)) from exc
     # One stream per source: adding pybullet meshes does not change the procedural ones.

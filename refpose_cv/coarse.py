@@ -19,6 +19,7 @@ from .mesh import Mesh
 from .photometric import local_normalize, to_gray
 from .pnp import PnPResult, correspondences_from_map, solve_pnp
 from .render import Renderer
+from .resolution import degrade_to
 from .selection.base import rotate_about_center
 from .templates import TemplateBank
 from .voting import medoid_vote
@@ -100,10 +101,11 @@ class CoarseResult:
     mask: np.ndarray
 
 
-def _warp_candidate(q_norm, q_mask, cand: Candidate, bank, mesh, renderer, flow: FlowEstimator, fb_check: bool):
-    """G of one candidate template carried onto the (unrotated) query crop; returns (G, valid)."""
-    tpl = bank.render(renderer, mesh, cand.template)
-    t_norm = local_normalize(to_gray(tpl.rgb))
+def _warp_candidate(q_norm, q_mask, cand: Candidate, tpl, flow: FlowEstimator, fb_check: bool,
+                    upsampling: float = 1.0):
+    """G of one candidate's template render ``tpl`` carried onto the (unrotated) query crop; returns (G, valid).
+    ``upsampling``: the query crop's factor s, to which the template's appearance is degraded (1: kept sharp)."""
+    t_norm = local_normalize(to_gray(degrade_to(tpl.rgb, upsampling)))
     q_rot = rotate_about_center(q_norm, cand.angle)
     if fb_check:
         f, ok = flow.flow_checked(q_rot, t_norm)
@@ -138,12 +140,15 @@ def coarse_pose(
     group : list of :class:`Candidate` (the hypothesis' top-k).
     bank, mesh, renderer : the templates, their mesh (mm) and the renderer that re-renders them.
     flow : DIS flow from the rotated query to each template.
-    params : :class:`~refpose_cv.config.CoarseParams` (``reproj_px``, ``max_points``, ``fb_check`` are used here).
+    params : :class:`~refpose_cv.config.CoarseParams` (``reproj_px``, ``max_points``, ``fb_check`` and
+        ``match_resolution`` are used here).
     rng : numpy Generator of the point sampling and RANSAC.
     """
+    # Resolution matching: templates degraded to the crop's resolution (query.upsampling s) before flow.
+    upsampling = query.upsampling if params.match_resolution else 1.0
     q_norm = local_normalize(to_gray(query.image))
-    gs, vs = zip(*[_warp_candidate(q_norm, query.mask, c, bank, mesh, renderer, flow, params.fb_check)
-                     for c in group])
+    gs, vs = zip(*[_warp_candidate(q_norm, query.mask, c, bank.render(renderer, mesh, c.template), flow,
+                                   params.fb_check, upsampling) for c in group])
     g, m = medoid_vote(np.stack(gs), np.stack(vs))
     img_pts, obj_pts = correspondences_from_map(g, m, max_points=params.max_points, rng=rng)
     pnp = solve_pnp(img_pts, obj_pts, query.K, reproj_px=params.reproj_px, rng=rng)

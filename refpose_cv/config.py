@@ -220,6 +220,14 @@ class EstimatorConfig:
     """RANSAC iterations at most of each refinement PnP (:attr:`refpose_cv.pnp.RansacParams.iterations`; its
     consensus, thousands of flow and repeated silhouette correspondences, is recounted at every iteration)."""
 
+    # -- resolution matching for small objects (issue 9, fourth session; refpose_cv.resolution) --
+    resolution_select: bool = False
+    """Score a query crop upsampled by s > 1 against template features made from templates degraded the same way,
+    at the nearest of :data:`~refpose_cv.resolution.RESOLUTION_LEVELS` (each level cached like the bank)."""
+    resolution_render: bool = False
+    """Degrade the renders that warping and refinement compare with an upsampled crop (flow and agreement) to
+    the crop's resolution (:func:`~refpose_cv.resolution.degrade_to`); geometry and silhouettes stay exact."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -265,7 +273,7 @@ class EstimatorConfig:
             if getattr(self, name) not in FLOW_METHODS:
                 raise InputError(f"{name}: expected {'|'.join(FLOW_METHODS)}, got {getattr(self, name)!r}")
         for name in ("flow_refine_last_only", "warp_fb_check", "final_encoder_black",
-                     "mask_iterate_rank_only"):
+                     "mask_iterate_rank_only", "resolution_select", "resolution_render"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InputError(f"{name}: expected True or False, got {getattr(self, name)!r}")
         if self.refine_pnp not in ("iterative", "sqpnp"):
@@ -300,7 +308,8 @@ class EstimatorConfig:
         return CoarseParams(n_inplane=self.n_inplane, candidate_limit=self.candidate_limit,
                             hypotheses=self.hypotheses, k=self.k, separation_deg=self.hypothesis_separation_deg,
                             neighbour_deg=self.neighbour_deg, reproj_px=self.pnp_reproj_px,
-                            max_points=self.max_pnp_points, fb_check=self.warp_fb_check)
+                            max_points=self.max_pnp_points, fb_check=self.warp_fb_check,
+                            match_resolution=self.resolution_render)
 
     def flip_params(self) -> "FlipParams":
         """The parameters of the flip check (:func:`refpose_cv.flips.choose_flip`); ``flip_measure`` not "none"."""
@@ -334,7 +343,8 @@ class EstimatorConfig:
                             contour_weight=self.contour_weight if with_mask else self.contour_weight_box,
                             background=background, pnp_solver=self.refine_pnp,
                             pnp_ransac_points=self.refine_pnp_points,
-                            pnp_ransac_iterations=self.refine_ransac_iterations)
+                            pnp_ransac_iterations=self.refine_ransac_iterations,
+                            match_resolution=self.resolution_render)
 
 
 @dataclass(frozen=True)
@@ -387,6 +397,8 @@ class CoarseParams:
     """Correspondences sampled for PnP."""
     fb_check: bool = True
     """Forward-backward check of the warping flows."""
+    match_resolution: bool = False
+    """Degrade each template's appearance to the query crop's resolution (``ImageQuery.upsampling``) before flow."""
 
 
 @dataclass(frozen=True)
@@ -441,3 +453,6 @@ class RefineParams:
     """RANSAC on at most this many correspondences (:attr:`refpose_cv.pnp.RansacParams.max_points`; 0: all)."""
     pnp_ransac_iterations: int = 150
     """RANSAC iterations at most (:attr:`refpose_cv.pnp.RansacParams.iterations`)."""
+    match_resolution: bool = False
+    """Degrade the reference render's appearance to the query crop's resolution when the crop is an enlargement
+    (:func:`refpose_cv.resolution.degrade_to`)."""

@@ -54,11 +54,14 @@ class ImageQuery:
     image : (H, W, 3) uint8 BGR.
     K : (3, 3) float64, the camera matrix of ``image``.
     mask : (H, W) bool visible mask of the object, or None when only a box is known.
+    upsampling : pixels of ``image`` per pixel of the camera image it was resampled from: a crop's upsampling
+        factor s (:func:`refpose_cv.resolution.upsampling_factor`); 1 for the camera image itself.
     """
 
     image: np.ndarray
     K: np.ndarray
     mask: Optional[np.ndarray] = None
+    upsampling: float = 1.0
 
 
 def validate_bbox(bbox, image_size: tuple, *, name: str = "bbox") -> np.ndarray:

@@ -36,7 +36,8 @@ from .pose_result import PoseResult
 from .refine import RefineState, projected_bbox, refine_classical
 from .render import Renderer
 from .selection import QueryCrop, inplane_angles, selector_from_config
-from .templates import TemplateBank, build_template_bank
+from .resolution import RESOLUTION_LEVELS, nearest_level, upsampling_factor
+from .templates import TemplateBank, build_template_bank, level_features
 
 __all__ = ["PoseEstimator", "PoseResult", "validate_image", "validate_query"]
 
@@ -137,6 +138,7 @@ class PoseEstimator(CatalogEstimator):
         self.config = config
         self._init_catalog(meshes, mesh_units=mesh_units, renderer=renderer)
         self._banks: dict = {}
+        self._levels: dict = {}  # mesh hash -> {level: selector features} of resolution_select, made on first use
         self._keypoints: dict = {}  # obj id -> TemplateKeypoints, extracted on first use (keypoint_hypotheses > 0)
         self._cache_dir = cache_dir
         self._use_cache = use_cache
@@ -179,10 +181,23 @@ class PoseEstimator(CatalogEstimator):
             self._banks[key] = bank
         return bank
 
-    def _select(self, q_crop: ImageQuery, bank: TemplateBank, params: CoarseParams, trace: Optional[dict]) -> list:
+    def _level_features(self, bank: TemplateBank, mesh: Mesh, s: float) -> dict:
+        """The bank's selector features at the resolution level nearest to the crop's upsampling ``s``
+        (resolution matching, :mod:`refpose_cv.resolution`); all levels are made on the first call for a mesh."""
+        levels = self._levels.get(mesh.content_hash)
+        if levels is None:
+            levels = self._levels[mesh.content_hash] = level_features(
+                bank, mesh, self._renderer, self._selector, self.config.template_params(), RESOLUTION_LEVELS,
+                cache_dir=self._cache_dir, use_cache=self._use_cache)
+        return levels[nearest_level(s)]
+
+    def _select(self, q_crop: ImageQuery, bank: TemplateBank, mesh: Mesh, params: CoarseParams,
+                trace: Optional[dict]) -> list:
         """Groups of candidates (one per hypothesis, at most k each) for the query crop, best first."""
         angles = inplane_angles(params.n_inplane)
-        scores = self._selector.score(QueryCrop(q_crop.image, q_crop.mask), bank.features, angles)
+        features = self._level_features(bank, mesh, q_crop.upsampling) if self.config.resolution_select \
+            else bank.features
+        scores = self._selector.score(QueryCrop(q_crop.image, q_crop.mask), features, angles)
         ranked = rank_candidates(scores, angles, bank, limit=params.candidate_limit)
         groups = group_hypotheses(ranked, hypotheses=params.hypotheses, k=params.k,
                                   separation_deg=params.separation_deg, neighbour_deg=params.neighbour_deg)
@@ -427,7 +442,7 @@ class PoseEstimator(CatalogEstimator):
         q_crop = _query_crop(image, K, mask, crop)
 
         t0 = time.perf_counter()
-        groups = self._select(q_crop, bank, params, trace)
+        groups = self._select(q_crop, bank, mesh, params, trace)
         timings["selection"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -468,4 +483,4 @@ def _object_region(q_crop: ImageQuery, crop: Crop, bbox: np.ndarray) -> np.ndarr
 def _query_crop(image: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], crop: Crop) -> ImageQuery:
     """The query crop (S, S, 3) with its camera and its mask (nearest-neighbour, so it stays binary)."""
     q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST)
-    return ImageQuery(crop_image(image, crop), crop.K, q_mask)
+    return ImageQuery(crop_image(image, crop), crop.K, q_mask, upsampling_factor(crop))

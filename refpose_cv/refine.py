@@ -8,6 +8,7 @@ once the update falls below the convergence thresholds.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -24,6 +25,7 @@ from .mesh import Mesh
 from .photometric import local_normalize, to_gray
 from .pnp import RansacParams, correspondences_from_map, solve_pnp
 from .render import Renderer, RenderOutput
+from .resolution import degrade_to, upsampling_factor
 from .scoring import render_compare_score
 from .templates import TEMPLATE_LIGHT
 
@@ -125,6 +127,8 @@ def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer
     q_rgb = crop_image(query.image, crop)
     q_mask = None if query.mask is None else crop_image(query.mask, crop, interpolation=cv2.INTER_NEAREST)
     ref = renderer.render(mesh, pose, crop.K, (params.size, params.size), light=TEMPLATE_LIGHT)
+    if params.match_resolution:  # an enlarged crop holds less detail than the sharp render (resolution matching)
+        ref = dataclasses.replace(ref, rgb=degrade_to(ref.rgb, upsampling_factor(crop)))
     return _View(crop, q_rgb, local_normalize(to_gray(q_rgb)), q_mask, ref)
 
 

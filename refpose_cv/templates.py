@@ -34,7 +34,7 @@ from .mesh import Mesh
 from .render import Light, Renderer, RenderOutput, shader_digest
 from .viewpoints import template_poses
 
-__all__ = ["TemplateBank", "build_template_bank", "cache_key", "default_cache_dir", "TEMPLATE_LIGHT"]
+__all__ = ["TemplateBank", "build_template_bank", "level_features", "cache_key", "default_cache_dir", "TEMPLATE_LIGHT"]
 
 log = logging.getLogger(__name__)
 
@@ -174,6 +174,52 @@ def build_template_bank(
     if use_cache:
         _save_atomic(path, bank)
     return bank
+
+
+def level_features(
+    bank: TemplateBank,
+    mesh: Mesh,
+    renderer: Renderer,
+    selector,
+    params: TemplateParams,
+    levels,
+    *,
+    cache_dir: Optional[os.PathLike] = None,
+    use_cache: bool = True,
+) -> dict:
+    """The selector's template features at resolution levels s > 1 (resolution matching, :mod:`refpose_cv.resolution`).
+
+    Each level's features are cached like a bank's (the key adds the level). Levels missing from the cache are
+    featurised together from one rendering of ``bank``'s templates. Returns ``{level: features}``; a level
+    of 1 is ``bank.features`` itself.
+    """
+    from .resolution import LevelSelector
+
+    out, todo = {}, []
+    folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    for level in levels:
+        if float(level) == 1.0:
+            out[1.0] = bank.features
+            continue
+        wrapped = LevelSelector(selector, level)
+        path = folder / f"{mesh.name}-{cache_key(mesh, wrapped, params)}.npz"
+        if use_cache and path.is_file():
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    out[float(level)] = {k[5:]: z[k] for k in z.files if k.startswith("feat_")}
+                continue
+            except (OSError, ValueError, KeyError) as exc:
+                log.warning("template cache %s unreadable (%s); rebuilding", path, exc)
+        todo.append((wrapped, path))
+    if todo:
+        rgbs, masks = _render_templates(mesh, renderer, bank.cam_from_obj, bank.K, bank.size)
+        for wrapped, path in todo:
+            feats = wrapped.template_features(rgbs, masks)
+            out[wrapped.level] = feats
+            if use_cache:
+                _save_atomic(path, TemplateBank(bank.cam_from_obj, bank.K, bank.size, feats, wrapped.name,
+                                                mesh.content_hash))
+    return out
 
 
 def _render_templates(mesh: Mesh, renderer: Renderer, poses: np.ndarray, Ks: np.ndarray, size: int) -> tuple:
