@@ -8,7 +8,6 @@ once the update falls below the convergence thresholds.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -94,7 +93,8 @@ class _View:
     """The query and the reference render at one pose, on the crop around the pose's projection.
 
     crop : the crop; rgb : (S, S, 3) uint8 query crop; norm : (S, S) uint8, its locally normalised gray;
-    mask : (S, S) bool query mask or None; ref : the render at the pose.
+    mask : (S, S) bool query mask or None; ref : the (sharp) render at the pose; upsampling : the factor s the
+    reference's appearance is degraded by before it is compared with the query (1: compared sharp).
     """
 
     crop: Crop
@@ -102,6 +102,7 @@ class _View:
     norm: np.ndarray
     mask: Optional[np.ndarray]
     ref: RenderOutput
+    upsampling: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -114,11 +115,13 @@ class _ViewMemo:
     pose: np.ndarray
     size: int
     enlarge: float
+    match_resolution: bool = False
 
     def matches(self, query: ImageQuery, mesh: Mesh, pose: np.ndarray, params: RefineParams) -> bool:
         """Whether ``_view_at(query, pose, mesh, ., params)`` would make this very view (same inputs)."""
         return (self.query is query and self.mesh is mesh and self.size == params.size
-                and self.enlarge == params.enlarge and np.array_equal(self.pose, pose))
+                and self.enlarge == params.enlarge and self.match_resolution == params.match_resolution
+                and np.array_equal(self.pose, pose))
 
 
 def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer, params: RefineParams) -> _View:
@@ -127,15 +130,17 @@ def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer
     q_rgb = crop_image(query.image, crop)
     q_mask = None if query.mask is None else crop_image(query.mask, crop, interpolation=cv2.INTER_NEAREST)
     ref = renderer.render(mesh, pose, crop.K, (params.size, params.size), light=TEMPLATE_LIGHT)
-    if params.match_resolution:  # an enlarged crop holds less detail than the sharp render (resolution matching)
-        ref = dataclasses.replace(ref, rgb=degrade_to(ref.rgb, upsampling_factor(crop)))
-    return _View(crop, q_rgb, local_normalize(to_gray(q_rgb)), q_mask, ref)
+    # Resolution matching: an enlarged crop holds less detail than the sharp render.
+    s = upsampling_factor(crop) if params.match_resolution else 1.0
+    return _View(crop, q_rgb, local_normalize(to_gray(q_rgb)), q_mask, ref, s)
 
 
 def _flow_correspondences(view: _View, flow: FlowEstimator, params: RefineParams, rng) -> tuple:
     """(image points (n, 2) px, object points (n, 3) mm): G_r carried onto the query by flow query -> reference."""
     ref = view.ref
-    r = local_normalize(to_gray(_reference_on_background(ref.rgb, ref.mask, view.rgb, params.background)))
+    # Degraded after it is put on its background, so that its rim blends with that background as the query's does.
+    r = local_normalize(to_gray(degrade_to(_reference_on_background(ref.rgb, ref.mask, view.rgb, params.background),
+                                           view.upsampling)))
     f, ok = flow.flow_checked(view.norm, r)
     # Pixels on the rim and in flat regions carry unreliable flow: keep the inner, textured ones.
     inner = cv2.erode(ref.mask.astype(np.uint8), np.ones((RIM_ERODE_PX, RIM_ERODE_PX), np.uint8)).astype(bool)
@@ -219,9 +224,10 @@ def refine_classical(
         view = memo.view if it == 0 and memo is not None else _view_at(query, pose, mesh, renderer, params)
         if it == iterations or converged or stop:
             # The last pass only measures how well the render at the final pose explains the query.
-            agreement = render_compare_score(view.norm, local_normalize(to_gray(view.ref.rgb)), view.ref.mask,
-                                             view.mask)
-            memo = _ViewMemo(view, query, mesh, pose.copy(), params.size, params.enlarge)
+            agreement = render_compare_score(view.norm, local_normalize(to_gray(degrade_to(view.ref.rgb,
+                                                                                           view.upsampling))),
+                                             view.ref.mask, view.mask)
+            memo = _ViewMemo(view, query, mesh, pose.copy(), params.size, params.enlarge, params.match_resolution)
             break
         img_pts, obj_pts = _flow_correspondences(view, flow, params, rng)
         if params.contour_weight > 0:
