@@ -186,6 +186,28 @@ def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: 
     return np.vstack([img_pts] + [c_img] * reps), np.vstack([obj_pts] + [c_obj] * reps)
 
 
+def _agreement(view: _View) -> float:
+    """The render-and-compare score of a view (:func:`~refpose_cv.scoring.render_compare_score`).
+
+    With resolution matching (``view.upsampling`` s > 1) both images are compared at the query's own resolution,
+    S / s pixels (area resampling, as a camera sees the render): the score's edges are found with fixed gradient
+    thresholds, which the blur of an enlarged crop (and of a render degraded to it) falls below.
+    """
+    if view.upsampling <= 1.0:
+        return render_compare_score(view.norm, local_normalize(to_gray(view.ref.rgb)), view.ref.mask, view.mask)
+    n = max(16, round(view.rgb.shape[0] / view.upsampling))
+
+    def small(img, interpolation=cv2.INTER_AREA):
+        return cv2.resize(img, (n, n), interpolation=interpolation)
+
+    def small_mask(mask):
+        return small(mask.astype(np.float32)) > 0.5
+
+    q_mask = None if view.mask is None else small_mask(view.mask)
+    return render_compare_score(local_normalize(to_gray(small(view.rgb))), local_normalize(to_gray(small(view.ref.rgb))),
+                                small_mask(view.ref.mask), q_mask)
+
+
 def _is_converged(pose: np.ndarray, new: np.ndarray, params: RefineParams) -> bool:
     """Whether the update ``pose -> new`` is below both convergence thresholds."""
     d_rot = rotation_angle_deg(pose[:3, :3], new[:3, :3])
@@ -224,9 +246,7 @@ def refine_classical(
         view = memo.view if it == 0 and memo is not None else _view_at(query, pose, mesh, renderer, params)
         if it == iterations or converged or stop:
             # The last pass only measures how well the render at the final pose explains the query.
-            agreement = render_compare_score(view.norm, local_normalize(to_gray(degrade_to(view.ref.rgb,
-                                                                                           view.upsampling))),
-                                             view.ref.mask, view.mask)
+            agreement = _agreement(view)
             memo = _ViewMemo(view, query, mesh, pose.copy(), params.size, params.enlarge, params.match_resolution)
             break
         img_pts, obj_pts = _flow_correspondences(view, flow, params, rng)

@@ -1,5 +1,7 @@
 """Resolution matching for small objects (refpose_cv.resolution): real EGL renders, the real encoder ONNX."""
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from refpose_cv import PoseEstimator
 from refpose_cv.config import EstimatorConfig, TemplateParams
 from refpose_cv.crop import bbox_from_mask, crop_image, make_crop
 from refpose_cv.errors import InputError
+from refpose_cv.flow import FlowEstimator
 from refpose_cv.geometry import make_pose
 from refpose_cv.photometric import local_normalize, to_gray
 from refpose_cv.resolution import LevelSelector, degrade_to, nearest_level, upsampling_factor
@@ -19,14 +22,21 @@ from refpose_cv.templates import TEMPLATE_LIGHT, build_template_bank, level_feat
 K_IMAGE = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 
 
-def camera_image(renderer, mesh, cam_from_obj, *, supersample=4):
-    """A 640x480 image as a camera sees it: rendered ``supersample`` times finer, then area-averaged per pixel
-    (each camera pixel integrates the scene). Returns (rgb uint8, mask bool)."""
+def camera_image(renderer, mesh, cam_from_obj, *, supersample=4, background=False):
+    """A 640x480 image as a camera sees it: rendered ``supersample`` times finer (over a photograph with
+    ``background``, else black), then area-averaged per pixel (each camera pixel integrates the scene).
+    Returns (rgb uint8, mask bool)."""
     K_fine = K_IMAGE.copy()
     K_fine[:2] *= supersample
     K_fine[:2, 2] += (supersample - 1) / 2.0  # pixel centres at integers in both images
     o = renderer.render(mesh, cam_from_obj, K_fine, (480 * supersample, 640 * supersample), light=TEMPLATE_LIGHT)
-    rgb = cv2.resize(o.rgb, (640, 480), interpolation=cv2.INTER_AREA)
+    fine = o.rgb
+    if background:
+        from skimage import data
+
+        photo = cv2.resize(cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR), fine.shape[1::-1])
+        fine = np.where(o.mask[..., None], o.rgb, photo)
+    rgb = cv2.resize(fine, (640, 480), interpolation=cv2.INTER_AREA)
     mask = cv2.resize(o.mask.astype(np.float32), (640, 480), interpolation=cv2.INTER_AREA) > 0.5
     return rgb, mask
 
@@ -112,3 +122,25 @@ def test_switches_leave_large_objects_bit_identical(renderer, box_mesh, tmp_path
         assert res.success
         poses.append(res.cam_from_obj)
     np.testing.assert_array_equal(poses[0], poses[1])
+
+
+def test_matched_refinement_agrees_better_at_the_true_pose(renderer, box_mesh):
+    """The render-and-compare agreement of refinement at the true pose of a small (upscaled) object is higher with
+    the reference degraded to the crop's resolution; it is unchanged where the crop is no enlargement."""
+    from refpose_cv.crop import ImageQuery
+    from refpose_cv.refine import RefineState, refine_classical
+
+    rng = np.random.default_rng(0)
+    flow = FlowEstimator(preset="fast")
+    for z, expect_gain in ((1500.0, True), (230.0, False)):
+        pose = make_pose(cv2.Rodrigues(np.array([0.5, -0.7, 0.3]))[0], np.array([20.0, -10.0, z]))
+        rgb, mask = camera_image(renderer, box_mesh, pose, background=True)
+        query = ImageQuery(rgb, K_IMAGE, mask)
+        base = EstimatorConfig().refine_params(with_mask=True)
+        scores = [refine_classical(query, RefineState(pose), box_mesh, renderer, flow,
+                                   dataclasses.replace(base, match_resolution=on), iterations=0, rng=rng).agreement
+                  for on in (False, True)]
+        if expect_gain:
+            assert scores[1] > scores[0] + 0.02, scores
+        else:
+            assert scores[1] == scores[0]
