@@ -413,35 +413,14 @@ class PoseEstimator(CatalogEstimator):
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key, mesh, bank, seconds = self._object(obj_id)
         timings = {"templates": seconds}
-        estimated_mask = mask is None and self.config.box_mask != "none"
-        if estimated_mask:
-            t0 = time.perf_counter()
-            mask = box_object_mask(image, bbox)  # None when no plausible region: box only then
-            estimated_mask = mask is not None
-            timings["box_mask"] = time.perf_counter() - t0
-
-        c = self.config
-        params = c.coarse_params()
-        rng = np.random.default_rng(c.seed)
-        crop = make_crop(bbox, K, size=c.crop_size, enlarge=c.crop_enlarge)
-        q_crop = _query_crop(image, K, mask, crop)
+        query, estimated_mask = self._full_query(image, K, bbox, mask, timings)
+        rng = np.random.default_rng(self.config.seed)
+        starts = self._coarse_stage(query, bbox, (key, mesh, bank), rng, timings, trace)
 
         t0 = time.perf_counter()
-        groups = self._select(q_crop, bank, params, trace)
-        timings["selection"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        starts = self._coarse_starts(q_crop, groups, bank, mesh, params, rng)
-        timings["warping_pnp"] = time.perf_counter() - t0
-        if c.keypoint_hypotheses > 0:  # keypoint poses join the template hypotheses (refpose_cv.keypoints)
-            if trace is not None:
-                trace["keypoint_from"] = len(starts)  # starts[keypoint_from:] came from keypoints
-            starts = starts + self._keypoint_starts(q_crop, _object_region(q_crop, crop, bbox), key, bank, mesh, rng,
-                                                    timings)
-
-        t0 = time.perf_counter()
-        best_i, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, starts, rng, trace, estimated_mask,
-                                               box=bbox if mask is None or estimated_mask else None)
+        # Box-only evidence needs the box whenever no mask was given (also when box_mask estimated one).
+        best_i, best = self._refine_hypotheses(query, mesh, starts, rng, trace, estimated_mask,
+                                               box=bbox if mask is None else None)
         if trace is not None:
             trace.update(coarse=np.stack(starts), best=best_i)
         timings["refinement"] = time.perf_counter() - t0
@@ -455,6 +434,44 @@ class PoseEstimator(CatalogEstimator):
             return PoseResult.failure(reason, timings=timings, obj_id=key)
         return PoseResult.from_pose(pose, score=float(best.agreement), timings=timings, obj_id=key,
                                     coarse_cam_from_obj=starts[best_i])
+
+    def _full_query(self, image: np.ndarray, K: np.ndarray, bbox: np.ndarray, mask: Optional[np.ndarray],
+                    timings: dict) -> tuple:
+        """(ImageQuery of the full image, whether its mask is an estimate). Without a given ``mask`` and with
+        ``box_mask`` on, the mask is estimated inside ``bbox`` (``timings["box_mask"]``, seconds); where no
+        plausible region is found the query stays box-only (mask None)."""
+        estimated = mask is None and self.config.box_mask != "none"
+        if estimated:
+            t0 = time.perf_counter()
+            mask = box_object_mask(image, bbox)  # None when no plausible region: box only then
+            estimated = mask is not None
+            timings["box_mask"] = time.perf_counter() - t0
+        return ImageQuery(image, K, mask), estimated
+
+    def _coarse_stage(self, query: ImageQuery, bbox: np.ndarray, target: tuple, rng, timings: dict,
+                      trace: Optional[dict]) -> list:
+        """P0 (4, 4) float64 mm of every hypothesis: the templates' (selection, warping, PnP on the query crop),
+        then the keypoints' with ``keypoint_hypotheses``. ``target`` is (key, mesh, bank) of the object;
+        ``timings`` receives ``selection`` and ``warping_pnp`` (seconds), ``trace`` ``keypoint_from``."""
+        key, mesh, bank = target
+        c = self.config
+        params = c.coarse_params()
+        crop = make_crop(bbox, query.K, size=c.crop_size, enlarge=c.crop_enlarge)
+        q_crop = _query_crop(query.image, query.K, query.mask, crop)
+
+        t0 = time.perf_counter()
+        groups = self._select(q_crop, bank, params, trace)
+        timings["selection"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        starts = self._coarse_starts(q_crop, groups, bank, mesh, params, rng)
+        timings["warping_pnp"] = time.perf_counter() - t0
+        if c.keypoint_hypotheses > 0:  # keypoint poses join the template hypotheses (refpose_cv.keypoints)
+            if trace is not None:
+                trace["keypoint_from"] = len(starts)  # starts[keypoint_from:] came from keypoints
+            starts = starts + self._keypoint_starts(q_crop, _object_region(q_crop, crop, bbox), key, bank, mesh, rng,
+                                                    timings)
+        return starts
 
 
 def _object_region(q_crop: ImageQuery, crop: Crop, bbox: np.ndarray) -> np.ndarray:
