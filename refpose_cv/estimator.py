@@ -27,7 +27,7 @@ from .crop import Crop, ImageQuery, bbox_from_mask, crop_image, make_crop, valid
 from .errors import DetectionError, ImageError, InputTypeError
 from .flow import FlowEstimator
 from .keypoints import box_region, cached_template_keypoints, keypoint_hypotheses
-from .geometry import validate_K
+from .geometry import validate_K, validate_pose
 from .objects import CatalogEstimator
 from .objmask import box_object_mask
 from .plausibility import pose_implausibility
@@ -348,29 +348,22 @@ class PoseEstimator(CatalogEstimator):
         """Refine a given pose with the configured refiner (M = ``config.refine_iterations``), no coarse stage.
 
         ``cam_from_obj`` : (4, 4) float mm, the starting pose; other arguments as :meth:`estimate` (the box
-        defaults to the projection of the object at the start). Timings: ``refinement`` and ``total``.
+        defaults to the projection of the object at the start). The refined pose passes the same plausibility
+        check as :meth:`estimate`'s (a failure with the reason otherwise). Timings: ``refinement`` and ``total``.
         """
         self._check_open()
         key = self._resolve_id(obj_id)
         mesh = self.mesh(key)  # loaded once per object, not timed
         t0 = time.perf_counter()
-        start = np.asarray(cam_from_obj, dtype=np.float64)
+        start = validate_pose(cam_from_obj)
         if bbox is None and mask is None:
-            from .refine import projected_bbox
-
             bbox = projected_bbox(mesh, start, validate_K(K))
-        image, K, _, mask = validate_query(image_bgr, K, bbox, mask)
+        image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         _, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, [start],
                                           np.random.default_rng(self.config.seed))
         timings = {"refinement": time.perf_counter() - t0}
-        if self._learned is not None:
-            timings.update(self._learned.pop_timings())
-        timings["total"] = timings["refinement"]
-        pose = best.cam_from_obj
-        if not np.all(np.isfinite(pose)) or pose[2, 3] <= 0:
-            return PoseResult.failure("refinement gave no valid pose", timings=timings, obj_id=key)
-        return PoseResult.from_pose(pose, score=float(best.agreement), timings=timings, obj_id=key,
-                                    coarse_cam_from_obj=start)
+        return self._result(best, start, key, timings, t0, K=K, bbox=bbox, mesh=mesh)
+
     def detect(self, image_bgr: np.ndarray, K, *, obj_id=None):
         """Estimate without a detection: LINE-2D box proposals over the whole image, the pipeline on the best few,
         the highest render-and-compare score kept. Returns a :class:`~refpose_cv.detect.Detection` (its
@@ -424,16 +417,26 @@ class PoseEstimator(CatalogEstimator):
         if trace is not None:
             trace.update(coarse=np.stack(starts), best=best_i)
         timings["refinement"] = time.perf_counter() - t0
+        return self._result(best, starts[best_i], key, timings, t_start, K=K, bbox=bbox, mesh=mesh)
+
+    def _result(self, best: RefineState, coarse: np.ndarray, key, timings: dict, t_start: float, *, K: np.ndarray,
+                bbox: np.ndarray, mesh: Mesh) -> PoseResult:
+        """The PoseResult of the refined pose ``best`` (of :meth:`estimate` and :meth:`refine` alike).
+
+        ``coarse`` (4, 4) float64 mm is its start; ``timings`` gains the learned refiner's stage times and
+        ``total`` (seconds since ``t_start``). A pose that :func:`~refpose_cv.plausibility.pose_implausibility`
+        rejects for the image's ``K`` (3, 3), the detection ``bbox`` [x, y, w, h] px and ``mesh`` is a failure
+        whose reason says why.
+        """
         if self._learned is not None:
             timings.update(self._learned.pop_timings())
         timings["total"] = time.perf_counter() - t_start
-
         pose = best.cam_from_obj
         reason = pose_implausibility(pose, K, bbox, mesh, self._renderer)
         if reason:
             return PoseResult.failure(reason, timings=timings, obj_id=key)
         return PoseResult.from_pose(pose, score=float(best.agreement), timings=timings, obj_id=key,
-                                    coarse_cam_from_obj=starts[best_i])
+                                    coarse_cam_from_obj=coarse)
 
     def _full_query(self, image: np.ndarray, K: np.ndarray, bbox: np.ndarray, mask: Optional[np.ndarray],
                     timings: dict) -> tuple:

@@ -29,6 +29,7 @@ import numpy as np
 
 from .appearance import gradient_ncc
 from .crop import crop_image, make_crop
+from .geometry import validate_pose
 from .errors import InputError, InputTypeError
 from .mesh import Mesh
 from .photometric import to_gray
@@ -330,9 +331,7 @@ def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh) -> np.ndarray:
     always is, nearly, at the distances of a photograph); composed with the object's own flips it gives the
     other outline-keeping candidates.
     """
-    pose = np.asarray(cam_from_obj, np.float64)
-    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
-        raise InputError(f"cam_from_obj: expected a finite (4, 4) pose, got shape {pose.shape}")
+    pose = validate_pose(cam_from_obj)
     own = np.concatenate([np.eye(4)[None], flip_transforms(mesh)])
     c = 0.5 * (np.asarray(mesh.bbox_min, np.float64) + np.asarray(mesh.bbox_max, np.float64))
     ray_cam = pose[:3, :3] @ c + pose[:3, 3]

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from .constants import FOCAL_RANGE
-from .errors import CameraError, InputTypeError
+from .errors import CameraError, InputError, InputTypeError
 
 __all__ = [
     "make_pose",
@@ -30,6 +30,7 @@ __all__ = [
     "rvec_tvec_from_pose",
     "project_points",
     "validate_K",
+    "validate_pose",
     "rotation_angle_deg",
     "look_at_cam_from_obj",
     "rotation_about_z",
@@ -121,6 +122,21 @@ def validate_K(K, *, name: str = "K", image_size: tuple[int, int] | None = None)
                 "is K given for another resolution?"
             )
     return K
+
+
+def validate_pose(pose, *, name: str = "cam_from_obj") -> np.ndarray:
+    """Check a pose and return it as a (4, 4) float64 array (t in mm).
+
+    Raises :class:`InputTypeError` for a non-numeric ``pose`` and :class:`InputError` for one that is not a finite
+    (4, 4) matrix; both name the argument ``name``.
+    """
+    try:
+        T = np.asarray(pose, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputTypeError(f"{name}: expected a (4, 4) numeric pose, got {type(pose).__name__}") from exc
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"{name}: expected a finite (4, 4) pose, got shape {T.shape}")
+    return T
 
 
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:

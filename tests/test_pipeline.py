@@ -97,3 +97,45 @@ def test_bad_input_errors(estimator, renderer, box_mesh):
         EstimatorConfig(k=0)
     with pytest.raises(InputError, match="selector"):
         EstimatorConfig(selector="magic")
+
+
+def _rotated(cam_from_obj, rvec):
+    """``cam_from_obj`` turned by the Rodrigues vector ``rvec`` (camera frame) about the object's origin."""
+    import cv2
+
+    out = cam_from_obj.copy()
+    out[:3, :3] = cv2.Rodrigues(np.asarray(rvec, np.float64))[0] @ cam_from_obj[:3, :3]
+    return out
+
+
+def test_refine_brings_a_near_pose_closer(estimator, renderer, box_mesh):
+    """refine() from the truth turned by 4.5 deg: the rotation error shrinks by 40 % or more, t within 5 % of D."""
+    for seed in (20, 21, 22):
+        img, K, T, mask = synthetic_query(renderer, box_mesh, np.random.default_rng(seed))
+        start = _rotated(T, [0.06, -0.04, 0.03])
+        res = estimator.refine(img, K, start, bbox=bbox_from_mask(mask), mask=mask)
+        assert res.success, res.reason
+        assert {"refinement", "total"} <= set(res.timings)
+        assert np.array_equal(res.coarse_cam_from_obj, start)
+        before, after = rotation_angle_deg(T[:3, :3], start[:3, :3]), rotation_angle_deg(T[:3, :3], res.R)
+        assert after < 0.6 * before, (seed, before, after)
+        assert np.linalg.norm(T[:3, 3] - res.t) < 0.05 * box_mesh.diameter
+
+
+def test_refine_checks_plausibility_as_estimate_does(renderer, box_mesh, tmp_path):
+    """With no iterations the refined pose is the start: one off the detection box, or behind the camera, is a
+    failure naming why (the same check as estimate's), the true pose a success."""
+    img, K, T, mask = synthetic_query(renderer, box_mesh, np.random.default_rng(20))
+    box = bbox_from_mask(mask)
+    aside, behind = T.copy(), T.copy()
+    aside[0, 3] += 400.0  # ~40 degrees off the optical axis at ~0.5 m: nowhere near the box
+    behind[2, 3] = -T[2, 3]
+    config = EstimatorConfig(refine_iterations=0)
+    with PoseEstimator(box_mesh, renderer=renderer, cache_dir=tmp_path, config=config) as est:
+        off = est.refine(img, K, aside, bbox=box)
+        assert not off.success and "does not overlap the detection box" in off.reason
+        back = est.refine(img, K, behind, bbox=box)
+        assert not back.success and "behind the camera" in back.reason
+        assert est.refine(img, K, T, bbox=box).success
+        with pytest.raises(InputError, match="cam_from_obj"):
+            est.refine(img, K, T[:3], bbox=box)
