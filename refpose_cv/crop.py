@@ -49,15 +49,17 @@ class ImageQuery:
     """What a stage sees of the query: an image, its camera and, when known, the object's visible mask.
 
     The same triple describes the full image (refinement) and a query crop with the crop's own camera
-    (the coarse stage). Built from checked inputs; it does no checking itself.
+    (the coarse stage); the template selectors read only ``image`` and ``mask``
+    (:class:`~refpose_cv.selection.QueryCrop` is the view without a camera). Built from checked inputs; it does
+    no checking itself.
 
     image : (H, W, 3) uint8 BGR.
-    K : (3, 3) float64, the camera matrix of ``image``.
+    K : (3, 3) float64, the camera matrix of ``image``; None only in a ``QueryCrop``.
     mask : (H, W) bool visible mask of the object, or None when only a box is known.
     """
 
     image: np.ndarray
-    K: np.ndarray
+    K: Optional[np.ndarray]
     mask: Optional[np.ndarray] = None
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from refpose_cv.coarse import group_hypotheses, rank_candidates
 from refpose_cv.config import EstimatorConfig, TemplateParams
-from refpose_cv.crop import bbox_from_mask, crop_image, make_crop
+from refpose_cv.crop import ImageQuery, bbox_from_mask, crop_image, make_crop
 from refpose_cv.geometry import make_pose, rotation_about_z, rotation_angle_deg
 from refpose_cv.selection import QueryCrop, inplane_angles, make_selector, rotate_about_center
 from refpose_cv.templates import TEMPLATE_LIGHT, build_template_bank
@@ -42,8 +42,11 @@ def test_candidate_rotation_convention(renderer, box_mesh, bank):
         o = renderer.render(box_mesh, T, K, (480, 640), light=TEMPLATE_LIGHT)
         crop = make_crop(bbox_from_mask(o.mask), K, size=256, enlarge=1.4)
         q = QueryCrop(crop_image(o.rgb, crop), crop_image(o.mask, crop, interpolation=cv2.INTER_NEAREST))
-        ranked = rank_candidates(sel.score(q, bank.features, angles), angles, bank,
-                                 limit=EstimatorConfig().candidate_limit)
+        # QueryCrop is the camera-less view of an ImageQuery: the crop with its camera scores the same.
+        assert isinstance(q, ImageQuery) and q.K is None
+        scores = sel.score(q, bank.features, angles)
+        assert np.array_equal(scores, sel.score(ImageQuery(q.image, crop.K, q.mask), bank.features, angles))
+        ranked = rank_candidates(scores, angles, bank, limit=EstimatorConfig().candidate_limit)
         assert rotation_angle_deg(R, ranked[0].R) < 3.0
         groups = group_hypotheses(ranked, hypotheses=4, k=4, separation_deg=25.0, neighbour_deg=40.0)
         assert 1 <= len(groups) <= 4 and all(1 <= len(g) <= 4 for g in groups)

@@ -1,31 +1,33 @@
 """The template-selector interface and what it returns.
 
-A selector scores every (in-plane angle, template) pair of a query crop; the pipeline keeps
+A selector scores every (in-plane angle, template) pair of a query crop (an
+:class:`~refpose_cv.crop.ImageQuery`; :class:`QueryCrop` builds one without a camera); the pipeline keeps
 the top-k (paper: k = 4) for warping and voting. The classical selector and the learned ONNX
 classifier implement the same interface, so ``selector="classical"|"onnx"`` swaps them.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Optional, Protocol
 
 import cv2
 import numpy as np
 
+from ..crop import ImageQuery
+
 __all__ = ["TemplateSelector", "QueryCrop", "inplane_angles", "rotate_about_center"]
 
 
-@dataclass(frozen=True)
-class QueryCrop:
-    """The query as the selector sees it.
+class QueryCrop(ImageQuery):
+    """The query crop as a selector sees it: a thin view of :class:`~refpose_cv.crop.ImageQuery` without the
+    camera (selection compares pixels only), so ``QueryCrop(image, mask)`` is ``ImageQuery(image, None, mask)``.
 
-    rgb : (S, S, 3) uint8 BGR crop.
-    mask : (S, S) bool visible mask of the object, or None when only a box is known.
+    Selectors take any ImageQuery and read its ``image`` (S, S, 3) uint8 BGR crop and ``mask`` (S, S) bool
+    visible mask of the object, or None when only a box is known.
     """
 
-    rgb: np.ndarray
-    mask: Optional[np.ndarray]
+    def __init__(self, image: np.ndarray, mask: Optional[np.ndarray] = None):
+        super().__init__(image, None, mask)
 
 
 def inplane_angles(n: int) -> np.ndarray:
@@ -58,5 +60,5 @@ class TemplateSelector(Protocol):
     def template_features(self, rgbs: np.ndarray, masks: np.ndarray) -> dict:
         """Features of N templates from ``rgbs`` (N, S, S, 3) uint8 BGR and ``masks`` (N, S, S) bool."""
 
-    def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
+    def score(self, query: ImageQuery, features: dict, angles: np.ndarray) -> np.ndarray:
         """Scores (A, N) float32 of the query rotated by each of A ``angles`` against N templates."""

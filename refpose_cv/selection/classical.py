@@ -14,8 +14,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..crop import ImageQuery
 from ..photometric import local_normalize, to_gray
-from .base import QueryCrop, rotate_about_center
+from .base import rotate_about_center
 
 __all__ = ["ClassicalSelector", "crop_descriptor"]
 
@@ -90,10 +91,10 @@ class ClassicalSelector:
             "cls_inside": (m > 0.5).astype(np.float32),
         }
 
-    def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
+    def score(self, query: ImageQuery, features: dict, angles: np.ndarray) -> np.ndarray:
         qs = []
         for a in angles:
-            rgb = rotate_about_center(query.rgb, a)
+            rgb = rotate_about_center(query.image, a)
             mask = None if query.mask is None else rotate_about_center(query.mask, a, interpolation=cv2.INTER_NEAREST)
             qs.append(crop_descriptor(rgb, mask, cells=self.cells))
         qe = np.stack([q["edge"] for q in qs])  # (A, 2P)

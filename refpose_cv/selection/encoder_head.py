@@ -21,9 +21,9 @@ from typing import Optional
 
 import numpy as np
 
+from ..crop import ImageQuery
 from ..errors import ClosedError, InputError
 from ..onnx_session import cpu_session, file_digest
-from .base import QueryCrop
 from .encoder_selector import EncoderSelector, standardize
 
 __all__ = ["EncoderHeadSelector", "HeadNotFoundError", "pair_inputs", "pair_prior", "top_pairs", "rerank",
@@ -180,7 +180,7 @@ class EncoderHeadSelector:
             return np.zeros(0, np.float32)
         return self._session.run(["logit"], {"pairs": x, "prior": p})[0].reshape(-1).astype(np.float32)
 
-    def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
+    def score(self, query: ImageQuery, features: dict, angles: np.ndarray) -> np.ndarray:
         """Scores (A, N) float32: the top ``top_k`` pairs of the training-free table by the head's logit (+ the
         weighted standardised training-free score), above the others in their training-free order."""
         qf = self.encoder.query_features(query, np.asarray(angles, np.float64))

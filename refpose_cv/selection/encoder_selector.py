@@ -22,9 +22,10 @@ from typing import Literal, Optional
 import cv2
 import numpy as np
 
+from ..crop import ImageQuery
 from ..encoder import AppearanceEncoder
 from ..errors import InputError
-from .base import QueryCrop, rotate_about_center
+from .base import rotate_about_center
 from .classical import ClassicalSelector
 
 __all__ = ["EncoderSelector", "CombinedSelector", "standardize"]
@@ -116,9 +117,9 @@ class EncoderSelector:
             out[f"{_MASK}_{name}"] = m
         return out
 
-    def query_features(self, query: QueryCrop, angles: np.ndarray) -> dict:
+    def query_features(self, query: ImageQuery, angles: np.ndarray) -> dict:
         """Per map: unit features (A, C, h*w) float32 of the query rotated by each angle, and cell weights (A, h*w)."""
-        rgb = query.rgb
+        rgb = query.image
         if query.mask is not None and self.black_background:
             # A margin of ~2 % of the crop keeps the silhouette's edge (the templates' edges are rendered).
             r = max(1, rgb.shape[0] // 48)
@@ -135,7 +136,7 @@ class EncoderSelector:
             out[name] = (_unit(f).reshape(A, C, h * w), weight)
         return out
 
-    def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
+    def score(self, query: ImageQuery, features: dict, angles: np.ndarray) -> np.ndarray:
         """Scores (A, N) float32: weighted mean cosine similarity over each template's silhouette cells
         (averaged over the maps)."""
         for name in self.maps:
@@ -202,7 +203,7 @@ class CombinedSelector:
     def template_features(self, rgbs: np.ndarray, masks: np.ndarray) -> dict:
         return {**self.classical.template_features(rgbs, masks), **self.encoder.template_features(rgbs, masks)}
 
-    def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
+    def score(self, query: ImageQuery, features: dict, angles: np.ndarray) -> np.ndarray:
         enc = standardize(self.encoder.score(query, features, angles))
         if self.classical_weight == 0.0:
             return enc

@@ -34,8 +34,9 @@ import numpy as np
 
 from ..errors import ClosedError, InputError
 from ..onnx_session import cpu_session, file_digest
+from ..crop import ImageQuery
 from ..photometric import local_normalize, to_gray
-from .base import QueryCrop, rotate_about_center
+from .base import rotate_about_center
 from .classical import ClassicalSelector
 
 __all__ = ["OnnxSelector", "ModelNotFoundError", "network_input", "default_model_path"]
@@ -166,7 +167,7 @@ class OnnxSelector:
         feats[_FEATURE_KEY] = enc.astype(np.float16)  # half the cache size, no measurable score change
         return feats
 
-    def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
+    def score(self, query: ImageQuery, features: dict, angles: np.ndarray) -> np.ndarray:
         """Scores (A, N) float32: network logits on the classical top-P pairs, the rest below them."""
         if _FEATURE_KEY not in features:
             raise InputError(f"features: no '{_FEATURE_KEY}' entry; the template bank was built by another selector")
@@ -176,8 +177,8 @@ class OnnxSelector:
         top = np.argpartition(-base.ravel(), p - 1)[:p]
         a_idx, t_idx = np.divmod(top, N)
         used, q_of_pair = np.unique(a_idx, return_inverse=True)
-        q_norm = local_normalize(to_gray(query.rgb))
-        q_imgs = np.stack([network_input(query.rgb, float(angles[a]), self.input_size, normalized=q_norm)
+        q_norm = local_normalize(to_gray(query.image))
+        q_imgs = np.stack([network_input(query.image, float(angles[a]), self.input_size, normalized=q_norm)
                            for a in used])
         tfeat = np.ascontiguousarray(features[_FEATURE_KEY], dtype=np.float32)
         logits = self._run({"query_images": q_imgs.astype(np.float32), "template_features": tfeat,
