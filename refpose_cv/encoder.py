@@ -19,15 +19,15 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from .errors import ClosedError, ImageError, InputError
-from .onnx_session import cpu_session, file_digest
+from .errors import ImageError, InputError
+from .onnx_session import ModelNotFoundError, OnnxModel, file_digest, open_model
 
 __all__ = ["AppearanceEncoder", "EncoderNotFoundError", "default_encoder_path"]
 
 _OUTPUTS = {"feat8": (32, 8), "feat16": (96, 16)}  # name -> (channels, stride)
 
 
-class EncoderNotFoundError(InputError):
+class EncoderNotFoundError(ModelNotFoundError):
     """The encoder's ONNX file is missing or unreadable."""
 
 
@@ -38,7 +38,7 @@ def default_encoder_path() -> Path:
     return model_path("appearance_encoder.onnx")
 
 
-class AppearanceEncoder:
+class AppearanceEncoder(OnnxModel):
     """Feature maps of BGR crops from the frozen ImageNet encoder.
 
     Parameters
@@ -52,7 +52,8 @@ class AppearanceEncoder:
         128 templates raised the peak RSS by ~90 MB in batches of 16 against ~360 MB in batches of 64
         (onnxruntime's arena keeps its largest allocation); the features are identical (checked bit for bit).
 
-    The session is created here and freed by :meth:`close` (or ``with``).
+    The session is created here and freed by :meth:`close` (or ``with``); a use after close raises
+    :class:`~refpose_cv.errors.ClosedError`.
     """
 
     def __init__(self, model_path=None, *, output: Literal["feat8", "feat16"] = "feat16", input_size: int = 128,
@@ -66,36 +67,17 @@ class AppearanceEncoder:
         for name, value in (("intra_op_num_threads", intra_op_num_threads), ("batch", batch)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise InputError(f"{name}: expected an integer >= 1, got {value!r}")
-        if not path.is_file():
-            raise EncoderNotFoundError(
-                f"model_path: the appearance encoder {path} does not exist; export it with "
-                "'python -m refpose_cv.training.appearance_encoder' (extra 'train')")
-        try:
-            # No busy-waiting between the small per-batch kernels: the CPU is shared with flow, PnP and rendering.
-            self._session = cpu_session(path, threads=intra_op_num_threads, allow_spinning=False)
-        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
-            raise EncoderNotFoundError(f"model_path: {path} is not a readable ONNX model: {exc}") from exc
+        # No busy-waiting between the small per-batch kernels: the CPU is shared with flow, PnP and rendering.
+        self._hold(encoder=open_model(
+            path, what="the appearance encoder", threads=intra_op_num_threads, allow_spinning=False,
+            hint="export it with 'python -m refpose_cv.training.appearance_encoder' (extra 'train')",
+            error=EncoderNotFoundError))
         self.model_path = path
         self.output = output
         self.input_size = int(input_size)
         self.batch = int(batch)
         self.channels, self.stride = _OUTPUTS[output]
         self.digest = file_digest(path)
-
-    # -- resources -------------------------------------------------------------------------
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def close(self) -> None:
-        """Free the onnxruntime session. Safe to call twice."""
-        self._session = None
-
-    @property
-    def closed(self) -> bool:
-        return self._session is None
 
     @property
     def feature_size(self) -> int:
@@ -132,8 +114,7 @@ class AppearanceEncoder:
         -------
         dict name -> (B, C, input_size // stride, input_size // stride) float32.
         """
-        if self._session is None:
-            raise ClosedError("AppearanceEncoder: used after close()")
+        session = self._live("encoder")
         names = tuple(names)
         if not names or any(n not in _OUTPUTS for n in names):
             raise InputError(f"names: expected outputs among 'feat8', 'feat16', got {names!r}")
@@ -150,6 +131,6 @@ class AppearanceEncoder:
             if chunk.shape[1] != s:
                 chunk = np.stack([cv2.resize(c, (s, s), interpolation=cv2.INTER_AREA) for c in chunk])
             images = np.ascontiguousarray(chunk.transpose(0, 3, 1, 2), dtype=np.float32)
-            for n, f in zip(names, self._session.run(list(names), {"images": images})):
+            for n, f in zip(names, session.run(list(names), {"images": images})):
                 out[n][i:i + len(chunk)] = f
         return out

@@ -6,6 +6,7 @@ import os
 import time
 from pathlib import Path
 
+from .closing import Closing
 from .errors import ClosedError, InputError, InputTypeError
 from .decimate import for_rendering
 from .mesh import UNIT_SCALE_TO_MM, Mesh, check_mesh_path, load_mesh
@@ -92,7 +93,7 @@ class ObjectCatalog:
         return m
 
 
-class CatalogEstimator:
+class CatalogEstimator(Closing):
     """What every estimator of this project shares: its objects and its renderer.
 
     Subclasses call :meth:`_init_catalog` from their constructor and may extend :meth:`close`.
@@ -110,12 +111,6 @@ class CatalogEstimator:
     def from_bop_models(cls, models_dir, **kwargs):
         """All ``obj_XXXXXX.ply`` of a BOP ``models`` folder, keyed by integer obj_id (loaded lazily)."""
         return cls(bop_model_paths(models_dir), **kwargs)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def close(self) -> None:
         """Free the GL context (when owned). Safe to call twice."""

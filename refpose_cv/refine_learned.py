@@ -27,7 +27,7 @@ from .crop import ImageQuery, crop_image
 from .errors import InputError
 from .geometry import rotation_angle_deg
 from .mesh import Mesh
-from .onnx_session import cpu_session
+from .onnx_session import OnnxModel, open_model
 from .photometric import local_normalize, to_gray
 from .pnp import correspondences_from_map, solve_pnp
 from .posenc import decode_posenc, denormalize_coords, posenc
@@ -73,15 +73,7 @@ def default_model_paths() -> tuple:
     return model_path("geometry_net.onnx"), model_path("relpose_net.onnx")
 
 
-def _session(path: Path, threads: int):
-    from .selection.onnx_classifier import ModelNotFoundError
-
-    if not Path(path).is_file():
-        raise ModelNotFoundError(f"model: {path} not found (train it with `refpose train refiner`)")
-    return cpu_session(path, threads=threads)
-
-
-class LearnedRefiner:
+class LearnedRefiner(OnnxModel):
     """onnxruntime sessions of the geometry and relative-pose networks (CPU).
 
     Parameters
@@ -95,22 +87,15 @@ class LearnedRefiner:
 
     def __init__(self, geometry_path=None, relpose_path=None, *, threads: int = 2):
         g_default, r_default = default_model_paths()
-        self._geo = _session(Path(geometry_path or g_default), threads)
-        self._rel = _session(Path(relpose_path or r_default), threads)
-        meta = self._geo.get_modelmeta().custom_metadata_map
+        hint = "train it with 'refpose train refiner' (extra 'train')"
+        self._hold(geometry=open_model(Path(geometry_path or g_default), what="the geometry network", hint=hint,
+                                       threads=threads, argument="geometry_path"),
+                   relpose=open_model(Path(relpose_path or r_default), what="the relative-pose network", hint=hint,
+                                      threads=threads, argument="relpose_path"))
+        meta = self._live("geometry").get_modelmeta().custom_metadata_map
         self.pe = meta.get("ablation", "none") != "no_pe"
         self.size = int(meta.get("size", "64"))
         self.stage_seconds: dict = {}
-
-    def close(self) -> None:
-        """Drop the sessions. Safe to call twice."""
-        self._geo = self._rel = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def _tick(self, name: str, t0: float) -> None:
         self.stage_seconds[name] = self.stage_seconds.get(name, 0.0) + time.perf_counter() - t0
@@ -122,10 +107,9 @@ class LearnedRefiner:
 
     def geometry(self, query_img: np.ndarray, ref_img: np.ndarray, ref_geo: np.ndarray) -> tuple:
         """(u (S, S, 3) float32 normalised coordinates, mask probability (S, S) float32) of the query."""
-        if self._geo is None:
-            raise InputError("LearnedRefiner: used after close()")
+        session = self._live("geometry")
         t0 = time.perf_counter()
-        code, logit = self._geo.run(None, {"query": query_img[None], "reference": ref_img[None],
+        code, logit = session.run(None, {"query": query_img[None], "reference": ref_img[None],
                                            "ref_geometry": ref_geo[None]})
         self._tick("refine_geometry_net", t0)
         c = code[0].transpose(1, 2, 0)
@@ -134,8 +118,9 @@ class LearnedRefiner:
 
     def delta(self, query_code: np.ndarray, ref_code: np.ndarray) -> np.ndarray:
         """The relative-pose network's step (9,) for (C + 1, S, S) query and reference codes."""
+        session = self._live("relpose")
         t0 = time.perf_counter()
-        out = self._rel.run(None, {"query_code": query_code[None], "ref_code": ref_code[None]})[0][0]
+        out = session.run(None, {"query_code": query_code[None], "ref_code": ref_code[None]})[0][0]
         self._tick("refine_pose_step", t0)
         return out.astype(np.float64)
 

@@ -16,6 +16,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from .closing import Closing
 from .errors import ClosedError, RenderError
 from .geometry import validate_K
 from .mesh import Mesh
@@ -179,7 +180,7 @@ def _release_gl(ctx, prog, meshes: dict, fbos: dict, lock) -> None:
         ctx.release()  # not current on any thread now, so EGL destroys it at once
 
 
-class Renderer:
+class Renderer(Closing):
     """Headless renderer of meshes at OpenCV poses.
 
     Parameters
@@ -223,12 +224,6 @@ class Renderer:
         self._finalizer.atexit = False
 
     # -- resources -------------------------------------------------------------------
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def close(self) -> None:
         """Release every GL object and the context. Safe to call twice, from any thread."""
         with self._lock:

@@ -24,6 +24,7 @@ from typing import Iterable, Iterator, Literal, Optional
 import cv2
 import numpy as np
 
+from .closing import Closing
 from .config import EstimatorConfig, RefineParams
 from .crop import ImageQuery
 from .errors import ClosedError, InputError, InputTypeError
@@ -176,7 +177,7 @@ def predict_constant_velocity(last: np.ndarray, prev: Optional[np.ndarray], *, s
     return motion @ last
 
 
-class PoseTracker:
+class PoseTracker(Closing):
     """Track one object of known mesh through frames of one camera.
 
     Parameters
@@ -223,12 +224,6 @@ class PoseTracker:
         self._low = 0
 
     # -- lifetime --------------------------------------------------------------------------
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def close(self) -> None:
         """Close the estimator when the tracker made it. Safe to call twice."""
         if self._own and self.estimator is not None:

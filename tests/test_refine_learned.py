@@ -85,11 +85,28 @@ def test_config_rejects_an_unknown_refiner():
 
 
 def test_missing_model_is_a_clear_error(tmp_path):
+    from refpose_cv.onnx_session import ModelNotFoundError
     from refpose_cv.refine_learned import LearnedRefiner
-    from refpose_cv.selection.onnx_classifier import ModelNotFoundError
 
-    with pytest.raises(ModelNotFoundError, match="not found"):
+    with pytest.raises(ModelNotFoundError, match="geometry_path: the geometry network .* does not exist"):
         LearnedRefiner(tmp_path / "none.onnx", tmp_path / "none2.onnx")
+    (tmp_path / "bad.onnx").write_bytes(b"not an onnx file")
+    with pytest.raises(ModelNotFoundError, match="relpose_path: .* not a readable ONNX model"):
+        LearnedRefiner(relpose_path=tmp_path / "bad.onnx")
+
+
+@needs_models
+def test_closed_refiner_is_a_clear_error():
+    from refpose_cv.errors import ClosedError
+    from refpose_cv.refine_learned import LearnedRefiner
+
+    nets = LearnedRefiner()
+    assert not nets.closed
+    nets.close()
+    nets.close()  # safe twice
+    assert nets.closed
+    with pytest.raises(ClosedError, match="LearnedRefiner: used after close"):
+        nets.delta(np.zeros((4, 8, 8), np.float32), np.zeros((4, 8, 8), np.float32))
 
 
 def _scene(renderer, seed):

@@ -22,8 +22,8 @@ from typing import Optional
 import numpy as np
 
 from ..crop import ImageQuery
-from ..errors import ClosedError, InputError
-from ..onnx_session import cpu_session, file_digest
+from ..errors import InputError
+from ..onnx_session import ModelNotFoundError, OnnxModel, file_digest, open_model
 from .encoder_selector import EncoderSelector, standardize
 
 __all__ = ["EncoderHeadSelector", "HeadNotFoundError", "pair_inputs", "pair_prior", "top_pairs", "rerank",
@@ -35,7 +35,7 @@ HEAD_RADIUS = 2
 _MAP = "feat16"
 
 
-class HeadNotFoundError(InputError):
+class HeadNotFoundError(ModelNotFoundError):
     """The selection head's ONNX file is missing or unreadable."""
 
 
@@ -110,7 +110,7 @@ def rerank(base: np.ndarray, top: np.ndarray, head_scores: np.ndarray) -> np.nda
     return out
 
 
-class EncoderHeadSelector:
+class EncoderHeadSelector(OnnxModel):
     """The encoder selector's ``top_k`` pairs re-ranked by the learned selection head.
 
     Parameters
@@ -132,13 +132,8 @@ class EncoderHeadSelector:
         if not np.isfinite(prior_weight) or prior_weight < 0:
             raise InputError(f"prior_weight: expected a finite weight >= 0, got {prior_weight!r}")
         path = Path(model_path) if model_path is not None else default_head_path()
-        if not path.is_file():
-            raise HeadNotFoundError(f"model_path: the selection head {path} does not exist; train it with "
-                                    "'refpose train head' (extra 'train')")
-        try:
-            self._session = cpu_session(path, threads=threads, allow_spinning=False)
-        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
-            raise HeadNotFoundError(f"model_path: {path} is not a readable ONNX model: {exc}") from exc
+        self._hold(head=open_model(path, what="the selection head", threads=threads, allow_spinning=False,
+                                   hint="train it with 'refpose train head' (extra 'train')", error=HeadNotFoundError))
         self.encoder = encoder if encoder is not None else EncoderSelector(output="feat16")
         if self.encoder.maps != (_MAP,) or self.encoder.angle_stride != 1:
             self.close()
@@ -147,15 +142,9 @@ class EncoderHeadSelector:
         self.model_path, self.digest = path, file_digest(path)
         self.top_k, self.prior_weight = int(top_k), float(prior_weight)
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def close(self) -> None:
         """Close the head's and the encoder's sessions. Safe to call twice."""
-        self._session = None
+        super().close()
         if getattr(self, "encoder", None) is not None:
             self.encoder.close()
 
@@ -168,8 +157,7 @@ class EncoderHeadSelector:
 
     def head_logits(self, inputs: np.ndarray, prior: np.ndarray) -> np.ndarray:
         """Logits (K,) float32 of :func:`pair_inputs` rows (K, 27, h, w) and their :func:`pair_prior` (K,)."""
-        if self._session is None:
-            raise ClosedError("EncoderHeadSelector: used after close()")
+        session = self._live("head")
         x = np.ascontiguousarray(inputs, np.float32)
         if x.ndim != 4 or x.shape[1] != (2 * HEAD_RADIUS + 1) ** 2 + 2:
             raise InputError(f"inputs: expected (K, {(2 * HEAD_RADIUS + 1) ** 2 + 2}, h, w) float32, got {x.shape}")
@@ -178,7 +166,7 @@ class EncoderHeadSelector:
             raise InputError(f"prior: expected ({len(x)},) values, one per pair, got {len(p)}")
         if len(x) == 0:
             return np.zeros(0, np.float32)
-        return self._session.run(["logit"], {"pairs": x, "prior": p})[0].reshape(-1).astype(np.float32)
+        return session.run(["logit"], {"pairs": x, "prior": p})[0].reshape(-1).astype(np.float32)
 
     def score(self, query: ImageQuery, features: dict, angles: np.ndarray) -> np.ndarray:
         """Scores (A, N) float32: the top ``top_k`` pairs of the training-free table by the head's logit (+ the

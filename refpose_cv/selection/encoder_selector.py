@@ -22,6 +22,7 @@ from typing import Literal, Optional
 import cv2
 import numpy as np
 
+from ..closing import Closing
 from ..crop import ImageQuery
 from ..encoder import AppearanceEncoder
 from ..errors import InputError
@@ -51,7 +52,7 @@ def standardize(scores: np.ndarray) -> np.ndarray:
     return ((s - s.mean()) / max(float(s.std()), 1e-9)).astype(np.float32)
 
 
-class EncoderSelector:
+class EncoderSelector(Closing):
     """Template selector: mean cosine similarity of frozen encoder features inside the template silhouette.
 
     Parameters
@@ -87,12 +88,6 @@ class EncoderSelector:
         self.outside_weight = float(outside_weight)
         self.black_background = bool(black_background)
         self.angle_stride = int(angle_stride)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def close(self) -> None:
         """Close the encoder's session. Safe to call twice."""
@@ -167,7 +162,7 @@ class EncoderSelector:
         return (scores / len(query_features)).astype(np.float32)
 
 
-class CombinedSelector:
+class CombinedSelector(Closing):
     """The encoder score plus ``classical_weight`` times the classical score, each standardised over the table.
 
     Parameters
@@ -186,12 +181,6 @@ class CombinedSelector:
         self.encoder = encoder if encoder is not None else EncoderSelector()
         self.classical = classical if classical is not None else ClassicalSelector()
         self.classical_weight = float(classical_weight)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
     def close(self) -> None:
         self.encoder.close()

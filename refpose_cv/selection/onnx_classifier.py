@@ -32,8 +32,8 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from ..errors import ClosedError, InputError
-from ..onnx_session import cpu_session, file_digest
+from ..errors import InputError
+from ..onnx_session import ModelNotFoundError, OnnxModel, file_digest, open_model
 from ..crop import ImageQuery
 from ..photometric import local_normalize, to_gray
 from .base import rotate_about_center
@@ -42,10 +42,6 @@ from .classical import ClassicalSelector
 __all__ = ["OnnxSelector", "ModelNotFoundError", "network_input", "default_model_path"]
 
 _FEATURE_KEY = "onnx_tc_features"
-
-
-class ModelNotFoundError(InputError):
-    """The ONNX model file of a learned component is missing or unreadable."""
 
 
 def default_model_path() -> Path:
@@ -76,7 +72,7 @@ def network_input(rgb: np.ndarray, angle: float, size: int, *, normalized: Optio
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
-class OnnxSelector:
+class OnnxSelector(OnnxModel):
     """Template selector backed by the learned ONNX classifier.
 
     Parameters
@@ -96,19 +92,14 @@ class OnnxSelector:
     def __init__(self, model_path=None, *, top_p: int = 96, intra_op_num_threads: int = 2,
                  classical: Optional[ClassicalSelector] = None, classical_weight: float = 0.0):
         path = Path(model_path) if model_path is not None else default_model_path()
-        if not path.is_file():
-            raise ModelNotFoundError(
-                f"model_path: the template classifier {path} does not exist; train it with "
-                "'refpose train classifier --out DIR' (extra 'train') or use selector='classical'")
         if int(top_p) < 1:
             raise InputError(f"top_p: expected a positive number of pairs, got {top_p!r}")
         if int(intra_op_num_threads) < 1:
             raise InputError(f"intra_op_num_threads: expected >= 1, got {intra_op_num_threads!r}")
-        try:
-            self._session = cpu_session(path, threads=intra_op_num_threads)
-        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
-            raise ModelNotFoundError(f"model_path: {path} is not a readable ONNX model: {exc}") from exc
-        meta = self._session.get_modelmeta().custom_metadata_map
+        self._hold(classifier=open_model(
+            path, what="the template classifier", threads=intra_op_num_threads,
+            hint="train it with 'refpose train classifier --out DIR' (extra 'train') or use selector='classical'"))
+        meta = self._live("classifier").get_modelmeta().custom_metadata_map
         self.input_size = int(meta.get("input_size", 64))
         self.model_path = path
         self.top_p = int(top_p)
@@ -116,24 +107,8 @@ class OnnxSelector:
         self.classical = classical if classical is not None else ClassicalSelector()
         self._digest = file_digest(path)
 
-    # -- resources ---------------------------------------------------------------------
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def close(self) -> None:
-        """Free the onnxruntime session. Safe to call twice."""
-        self._session = None
-
-    def _live_session(self):
-        if self._session is None:
-            raise ClosedError("OnnxSelector: used after close()")
-        return self._session
-
     def _run(self, feeds: dict) -> list:
-        return self._live_session().run(["logits", "query_features"], feeds)
+        return self._live("classifier").run(["logits", "query_features"], feeds)
 
     # -- the selector interface -------------------------------------------------------
     def cache_params(self) -> dict:
@@ -153,7 +128,7 @@ class OnnxSelector:
 
     def _feature_shape(self) -> tuple:
         """(C, h, w) of the encoder's features: fixed in the graph's ``template_features`` input."""
-        dims = [i for i in self._live_session().get_inputs() if i.name == "template_features"][0].shape[1:]
+        dims = [i for i in self._live("classifier").get_inputs() if i.name == "template_features"][0].shape[1:]
         return tuple(int(d) for d in dims)
 
     def template_features(self, rgbs: np.ndarray, masks: np.ndarray) -> dict:
