@@ -101,17 +101,21 @@ def fail_on_input_error(fn):
 # -- outputs: checked while parsing, before any work ----------------------------------------------
 def check_output_dir(path, option: str = "--out"):
     """:func:`refpose_cv.outputs.check_output_dir` as a click error naming ``option`` (for command bodies)."""
-    from refpose_cv.outputs import OutputPathError, check_output_dir as check
+    from refpose_cv.outputs import check_output_dir as check
 
-    try:
-        return check(path, argname=option)
-    except OutputPathError as exc:
-        raise click.BadParameter(exc.problem, param_hint=f"'{option}'") from exc
+    return _as_click_error(check, path, option)
 
 
 def check_output_file(path, option: str = "--out"):
     """:func:`refpose_cv.outputs.check_output_file` as a click error naming ``option`` (for command bodies)."""
-    from refpose_cv.outputs import OutputPathError, check_output_file as check
+    from refpose_cv.outputs import check_output_file as check
+
+    return _as_click_error(check, path, option)
+
+
+def _as_click_error(check, path, option: str):
+    """``check(path, argname=option)``, its :class:`~refpose_cv.outputs.OutputPathError` as a click error."""
+    from refpose_cv.outputs import OutputPathError
 
     try:
         return check(path, argname=option)

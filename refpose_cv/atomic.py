@@ -6,19 +6,23 @@ permissions, a new one gets those a plain ``open()`` would give it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
 from pathlib import Path
+from typing import Iterator, Mapping
 
 import cv2
 import numpy as np
 
-__all__ = ["write_bytes_atomic", "write_text_atomic", "write_json_atomic", "write_image_atomic"]
+__all__ = ["write_bytes_atomic", "write_text_atomic", "write_json_atomic", "write_image_atomic", "write_npz_atomic"]
 
 
-def write_bytes_atomic(path, data: bytes) -> Path:
-    """Atomically write ``data`` to ``path`` (parent folders are created)."""
+@contextlib.contextmanager
+def _atomic_file(path) -> Iterator:
+    """A binary file handle whose content replaces ``path`` when the block ends without an error (parent folders
+    are created); on an error the temporary file is removed and ``path`` is left as it was."""
     path = Path(os.fspath(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
@@ -30,7 +34,7 @@ def write_bytes_atomic(path, data: bytes) -> Path:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.chmod(tmp, mode)  # mkstemp creates 0600
@@ -39,7 +43,21 @@ def write_bytes_atomic(path, data: bytes) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
-    return path
+
+
+def write_bytes_atomic(path, data: bytes) -> Path:
+    """Atomically write ``data`` to ``path`` (parent folders are created)."""
+    with _atomic_file(path) as fh:
+        fh.write(data)
+    return Path(os.fspath(path))
+
+
+def write_npz_atomic(path, arrays: Mapping[str, np.ndarray]) -> Path:
+    """Atomically write ``arrays`` (name -> array) as an uncompressed ``.npz`` (``np.savez``), streamed to the
+    temporary file (no second copy in memory)."""
+    with _atomic_file(path) as fh:
+        np.savez(fh, **arrays)
+    return Path(os.fspath(path))
 
 
 def write_text_atomic(path, text: str) -> Path:

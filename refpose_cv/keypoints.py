@@ -16,7 +16,6 @@ render-and-compare prefers (:meth:`refpose_cv.estimator.PoseEstimator._refine_hy
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import logging
 import os
@@ -37,7 +36,7 @@ from .errors import InputError, InputTypeError
 from .geometry import make_pose, pose_from_rvec_tvec, project_points, rotation_angle_deg
 from .mesh import Mesh
 from .pnp import RansacParams, solve_pnp
-from .atomic import write_bytes_atomic
+from .atomic import write_npz_atomic
 from .render import Renderer, shader_digest
 from .templates import TEMPLATE_LIGHT
 
@@ -203,12 +202,10 @@ def cached_template_keypoints(bank, mesh: Mesh, renderer: Renderer, *, descripto
             log.warning("keypoint cache %s unreadable (%s); extracting again", path, exc)
     tk = template_keypoints(bank, mesh, renderer, descriptor=descriptor)
     if use_cache:
-        buf = io.BytesIO()
         # OpenCV's SIFT descriptors are whole numbers in 0..255: stored as uint8, a quarter of the size, exactly.
         desc = tk.descriptors.astype(np.uint8) if descriptor == "sift" else tk.descriptors
-        np.savez(buf, descriptors=desc, points=tk.points, template=tk.template)
         try:
-            write_bytes_atomic(path, buf.getvalue())
+            write_npz_atomic(path, {"descriptors": desc, "points": tk.points, "template": tk.template})
         except OSError as exc:
             log.warning("could not write keypoint cache %s: %s", path, exc)
     return tk

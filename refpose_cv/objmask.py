@@ -73,12 +73,10 @@ def box_object_mask(image_bgr: np.ndarray, bbox, *, params: BoxMaskParams = BoxM
     ``params.min_fraction`` of the box).
     """
     H, W = image_bgr.shape[:2]
-    box = validate_bbox(bbox, (H, W))
-    crop = make_crop(box, np.eye(3), size=params.size, enlarge=params.enlarge)
-    rgb = crop_image(image_bgr, crop)
-    x0, y0, x1, y1 = _box_in_crop(box, crop, params.size)
-    if x1 - x0 < 4 or y1 - y0 < 4:
+    cropped = _box_crop(image_bgr, validate_bbox(bbox, (H, W)), params)
+    if cropped is None:
         return None
+    rgb, crop, (x0, y0, x1, y1) = cropped
     gc = np.zeros((params.size, params.size), np.uint8)
     return _grabcut_to_image(rgb, gc, (x0, y0, x1 - x0, y1 - y0), crop, (H, W), params)
 
@@ -105,11 +103,26 @@ def _grabcut_to_image(rgb: np.ndarray, gc: np.ndarray, rect: tuple, crop, image_
     if fg.sum() < params.min_fraction * rect[2] * rect[3]:
         return None
     fg = _largest_components(fg, params.keep_component)
-    # Back to the image, bilinear on the 0/1 map and thresholded: smooth edges when the crop was downscaled.
+    return _mask_to_image(fg, crop, image_hw)
+
+
+def _mask_to_image(mask_crop: np.ndarray, crop, image_hw: tuple) -> np.ndarray:
+    """The (S, S) bool ``mask_crop`` as an ``image_hw`` (H, W) bool mask of the image ``crop`` was cut from."""
+    # Bilinear on the 0/1 map and thresholded: smooth edges when the crop was downscaled.
     H, W = image_hw
-    full = cv2.warpAffine(fg.astype(np.float32), crop.crop_from_image[:2], (W, H),
+    full = cv2.warpAffine(mask_crop.astype(np.float32), crop.crop_from_image[:2], (W, H),
                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0.0)
     return full >= 0.5
+
+
+def _box_crop(image_bgr: np.ndarray, box: np.ndarray, params: BoxMaskParams) -> Optional[tuple]:
+    """(rgb (S, S, 3) uint8, crop, (x0, y0, x1, y1) the box in crop pixels) of GrabCut's crop around the checked
+    ``box`` [x, y, w, h] px, or None when the box covers under 4 crop pixels in a side."""
+    crop = make_crop(box, np.eye(3), size=params.size, enlarge=params.enlarge)
+    x0, y0, x1, y1 = _box_in_crop(box, crop, params.size)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return None
+    return crop_image(image_bgr, crop), crop, (x0, y0, x1, y1)
 
 
 def _box_in_crop(box: np.ndarray, crop, size: int) -> tuple:
@@ -128,9 +141,7 @@ def silhouette_in_image(renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarray,
     H, W = image_size
     crop = make_crop(validate_bbox(bbox, (H, W)), K, size=size, enlarge=enlarge)
     sil = renderer.render(mesh, cam_from_obj, crop.K, (size, size), color=False).mask
-    full = cv2.warpAffine(sil.astype(np.float32), crop.crop_from_image[:2], (W, H),
-                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0.0)
-    return full >= 0.5
+    return _mask_to_image(sil, crop, (H, W))
 
 
 def iterate_box_mask(image_bgr: np.ndarray, bbox, silhouette: np.ndarray, *, erode: float = 0.15,
@@ -160,11 +171,10 @@ def iterate_box_mask(image_bgr: np.ndarray, bbox, silhouette: np.ndarray, *, ero
     if silhouette.shape != (H, W) or silhouette.dtype != bool:
         raise InputError(f"silhouette: expected an ({H}, {W}) bool mask like the image, got "
                          f"{silhouette.dtype} {silhouette.shape}")
-    crop = make_crop(box, np.eye(3), size=params.size, enlarge=params.enlarge)
-    rgb = crop_image(image_bgr, crop)
-    x0, y0, x1, y1 = _box_in_crop(box, crop, params.size)
-    if x1 - x0 < 4 or y1 - y0 < 4:
+    cropped = _box_crop(image_bgr, box, params)
+    if cropped is None:
         return None
+    rgb, crop, (x0, y0, x1, y1) = cropped
     inside = np.zeros((params.size, params.size), bool)
     inside[y0:y1, x0:x1] = True
     sil = crop_image(silhouette.astype(np.uint8), crop, interpolation=cv2.INTER_NEAREST).astype(bool) & inside

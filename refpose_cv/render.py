@@ -8,11 +8,12 @@ exactly one function, :func:`gl_clip_from_cv_cam`.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import threading
 import weakref
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from .errors import ClosedError, RenderError
 from .geometry import validate_K
 from .mesh import Mesh
 
-__all__ = ["Renderer", "RenderOutput", "Light", "gl_clip_from_cv_cam", "shader_digest"]
+__all__ = ["Renderer", "RenderOutput", "Light", "gl_clip_from_cv_cam", "shader_digest", "renderer_or_own"]
 
 _VERTEX_SHADER = """
 #version 330
@@ -356,3 +357,13 @@ class Renderer(Closing):
                 rgb[..., 0] = (packed >> 16) & 255
             out.append(RenderOutput(rgb=rgb, geometry=geometry, depth=depth, mask=mask))
         return out
+
+
+@contextlib.contextmanager
+def renderer_or_own(renderer: Optional[Renderer] = None) -> Iterator[Renderer]:
+    """``with renderer_or_own(renderer) as r:``: the given renderer (left open), or a new one closed at the end."""
+    if renderer is not None:
+        yield renderer
+        return
+    with Renderer() as own:
+        yield own

@@ -24,7 +24,7 @@ from typing import Optional
 
 import numpy as np
 
-from .atomic import write_bytes_atomic
+from .atomic import write_npz_atomic
 from .config import TemplateParams
 from .constants import TEMPLATE_CROP_FOCAL_PX, TEMPLATE_CROP_MAX_VERTICES
 from .crop import make_crop
@@ -190,11 +190,8 @@ def _render_templates(mesh: Mesh, renderer: Renderer, poses: np.ndarray, Ks: np.
 
 
 def _save_atomic(path: Path, bank: TemplateBank) -> None:
-    import io
-
-    buf = io.BytesIO()
-    np.savez(buf, cam_from_obj=bank.cam_from_obj, K=bank.K, **{f"feat_{k}": v for k, v in bank.features.items()})
+    arrays = {"cam_from_obj": bank.cam_from_obj, "K": bank.K, **{f"feat_{k}": v for k, v in bank.features.items()}}
     try:
-        write_bytes_atomic(path, buf.getvalue())
+        write_npz_atomic(path, arrays)
     except OSError as exc:  # a read-only cache must not stop estimation
         log.warning("could not write template cache %s: %s", path, exc)

@@ -157,3 +157,24 @@ def test_new_config_fields_are_checked():
         EstimatorConfig(candidate_limit=0)
     with pytest.raises(InputError, match="template_distance"):
         EstimatorConfig(template_distance=0.2)
+
+
+# -- atomic writes ----------------------------------------------------------------------------------
+def test_npz_is_written_atomically(tmp_path):
+    """write_npz_atomic: the arrays read back; a write that fails halfway leaves the old file and no temporary."""
+    from refpose_cv.atomic import write_npz_atomic
+
+    path = tmp_path / "sub" / "a.npz"
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    assert write_npz_atomic(path, {"a": a, "n": np.array(3)}) == path
+    with np.load(path) as z:
+        np.testing.assert_array_equal(z["a"], a)
+        assert int(z["n"]) == 3
+    path.chmod(0o640)
+    write_npz_atomic(path, {"a": a + 1})
+    assert path.stat().st_mode & 0o777 == 0o640
+    with pytest.raises(Exception):
+        write_npz_atomic(path, {"a": a, "bad": (i for i in range(3))})  # a generator cannot be pickled
+    with np.load(path) as z:
+        np.testing.assert_array_equal(z["a"], a + 1)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["a.npz"]

@@ -576,16 +576,13 @@ def evaluate_bop19(
     return _scores(tally, use_vsd, estimates, n_images, n_estimates, tuple(notes))
 
 
-@contextlib.contextmanager
 def _renderer_for(use_vsd: bool, renderer):
     """``renderer``, or one made (and closed) here when VSD needs one and none was given."""
-    if not use_vsd or renderer is not None:
-        yield renderer
-        return
-    from ..render import Renderer
+    if not use_vsd:
+        return contextlib.nullcontext(renderer)
+    from ..render import renderer_or_own
 
-    with Renderer() as own:
-        yield own
+    return renderer_or_own(renderer)
 
 
 def _vsd_choice(with_vsd: Optional[bool], with_depth: int, n_images: int) -> tuple:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
@@ -25,7 +24,7 @@ import numpy as np
 from ..errors import InputError, InputTypeError
 from ..geometry import make_pose, project_points
 from ..mesh import Mesh
-from ..render import Light, Renderer
+from ..render import Light, Renderer, renderer_or_own
 from .backgrounds import load_photos, random_background
 from .procedural import procedural_objects
 from .sources import SynthObject, prepare_mesh
@@ -519,7 +518,7 @@ def generate_dataset(
     writer.write_camera(K0, config.size)
     run = _Run(objects, config, K0, list(distractor_objects), photos)
     image_rngs = image_rng.spawn(config.n_scenes * config.images_per_scene)
-    with _given_or_own(renderer) as r:
+    with renderer_or_own(renderer) as r:
         done, n_instances = _write_images(writer, r, run, cam_rng, image_rngs, on_image)
         n_targets = writer.finish(min_visib_fract=config.min_visib_fract)
     seconds = time.perf_counter() - t0
@@ -527,16 +526,6 @@ def generate_dataset(
               len(objects), writer.root, seconds, seconds / max(done, 1))
     return SynthSummary(out_dir=str(writer.root), n_objects=len(objects), n_images=done, n_instances=n_instances,
                         n_targets=n_targets, seconds=seconds)
-
-
-@contextmanager
-def _given_or_own(renderer: Optional[Renderer]):
-    """The given renderer (left open), or a new one closed at the end."""
-    if renderer is not None:
-        yield renderer
-        return
-    with Renderer() as own:
-        yield own
 
 
 @dataclass(frozen=True)

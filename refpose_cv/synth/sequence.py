@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import InputError, InputTypeError
 from ..geometry import look_at_cam_from_obj, make_pose
-from ..render import Renderer
+from ..render import Renderer, renderer_or_own
 from .backgrounds import load_photos, random_background
 from .scene import SynthImage, SynthInstance, SynthSummary, _as_objects, _bbox_obj, _composite, sample_light
 from .writer import BopWriter
@@ -254,21 +254,16 @@ def generate_sequence(out_dir, objects, config: SequenceConfig = SequenceConfig(
     from .scene import SynthConfig
 
     light = sample_light(SynthConfig(), scene_rng)
-    own = renderer is None
-    renderer = Renderer() if own else renderer
     n_instances = 0
-    try:
+    with renderer_or_own(renderer) as r:
         for i in range(config.n_images):
-            image = render_sequence_frame(renderer, meshes, i, tr, config, background, light, noise_rng)
+            image = render_sequence_frame(r, meshes, i, tr, config, background, light, noise_rng)
             writer.add_image(0, i, image)
             n_instances += len(image.instances)
             if on_image is not None:
                 on_image(i + 1, config.n_images)
         writer.finish_scene(0)
         n_targets = writer.finish()
-    finally:
-        if own:
-            renderer.close()
     seconds = time.perf_counter() - t0
     _log.info("synth sequence: %d frames of %d objects in %s (%.1f s)", config.n_images, len(objects), writer.root,
               seconds)

@@ -151,9 +151,9 @@ def export_appearance_encoder(out_path, *, weights_path=None, check_size: int = 
 
 def max_abs_difference(model: MobileNetV2Trunk, onnx_path, images: np.ndarray) -> float:
     """Largest |onnxruntime - torch| over both outputs for ``images`` (B, 3, H, W) float32 BGR 0-255."""
-    import onnxruntime as ort
+    from ..onnx_session import cpu_session
 
-    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    sess = cpu_session(onnx_path, threads=1)
     got = sess.run(["feat8", "feat16"], {"images": images.astype(np.float32)})
     with torch.no_grad():
         ref = model(torch.from_numpy(images.astype(np.float32)))

@@ -25,7 +25,7 @@ def export_onnx(checkpoint, onnx_path, *, input_size: int = 64, metadata: dict |
     P are dynamic. ``metadata`` (str -> str) goes into the model's metadata_props with the input size
     and the label definition.
     """
-    import onnxruntime as ort
+    from ..onnx_session import cpu_session
 
     onnx_path = Path(onnx_path)
     onnx_path.parent.mkdir(parents=True, exist_ok=True)
@@ -51,7 +51,7 @@ def export_onnx(checkpoint, onnx_path, *, input_size: int = 64, metadata: dict |
                                "label": f"median DIS EPE < {EPE_PX:g} px at 256 and covisible >= {MIN_COVISIBLE:g}",
                                "producer": "refpose_cv.training"}, metadata)
     # The exported graph must agree with torch.
-    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    sess = cpu_session(onnx_path, threads=1)
     logits, feats = sess.run(None, {"query_images": q.numpy(), "template_features": tf.numpy(),
                                     "pair_query": pq.numpy(), "pair_template": pt.numpy()})
     with torch.no_grad():

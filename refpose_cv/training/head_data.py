@@ -27,6 +27,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from ..atomic import write_npz_atomic
 from ..config import TemplateParams
 from ..crop import bbox_from_mask, crop_image, make_crop
 from ..diagnose import ray_rotation
@@ -154,17 +155,6 @@ def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1) 
     return out
 
 
-def _save_npz(path: Path, arrays: dict) -> None:
-    """Write an .npz atomically (a reader never sees half a file)."""
-    import io
-
-    from ..atomic import write_bytes_atomic
-
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    write_bytes_atomic(path, buf.getvalue())
-
-
 def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=None, threads: int = 1,
                        max_seconds: Optional[float] = None, max_objects: Optional[int] = None) -> Path:
     """Render every training object's queries and write them to ``path`` (.npz), resuming object by object.
@@ -199,7 +189,7 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
                 log.info("stopping after %d of %d objects (max_seconds)", i, len(objects))
                 break
             res = make_object_queries(obj, sq, config, threads=threads)
-            _save_npz(part, res)
+            write_npz_atomic(part, res)
         with np.load(part) as z:
             results.append({k: z[k] for k in z.files})
         if on_object:
@@ -208,5 +198,5 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
     data["query_object"] = np.concatenate([np.full(len(r["err"]), i, np.int64) for i, r in enumerate(results)])
     data["object_source"] = np.array([o.source for o in objects[:len(results)]])
     data["config"] = np.array(json.dumps(asdict(config)))
-    _save_npz(path, data)
+    write_npz_atomic(path, data)
     return path

@@ -223,7 +223,7 @@ def export_head_onnx(checkpoint, onnx_path, *, metadata: dict | None = None) -> 
     """Write ``onnx_path`` (inputs ``pairs`` (B, 27, 8, 8) and ``prior`` (B,) float32, output ``logit`` (B,), B
     dynamic) from a
     checkpoint, and return (path, max |onnx - torch|) on a random batch; raises when it is above 1e-4."""
-    import onnxruntime as ort
+    from ..onnx_session import cpu_session
 
     onnx_path = Path(onnx_path)
     onnx_path.parent.mkdir(parents=True, exist_ok=True)
@@ -240,7 +240,7 @@ def export_head_onnx(checkpoint, onnx_path, *, metadata: dict | None = None) -> 
     write_metadata(onnx_path, {"producer": "refpose_cv.training.head_train",
                                "input": "refpose_cv.selection.encoder_head.pair_inputs",
                                "recipe": json.dumps(state["recipe"]), "epochs": str(state["epoch"])}, metadata)
-    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    sess = cpu_session(onnx_path, threads=1)
     with torch.no_grad():
         ref = model(x, prior).numpy()
     err = float(np.abs(sess.run(["logit"], {"pairs": x.numpy(), "prior": prior.numpy()})[0] - ref).max())

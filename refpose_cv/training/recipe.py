@@ -10,14 +10,13 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import write_npz_atomic
 from .data import PairConfig, generate_pairs, object_set
 
 __all__ = ["ClassifierRecipe", "smoke_recipe", "prepare_pairs", "load_pairs"]
@@ -96,10 +95,7 @@ def prepare_pairs(out_dir, recipe: ClassifierRecipe, *, workers: int = 1, progre
     data = generate_pairs(objects, seed=recipe.seed, config=recipe.pair, workers=workers, on_object=progress)
     data["data_key"] = np.array(data_key)
     data["seconds"] = np.array(time.perf_counter() - t0)
-    fd, tmp = tempfile.mkstemp(dir=out_dir, suffix=".npz.tmp")
-    with os.fdopen(fd, "wb") as fh:
-        np.savez(fh, **data)
-    os.replace(tmp, path)
+    write_npz_atomic(path, data)
     log.info("%d pairs of %d objects (%.1f %% accurate) in %.0f s -> %s", len(data["label"]), len(objects),
              100.0 * data["label"].mean(), data["seconds"], path)
     return path

@@ -15,8 +15,6 @@ benchmark's.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
@@ -26,6 +24,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from ..atomic import write_npz_atomic
 from ..posenc import normalize_coords
 from ..refine_views import NET_ENLARGE, NET_SIZE, query_image, reference_crops, render_reference
 from ..render import Renderer
@@ -174,10 +173,7 @@ def prepare_refine_pairs(out_dir, cfg: RefinePairConfig, *, workers: int = 1, on
     data = make_pairs(cfg, workers=workers, on_object=on_object)
     data["data_key"] = np.array(key)
     data["seconds"] = np.array(time.perf_counter() - t0)
-    fd, tmp = tempfile.mkstemp(dir=out_dir, suffix=".npz.tmp")
-    with os.fdopen(fd, "wb") as fh:
-        np.savez(fh, **data)
-    os.replace(tmp, path)
+    write_npz_atomic(path, data)
     return path
 
 

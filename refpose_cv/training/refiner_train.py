@@ -345,7 +345,7 @@ def train_refiner_net(pairs_path, out_dir, recipe: RefinerRecipe, *, resume: boo
 
 def export_refiner_onnx(checkpoint, onnx_path, *, size: int = 64, metadata: dict | None = None) -> tuple:
     """Write ``onnx_path`` from a checkpoint and compare onnxruntime with torch on a batch of 3; (path, max diff)."""
-    import onnxruntime as ort
+    from ..onnx_session import cpu_session
 
     st = torch.load(checkpoint, map_location="cpu", weights_only=False)
     recipe = RefinerRecipe(**json.loads(st["recipe"]))
@@ -367,7 +367,7 @@ def export_refiner_onnx(checkpoint, onnx_path, *, size: int = 64, metadata: dict
                       output_names=outs, dynamic_axes={n: {0: "B"} for n in names + outs})
     write_metadata(onnx_path, {"net": recipe.net, "ablation": recipe.ablation, "size": str(size),
                                "recipe": recipe.to_json(), "producer": "refpose_cv.training"}, metadata)
-    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    sess = cpu_session(onnx_path, threads=1)
     got = sess.run(None, {n: a.numpy() for n, a in zip(names, args)})
     with torch.no_grad():
         ref = model(*args)
