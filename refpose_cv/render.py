@@ -8,19 +8,21 @@ exactly one function, :func:`gl_clip_from_cv_cam`.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import threading
 import weakref
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Iterator, Optional, Sequence
 
 import numpy as np
 
+from .closing import Closing
 from .errors import ClosedError, RenderError
 from .geometry import validate_K
 from .mesh import Mesh
 
-__all__ = ["Renderer", "RenderOutput", "Light", "gl_clip_from_cv_cam", "shader_digest"]
+__all__ = ["Renderer", "RenderOutput", "Light", "gl_clip_from_cv_cam", "shader_digest", "renderer_or_own"]
 
 _VERTEX_SHADER = """
 #version 330
@@ -179,7 +181,7 @@ def _release_gl(ctx, prog, meshes: dict, fbos: dict, lock) -> None:
         ctx.release()  # not current on any thread now, so EGL destroys it at once
 
 
-class Renderer:
+class Renderer(Closing):
     """Headless renderer of meshes at OpenCV poses.
 
     Parameters
@@ -223,12 +225,6 @@ class Renderer:
         self._finalizer.atexit = False
 
     # -- resources -------------------------------------------------------------------
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def close(self) -> None:
         """Release every GL object and the context. Safe to call twice, from any thread."""
         with self._lock:
@@ -361,3 +357,13 @@ class Renderer:
                 rgb[..., 0] = (packed >> 16) & 255
             out.append(RenderOutput(rgb=rgb, geometry=geometry, depth=depth, mask=mask))
         return out
+
+
+@contextlib.contextmanager
+def renderer_or_own(renderer: Optional[Renderer] = None) -> Iterator[Renderer]:
+    """``with renderer_or_own(renderer) as r:``: the given renderer (left open), or a new one closed at the end."""
+    if renderer is not None:
+        yield renderer
+        return
+    with Renderer() as own:
+        yield own

@@ -32,19 +32,16 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from ..errors import ClosedError, InputError
-from ..onnx_session import cpu_session, file_digest
+from ..errors import InputError
+from ..onnx_session import ModelNotFoundError, OnnxModel, file_digest, open_model
+from ..crop import ImageQuery
 from ..photometric import local_normalize, to_gray
-from .base import QueryCrop, rotate_about_center
+from .base import rotate_about_center
 from .classical import ClassicalSelector
 
 __all__ = ["OnnxSelector", "ModelNotFoundError", "network_input", "default_model_path"]
 
 _FEATURE_KEY = "onnx_tc_features"
-
-
-class ModelNotFoundError(InputError):
-    """The ONNX model file of a learned component is missing or unreadable."""
 
 
 def default_model_path() -> Path:
@@ -75,7 +72,7 @@ def network_input(rgb: np.ndarray, angle: float, size: int, *, normalized: Optio
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
-class OnnxSelector:
+class OnnxSelector(OnnxModel):
     """Template selector backed by the learned ONNX classifier.
 
     Parameters
@@ -95,19 +92,14 @@ class OnnxSelector:
     def __init__(self, model_path=None, *, top_p: int = 96, intra_op_num_threads: int = 2,
                  classical: Optional[ClassicalSelector] = None, classical_weight: float = 0.0):
         path = Path(model_path) if model_path is not None else default_model_path()
-        if not path.is_file():
-            raise ModelNotFoundError(
-                f"model_path: the template classifier {path} does not exist; train it with "
-                "'refpose train classifier --out DIR' (extra 'train') or use selector='classical'")
         if int(top_p) < 1:
             raise InputError(f"top_p: expected a positive number of pairs, got {top_p!r}")
         if int(intra_op_num_threads) < 1:
             raise InputError(f"intra_op_num_threads: expected >= 1, got {intra_op_num_threads!r}")
-        try:
-            self._session = cpu_session(path, threads=intra_op_num_threads)
-        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
-            raise ModelNotFoundError(f"model_path: {path} is not a readable ONNX model: {exc}") from exc
-        meta = self._session.get_modelmeta().custom_metadata_map
+        self._hold(classifier=open_model(
+            path, what="the template classifier", threads=intra_op_num_threads,
+            hint="train it with 'refpose train classifier --out DIR' (extra 'train') or use selector='classical'"))
+        meta = self._live("classifier").get_modelmeta().custom_metadata_map
         self.input_size = int(meta.get("input_size", 64))
         self.model_path = path
         self.top_p = int(top_p)
@@ -115,24 +107,8 @@ class OnnxSelector:
         self.classical = classical if classical is not None else ClassicalSelector()
         self._digest = file_digest(path)
 
-    # -- resources ---------------------------------------------------------------------
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def close(self) -> None:
-        """Free the onnxruntime session. Safe to call twice."""
-        self._session = None
-
-    def _live_session(self):
-        if self._session is None:
-            raise ClosedError("OnnxSelector: used after close()")
-        return self._session
-
     def _run(self, feeds: dict) -> list:
-        return self._live_session().run(["logits", "query_features"], feeds)
+        return self._live("classifier").run(["logits", "query_features"], feeds)
 
     # -- the selector interface -------------------------------------------------------
     def cache_params(self) -> dict:
@@ -152,7 +128,7 @@ class OnnxSelector:
 
     def _feature_shape(self) -> tuple:
         """(C, h, w) of the encoder's features: fixed in the graph's ``template_features`` input."""
-        dims = [i for i in self._live_session().get_inputs() if i.name == "template_features"][0].shape[1:]
+        dims = [i for i in self._live("classifier").get_inputs() if i.name == "template_features"][0].shape[1:]
         return tuple(int(d) for d in dims)
 
     def template_features(self, rgbs: np.ndarray, masks: np.ndarray) -> dict:
@@ -166,7 +142,7 @@ class OnnxSelector:
         feats[_FEATURE_KEY] = enc.astype(np.float16)  # half the cache size, no measurable score change
         return feats
 
-    def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
+    def score(self, query: ImageQuery, features: dict, angles: np.ndarray) -> np.ndarray:
         """Scores (A, N) float32: network logits on the classical top-P pairs, the rest below them."""
         if _FEATURE_KEY not in features:
             raise InputError(f"features: no '{_FEATURE_KEY}' entry; the template bank was built by another selector")
@@ -176,8 +152,8 @@ class OnnxSelector:
         top = np.argpartition(-base.ravel(), p - 1)[:p]
         a_idx, t_idx = np.divmod(top, N)
         used, q_of_pair = np.unique(a_idx, return_inverse=True)
-        q_norm = local_normalize(to_gray(query.rgb))
-        q_imgs = np.stack([network_input(query.rgb, float(angles[a]), self.input_size, normalized=q_norm)
+        q_norm = local_normalize(to_gray(query.image))
+        q_imgs = np.stack([network_input(query.image, float(angles[a]), self.input_size, normalized=q_norm)
                            for a in used])
         tfeat = np.ascontiguousarray(features[_FEATURE_KEY], dtype=np.float32)
         logits = self._run({"query_images": q_imgs.astype(np.float32), "template_features": tfeat,
