@@ -144,3 +144,23 @@ def test_matched_refinement_agrees_better_at_the_true_pose(renderer, box_mesh):
             assert scores[1] > scores[0] + 0.02, scores
         else:
             assert scores[1] == scores[0]
+
+
+def test_synth_size_range_makes_small_objects(tmp_path):
+    """``refpose synth --size-range`` sets the projected diameter (fraction of the image height): every visible box
+    of a 0.08-0.12 set is at most 0.12 x 240 px on its longer side; a malformed range is refused."""
+    import json
+
+    from click.testing import CliRunner
+
+    from cli.main import cli
+
+    ds = tmp_path / "ds"
+    res = CliRunner().invoke(cli, ["synth", str(ds), "--procedural", "2", "--images", "2", "--width", "320",
+                                   "--height", "240", "--size-range", "0.08", "0.12", "--seed", "5"])
+    assert res.exit_code == 0, res.output
+    sides = [max(o["bbox_obj"][2:]) for f in ds.glob("test/*/scene_gt_info.json")
+             for objs in json.loads(f.read_text()).values() for o in objs]
+    assert sides and max(sides) <= 0.12 * 240 + 2
+    bad = CliRunner().invoke(cli, ["synth", str(tmp_path / "b"), "--procedural", "1", "--size-range", "0.3", "1.5"])
+    assert bad.exit_code != 0 and "size_fraction" in bad.output
