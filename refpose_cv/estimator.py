@@ -26,7 +26,7 @@ from .config import CoarseParams, EstimatorConfig
 from .crop import Crop, ImageQuery, bbox_from_mask, crop_image, make_crop, validate_bbox
 from .errors import DetectionError, ImageError, InputTypeError
 from .flow import FlowEstimator
-from .keypoints import box_region, cached_template_keypoints, keypoint_hypotheses
+from .keypoints import TemplateKeypointCollector, box_region, cached_template_keypoints, keypoint_hypotheses
 from .geometry import validate_K
 from .objects import CatalogEstimator
 from .objmask import box_object_mask
@@ -138,6 +138,7 @@ class PoseEstimator(CatalogEstimator):
         self._init_catalog(meshes, mesh_units=mesh_units, renderer=renderer)
         self._banks: dict = {}
         self._keypoints: dict = {}  # obj id -> TemplateKeypoints, extracted on first use (keypoint_hypotheses > 0)
+        self._collected: dict = {}  # obj id -> TemplateKeypoints taken from the bank's renders, until first used
         self._cache_dir = cache_dir
         self._use_cache = use_cache
         self._selector = selector_from_config(config)
@@ -174,9 +175,15 @@ class PoseEstimator(CatalogEstimator):
         key = self._resolve_id(obj_id)
         bank = self._banks.get(key)
         if bank is None:
+            # The template keypoints come from the renders the bank is built from (none when it is read from the cache).
+            collector = None
+            if self.config.keypoint_hypotheses > 0 and key not in self._keypoints:
+                collector = TemplateKeypointCollector(self.config.keypoint_params().descriptor)
             bank = build_template_bank(self.mesh(key), self._renderer, self._selector, self.config.template_params(),
-                                       cache_dir=self._cache_dir, use_cache=self._use_cache)
+                                       cache_dir=self._cache_dir, use_cache=self._use_cache, on_render=collector)
             self._banks[key] = bank
+            if collector is not None and not bank.from_cache:
+                self._collected[key] = collector.result(bank, self.mesh(key))
         return bank
 
     def _select(self, q_crop: ImageQuery, bank: TemplateBank, params: CoarseParams, trace: Optional[dict]) -> list:
@@ -211,7 +218,7 @@ class PoseEstimator(CatalogEstimator):
         if tk is None:
             tk = self._keypoints[key] = cached_template_keypoints(
                 bank, mesh, self._renderer, descriptor=params.descriptor, cache_dir=self._cache_dir,
-                use_cache=self._use_cache)
+                use_cache=self._use_cache, collected=self._collected.pop(key, None))
             timings["templates"] = timings.get("templates", 0.0) + time.perf_counter() - t0
         t0 = time.perf_counter()
         found = keypoint_hypotheses(q_crop, region, tk, params, rng=rng)

@@ -42,6 +42,7 @@ from .render import Renderer, shader_digest
 from .templates import TEMPLATE_LIGHT
 
 __all__ = ["TemplateKeypoints", "KeypointHypothesis", "template_keypoints", "cached_template_keypoints",
+           "TemplateKeypointCollector",
            "keypoint_hypotheses", "box_region", "keypoints_cache_key"]
 
 log = logging.getLogger(__name__)
@@ -145,26 +146,51 @@ def template_keypoints(bank, mesh: Mesh, renderer: Renderer, *, descriptor: str 
     """
     if not isinstance(mesh, Mesh):
         raise InputTypeError(f"mesh: expected a Mesh, got {type(mesh).__name__}")
-    _extractor(descriptor)  # checks the name before any rendering
-    t0 = time.perf_counter()
-    descs, points, owners = [], [], []
+    collector = TemplateKeypointCollector(descriptor)  # checks the name before any rendering
     for start in range(0, bank.n, KEYPOINT_BATCH):
         idx = list(range(start, min(start + KEYPOINT_BATCH, bank.n)))
         renders = renderer.render_many(mesh, [bank.cam_from_obj[i] for i in idx], bank.K[idx],
                                        (bank.size, bank.size), light=TEMPLATE_LIGHT)  # the bank's own light
         for i, r in zip(idx, renders):
-            d, p = _template_features(r.rgb, r.geometry, r.mask, descriptor)
-            if d is not None and len(p):
-                descs.append(d)
-                points.append(p)
-                owners.append(np.full(len(p), i, np.int32))
-    _, norm = _extractor(descriptor)
-    width, dtype = (128, np.float32) if norm == cv2.NORM_L2 else (32, np.uint8)
-    D = np.concatenate(descs) if descs else np.zeros((0, width), dtype)
-    P = np.concatenate(points) if points else np.zeros((0, 3), np.float32)
-    T = np.concatenate(owners) if owners else np.zeros(0, np.int32)
-    return TemplateKeypoints(D, P, T, _view_dirs(bank.cam_from_obj, mesh.center), descriptor, float(mesh.diameter),
-                             seconds=time.perf_counter() - t0)
+            collector(i, r)
+    return collector.result(bank, mesh)
+
+
+class TemplateKeypointCollector:
+    """The template keypoints, gathered one template render at a time.
+
+    Passed as ``on_render`` to :func:`~refpose_cv.templates.build_template_bank`, it extracts the keypoints from
+    the renders the bank is built from, instead of rendering the N templates a second time (0.65 s per object
+    idle at N = 128); :func:`template_keypoints` feeds it its own renders. ``descriptor``: one of
+    :data:`DESCRIPTORS`.
+    """
+
+    def __init__(self, descriptor: str = "sift"):
+        _extractor(descriptor)  # checks the name
+        self.descriptor = descriptor
+        self._parts: dict = {}  # template index -> (descriptors, points) or None when it has no keypoint
+        self._seconds = 0.0
+
+    def __call__(self, index: int, render) -> None:
+        """Extract the keypoints of template ``index`` from its render (a RenderOutput at the bank's light)."""
+        t0 = time.perf_counter()
+        d, p = _template_features(render.rgb, render.geometry, render.mask, self.descriptor)
+        self._parts[int(index)] = (d, p) if d is not None and len(p) else None
+        self._seconds += time.perf_counter() - t0
+
+    def result(self, bank, mesh: Mesh) -> Optional[TemplateKeypoints]:
+        """The :class:`TemplateKeypoints` of ``bank`` (templates in index order), or None unless every one of its
+        ``bank.n`` templates was seen."""
+        if sorted(self._parts) != list(range(bank.n)):
+            return None
+        parts = [(i, self._parts[i]) for i in range(bank.n) if self._parts[i] is not None]
+        _, norm = _extractor(self.descriptor)
+        width, dtype = (128, np.float32) if norm == cv2.NORM_L2 else (32, np.uint8)
+        D = np.concatenate([d for _, (d, _) in parts]) if parts else np.zeros((0, width), dtype)
+        P = np.concatenate([p for _, (_, p) in parts]) if parts else np.zeros((0, 3), np.float32)
+        T = np.concatenate([np.full(len(p), i, np.int32) for i, (_, p) in parts]) if parts else np.zeros(0, np.int32)
+        return TemplateKeypoints(D, P, T, _view_dirs(bank.cam_from_obj, mesh.center), self.descriptor,
+                                 float(mesh.diameter), seconds=self._seconds)
 
 
 def keypoints_cache_key(bank, mesh: Mesh, descriptor: str) -> str:
@@ -186,9 +212,12 @@ def keypoints_cache_key(bank, mesh: Mesh, descriptor: str) -> str:
 
 
 def cached_template_keypoints(bank, mesh: Mesh, renderer: Renderer, *, descriptor: str = "sift",
-                              cache_dir: Optional[os.PathLike] = None, use_cache: bool = True) -> TemplateKeypoints:
+                              cache_dir: Optional[os.PathLike] = None, use_cache: bool = True,
+                              collected: Optional[TemplateKeypoints] = None) -> TemplateKeypoints:
     """:func:`template_keypoints`, read from / written to ``cache_dir`` (the template cache's folder when
-    None) under :func:`keypoints_cache_key`; a cache that cannot be read or written is logged and skipped."""
+    None) under :func:`keypoints_cache_key`; a cache that cannot be read or written is logged and skipped.
+    ``collected``: the keypoints a :class:`TemplateKeypointCollector` took from the bank's own renders, used
+    (and cached) instead of extracting them again when the cache does not hold them."""
     from .templates import default_cache_dir
 
     folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
@@ -201,7 +230,7 @@ def cached_template_keypoints(bank, mesh: Mesh, renderer: Renderer, *, descripto
                                          _view_dirs(bank.cam_from_obj, mesh.center), descriptor, float(mesh.diameter))
         except (OSError, ValueError, KeyError) as exc:
             log.warning("keypoint cache %s unreadable (%s); extracting again", path, exc)
-    tk = template_keypoints(bank, mesh, renderer, descriptor=descriptor)
+    tk = collected if collected is not None else template_keypoints(bank, mesh, renderer, descriptor=descriptor)
     if use_cache:
         buf = io.BytesIO()
         # OpenCV's SIFT descriptors are whole numbers in 0..255: stored as uint8, a quarter of the size, exactly.

@@ -20,7 +20,7 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -136,6 +136,7 @@ def build_template_bank(
     *,
     cache_dir: Optional[os.PathLike] = None,
     use_cache: bool = True,
+    on_render: Optional[Callable[[int, RenderOutput], None]] = None,
 ) -> TemplateBank:
     """Render and featurise N templates of ``mesh``, or load them from the cache.
 
@@ -148,6 +149,9 @@ def build_template_bank(
         (must match the query crops), camera distance in diameters; ``EstimatorConfig.template_params()``.
     cache_dir : folder of the cache; :func:`default_cache_dir` when None.
     use_cache : read and write the cache.
+    on_render : called with (template index, its :class:`~refpose_cv.render.RenderOutput`) for every template
+        rendered while the bank is built (never for a bank read from the cache), so that another product of the
+        templates (their keypoints, :class:`~refpose_cv.keypoints.TemplateKeypointCollector`) reuses the renders.
     """
     if not isinstance(params, TemplateParams):
         raise InputTypeError(f"params: expected TemplateParams, got {type(params).__name__}")
@@ -167,7 +171,7 @@ def build_template_bank(
     distance = float(params.distance_diameters) * mesh.diameter
     poses = template_poses(int(params.n_templates), mesh.center, distance)
     Ks = _template_crops(mesh, poses, size=size, enlarge=params.enlarge)
-    rgbs, masks = _render_templates(mesh, renderer, poses, Ks, size)
+    rgbs, masks = _render_templates(mesh, renderer, poses, Ks, size, on_render)
     feats = selector.template_features(rgbs, masks)
     bank = TemplateBank(poses, Ks, size, feats, selector.name, mesh.content_hash,
                         build_seconds=time.perf_counter() - t0)
@@ -176,9 +180,11 @@ def build_template_bank(
     return bank
 
 
-def _render_templates(mesh: Mesh, renderer: Renderer, poses: np.ndarray, Ks: np.ndarray, size: int) -> tuple:
+def _render_templates(mesh: Mesh, renderer: Renderer, poses: np.ndarray, Ks: np.ndarray, size: int,
+                      on_render: Optional[Callable] = None) -> tuple:
     """RGB (N, S, S, 3) uint8 and masks (N, S, S) bool of the templates, rendered ``_BUILD_BATCH`` at a time:
-    a render also holds G and depth (about 1 MB at 256 px), which the features do not need."""
+    a render also holds G and depth (about 1 MB at 256 px), which the features do not need (``on_render``,
+    when given, sees each whole render before it is dropped)."""
     rgbs = np.empty((len(poses), size, size, 3), np.uint8)
     masks = np.empty((len(poses), size, size), bool)
     for start in range(0, len(poses), _BUILD_BATCH):
@@ -186,6 +192,8 @@ def _render_templates(mesh: Mesh, renderer: Renderer, poses: np.ndarray, Ks: np.
         for i, r in enumerate(renderer.render_many(mesh, list(poses[start:stop]), Ks[start:stop], (size, size),
                                                    light=TEMPLATE_LIGHT), start):
             rgbs[i], masks[i] = r.rgb, r.mask
+            if on_render is not None:
+                on_render(i, r)
     return rgbs, masks
 
 
