@@ -17,13 +17,13 @@ from .flow import FlowEstimator, warp_geometry
 from .geometry import make_pose, rotation_about_z, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import local_normalize, to_gray
-from .pnp import PnPResult, correspondences_from_map, solve_pnp
-from .render import Renderer
+from .pnp import PnPResult, RansacParams, correspondences_from_map, pnp_seed, solve_pnp
+from .render import Renderer, RenderOutput
 from .selection.base import rotate_about_center
 from .templates import TemplateBank
 from .voting import medoid_vote
 
-__all__ = ["Candidate", "rank_candidates", "group_hypotheses", "coarse_pose", "CoarseResult"]
+__all__ = ["Candidate", "rank_candidates", "group_hypotheses", "coarse_pose", "coarse_poses", "CoarseResult"]
 
 
 @dataclass(frozen=True)
@@ -100,9 +100,8 @@ class CoarseResult:
     mask: np.ndarray
 
 
-def _warp_candidate(q_norm, q_mask, cand: Candidate, bank, mesh, renderer, flow: FlowEstimator, fb_check: bool):
-    """G of one candidate template carried onto the (unrotated) query crop; returns (G, valid)."""
-    tpl = bank.render(renderer, mesh, cand.template)
+def _warp_candidate(q_norm, q_mask, cand: Candidate, tpl: RenderOutput, flow: FlowEstimator, fb_check: bool):
+    """G of one candidate template (``tpl``: its render) carried onto the (unrotated) query crop; returns (G, valid)."""
     t_norm = local_normalize(to_gray(tpl.rgb))
     q_rot = rotate_about_center(q_norm, cand.angle)
     if fb_check:
@@ -142,12 +141,40 @@ def coarse_pose(
     rng : numpy Generator of the point sampling and RANSAC.
     """
     q_norm = local_normalize(to_gray(query.image))
-    gs, vs = zip(*[_warp_candidate(q_norm, query.mask, c, bank, mesh, renderer, flow, params.fb_check)
-                     for c in group])
-    g, m = medoid_vote(np.stack(gs), np.stack(vs))
+    g, m = _vote(q_norm, query.mask, group, [bank.render(renderer, mesh, c.template) for c in group], flow,
+                 params.fb_check)
     img_pts, obj_pts = correspondences_from_map(g, m, max_points=params.max_points, rng=rng)
     pnp = solve_pnp(img_pts, obj_pts, query.K, reproj_px=params.reproj_px, rng=rng)
     return CoarseResult(pnp, m)
+
+
+def _vote(q_norm, q_mask, group: list, tpls: list, flow: FlowEstimator, fb_check: bool) -> tuple:
+    """G_q (S, S, 3) float32 mm and its mask (S, S) bool: the medoid of the group's warped template maps."""
+    gs, vs = zip(*[_warp_candidate(q_norm, q_mask, c, t, flow, fb_check) for c, t in zip(group, tpls)])
+    return medoid_vote(np.stack(gs), np.stack(vs))
+
+
+def coarse_poses(query: ImageQuery, groups: list, bank: TemplateBank, mesh: Mesh, renderer: Renderer,
+                 flow: FlowEstimator, params: CoarseParams, *, rng, pool=None) -> list:
+    """:func:`coarse_pose` of every group, in order (a list of CoarseResult).
+
+    With a :class:`~refpose_cv.parallel.WorkerPool`, the groups' warps and votes run in its threads, then their
+    PnPs; the result is the serial one: the templates are rendered, and the random draws (point sampling, each
+    RANSAC's seed) made, here in the serial order, and every thread has its own flow estimator.
+    """
+    if pool is None:
+        return [coarse_pose(query, g, bank, mesh, renderer, flow, params, rng=rng) for g in groups]
+    q_norm = local_normalize(to_gray(query.image))
+    tpls = [[bank.render(renderer, mesh, c.template) for c in g] for g in groups]  # the bank's memo as serially
+    votes = pool.map(lambda job: _vote(q_norm, query.mask, job[0], job[1], pool.flow(flow), params.fb_check),
+                     list(zip(groups, tpls)))
+    draws = []
+    for g, m in votes:
+        img_pts, obj_pts = correspondences_from_map(g, m, max_points=params.max_points, rng=rng)
+        seed = pnp_seed(rng) if len(img_pts) >= RansacParams().min_points else None  # solve_pnp draws only then
+        draws.append((img_pts, obj_pts, seed))
+    pnps = pool.map(lambda d: solve_pnp(d[0], d[1], query.K, reproj_px=params.reproj_px, cv_seed=d[2]), draws)
+    return [CoarseResult(p, m) for p, (_, m) in zip(pnps, votes)]
 
 
 def pose_from_candidate(cand: Candidate, bank: TemplateBank, mesh: Mesh, K_crop: np.ndarray) -> np.ndarray:

@@ -26,7 +26,7 @@ _LOWER_BOUNDS = {
     "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
     "head_top_k": 1, "head_prior_weight": 0.0,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
-    "refine_ransac_iterations": 1,
+    "refine_ransac_iterations": 1, "workers": 1,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -220,6 +220,19 @@ class EstimatorConfig:
     """RANSAC iterations at most of each refinement PnP (:attr:`refpose_cv.pnp.RansacParams.iterations`; its
     consensus, thousands of flow and repeated silhouette correspondences, is recounted at every iteration)."""
 
+    # -- speed, fourth session (helper S): threads over the hypotheses --
+    workers: int = 1
+    """Threads of the coarse stage (every hypothesis' template warps and medoid vote, then their PnPs) and, with
+    ``hypothesis_rng="own"``, of the hypotheses' first refinement iterations (classical refiner). 1: the serial
+    path. The coarse stage's result does not depend on it: its random draws are made in the serial order first,
+    and each PnP seeds OpenCV's RANSAC in its own thread (:mod:`refpose_cv.parallel`)."""
+    hypothesis_rng: Literal["shared", "own"] = "shared"
+    """Random stream of the hypotheses' first refinement iterations: ``"shared"``, one stream drawn hypothesis
+    after hypothesis (they cannot run in parallel: each one's draws depend on how many the one before made), or
+    ``"own"``, each hypothesis its own stream seeded from the shared one in order, so that ``workers`` threads
+    refine them at once with the results of the serial path (the results differ from "shared" as a change of
+    ``seed`` would)."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -268,6 +281,8 @@ class EstimatorConfig:
                      "mask_iterate_rank_only"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InputError(f"{name}: expected True or False, got {getattr(self, name)!r}")
+        if self.hypothesis_rng not in ("shared", "own"):
+            raise InputError(f"hypothesis_rng: expected 'shared' or 'own', got {self.hypothesis_rng!r}")
         if self.refine_pnp not in ("iterative", "sqpnp"):
             raise InputError(f"refine_pnp: expected 'iterative' or 'sqpnp', got {self.refine_pnp!r}")
         if self.flip_measure != "none":

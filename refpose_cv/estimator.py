@@ -21,7 +21,7 @@ import numpy as np
 
 from .appearance import pose_appearance
 from .constants import MAX_BOX_TO_IMAGE
-from .coarse import coarse_pose, group_hypotheses, pose_from_candidate, rank_candidates
+from .coarse import coarse_poses, group_hypotheses, pose_from_candidate, rank_candidates
 from .config import CoarseParams, EstimatorConfig
 from .crop import Crop, ImageQuery, bbox_from_mask, crop_image, make_crop, validate_bbox
 from .errors import DetectionError, ImageError, InputTypeError
@@ -30,6 +30,7 @@ from .keypoints import TemplateKeypointCollector, box_region, cached_template_ke
 from .geometry import validate_K
 from .objects import CatalogEstimator
 from .objmask import box_object_mask
+from .parallel import WorkerPool
 from .plausibility import pose_implausibility
 from .mesh import Mesh
 from .pose_result import PoseResult
@@ -153,6 +154,7 @@ class PoseEstimator(CatalogEstimator):
         self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
         self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
         self._final_encoder = self._own_encoder = None  # final_encoder_weight's encoder (the selector's if it has one)
+        self._pool = WorkerPool(config.workers) if config.workers > 1 else None  # threads over the hypotheses
         if config.refiner != "classical" and self._learned is None:
             from .refine_learned import LearnedRefiner
 
@@ -168,6 +170,9 @@ class PoseEstimator(CatalogEstimator):
         if self._learned is not None:
             self._learned.close()
             self._learned = None
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
         super().close()
 
     def template_bank(self, obj_id=None) -> TemplateBank:
@@ -201,11 +206,10 @@ class PoseEstimator(CatalogEstimator):
     def _coarse_starts(self, q_crop: ImageQuery, groups: list, bank: TemplateBank, mesh: Mesh,
                        params: CoarseParams, rng) -> list:
         """P0 (4, 4) of every hypothesis; where PnP fails, the seed candidate's rough pose."""
-        starts = []
-        for group in groups:
-            co = coarse_pose(q_crop, group, bank, mesh, self._renderer, self._flow_warp, params, rng=rng)
-            starts.append(co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, q_crop.K))
-        return starts
+        results = coarse_poses(q_crop, groups, bank, mesh, self._renderer, self._flow_warp, params, rng=rng,
+                               pool=self._pool)
+        return [co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, q_crop.K)
+                for co, group in zip(results, groups)]
 
     def _keypoint_starts(self, q_crop: ImageQuery, region: np.ndarray, key, bank: TemplateBank, mesh: Mesh, rng,
                          timings: dict) -> list:
@@ -240,8 +244,7 @@ class PoseEstimator(CatalogEstimator):
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
         if several:
-            first_params = c.hypothesis_refine_params(params)
-            states = [self._refine(query, RefineState(p), mesh, self._flow_fast, first_params, first, rng) for p in starts]
+            states = self._first_iterations(query, mesh, starts, c.hypothesis_refine_params(params), first, rng)
         else:
             states = [self._finish(query, RefineState(starts[0]), mesh, params, first, rng)]
         scores = [s.agreement for s in states]
@@ -264,6 +267,21 @@ class PoseEstimator(CatalogEstimator):
         if c.flip_measure != "none" and c.flip_recheck and several:
             best = self._flip_recheck(query, mesh, best, params, rng, trace)
         return best_i, best
+
+    def _first_iterations(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> list:
+        """The RefineState of every start after its first ``iterations``. With ``hypothesis_rng="own"`` each start
+        draws from its own stream (seeded from ``rng`` in order), and the classical refiner runs them in the
+        worker threads when there are some: the same states as one after the other."""
+        if self.config.hypothesis_rng == "shared":
+            return [self._refine(query, RefineState(p), mesh, self._flow_fast, params, iterations, rng) for p in starts]
+        rngs = [np.random.default_rng(int(s)) for s in rng.integers(1 << 62, size=len(starts))]
+        if self._pool is None or self.config.refiner != "classical":
+            return [self._refine(query, RefineState(p), mesh, self._flow_fast, params, iterations, r)
+                    for p, r in zip(starts, rngs)]
+        pool = self._pool
+        return pool.map(lambda job: refine_classical(query, RefineState(job[0]), mesh, self._renderer,
+                                                     pool.flow(self._flow_fast), params, iterations=iterations,
+                                                     rng=job[1]), zip(starts, rngs))
 
     def _box_evidence(self, query: ImageQuery, mesh: Mesh, states: list, box: np.ndarray, params, rng) -> tuple:
         """Box-only evidence (:mod:`refpose_cv.box_evidence`) after the hypotheses' first iterations: the mask

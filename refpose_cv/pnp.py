@@ -78,6 +78,11 @@ def _reprojection_px(obj, img, K, rvec, tvec) -> np.ndarray:
     return np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
 
 
+def pnp_seed(rng) -> int:
+    """The seed of OpenCV's RANSAC that :func:`solve_pnp` draws from ``rng`` (a numpy Generator, advanced)."""
+    return int(rng.integers(1 << 30))
+
+
 def solve_pnp(
     image_points: np.ndarray,
     object_points: np.ndarray,
@@ -87,6 +92,7 @@ def solve_pnp(
     initial: Optional[np.ndarray] = None,
     rng=None,
     ransac: RansacParams = RansacParams(),
+    cv_seed: Optional[int] = None,
 ) -> PnPResult:
     """Robust PnP: RANSAC, then Levenberg-Marquardt on the inliers.
 
@@ -99,13 +105,17 @@ def solve_pnp(
     initial : optional (4, 4) ``cam_from_obj`` used as the starting point.
     rng : seeds OpenCV's RANSAC (cv2.setRNGSeed) for repeatable results (and draws ``ransac.max_points``).
     ransac : :class:`RansacParams`.
+    cv_seed : OpenCV's RANSAC seed drawn beforehand (:func:`pnp_seed`, in the order of a serial run) instead of
+        from ``rng``: a PnP in a worker thread then gives the serial result (the seed is thread-local in OpenCV).
     """
     n = len(image_points)
     if n < ransac.min_points:
         return PnPResult(None, 0.0, n, f"only {n} correspondences (need {ransac.min_points})")
-    if rng is not None:
+    if cv_seed is not None:
+        cv2.setRNGSeed(int(cv_seed))
+    elif rng is not None:
         rng = np.random.default_rng(rng)
-        cv2.setRNGSeed(int(rng.integers(1 << 30)))
+        cv2.setRNGSeed(pnp_seed(rng))
     obj = np.ascontiguousarray(object_points, dtype=np.float64)
     img = np.ascontiguousarray(image_points, dtype=np.float64)
     sub = None

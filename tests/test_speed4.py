@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from refpose_cv import EstimatorConfig, PoseEstimator
+from refpose_cv.crop import bbox_from_mask
 from refpose_cv.keypoints import TemplateKeypointCollector, template_keypoints
 from refpose_cv.selection.classical import ClassicalSelector
 from refpose_cv.templates import TemplateParams, build_template_bank
@@ -70,3 +71,70 @@ def test_estimator_takes_the_template_keypoints_from_the_bank_build(renderer, pr
     with PoseEstimator(printed_box, renderer=renderer, config=cfg, cache_dir=tmp_path) as est:
         again = est.estimate(img, K, mask=mask)  # bank and keypoints from the cache
     assert first.success and np.array_equal(first.cam_from_obj, again.cam_from_obj)
+
+
+@pytest.fixture(scope="module")
+def queries(renderer, printed_box):
+    """Two rendered queries of the printed box over photograph backgrounds, with their masks."""
+    return [synthetic_query(renderer, printed_box, np.random.default_rng(seed)) for seed in (21, 22)]
+
+
+def _poses(renderer, mesh, cfg, cache, queries, *, box_only=False) -> list:
+    with PoseEstimator(mesh, renderer=renderer, config=cfg, cache_dir=cache) as est:
+        out = []
+        for img, K, _, mask in queries:
+            res = est.estimate(img, K, bbox=bbox_from_mask(mask)) if box_only else est.estimate(img, K, mask=mask)
+            assert res.success, res.reason
+            out.append(res.cam_from_obj)
+        return out
+
+
+def test_parallel_paths_give_the_serial_poses(renderer, printed_box, queries, tmp_path):
+    """workers=2 gives the serial poses bit for bit: the coarse stage with the shared stream (the default's
+    results), and the hypotheses' first iterations with their own streams; repeated runs are identical."""
+    base = EstimatorConfig(n_templates=32, refine_iterations=3)
+    serial = _poses(renderer, printed_box, base, tmp_path, queries)
+    parallel = _poses(renderer, printed_box, base.with_(workers=2), tmp_path, queries)
+    assert all(np.array_equal(a, b) for a, b in zip(serial, parallel))
+    own = base.with_(hypothesis_rng="own")
+    own_serial = _poses(renderer, printed_box, own, tmp_path, queries, box_only=True)
+    for _ in range(2):  # the threads' scheduling differs from run to run; the poses do not
+        own_parallel = _poses(renderer, printed_box, own.with_(workers=2), tmp_path, queries, box_only=True)
+        assert all(np.array_equal(a, b) for a, b in zip(own_serial, own_parallel))
+
+
+def test_parallel_coarse_stage_equals_the_serial_one(renderer, printed_box, queries, tmp_path):
+    """coarse_poses in a pool of 2: every hypothesis' P0 and vote mask equal the serial ones, and the shared
+    random stream is left where the serial run leaves it."""
+    from refpose_cv.coarse import coarse_poses
+    from refpose_cv.crop import make_crop
+    from refpose_cv.estimator import _query_crop
+    from refpose_cv.parallel import WorkerPool
+
+    cfg = EstimatorConfig(n_templates=32)
+    img, K, _, mask = queries[0]
+    with PoseEstimator(printed_box, renderer=renderer, config=cfg, cache_dir=tmp_path) as est, WorkerPool(2) as pool:
+        bank, params = est.template_bank(), cfg.coarse_params()
+        q = _query_crop(img, K, mask, make_crop(bbox_from_mask(mask), K, size=cfg.crop_size, enlarge=cfg.crop_enlarge))
+        groups = est._select(q, bank, params, None)
+        runs = []
+        for p in (None, pool):
+            rng = np.random.default_rng(3)
+            runs.append((coarse_poses(q, groups, bank, printed_box, renderer, est._flow_warp, params, rng=rng,
+                                      pool=p), rng.integers(1 << 30)))
+    (serial, next_serial), (parallel, next_parallel) = runs
+    assert len(serial) == len(groups) >= 2 and next_serial == next_parallel
+    for a, b in zip(serial, parallel):
+        assert a.pnp.success == b.pnp.success and np.array_equal(a.mask, b.mask)
+        assert a.pnp.success and np.array_equal(a.pnp.cam_from_obj, b.pnp.cam_from_obj)
+
+
+def test_worker_settings_are_checked():
+    from refpose_cv.errors import InputError
+    from refpose_cv.parallel import WorkerPool
+
+    for bad in (dict(workers=0), dict(hypothesis_rng="private")):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            EstimatorConfig(**bad)
+    with pytest.raises(InputError, match="workers"):
+        WorkerPool(1)

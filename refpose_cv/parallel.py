@@ -1,0 +1,57 @@
+"""Threads over the hypotheses (``EstimatorConfig.workers``): a pool whose threads hold their own flow estimators.
+
+OpenCV's optical flow, remapping and PnP release the GIL, so two hypotheses' warps, flows and PnPs can run at
+once on two cores. What is never shared between threads, so that a result does not depend on the scheduling:
+
+- a DIS instance (it keeps its buffers): :meth:`WorkerPool.flow` gives each thread its own;
+- a numpy Generator: a job either gets its own stream or its draws are made before, in the serial order;
+- OpenCV's RANSAC seed: it is thread-local in OpenCV, and every :func:`~refpose_cv.pnp.solve_pnp` sets it in
+  the thread that runs it.
+
+The renderer serialises its calls under its own lock (its GL context is made current per call), so workers may
+render; the callers here render on the calling thread where the order of a memo matters.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Iterable
+
+from .errors import InputError
+from .flow import FlowEstimator
+
+__all__ = ["WorkerPool"]
+
+
+class WorkerPool:
+    """``workers`` threads (>= 2) running jobs in order-preserving maps; :meth:`close` (or ``with``) stops them."""
+
+    def __init__(self, workers: int):
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 2:
+            raise InputError(f"workers: expected an integer >= 2 for a pool, got {workers!r}")
+        self.workers = workers
+        self._executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="refpose-worker")
+        self._local = threading.local()
+
+    def flow(self, like: FlowEstimator) -> FlowEstimator:
+        """The calling thread's own flow estimator with the settings of ``like`` (made on first use)."""
+        flows = self._local.__dict__.setdefault("flows", {})
+        key = (like.preset, like.fb_threshold_px, like.method)
+        if key not in flows:
+            flows[key] = FlowEstimator(preset=like.preset, fb_threshold_px=like.fb_threshold_px, method=like.method)
+        return flows[key]
+
+    def map(self, fn: Callable, items: Iterable) -> list:
+        """``[fn(x) for x in items]`` computed in the pool's threads; the first exception raised is re-raised."""
+        return list(self._executor.map(fn, list(items)))
+
+    def close(self) -> None:
+        """Wait for running jobs and stop the threads. Safe to call twice."""
+        self._executor.shutdown(wait=True)
+
+    def __enter__(self) -> "WorkerPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
