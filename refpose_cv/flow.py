@@ -132,6 +132,9 @@ def warp_geometry(
     (G_q (H, W, 3) float32 mm, valid (H, W) bool).
     """
     v, u, inside = _nearest_index(flow, geometry.shape[:2])
-    valid = flow_valid & inside & mask[v, u]
-    g = np.where(valid[..., None], geometry[v, u], 0.0).astype(np.float32)
+    # One flat index for G and its mask: ``take`` on rows gathers faster than (v, u) fancy indexing (same values).
+    idx = v * geometry.shape[1] + u
+    valid = flow_valid & inside & mask.ravel()[idx]
+    g = np.ascontiguousarray(geometry, dtype=np.float32).reshape(-1, 3).take(idx, axis=0)
+    g[~valid] = 0.0
     return g, valid

@@ -138,3 +138,24 @@ def test_worker_settings_are_checked():
             EstimatorConfig(**bad)
     with pytest.raises(InputError, match="workers"):
         WorkerPool(1)
+
+
+def test_warp_geometry_equals_the_two_index_gather_on_random_flows():
+    """The flat-index gather of warp_geometry gives what G[v, u] and mask[v, u] give, bit for bit (signed zeros,
+    flows leaving the image, a non-contiguous float64 G)."""
+    from refpose_cv.flow import _nearest_index, warp_geometry
+
+    rng = np.random.default_rng(4)
+    for h, w in ((64, 64), (40, 50)):
+        geom = rng.normal(0.0, 50.0, (h, w, 3))
+        geom[rng.random((h, w)) < 0.2] = -0.0
+        geom = np.asfortranarray(geom)
+        mask, ok = rng.random((h, w)) < 0.6, rng.random((h, w)) < 0.8
+        flow = rng.normal(0.0, 15.0, (h, w, 2)).astype(np.float32)
+        v, u, inside = _nearest_index(flow, (h, w))
+        want_valid = ok & inside & mask[v, u]
+        want = np.where(want_valid[..., None], geom[v, u], 0.0).astype(np.float32)
+        g, valid = warp_geometry(geom, mask, flow, ok)
+        assert g.dtype == np.float32 and g.shape == (h, w, 3) and not valid.all() and valid.any()
+        assert np.array_equal(valid, want_valid) and np.array_equal(g, want)
+        assert np.array_equal(np.signbit(g), np.signbit(want))
