@@ -79,10 +79,14 @@ class FlowEstimator:
     def flow_checked(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flow a -> b and a (H, W) bool mask of pixels that pass the forward-backward check."""
         f_ab = self.flow(a, b)
-        f_ba = self.flow(b, a)
+        return f_ab, self.consistent(f_ab, self.flow(b, a))
+
+    def consistent(self, f_ab: np.ndarray, f_ba: np.ndarray) -> np.ndarray:
+        """(H, W) bool: the pixels whose forward flow ``f_ab`` and backward flow ``f_ba`` (both (H, W, 2) float32)
+        agree within ``fb_threshold_px``."""
         back = sample_bilinear(f_ba, f_ab)
         err = np.linalg.norm(f_ab + back, axis=2)
-        return f_ab, err < self.fb_threshold_px
+        return err < self.fb_threshold_px
 
 
 def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:

@@ -15,13 +15,13 @@ render; the callers here render on the calling thread where the order of a memo 
 from __future__ import annotations
 
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable, Iterable
 
 from .errors import InputError
 from .flow import FlowEstimator
 
-__all__ = ["WorkerPool"]
+__all__ = ["WorkerPool", "ConcurrentFlow"]
 
 
 class WorkerPool:
@@ -42,9 +42,21 @@ class WorkerPool:
             flows[key] = FlowEstimator(preset=like.preset, fb_threshold_px=like.fb_threshold_px, method=like.method)
         return flows[key]
 
+    def in_worker(self) -> bool:
+        """Whether the calling thread is one of the pool's (a job must not wait on another job of the pool)."""
+        return getattr(self._local, "worker", False)
+
+    def submit(self, fn: Callable) -> Future:
+        """Run ``fn()`` in a pool thread; its Future."""
+        return self._executor.submit(self._as_worker, fn)
+
+    def _as_worker(self, fn: Callable):
+        self._local.worker = True
+        return fn()
+
     def map(self, fn: Callable, items: Iterable) -> list:
         """``[fn(x) for x in items]`` computed in the pool's threads; the first exception raised is re-raised."""
-        return list(self._executor.map(fn, list(items)))
+        return list(self._executor.map(lambda x: self._as_worker(lambda: fn(x)), list(items)))
 
     def close(self) -> None:
         """Wait for running jobs and stop the threads. Safe to call twice."""
@@ -55,3 +67,23 @@ class WorkerPool:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class ConcurrentFlow:
+    """A :class:`~refpose_cv.flow.FlowEstimator` whose :meth:`flow_checked` computes the backward flow in a pool
+    thread while the calling thread computes the forward one (the same two flows, the same check). Called from a
+    pool thread, it computes both there, one after the other. Other attributes are the wrapped estimator's."""
+
+    def __init__(self, flow: FlowEstimator, pool: WorkerPool):
+        self._flow, self._pool = flow, pool
+
+    def __getattr__(self, name):
+        return getattr(self._flow, name)
+
+    def flow_checked(self, a, b) -> tuple:
+        """Flow a -> b (H, W, 2) float32 and its (H, W) bool forward-backward mask, as ``FlowEstimator.flow_checked``."""
+        if self._pool.in_worker():
+            return self._pool.flow(self._flow).flow_checked(a, b)
+        back = self._pool.submit(lambda: self._pool.flow(self._flow).flow(b, a))
+        f_ab = self._flow.flow(a, b)
+        return f_ab, self._flow.consistent(f_ab, back.result())
