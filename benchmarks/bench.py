@@ -111,6 +111,15 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     out = {"default-h4-m5": BenchVariant("default-h4-m5", "refpose", (("hypotheses", 4), ("refine_iterations", 5)),
                                          "RefPose defaults: encoder selector, keypoint hypotheses, flip check, "
                                          "4 hypotheses, M=5 (the default)")}
+    # The defaults on two threads (EstimatorConfig.workers): the same poses; with their own random streams the
+    # hypotheses' first iterations run in the threads too (other poses, as another seed gives).
+    default = out["default-h4-m5"].params
+    out["default-w2"] = BenchVariant("default-w2", "refpose", default + (("workers", 2),),
+                                     "the defaults on 2 threads (coarse stage, flow checks): the default's poses")
+    out["default-own-w2"] = BenchVariant("default-own-w2", "refpose",
+                                         default + (("workers", 2), ("hypothesis_rng", "own")),
+                                         "the defaults on 2 threads, each hypothesis its own random stream, so "
+                                         "their first iterations run in the threads")
     # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check.
     classical = (("selector", "classical"), ("keypoint_hypotheses", 0), ("flip_measure", "none"),
                  ("final_encoder_weight", 0.0))

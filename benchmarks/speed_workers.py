@@ -1,0 +1,98 @@
+"""Serial vs threaded estimation (``EstimatorConfig.workers``), interleaved on the same targets in one process.
+
+Every configuration estimates each target in turn (warm template banks and keypoints), so the machine's load
+hits them alike; for each one the mean wall-clock and CPU seconds per estimate (template building excluded),
+the peak of the 1-minute load average during the run, and how many poses equal the first configuration's,
+and the previous one's, bit for bit. CPU time cannot show a gain from threads (it sums both cores); the wall
+time can, on a machine with a free core.
+
+Usage::
+
+    python benchmarks/speed_workers.py DATASET --cache DIR [--images 4] [--no-masks]
+        [--config ""] [--config workers=2] [--config hypothesis_rng=own] [--config hypothesis_rng=own,workers=2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+from refpose_cv import EstimatorConfig, PoseEstimator
+from refpose_cv.bop.dataset import read_bop_dataset
+from refpose_cv.diagnose import _instances
+from refpose_cv.render import Renderer
+
+
+def _config(spec: str) -> EstimatorConfig:
+    """An EstimatorConfig from ``field=value,field=value`` (empty: the defaults)."""
+    cfg = EstimatorConfig()
+    for item in filter(None, spec.split(",")):
+        name, value = item.split("=", 1)
+        kind = type(getattr(cfg, name))
+        cfg = cfg.with_(**{name: value == "True" if kind is bool else kind(value)})
+    return cfg
+
+
+def _targets(dataset: str, images: int, use_masks: bool) -> list:
+    """(image BGR, K, bbox, mask or None, obj_id) of the targets of the first ``images`` images, as bop diagnose."""
+    ds = read_bop_dataset(dataset)
+    by_image: dict = {}
+    for t in ds.load_targets():
+        by_image.setdefault((t.scene_id, t.im_id), []).append(t)
+    out = []
+    for scene_id, im_id in sorted(by_image)[:images]:
+        image = ds.load_scene(scene_id).images[im_id]
+        rgb = image.load_rgb()
+        for t in by_image[(scene_id, im_id)]:
+            out += [(rgb, image.K, bbox, mask, t.obj_id) for _, bbox, mask in _instances(image, t.obj_id, t.inst_count,
+                                                                                           use_masks)]
+    return out
+
+
+def _same(a: list, b: list) -> int:
+    return sum((p is None and q is None) or (p is not None and q is not None and np.array_equal(p, q))
+               for p, q in zip(a, b))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("dataset")
+    ap.add_argument("--cache", required=True)
+    ap.add_argument("--images", type=int, default=4)
+    ap.add_argument("--no-masks", action="store_true")
+    ap.add_argument("--config", action="append", help="field=value[,field=value] (repeatable; first is the reference)")
+    args = ap.parse_args()
+    specs = args.config or ["", "workers=2"]
+    targets = _targets(args.dataset, args.images, not args.no_masks)
+    with Renderer() as renderer:
+        ests = [PoseEstimator.from_bop_models(os.path.join(args.dataset, "models"), config=_config(s),
+                                              cache_dir=args.cache, renderer=renderer) for s in specs]
+        for est in ests:  # banks, keypoints and first-call costs outside the timing
+            rgb, K, bbox, mask, obj = targets[0]
+            for t in targets:
+                est.template_bank(t[4])
+            est.estimate(rgb, K, bbox=bbox, mask=mask, obj_id=obj)
+        wall, cpu, poses, load = np.zeros(len(specs)), np.zeros(len(specs)), [[] for _ in specs], []
+        for rgb, K, bbox, mask, obj in targets:
+            for j, est in enumerate(ests):
+                c0, w0 = time.process_time(), time.perf_counter()
+                res = est.estimate(rgb, K, bbox=bbox, mask=mask, obj_id=obj)
+                wall[j] += time.perf_counter() - w0
+                cpu[j] += time.process_time() - c0
+                poses[j].append(res.cam_from_obj if res.success else None)
+            load.append(os.getloadavg()[0])
+        for est in ests:
+            est.close()
+    n = len(targets)
+    print(f"{n} targets, {'masks' if not args.no_masks else 'boxes'}, 1-min load {min(load):.1f}-{max(load):.1f}")
+    print("| config | wall s/est | CPU s/est | poses = first | poses = previous |\n|---|---:|---:|---:|---:|")
+    for j, spec in enumerate(specs):
+        print(f"| {spec or 'default'} | {wall[j] / n:.3f} | {cpu[j] / n:.3f} | {_same(poses[0], poses[j])}/{n} "
+              f"| {_same(poses[max(j - 1, 0)], poses[j])}/{n} |")
+
+
+if __name__ == "__main__":
+    main()
