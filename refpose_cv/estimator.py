@@ -34,7 +34,7 @@ from .parallel import ConcurrentFlow, WorkerPool
 from .plausibility import pose_implausibility
 from .mesh import Mesh
 from .pose_result import PoseResult
-from .refine import RefineState, projected_bbox, refine_classical
+from .refine import RefineState, first_step, projected_bbox, refine_classical
 from .render import Renderer
 from .selection import QueryCrop, inplane_angles, selector_from_config
 from .templates import TemplateBank, build_template_bank
@@ -273,16 +273,25 @@ class PoseEstimator(CatalogEstimator):
         return best_i, best
 
     def _first_iterations(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> list:
-        """The RefineState of every start after its first ``iterations``. With ``hypothesis_rng="own"`` each start
-        draws from its own stream (seeded from ``rng`` in order), and the classical refiner runs them in the
-        worker threads when there are some: the same states as one after the other."""
+        """The RefineState of every start after its first ``iterations``; with worker threads (classical refiner)
+        the same states as one after the other. With ``hypothesis_rng="own"`` each start draws from its own stream
+        (seeded from ``rng`` in order) and the threads refine them at once; with one shared stream they compute
+        each start's first view and flow ahead of the serial chain."""
+        pool = self._pool if self.config.refiner == "classical" else None
         if self.config.hypothesis_rng == "shared":
-            return [self._refine(query, RefineState(p), mesh, self._flow_fast, params, iterations, rng) for p in starts]
+            if pool is None:
+                return [self._refine(query, RefineState(p), mesh, self._flow_fast, params, iterations, rng)
+                        for p in starts]
+            # One stream: the chain stays serial, but each start's first view, flow and silhouette (no random draw)
+            # are computed ahead in the pool threads.
+            ahead = [pool.ahead(lambda p=p: first_step(query, p, mesh, self._renderer, pool.flow(self._flow_fast),
+                                                       params)) for p in starts]
+            return [refine_classical(query, RefineState(p), mesh, self._renderer, self._flow_fast, params,
+                                     iterations=iterations, rng=rng, first=a.result()) for p, a in zip(starts, ahead)]
         rngs = [np.random.default_rng(int(s)) for s in rng.integers(1 << 62, size=len(starts))]
-        if self._pool is None or self.config.refiner != "classical":
+        if pool is None:
             return [self._refine(query, RefineState(p), mesh, self._flow_fast, params, iterations, r)
                     for p, r in zip(starts, rngs)]
-        pool = self._pool
         return pool.map(lambda job: refine_classical(query, RefineState(job[0]), mesh, self._renderer,
                                                      pool.flow(self._flow_fast), params, iterations=iterations,
                                                      rng=job[1]), zip(starts, rngs))

@@ -25,13 +25,17 @@ __all__ = ["WorkerPool", "ConcurrentFlow"]
 
 
 class WorkerPool:
-    """``workers`` threads (>= 2) running jobs in order-preserving maps; :meth:`close` (or ``with``) stops them."""
+    """``workers`` threads (>= 2) running jobs (order-preserving maps, jobs started ahead) and one side thread for
+    short jobs; :meth:`close` (or ``with``) stops them."""
 
     def __init__(self, workers: int):
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 2:
             raise InputError(f"workers: expected an integer >= 2 for a pool, got {workers!r}")
         self.workers = workers
         self._executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="refpose-worker")
+        # Short jobs of the calling thread (a backward flow) get a thread of their own, so that they never wait
+        # behind the jobs computed ahead in the pool.
+        self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="refpose-side")
         self._local = threading.local()
 
     def flow(self, like: FlowEstimator) -> FlowEstimator:
@@ -46,9 +50,13 @@ class WorkerPool:
         """Whether the calling thread is one of the pool's (a job must not wait on another job of the pool)."""
         return getattr(self._local, "worker", False)
 
-    def submit(self, fn: Callable) -> Future:
-        """Run ``fn()`` in a pool thread; its Future."""
+    def ahead(self, fn: Callable) -> Future:
+        """Start ``fn()`` in a pool thread (in submission order); its Future."""
         return self._executor.submit(self._as_worker, fn)
+
+    def side(self, fn: Callable) -> Future:
+        """Run the short job ``fn()`` in the side thread (never queued behind :meth:`ahead` jobs); its Future."""
+        return self._side.submit(self._as_worker, fn)
 
     def _as_worker(self, fn: Callable):
         self._local.worker = True
@@ -61,6 +69,7 @@ class WorkerPool:
     def close(self) -> None:
         """Wait for running jobs and stop the threads. Safe to call twice."""
         self._executor.shutdown(wait=True)
+        self._side.shutdown(wait=True)
 
     def __enter__(self) -> "WorkerPool":
         return self
@@ -84,6 +93,6 @@ class ConcurrentFlow:
         """Flow a -> b (H, W, 2) float32 and its (H, W) bool forward-backward mask, as ``FlowEstimator.flow_checked``."""
         if self._pool.in_worker():
             return self._pool.flow(self._flow).flow_checked(a, b)
-        back = self._pool.submit(lambda: self._pool.flow(self._flow).flow(b, a))
+        back = self._pool.side(lambda: self._pool.flow(self._flow).flow(b, a))
         f_ab = self._flow.flow(a, b)
         return f_ab, self._flow.consistent(f_ab, back.result())

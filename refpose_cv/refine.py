@@ -27,7 +27,7 @@ from .render import Renderer, RenderOutput
 from .scoring import render_compare_score
 from .templates import TEMPLATE_LIGHT
 
-__all__ = ["RefineState", "refine_classical", "projected_bbox"]
+__all__ = ["RefineState", "refine_classical", "projected_bbox", "FirstStep", "first_step"]
 
 
 @dataclass(frozen=True)
@@ -128,8 +128,9 @@ def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer
     return _View(crop, q_rgb, local_normalize(to_gray(q_rgb)), q_mask, ref)
 
 
-def _flow_correspondences(view: _View, flow: FlowEstimator, params: RefineParams, rng) -> tuple:
-    """(image points (n, 2) px, object points (n, 3) mm): G_r carried onto the query by flow query -> reference."""
+def _carried_geometry(view: _View, flow: FlowEstimator, params: RefineParams) -> tuple:
+    """(G_q (S, S, 3) float32 mm, valid (S, S) bool, flow (S, S, 2) float32 px): G_r carried onto the query by
+    the flow query -> reference (no random draw yet)."""
     ref = view.ref
     r = local_normalize(to_gray(_reference_on_background(ref.rgb, ref.mask, view.rgb, params.background)))
     f, ok = flow.flow_checked(view.norm, r)
@@ -138,6 +139,13 @@ def _flow_correspondences(view: _View, flow: FlowEstimator, params: RefineParams
     g, valid = warp_geometry(ref.geometry, inner & _textured(r, inner), f, ok)
     if view.mask is not None:
         valid &= view.mask
+    return g, valid, f
+
+
+def _flow_correspondences(view: _View, flow: FlowEstimator, params: RefineParams, rng, carried=None) -> tuple:
+    """(image points (n, 2) px, object points (n, 3) mm): G_r carried onto the query by flow query -> reference
+    (``carried``: :func:`_carried_geometry` of this view, when computed before)."""
+    g, valid, f = carried if carried is not None else _carried_geometry(view, flow, params)
     img_pts, obj_pts = correspondences_from_map(g, valid, max_points=params.max_points, rng=rng)
     if params.subpixel and len(img_pts):
         img_pts = img_pts + rounding_shift(f, img_pts)
@@ -164,17 +172,43 @@ def rounding_shift(flow: np.ndarray, img_pts: np.ndarray) -> np.ndarray:
     return np.rint(target) - target
 
 
-def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float) -> tuple:
-    """The flow correspondences plus silhouette ones, repeated to ``weight`` times their number.
+def _silhouette(view: _View) -> tuple:
+    """The silhouette correspondences of a view: (image points (m, 2) px, object points (m, 3) mm)."""
+    e, dirs = query_edges(view.norm, view.mask)
+    return contour_correspondences(view.ref.mask, view.ref.geometry, e, dirs)
+
+
+def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette=None) -> tuple:
+    """The flow correspondences plus silhouette ones (``silhouette``: :func:`_silhouette` of this view, when
+    computed before), repeated to ``weight`` times their number.
 
     Silhouette correspondences constrain textureless objects, where flow has little to follow.
     """
-    e, dirs = query_edges(view.norm, view.mask)
-    c_img, c_obj = contour_correspondences(view.ref.mask, view.ref.geometry, e, dirs)
+    c_img, c_obj = silhouette if silhouette is not None else _silhouette(view)
     if not len(c_img):
         return img_pts, obj_pts
     reps = max(int(np.ceil(weight * max(len(img_pts), 1) / len(c_img))), 1)
     return np.vstack([img_pts] + [c_img] * reps), np.vstack([obj_pts] + [c_obj] * reps)
+
+
+@dataclass(frozen=True)
+class FirstStep:
+    """What the first iteration from ``pose`` computes before its first random draw (:func:`first_step`): the
+    view there, the flow-carried geometry and the silhouette correspondences. A worker thread can compute it
+    ahead of a serial chain of refinements (:meth:`PoseEstimator._first_iterations`); the result is the same."""
+
+    pose: np.ndarray
+    view: _View
+    carried: tuple
+    silhouette: Optional[tuple]
+
+
+def first_step(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer, flow: FlowEstimator,
+               params: RefineParams) -> FirstStep:
+    """The :class:`FirstStep` of :func:`refine_classical` from ``pose`` (4, 4) mm (arguments as there)."""
+    view = _view_at(query, pose, mesh, renderer, params)
+    return FirstStep(pose.copy(), view, _carried_geometry(view, flow, params),
+                     _silhouette(view) if params.contour_weight > 0 else None)
 
 
 def _is_converged(pose: np.ndarray, new: np.ndarray, params: RefineParams) -> bool:
@@ -194,6 +228,7 @@ def refine_classical(
     *,
     iterations: int,
     rng,
+    first: Optional[FirstStep] = None,
 ) -> RefineState:
     """Run up to ``iterations`` updates on ``state`` and measure the agreement at the end.
 
@@ -206,22 +241,29 @@ def refine_classical(
     params : :class:`~refpose_cv.config.RefineParams` (from :meth:`EstimatorConfig.refine_params`).
     iterations : updates to try (the pass after them only measures).
     rng : numpy Generator of the RANSAC and point sampling.
+    first : the :func:`first_step` from ``state``'s pose, computed before (for this query, mesh and params).
     """
     pose = state.cam_from_obj.copy()
     done, converged, stop, agreement = state.iterations, False, False, state.agreement
     memo = state.view if state.view is not None and state.view.matches(query, mesh, pose, params) else None
+    ahead = first if first is not None and memo is None and np.array_equal(first.pose, pose) else None
     for it in range(iterations + 1):
         # The state's own measuring render is the first view when it was made at this pose for this query.
-        view = memo.view if it == 0 and memo is not None else _view_at(query, pose, mesh, renderer, params)
+        if it == 0 and (memo is not None or ahead is not None):
+            view = memo.view if memo is not None else ahead.view
+        else:
+            view = _view_at(query, pose, mesh, renderer, params)
+        step = ahead if it == 0 else None
         if it == iterations or converged or stop:
             # The last pass only measures how well the render at the final pose explains the query.
             agreement = render_compare_score(view.norm, local_normalize(to_gray(view.ref.rgb)), view.ref.mask,
                                              view.mask)
             memo = _ViewMemo(view, query, mesh, pose.copy(), params.size, params.enlarge)
             break
-        img_pts, obj_pts = _flow_correspondences(view, flow, params, rng)
+        img_pts, obj_pts = _flow_correspondences(view, flow, params, rng, step.carried if step else None)
         if params.contour_weight > 0:
-            img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight)
+            img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight,
+                                            step.silhouette if step else None)
         res = solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng,
                         ransac=RansacParams(iterations=params.pnp_ransac_iterations, solver=params.pnp_solver,
                                             max_points=params.pnp_ransac_points))

@@ -159,3 +159,35 @@ def test_warp_geometry_equals_the_two_index_gather_on_random_flows():
         assert g.dtype == np.float32 and g.shape == (h, w, 3) and not valid.all() and valid.any()
         assert np.array_equal(valid, want_valid) and np.array_equal(g, want)
         assert np.array_equal(np.signbit(g), np.signbit(want))
+
+
+def test_a_first_step_computed_ahead_gives_the_refinement_without_it(renderer, printed_box, queries):
+    """refine_classical from a FirstStep computed before (in another thread) equals the refinement that computes
+    it itself, random stream included; a FirstStep of another pose is not used."""
+    import cv2
+
+    from refpose_cv.crop import ImageQuery
+    from refpose_cv.flow import FlowEstimator
+    from refpose_cv.geometry import make_pose
+    from refpose_cv.parallel import WorkerPool
+    from refpose_cv.refine import RefineState, first_step, refine_classical
+
+    img, K, T, mask = queries[1]
+    query = ImageQuery(img, K, mask)
+    start = make_pose(T[:3, :3] @ cv2.Rodrigues(np.radians([6.0, -4.0, 3.0]))[0], T[:3, 3] + [4.0, -3.0, 15.0])
+    params = EstimatorConfig().refine_params(with_mask=True)
+    flow = FlowEstimator(preset="fast")
+    runs = []
+    with WorkerPool(2) as pool:
+        for first in (None, pool.ahead(lambda: first_step(query, start, printed_box, renderer, pool.flow(flow),
+                                                          params)).result()):
+            rng = np.random.default_rng(8)
+            runs.append((refine_classical(query, RefineState(start), printed_box, renderer, flow, params,
+                                          iterations=2, rng=rng, first=first), rng.integers(1 << 30)))
+        other = first_step(query, T, printed_box, renderer, flow, params)
+    (plain, next_plain), (ahead, next_ahead) = runs
+    assert plain.iterations == 2 and next_plain == next_ahead
+    assert np.array_equal(plain.cam_from_obj, ahead.cam_from_obj) and plain.agreement == ahead.agreement
+    ignored = refine_classical(query, RefineState(start), printed_box, renderer, flow, params, iterations=2,
+                               rng=np.random.default_rng(8), first=other)
+    assert np.array_equal(ignored.cam_from_obj, plain.cam_from_obj)
