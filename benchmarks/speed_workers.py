@@ -2,9 +2,11 @@
 
 Every configuration estimates each target in turn (warm template banks and keypoints), so the machine's load
 hits them alike; for each one the mean wall-clock and CPU seconds per estimate (template building excluded),
-the peak of the 1-minute load average during the run, and how many poses equal the first configuration's,
-and the previous one's, bit for bit. CPU time cannot show a gain from threads (it sums both cores); the wall
-time can, on a machine with a free core.
+the CPU seconds of the calling thread alone (``time.thread_time``: what stays serial; OpenCV's and
+onnxruntime's own threads and the pool's are not in it), the range of the 1-minute load average during the run,
+and how many poses equal the first configuration's, and the previous one's, bit for bit. Process CPU time
+cannot show a gain from threads (it sums all cores); the wall time can, on a machine with a free core, and the
+calling thread's CPU time bounds from below what the wall time can fall to.
 
 Usage::
 
@@ -75,22 +77,26 @@ def main() -> None:
             for t in targets:
                 est.template_bank(t[4])
             est.estimate(rgb, K, bbox=bbox, mask=mask, obj_id=obj)
-        wall, cpu, poses, load = np.zeros(len(specs)), np.zeros(len(specs)), [[] for _ in specs], []
+        wall, cpu, main_cpu = np.zeros(len(specs)), np.zeros(len(specs)), np.zeros(len(specs))
+        poses, load = [[] for _ in specs], []
         for rgb, K, bbox, mask, obj in targets:
             for j, est in enumerate(ests):
-                c0, w0 = time.process_time(), time.perf_counter()
+                c0, m0, w0 = time.process_time(), time.thread_time(), time.perf_counter()
                 res = est.estimate(rgb, K, bbox=bbox, mask=mask, obj_id=obj)
                 wall[j] += time.perf_counter() - w0
                 cpu[j] += time.process_time() - c0
+                main_cpu[j] += time.thread_time() - m0
                 poses[j].append(res.cam_from_obj if res.success else None)
             load.append(os.getloadavg()[0])
         for est in ests:
             est.close()
     n = len(targets)
     print(f"{n} targets, {'masks' if not args.no_masks else 'boxes'}, 1-min load {min(load):.1f}-{max(load):.1f}")
-    print("| config | wall s/est | CPU s/est | poses = first | poses = previous |\n|---|---:|---:|---:|---:|")
+    print("| config | wall s/est | CPU s/est | main-thread CPU s/est | poses = first | poses = previous |\n"
+          "|---|---:|---:|---:|---:|---:|")
     for j, spec in enumerate(specs):
-        print(f"| {spec or 'default'} | {wall[j] / n:.3f} | {cpu[j] / n:.3f} | {_same(poses[0], poses[j])}/{n} "
+        print(f"| {spec or 'default'} | {wall[j] / n:.3f} | {cpu[j] / n:.3f} | {main_cpu[j] / n:.3f} "
+              f"| {_same(poses[0], poses[j])}/{n} "
               f"| {_same(poses[max(j - 1, 0)], poses[j])}/{n} |")
 
 
