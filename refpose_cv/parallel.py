@@ -18,13 +18,14 @@ import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable, Iterable
 
+from .closing import Closing
 from .errors import InputError
 from .flow import FlowEstimator
 
 __all__ = ["WorkerPool", "ConcurrentFlow"]
 
 
-class WorkerPool:
+class WorkerPool(Closing):
     """``workers`` threads (>= 2) running jobs (order-preserving maps, jobs started ahead) and one side thread for
     short jobs; :meth:`close` (or ``with``) stops them."""
 
@@ -70,12 +71,6 @@ class WorkerPool:
         """Wait for running jobs and stop the threads. Safe to call twice."""
         self._executor.shutdown(wait=True)
         self._side.shutdown(wait=True)
-
-    def __enter__(self) -> "WorkerPool":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 class ConcurrentFlow:

@@ -22,9 +22,11 @@ from typing import Literal, Optional
 import cv2
 import numpy as np
 
+from ..closing import Closing
+from ..crop import ImageQuery
 from ..encoder import AppearanceEncoder
 from ..errors import InputError
-from .base import QueryCrop, rotate_about_center
+from .base import rotate_about_center
 from .classical import ClassicalSelector
 
 __all__ = ["EncoderSelector", "CombinedSelector", "standardize"]
@@ -50,7 +52,7 @@ def standardize(scores: np.ndarray) -> np.ndarray:
     return ((s - s.mean()) / max(float(s.std()), 1e-9)).astype(np.float32)
 
 
-class EncoderSelector:
+class EncoderSelector(Closing):
     """Template selector: mean cosine similarity of frozen encoder features inside the template silhouette.
 
     Parameters
@@ -87,12 +89,6 @@ class EncoderSelector:
         self.black_background = bool(black_background)
         self.angle_stride = int(angle_stride)
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def close(self) -> None:
         """Close the encoder's session. Safe to call twice."""
         self.encoder.close()
@@ -116,9 +112,9 @@ class EncoderSelector:
             out[f"{_MASK}_{name}"] = m
         return out
 
-    def query_features(self, query: QueryCrop, angles: np.ndarray) -> dict:
+    def query_features(self, query: ImageQuery, angles: np.ndarray) -> dict:
         """Per map: unit features (A, C, h*w) float32 of the query rotated by each angle, and cell weights (A, h*w)."""
-        rgb = query.rgb
+        rgb = query.image
         if query.mask is not None and self.black_background:
             # A margin of ~2 % of the crop keeps the silhouette's edge (the templates' edges are rendered).
             r = max(1, rgb.shape[0] // 48)
@@ -135,7 +131,7 @@ class EncoderSelector:
             out[name] = (_unit(f).reshape(A, C, h * w), weight)
         return out
 
-    def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
+    def score(self, query: ImageQuery, features: dict, angles: np.ndarray) -> np.ndarray:
         """Scores (A, N) float32: weighted mean cosine similarity over each template's silhouette cells
         (averaged over the maps)."""
         for name in self.maps:
@@ -166,7 +162,7 @@ class EncoderSelector:
         return (scores / len(query_features)).astype(np.float32)
 
 
-class CombinedSelector:
+class CombinedSelector(Closing):
     """The encoder score plus ``classical_weight`` times the classical score, each standardised over the table.
 
     Parameters
@@ -186,12 +182,6 @@ class CombinedSelector:
         self.classical = classical if classical is not None else ClassicalSelector()
         self.classical_weight = float(classical_weight)
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def close(self) -> None:
         self.encoder.close()
 
@@ -202,7 +192,7 @@ class CombinedSelector:
     def template_features(self, rgbs: np.ndarray, masks: np.ndarray) -> dict:
         return {**self.classical.template_features(rgbs, masks), **self.encoder.template_features(rgbs, masks)}
 
-    def score(self, query: QueryCrop, features: dict, angles: np.ndarray) -> np.ndarray:
+    def score(self, query: ImageQuery, features: dict, angles: np.ndarray) -> np.ndarray:
         enc = standardize(self.encoder.score(query, features, angles))
         if self.classical_weight == 0.0:
             return enc
