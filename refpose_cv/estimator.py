@@ -153,9 +153,9 @@ class PoseEstimator(CatalogEstimator):
             preset=config.flow_preset, fb_threshold_px=fb, method=config.flow_method_refine)
         self._pool = WorkerPool(config.workers) if config.workers > 1 else None  # threads over the hypotheses
         if self._pool is not None:  # refinement's flow checks compute their two directions at once (warping: plain)
-            wrapped: dict = {}
-            self._flow_fast, self._flow_dis, self._flow = (
-                wrapped.setdefault(id(f), ConcurrentFlow(f, self._pool)) for f in (self._flow_fast, self._flow_dis, self._flow))
+            wrapped = {id(f): ConcurrentFlow(f, self._pool) for f in (self._flow_fast, self._flow_dis, self._flow)}
+            self._flow_fast, self._flow_dis, self._flow = (wrapped[id(f)] for f in (self._flow_fast, self._flow_dis,
+                                                                                    self._flow))
         self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
         self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
         self._final_encoder = self._own_encoder = None  # final_encoder_weight's encoder (the selector's if it has one)

@@ -85,7 +85,7 @@ class ConcurrentFlow:
         return getattr(self._flow, name)
 
     def flow_checked(self, a, b) -> tuple:
-        """Flow a -> b (H, W, 2) float32 and its (H, W) bool forward-backward mask, as ``FlowEstimator.flow_checked``."""
+        """Flow a -> b (H, W, 2) float32 and its (H, W) bool forward-backward mask (``FlowEstimator.flow_checked``)."""
         if self._pool.in_worker():
             return self._pool.flow(self._flow).flow_checked(a, b)
         back = self._pool.side(lambda: self._pool.flow(self._flow).flow(b, a))
