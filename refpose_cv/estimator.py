@@ -21,19 +21,20 @@ import numpy as np
 
 from .appearance import pose_appearance
 from .constants import MAX_BOX_TO_IMAGE
-from .coarse import coarse_pose, group_hypotheses, pose_from_candidate, rank_candidates
+from .coarse import coarse_poses, group_hypotheses, pose_from_candidate, rank_candidates
 from .config import CoarseParams, EstimatorConfig
 from .crop import Crop, ImageQuery, bbox_from_mask, crop_image, make_crop, validate_bbox
 from .errors import DetectionError, ImageError, InputTypeError
 from .flow import FlowEstimator
-from .keypoints import box_region, cached_template_keypoints, keypoint_hypotheses
+from .keypoints import TemplateKeypointCollector, box_region, cached_template_keypoints, keypoint_hypotheses
 from .geometry import validate_K, validate_pose
 from .objects import CatalogEstimator
 from .objmask import box_object_mask
+from .parallel import ConcurrentFlow, WorkerPool
 from .plausibility import pose_implausibility
 from .mesh import Mesh
 from .pose_result import PoseResult
-from .refine import RefineState, projected_bbox, refine_classical
+from .refine import RefineState, first_step, projected_bbox, refine_classical
 from .render import Renderer
 from .selection import QueryCrop, inplane_angles, selector_from_config
 from .resolution import RESOLUTION_LEVELS, nearest_level, upsampling_factor
@@ -140,6 +141,7 @@ class PoseEstimator(CatalogEstimator):
         self._banks: dict = {}
         self._levels: dict = {}  # mesh hash -> {level: selector features} of resolution_select, made on first use
         self._keypoints: dict = {}  # obj id -> TemplateKeypoints, extracted on first use (keypoint_hypotheses > 0)
+        self._collected: dict = {}  # obj id -> TemplateKeypoints taken from the bank's renders, until first used
         self._cache_dir = cache_dir
         self._use_cache = use_cache
         self._selector = selector_from_config(config)
@@ -151,6 +153,11 @@ class PoseEstimator(CatalogEstimator):
             preset=config.hypothesis_flow_preset, fb_threshold_px=fb, method=config.flow_method_warp)
         self._flow = self._flow_dis if config.flow_method_refine == "dis" else FlowEstimator(
             preset=config.flow_preset, fb_threshold_px=fb, method=config.flow_method_refine)
+        self._pool = WorkerPool(config.workers) if config.workers > 1 else None  # threads over the hypotheses
+        if self._pool is not None:  # refinement's flow checks compute their two directions at once (warping: plain)
+            wrapped = {id(f): ConcurrentFlow(f, self._pool) for f in (self._flow_fast, self._flow_dis, self._flow)}
+            self._flow_fast, self._flow_dis, self._flow = (wrapped[id(f)] for f in (self._flow_fast, self._flow_dis,
+                                                                                    self._flow))
         self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
         self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
         self._final_encoder = self._own_encoder = None  # final_encoder_weight's encoder (the selector's if it has one)
@@ -169,6 +176,9 @@ class PoseEstimator(CatalogEstimator):
         if self._learned is not None:
             self._learned.close()
             self._learned = None
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
         super().close()
 
     def template_bank(self, obj_id=None) -> TemplateBank:
@@ -176,9 +186,15 @@ class PoseEstimator(CatalogEstimator):
         key = self._resolve_id(obj_id)
         bank = self._banks.get(key)
         if bank is None:
+            # The template keypoints come from the renders the bank is built from (none when it is read from the cache).
+            collector = None
+            if self.config.keypoint_hypotheses > 0 and key not in self._keypoints:
+                collector = TemplateKeypointCollector(self.config.keypoint_params().descriptor)
             bank = build_template_bank(self.mesh(key), self._renderer, self._selector, self.config.template_params(),
-                                       cache_dir=self._cache_dir, use_cache=self._use_cache)
+                                       cache_dir=self._cache_dir, use_cache=self._use_cache, on_render=collector)
             self._banks[key] = bank
+            if collector is not None and not bank.from_cache:
+                self._collected[key] = collector.result(bank, self.mesh(key))
         return bank
 
     def _level_features(self, bank: TemplateBank, mesh: Mesh, s: float) -> dict:
@@ -191,12 +207,13 @@ class PoseEstimator(CatalogEstimator):
                 cache_dir=self._cache_dir, use_cache=self._use_cache)
         return levels[nearest_level(s)]
 
-    def _select(self, q_crop: ImageQuery, bank: TemplateBank, mesh: Mesh, params: CoarseParams,
-                trace: Optional[dict]) -> list:
-        """Groups of candidates (one per hypothesis, at most k each) for the query crop, best first."""
+    def _select(self, q_crop: ImageQuery, bank: TemplateBank, params: CoarseParams, trace: Optional[dict],
+                mesh: Optional[Mesh] = None) -> list:
+        """Groups of candidates (one per hypothesis, at most k each) for the query crop, best first. ``mesh``: the
+        bank's mesh, which ``resolution_select`` needs to render its levels (without it, the sharp bank scores)."""
         angles = inplane_angles(params.n_inplane)
-        features = self._level_features(bank, mesh, q_crop.upsampling) if self.config.resolution_select \
-            else bank.features
+        features = self._level_features(bank, mesh, q_crop.upsampling) \
+            if self.config.resolution_select and mesh is not None else bank.features
         scores = self._selector.score(QueryCrop(q_crop.image, q_crop.mask), features, angles)
         ranked = rank_candidates(scores, angles, bank, limit=params.candidate_limit)
         groups = group_hypotheses(ranked, hypotheses=params.hypotheses, k=params.k,
@@ -209,11 +226,10 @@ class PoseEstimator(CatalogEstimator):
     def _coarse_starts(self, q_crop: ImageQuery, groups: list, bank: TemplateBank, mesh: Mesh,
                        params: CoarseParams, rng) -> list:
         """P0 (4, 4) of every hypothesis; where PnP fails, the seed candidate's rough pose."""
-        starts = []
-        for group in groups:
-            co = coarse_pose(q_crop, group, bank, mesh, self._renderer, self._flow_warp, params, rng=rng)
-            starts.append(co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, q_crop.K))
-        return starts
+        results = coarse_poses(q_crop, groups, bank, mesh, self._renderer, self._flow_warp, params, rng=rng,
+                               pool=self._pool)
+        return [co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, q_crop.K)
+                for co, group in zip(results, groups)]
 
     def _keypoint_starts(self, q_crop: ImageQuery, region: np.ndarray, key, bank: TemplateBank, mesh: Mesh, rng,
                          timings: dict) -> list:
@@ -226,7 +242,7 @@ class PoseEstimator(CatalogEstimator):
         if tk is None:
             tk = self._keypoints[key] = cached_template_keypoints(
                 bank, mesh, self._renderer, descriptor=params.descriptor, cache_dir=self._cache_dir,
-                use_cache=self._use_cache)
+                use_cache=self._use_cache, collected=self._collected.pop(key, None))
             timings["templates"] = timings.get("templates", 0.0) + time.perf_counter() - t0
         t0 = time.perf_counter()
         found = keypoint_hypotheses(q_crop, region, tk, params, rng=rng)
@@ -248,8 +264,7 @@ class PoseEstimator(CatalogEstimator):
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
         if several:
-            first_params = c.hypothesis_refine_params(params)
-            states = [self._refine(query, RefineState(p), mesh, self._flow_fast, first_params, first, rng) for p in starts]
+            states = self._first_iterations(query, mesh, starts, c.hypothesis_refine_params(params), first, rng)
         else:
             states = [self._finish(query, RefineState(starts[0]), mesh, params, first, rng)]
         scores = [s.agreement for s in states]
@@ -272,6 +287,30 @@ class PoseEstimator(CatalogEstimator):
         if c.flip_measure != "none" and c.flip_recheck and several:
             best = self._flip_recheck(query, mesh, best, params, rng, trace)
         return best_i, best
+
+    def _first_iterations(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> list:
+        """The RefineState of every start after its first ``iterations``; with worker threads (classical refiner)
+        the same states as one after the other. With ``hypothesis_rng="own"`` each start draws from its own stream
+        (seeded from ``rng`` in order) and the threads refine them at once; with one shared stream they compute
+        each start's first view and flow ahead of the serial chain."""
+        pool = self._pool if self.config.refiner == "classical" else None
+        if self.config.hypothesis_rng == "shared":
+            if pool is None:
+                return [self._refine(query, RefineState(p), mesh, self._flow_fast, params, iterations, rng)
+                        for p in starts]
+            # One stream: the chain stays serial, but each start's first view, flow and silhouette (no random draw)
+            # are computed ahead in the pool threads.
+            ahead = [pool.ahead(lambda p=p: first_step(query, p, mesh, self._renderer, pool.flow(self._flow_fast),
+                                                       params)) for p in starts]
+            return [refine_classical(query, RefineState(p), mesh, self._renderer, self._flow_fast, params,
+                                     iterations=iterations, rng=rng, first=a.result()) for p, a in zip(starts, ahead)]
+        rngs = [np.random.default_rng(int(s)) for s in rng.integers(1 << 62, size=len(starts))]
+        if pool is None:
+            return [self._refine(query, RefineState(p), mesh, self._flow_fast, params, iterations, r)
+                    for p, r in zip(starts, rngs)]
+        return pool.map(lambda job: refine_classical(query, RefineState(job[0]), mesh, self._renderer,
+                                                     pool.flow(self._flow_fast), params, iterations=iterations,
+                                                     rng=job[1]), zip(starts, rngs))
 
     def _box_evidence(self, query: ImageQuery, mesh: Mesh, states: list, box: np.ndarray, params, rng) -> tuple:
         """Box-only evidence (:mod:`refpose_cv.box_evidence`) after the hypotheses' first iterations: the mask
@@ -478,7 +517,7 @@ class PoseEstimator(CatalogEstimator):
         q_crop = _query_crop(query.image, query.K, query.mask, crop)
 
         t0 = time.perf_counter()
-        groups = self._select(q_crop, bank, mesh, params, trace)
+        groups = self._select(q_crop, bank, params, trace, mesh)
         timings["selection"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
