@@ -204,3 +204,74 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
     click.echo(f"selection head: {summary['epochs']} epochs in {summary['seconds']:.0f} s ({summary['hardware']}) on "
                f"{summary['n_train_queries']} queries, data {t_data:.0f} s, best val {json.dumps(summary['best_val'])}, "
                f"|onnx - torch| {err:.1e} -> {onnx_path}")
+
+
+@train.command("verifier")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Run folder: verifier_data.npz (+ .parts/), checkpoint.pt, best.pt, verifier.onnx, summary.json.")
+@click.option("--queries-per-object", type=click.IntRange(min=1), default=None,
+              help="Rendered queries per training object [default: 40].")
+@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Training epochs [default: 15].")
+@click.option("--max-data-minutes", type=click.FloatRange(min=0.0), default=None,
+              help="Start no new object's queries after this wall time (the rest: a later run).")
+@click.option("--objects", "max_objects", type=click.IntRange(min=1), default=None,
+              help="Use the first N training objects only [default: all 74].")
+@click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
+              help="Stop training after this wall time [default: 60].")
+@click.option("--smoke", is_flag=True, help="2 procedural objects, 3 queries each, 1 epoch: seconds.")
+@click.option("--resume", is_flag=True, help="Continue training from OUT/checkpoint.pt (same options); the data "
+                                             "always continues from OUT/verifier_data.npz.parts/.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Torch and onnxruntime CPU threads.")
+@click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/verifier.onnx.")
+@fail_on_input_error
+def verifier(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed,
+             threads, install):
+    """Render queries with hypotheses near the truth, flipped and far off, run the frozen encoder once, train the
+    verifier (the selection head's network on renders at the hypotheses), export OUT/verifier.onnx."""
+    try:
+        from refpose_cv.training.head_data import generate_head_data
+        from refpose_cv.training.head_train import HeadRecipe, export_head_onnx, train_head
+        from refpose_cv.training.verifier_data import VerifierDataConfig, make_verifier_queries
+    except ModuleNotFoundError as exc:
+        raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
+    import dataclasses
+
+    data_cfg = VerifierDataConfig(seed=seed)
+    recipe = HeadRecipe(seed=seed)
+    if smoke:
+        data_cfg = dataclasses.replace(data_cfg, n_objects_procedural=2, n_objects_urdf=0, everyday=False,
+                                       queries_per_object=3)
+        recipe = dataclasses.replace(recipe, epochs=1, val_fraction=0.5)
+    if queries_per_object is not None:
+        data_cfg = dataclasses.replace(data_cfg, queries_per_object=queries_per_object)
+    changes = {k: v for k, v in dict(epochs=epochs, max_seconds=None if max_minutes is None else 60.0 * max_minutes)
+               .items() if v is not None}
+    recipe = dataclasses.replace(recipe, **changes)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    data_path = generate_head_data(out_dir / "verifier_data.npz", data_cfg, threads=threads,
+                                   max_seconds=None if max_data_minutes is None else 60.0 * max_data_minutes,
+                                   max_objects=max_objects, make_queries=make_verifier_queries,
+                                   on_object=lambda d, n, s: click.echo(f"queries: object {d}/{n} ({s:.1f} s)",
+                                                                        err=True))
+    t_data = time.perf_counter() - t0
+    summary = train_head(data_path, out_dir, recipe, resume=resume, threads=threads,
+                         on_epoch=lambda e, h: click.echo(
+                             f"epoch {e}: loss {h['train_loss']:.4f}, val hit@1 {h['val']['head_hit@1']:.3f} "
+                             f"(random order {h['val']['base_hit@1']:.3f})", err=True))
+    onnx_path, err = export_head_onnx(out_dir / "best.pt", out_dir / "verifier.onnx",
+                                      metadata={"model": "verifier", "input_builder": "refpose_cv.verifier.verifier_inputs",
+                                                "hardware": summary["hardware"],
+                                                "train_seconds": f"{summary['seconds']:.0f}",
+                                                "data": json.dumps(dataclasses.asdict(data_cfg))})
+    summary.update(data_seconds=t_data, data=dataclasses.asdict(data_cfg), onnx=str(onnx_path), onnx_max_abs_diff=err)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    if install:
+        from models_onnx import model_path
+
+        shutil.copyfile(onnx_path, model_path("verifier.onnx"))
+    click.echo(f"verifier: {summary['epochs']} epochs in {summary['seconds']:.0f} s ({summary['hardware']}) on "
+               f"{summary['n_train_queries']} queries, data {t_data:.0f} s, best val {json.dumps(summary['best_val'])}, "
+               f"|onnx - torch| {err:.1e} -> {onnx_path}")

@@ -220,6 +220,16 @@ class EstimatorConfig:
     """RANSAC iterations at most of each refinement PnP (:attr:`refpose_cv.pnp.RansacParams.iterations`; its
     consensus, thousands of flow and repeated silhouette correspondences, is recounted at every iteration)."""
 
+    # -- a verifier for the final choice among the hypotheses (issue 9 item 3; refpose_cv.verifier; helper V) --
+    final_verifier: Literal["none", "head", "learned"] = "none"
+    """After the hypotheses' first iterations, score each one's render against the query
+    (:class:`refpose_cv.verifier.HeadVerifier`) and add ``final_verifier_weight`` times the logit to the scores
+    they are compared by: "head", the selection head as it is (no training of its own); "learned", the verifier
+    network trained on renders at hypotheses near, flipped from and far from the truth
+    (``models_onnx/verifier.onnx``, ``refpose train verifier``). "none": not computed."""
+    final_verifier_weight: float = 0.1
+    """With ``final_verifier``: weight of the verifier's logit added to the hypotheses' agreement (+ encoder term)."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -256,6 +266,10 @@ class EstimatorConfig:
             raise InputError(f"mask_iterate: expected 'none', 'grabcut' or 'silhouette', got {self.mask_iterate!r}")
         if self.final_encoder_weight < 0:
             raise InputError(f"final_encoder_weight: expected a weight >= 0, got {self.final_encoder_weight!r}")
+        if self.final_verifier not in ("none", "head", "learned"):
+            raise InputError(f"final_verifier: expected 'none', 'head' or 'learned', got {self.final_verifier!r}")
+        if self.final_verifier_weight < 0:
+            raise InputError(f"final_verifier_weight: expected a weight >= 0, got {self.final_verifier_weight!r}")
         if self.box_mask not in ("none", "grabcut"):
             raise InputError(f"box_mask: expected 'none' or 'grabcut', got {self.box_mask!r}")
         for name in ("flow_preset", "hypothesis_flow_preset"):

@@ -152,6 +152,7 @@ class PoseEstimator(CatalogEstimator):
         self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
         self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
         self._final_encoder = self._own_encoder = None  # final_encoder_weight's encoder (the selector's if it has one)
+        self._verifier = None  # final_verifier's HeadVerifier, opened on first use
         if config.refiner != "classical" and self._learned is None:
             from .refine_learned import LearnedRefiner
 
@@ -161,6 +162,9 @@ class PoseEstimator(CatalogEstimator):
         """Free the GL context (when owned), the selector's and the learned refiner's sessions. Safe to call twice."""
         if hasattr(self._selector, "close"):
             self._selector.close()
+        if self._verifier is not None:
+            self._verifier.close()
+            self._verifier = None
         if self._own_encoder is not None:
             self._own_encoder.close()
             self._own_encoder = self._final_encoder = None
@@ -219,12 +223,14 @@ class PoseEstimator(CatalogEstimator):
         return [h.cam_from_obj for h in found]
 
     def _refine_hypotheses(self, query: ImageQuery, mesh: Mesh, starts: list, rng, trace: Optional[dict] = None,
-                           estimated_mask: bool = False, box: Optional[np.ndarray] = None) -> tuple:
+                           estimated_mask: bool = False, box: Optional[np.ndarray] = None,
+                           crop_box: Optional[np.ndarray] = None) -> tuple:
         """Refine every hypothesis a little, keep the best by render-and-compare, finish it (M in all).
 
         Returns (index of the winning start, its RefineState); ``trace`` (optional) receives each
         hypothesis' pose and agreement after the first iterations. ``box`` [x, y, w, h]: the detection box of
-        a query without a given mask (the box-only evidence of ``mask_iterate`` / ``final_encoder_weight``).
+        a query without a given mask (the box-only evidence of ``mask_iterate`` / ``final_encoder_weight``);
+        ``crop_box`` [x, y, w, h]: the box the query crop was made around (``final_verifier``).
         """
         c = self.config
         params = c.refine_params(with_mask=query.mask is not None)
@@ -245,6 +251,8 @@ class PoseEstimator(CatalogEstimator):
             scores = [a + c.appearance_weight * pose_appearance(
                 query.image, query.K, query.mask, mesh, self._renderer, s.cam_from_obj,
                 projected_bbox(mesh, s.cam_from_obj, query.K)) for a, s in zip(scores, states)]
+        if c.final_verifier != "none" and several and crop_box is not None:
+            scores = self._verified(query, mesh, states, scores, crop_box, trace)
         best_i = int(np.argmax(scores))
         if trace is not None:
             trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
@@ -290,6 +298,23 @@ class PoseEstimator(CatalogEstimator):
         if c.mask_iterate_rank_only:
             query, states, params = first
         return query, states, scores, params
+
+    def _verified(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, crop_box: np.ndarray,
+                  trace: Optional[dict]) -> list:
+        """``scores`` plus ``final_verifier_weight`` times the verifier's logit of each hypothesis
+        (:mod:`refpose_cv.verifier`); the trace receives ``verifier`` (logits) and ``scores_before``."""
+        from .verifier import HeadVerifier, default_verifier_path, selection_encoder_of
+
+        c = self.config
+        if self._verifier is None:
+            self._verifier = HeadVerifier(selection_encoder_of(self._selector), crop_size=c.crop_size,
+                                          enlarge=c.crop_enlarge, input_size=c.encoder_input_size,
+                                          model_path=default_verifier_path() if c.final_verifier == "learned" else None)
+        logits = self._verifier.score(query.image, query.K, query.mask, crop_box, mesh, self._renderer,
+                                      [s.cam_from_obj for s in states])
+        if trace is not None:
+            trace.update(verifier=logits, scores_before=[float(v) for v in scores])
+        return [float(a) + c.final_verifier_weight * float(v) for a, v in zip(scores, logits)]
 
     def _open_encoder(self):
         """An encoder of its own for ``final_encoder_weight`` when the selector holds none (closed with the estimator)."""
@@ -441,7 +466,7 @@ class PoseEstimator(CatalogEstimator):
 
         t0 = time.perf_counter()
         best_i, best = self._refine_hypotheses(ImageQuery(image, K, mask), mesh, starts, rng, trace, estimated_mask,
-                                               box=bbox if mask is None or estimated_mask else None)
+                                               box=bbox if mask is None or estimated_mask else None, crop_box=bbox)
         if trace is not None:
             trace.update(coarse=np.stack(starts), best=best_i)
         timings["refinement"] = time.perf_counter() - t0

@@ -91,7 +91,7 @@ def candidate_errors_deg(R_gt: np.ndarray, template_R: np.ndarray, angles: np.nd
 
 
 def _render_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, distractors) -> Optional[tuple]:
-    """One query: (QueryCrop, crop K, R_gt, has_mask), or None when too little is visible."""
+    """One query: (QueryCrop, crop K, cam_from_obj (4, 4) of the truth, has_mask), or None when too little is visible."""
     image = render_image(renderer, [obj], synth, rng, distractors=distractors, photos=photos)
     inst = image.instances[0]
     if int(inst.mask_visib.sum()) < config.min_visible_px:
@@ -106,12 +106,12 @@ def _render_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, dis
     mask = inst.mask_visib if has_mask else box_object_mask(image.rgb, bbox)
     crop = make_crop(bbox, image.K, size=config.crop_size, enlarge=config.crop_enlarge)
     q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST).astype(bool)
-    return QueryCrop(crop_image(image.rgb, crop), q_mask), crop.K, inst.cam_from_obj[:3, :3], has_mask
+    return QueryCrop(crop_image(image.rgb, crop), q_mask), crop.K, inst.cam_from_obj, has_mask
 
 
 def _query_record(selector: EncoderSelector, bank, q: tuple, angles: np.ndarray, config: HeadDataConfig) -> dict:
     """The top-K pairs of one query: head inputs (K, 27, h, w) float16, labels, errors, training-free scores."""
-    query, K_crop, R_gt, has_mask = q
+    query, K_crop, gt, has_mask = q
     qf = selector.query_features(query, angles)
     base = selector.score_query_features(qf, bank.features)
     top = top_pairs(base, config.top_k)
@@ -119,7 +119,7 @@ def _query_record(selector: EncoderSelector, bank, q: tuple, angles: np.ndarray,
     unit, weight = qf["feat16"]
     x = pair_inputs(unit, weight, bank.features["enc_feat_feat16"], bank.features["enc_mask_feat16"], a, n,
                     side=selector.encoder.feature_size)
-    err = candidate_errors_deg(R_gt, bank.cam_from_obj[:, :3, :3], angles, a, n, K_crop, config.crop_size)
+    err = candidate_errors_deg(gt[:3, :3], bank.cam_from_obj[:, :3, :3], angles, a, n, K_crop, config.crop_size)
     return {"inputs": x.astype(np.float16), "err": err.astype(np.float32),
             "base_z": standardize(base).ravel()[top], "has_mask": has_mask}
 
@@ -166,7 +166,8 @@ def _save_npz(path: Path, arrays: dict) -> None:
 
 
 def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=None, threads: int = 1,
-                       max_seconds: Optional[float] = None, max_objects: Optional[int] = None) -> Path:
+                       max_seconds: Optional[float] = None, max_objects: Optional[int] = None,
+                       make_queries=make_object_queries) -> Path:
     """Render every training object's queries and write them to ``path`` (.npz), resuming object by object.
 
     Each object's queries go to ``<path>.parts/obj_XXXX.npz`` as they are done, so an interrupted run
@@ -174,6 +175,8 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
     ``objects`` defaults to ``object_set("train", ...)`` with the config's counts; ``on_object(done, total,
     seconds)`` reports progress. With ``max_seconds``, no new object is started after that much wall time
     (the objects done so far are written; a later call goes on). ``max_objects`` keeps the first objects only.
+    ``make_queries(obj, seed, config, threads=)``: one object's records (default :func:`make_object_queries`;
+    the verifier's data, :mod:`refpose_cv.training.verifier_data`, passes its own).
     """
     from .data import object_set
 
@@ -198,7 +201,7 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
             if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
                 log.info("stopping after %d of %d objects (max_seconds)", i, len(objects))
                 break
-            res = make_object_queries(obj, sq, config, threads=threads)
+            res = make_queries(obj, sq, config, threads=threads)
             _save_npz(part, res)
         with np.load(part) as z:
             results.append({k: z[k] for k in z.files})
