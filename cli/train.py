@@ -224,10 +224,12 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
 @click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="Torch and onnxruntime CPU threads.")
+@click.option("--init", "init", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Start a fresh run from this checkpoint's weights (e.g. the selection head's best.pt).")
 @click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/verifier.onnx.")
 @fail_on_input_error
 def verifier(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed,
-             threads, install):
+             threads, init, install):
     """Render queries with hypotheses near the truth, flipped and far off, run the frozen encoder once, train the
     verifier (the selection head's network on renders at the hypotheses), export OUT/verifier.onnx."""
     try:
@@ -257,7 +259,7 @@ def verifier(out_dir, queries_per_object, epochs, max_data_minutes, max_objects,
                                    on_object=lambda d, n, s: click.echo(f"queries: object {d}/{n} ({s:.1f} s)",
                                                                         err=True))
     t_data = time.perf_counter() - t0
-    summary = train_head(data_path, out_dir, recipe, resume=resume, threads=threads,
+    summary = train_head(data_path, out_dir, recipe, resume=resume, threads=threads, init=init,
                          on_epoch=lambda e, h: click.echo(
                              f"epoch {e}: loss {h['train_loss']:.4f}, val hit@1 {h['val']['head_hit@1']:.3f} "
                              f"(random order {h['val']['base_hit@1']:.3f})", err=True))
@@ -266,7 +268,8 @@ def verifier(out_dir, queries_per_object, epochs, max_data_minutes, max_objects,
                                                 "hardware": summary["hardware"],
                                                 "train_seconds": f"{summary['seconds']:.0f}",
                                                 "data": json.dumps(dataclasses.asdict(data_cfg))})
-    summary.update(data_seconds=t_data, data=dataclasses.asdict(data_cfg), onnx=str(onnx_path), onnx_max_abs_diff=err)
+    summary.update(data_seconds=t_data, data=dataclasses.asdict(data_cfg), onnx=str(onnx_path), onnx_max_abs_diff=err,
+                   init=None if init is None else str(init))
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     if install:
         from models_onnx import model_path

@@ -229,6 +229,9 @@ class EstimatorConfig:
     (``models_onnx/verifier.onnx``, ``refpose train verifier``). "none": not computed."""
     final_verifier_weight: float = 0.1
     """With ``final_verifier``: weight of the verifier's logit added to the hypotheses' agreement (+ encoder term)."""
+    final_verifier_flips: bool = False
+    """With ``final_verifier``: the flip check and recheck (``flip_measure``) also rate each silhouette-keeping flip
+    candidate by the verifier (the weighted logit of its own render minus its hypothesis')."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""

@@ -258,12 +258,12 @@ class PoseEstimator(CatalogEstimator):
             trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
         best = states[best_i]
         if c.flip_measure != "none" and several:
-            best_i, best = self._flip_check(query, mesh, states, scores, trace)
+            best_i, best = self._flip_check(query, mesh, states, scores, trace, self._flip_extra(query, mesh, crop_box))
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
         if c.flip_measure != "none" and c.flip_recheck and several:
-            best = self._flip_recheck(query, mesh, best, params, rng, trace)
+            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(query, mesh, crop_box))
         return best_i, best
 
     def _box_evidence(self, query: ImageQuery, mesh: Mesh, states: list, box: np.ndarray, params, rng) -> tuple:
@@ -333,26 +333,40 @@ class PoseEstimator(CatalogEstimator):
             rest = 1
         return self._refine(query, state, mesh, self._flow, params, rest, rng)
 
-    def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict]) -> tuple:
+    def _flip_extra(self, query: ImageQuery, mesh: Mesh, crop_box: Optional[np.ndarray]):
+        """With ``final_verifier_flips``: a flip family (m, 4, 4) (its hypothesis first) -> the verifier's weighted
+        logits relative to the hypothesis' (which its score already holds), added to each candidate's rating."""
+        c = self.config
+        if c.final_verifier == "none" or not c.final_verifier_flips or crop_box is None or self._verifier is None:
+            return None
+
+        def relative(family):
+            v = self._verifier.score(query.image, query.K, query.mask, crop_box, mesh, self._renderer, list(family))
+            return c.final_verifier_weight * (v - v[0])
+
+        return relative
+
+    def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict],
+                    extra=None) -> tuple:
         """(index, RefineState) of the hypothesis, or silhouette-keeping flip of one, whose appearance explains
         the query best (:func:`refpose_cv.flips.choose_flip`); a flip is a new start and gets all M iterations."""
         from .flips import choose_flip
 
         pose, h, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer,
-                                    [s.cam_from_obj for s in states], scores, self.config.flip_params())
+                                    [s.cam_from_obj for s in states], scores, self.config.flip_params(), extra=extra)
         if trace is not None:
             trace["flip"] = (h, flip)
         state = states[h]
         return h, state if flip == 0 else RefineState(pose, 0, False, state.agreement)
 
     def _flip_recheck(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
-                      trace: Optional[dict]) -> RefineState:
+                      trace: Optional[dict], extra=None) -> RefineState:
         """The refined pose, or its flip refined M iterations when that one's appearance explains the query better:
         the refined pose is aligned better than the hypotheses were, so appearance is surer of it."""
         from .flips import choose_flip
 
         pose, _, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer, [state.cam_from_obj],
-                                    [state.agreement], self.config.flip_params())
+                                    [state.agreement], self.config.flip_params(), extra=extra)
         if trace is not None:
             trace["flip_recheck"] = flip
         if flip == 0:

@@ -341,7 +341,8 @@ def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh) -> np.ndarray:
 
 
 def choose_flip(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], mesh: Mesh, renderer: Renderer,
-                poses: Sequence[np.ndarray], agreements: Sequence[float], params: FlipParams = FlipParams()) -> tuple:
+                poses: Sequence[np.ndarray], agreements: Sequence[float], params: FlipParams = FlipParams(), *,
+                extra=None) -> tuple:
     """Among refined hypotheses and their silhouette-keeping flips, the one whose appearance best explains the query.
 
     Each of the ``params.hypotheses`` best hypotheses (by agreement) and its flips that keep its outline
@@ -353,6 +354,8 @@ def choose_flip(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray]
     ----------
     image_bgr : (H, W, 3) uint8; K : (3, 3); mask : (H, W) bool object mask or None.
     poses : n >= 1 (4, 4) ``cam_from_obj`` hypotheses, mm; agreements : their n render-and-compare scores.
+    extra : optional callable, (m, 4, 4) poses -> (m,) float scores added to every candidate's rating (the
+        hypothesis itself included), e.g. a verifier's weighted logit (:mod:`refpose_cv.verifier`).
 
     Returns
     -------
@@ -373,6 +376,8 @@ def choose_flip(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray]
         scores, ious, pixels = rate_poses(image_bgr, K, mask, mesh, renderer, family,
                                           projected_bbox(mesh, family[0], K), params, min_iou=params.min_iou)
         rated = agreements[h] + params.weight * scores
+        if extra is not None:
+            rated = rated + np.asarray(extra(family), np.float64)
         rated[(ious < params.min_iou) | (pixels < params.min_pixels)] = -np.inf
         if base is None:  # the best hypothesis as it stands: what a candidate must beat
             base = rated[0] if pixels[0] >= params.min_pixels else np.inf

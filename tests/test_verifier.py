@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from helpers import synthetic_query
+from helpers import random_rotation, synthetic_query
 from refpose_cv.crop import bbox_from_mask
 from refpose_cv.errors import InputError
 from refpose_cv.flips import flip_candidates
@@ -66,8 +66,8 @@ def test_verifier_borrows_the_selectors_encoder_and_checks_its_input(tmp_path):
 
 
 def test_estimator_with_the_verifier_and_switched_off(renderer, box_mesh, tmp_path):
-    """With the verifier the estimate is right (< 10 deg) and the trace holds one logit per hypothesis; with weight
-    0 the poses are bit-identical to the verifier off (it only adds to the scores)."""
+    """With the verifier (on the hypotheses, and on their flips too) the estimate is right (< 10 deg) and the trace
+    holds one logit per hypothesis; with weight 0 the poses are bit-identical to the verifier off."""
     from refpose_cv import EstimatorConfig, PoseEstimator
     from refpose_cv.geometry import rotation_angle_deg
 
@@ -75,7 +75,8 @@ def test_estimator_with_the_verifier_and_switched_off(renderer, box_mesh, tmp_pa
     base = EstimatorConfig(n_templates=64, keypoint_hypotheses=0)  # a smaller bank: the test stays fast
     poses = {}
     for name, cfg in (("off", base), ("zero", base.with_(final_verifier="head", final_verifier_weight=0.0)),
-                      ("on", base.with_(final_verifier="head", final_verifier_weight=1.0))):
+                      ("on", base.with_(final_verifier="head", final_verifier_weight=1.0)),
+                      ("flips", base.with_(final_verifier="head", final_verifier_weight=1.0, final_verifier_flips=True))):
         with PoseEstimator(box_mesh, renderer=renderer, cache_dir=tmp_path, config=cfg) as est:
             trace = {}
             res = est.estimate(img, K, bbox=bbox_from_mask(mask), trace=trace)
@@ -87,7 +88,8 @@ def test_estimator_with_the_verifier_and_switched_off(renderer, box_mesh, tmp_pa
             else:
                 assert est._verifier is None and "verifier" not in trace
     np.testing.assert_array_equal(poses["off"], poses["zero"])
-    assert rotation_angle_deg(T[:3, :3], poses["on"][:3, :3]) < 10.0
+    for name in ("on", "flips"):
+        assert rotation_angle_deg(T[:3, :3], poses[name][:3, :3]) < 10.0, name
 
 
 def test_verifier_config_is_checked():
@@ -97,3 +99,25 @@ def test_verifier_config_is_checked():
         EstimatorConfig(final_verifier="always")
     with pytest.raises(InputError, match="final_verifier_weight"):
         EstimatorConfig(final_verifier_weight=-0.5)
+
+
+def test_training_hypotheses_around_the_truth(box_mesh):
+    """The verifier's training poses: positives within positive_max_deg of the truth, far poses within far_deg,
+    each flip within positive_max_deg of one of the truth's outline-keeping flips; shuffled."""
+    from refpose_cv.training.verifier_data import VerifierDataConfig, _errors_deg, hypotheses_around
+
+    cfg = VerifierDataConfig(positives=4, flips=3, far=3)
+    rng = np.random.default_rng(0)
+    T = random_rotation(rng)
+    gt = np.eye(4)
+    gt[:3, :3], gt[:3, 3] = T, (0.0, 0.0, 600.0)
+    poses = hypotheses_around(gt, box_mesh, rng, cfg)
+    err = _errors_deg(poses, gt)
+    assert poses.shape == (10, 4, 4)
+    assert (err <= cfg.positive_max_deg + 1e-6).sum() == 4
+    assert ((err >= 20.0 - 1e-6) & (err <= 90.0 + 1e-6)).sum() == 3
+    family = flip_candidates(gt, box_mesh)[1:]
+    near_flip = [min(_errors_deg(P[None], F)[0] for F in family) <= cfg.positive_max_deg + 1e-6 for P in poses]
+    assert sum(near_flip) >= 3
+    assert not np.all(np.diff(err) >= 0) or not np.all(np.diff(err) <= 0)  # not sorted: order carries no label
+    assert np.all(np.abs(poses[:, :3, 3] - gt[:3, 3]) <= cfg.trans_rel * box_mesh.diameter + 1e-6)

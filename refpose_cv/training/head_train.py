@@ -133,7 +133,7 @@ def _load(path) -> dict:
     return data
 
 
-def _start(out_dir: Path, recipe: HeadRecipe, resume: bool) -> tuple:
+def _start(out_dir: Path, recipe: HeadRecipe, resume: bool, init=None) -> tuple:
     """Model, optimiser and the state to continue from (epoch, history, best) for a fresh or resumed run."""
     torch.manual_seed(recipe.seed)
     model = SelectionHead(recipe.width)
@@ -147,6 +147,8 @@ def _start(out_dir: Path, recipe: HeadRecipe, resume: bool) -> tuple:
         model.load_state_dict(saved["model"])
         opt.load_state_dict(saved["opt"])
         state = {k: saved[k] for k in state}
+    elif init is not None:  # a fresh run from another run's weights (the verifier from the selection head's)
+        model.load_state_dict(torch.load(init, map_location="cpu", weights_only=False)["model"])
     return model, opt, state
 
 
@@ -181,9 +183,10 @@ def _epoch(model, opt, data: dict, train_idx: np.ndarray, recipe: HeadRecipe, rn
 
 
 def train_head(data_path, out_dir, recipe: HeadRecipe = HeadRecipe(), *, resume: bool = False, threads: int = 1,
-               on_epoch=None) -> dict:
+               on_epoch=None, init=None) -> dict:
     """Train the head on ``data_path`` (:func:`~refpose_cv.training.head_data.generate_head_data`); each epoch
     writes ``OUT/checkpoint.pt``, the best validation epoch (mean of head hit@1 and hit@4) ``OUT/best.pt``.
+    ``init``: a checkpoint whose weights a fresh (not resumed) run starts from.
 
     Returns the summary dict (epochs, seconds, hardware, the validation history and the best epoch's numbers).
     """
@@ -194,7 +197,7 @@ def train_head(data_path, out_dir, recipe: HeadRecipe = HeadRecipe(), *, resume:
     tr_obj, va_obj = split_objects(data["n_objects"], recipe.val_fraction, recipe.seed)
     train_idx = np.flatnonzero(np.isin(data["query_object"], tr_obj))
     val_idx = np.flatnonzero(np.isin(data["query_object"], va_obj))
-    model, opt, state = _start(out_dir, recipe, resume)
+    model, opt, state = _start(out_dir, recipe, resume, init)
     rng = np.random.default_rng([recipe.seed, state["epoch"]])
     t0 = time.perf_counter() - state["seconds"]
     while state["epoch"] < recipe.epochs and time.perf_counter() - t0 < recipe.max_seconds:
