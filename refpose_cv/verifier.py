@@ -27,9 +27,10 @@ import cv2
 import numpy as np
 
 from .crop import crop_image, make_crop
-from .errors import ClosedError, InputError
+from .errors import InputError
 from .mesh import Mesh
 from .render import Renderer
+from .onnx_session import OnnxModel, open_model
 from .selection.base import QueryCrop
 from .selection.encoder_head import HeadNotFoundError, default_head_path, pair_inputs
 from .templates import TEMPLATE_LIGHT
@@ -55,7 +56,7 @@ def selection_encoder_of(selector):
     return None
 
 
-class HeadVerifier:
+class HeadVerifier(OnnxModel):
     """Scores refined hypotheses by the selection head's logit on their renders.
 
     Parameters
@@ -70,36 +71,28 @@ class HeadVerifier:
 
     def __init__(self, encoder=None, *, model_path=None, crop_size: int = 256, enlarge: float = 1.4,
                  input_size: int = 128, threads: int = 1):
-        from .onnx_session import cpu_session
-
         if not (isinstance(crop_size, (int, np.integer)) and crop_size >= 16) or not float(enlarge) >= 1.0:
             raise InputError(f"crop_size, enlarge: expected an int >= 16 and a factor >= 1, got {crop_size!r}, "
                              f"{enlarge!r}")
         path = Path(model_path) if model_path is not None else default_head_path()
-        if not path.is_file():
-            raise HeadNotFoundError(f"model_path: the network {path} does not exist (the learned verifier: "
-                                    "'refpose train verifier --install', extra 'train')")
-        self._session = cpu_session(path, threads=threads, allow_spinning=False)
+        self._hold(net=open_model(path, what="the verifier's network", threads=threads, allow_spinning=False,
+                                  hint="the learned verifier: 'refpose train verifier --install' (extra 'train')",
+                                  error=HeadNotFoundError))
         self._own = None
         if encoder is None:
             from .selection.encoder_selector import EncoderSelector
 
             encoder = self._own = EncoderSelector(output=_MAP, input_size=input_size)
         elif selection_encoder_of(encoder) is not encoder:
+            self.close()
             raise InputError("encoder: expected an EncoderSelector comparing 'feat16'")
         self.encoder = encoder
         self.crop_size, self.enlarge = int(crop_size), float(enlarge)
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def close(self) -> None:
-        """Close the head's session and the encoder when it is this verifier's own. Safe to call twice."""
-        self._session = None
-        if self._own is not None:
+        """Close the network's session and the encoder when it is this verifier's own. Safe to call twice."""
+        super().close()
+        if getattr(self, "_own", None) is not None:
             self._own.close()
             self._own = None
 
@@ -117,8 +110,7 @@ class HeadVerifier:
         -------
         (n,) float64 logits (0 entries for n = 0).
         """
-        if self._session is None:
-            raise ClosedError("HeadVerifier: used after close()")
+        session = self._live("net")
         poses = [np.asarray(p, np.float64) for p in poses]
         if not poses:
             return np.zeros(0, np.float64)
@@ -127,7 +119,7 @@ class HeadVerifier:
         x = verifier_inputs(self.encoder, QueryCrop(crop_image(image_bgr, crop), q_mask), crop.K, mesh, renderer,
                             poses)
         # prior 0: every render is scored as the best training-free pair would be (no table to standardise in).
-        logits = self._session.run(["logit"], {"pairs": x, "prior": np.zeros(len(x), np.float32)})[0]
+        logits = session.run(["logit"], {"pairs": x, "prior": np.zeros(len(x), np.float32)})[0]
         return np.asarray(logits, np.float64).reshape(-1)
 
 
@@ -147,7 +139,7 @@ def verifier_inputs(encoder, query: QueryCrop, K_crop: np.ndarray, mesh: Mesh, r
     (n, 27, h, w) float32: the renders (on black, template light) are encoded as templates are, so a render at
     the true pose looks to the head like the right template at the right in-plane angle.
     """
-    size = query.rgb.shape[0]
+    size = query.image.shape[0]
     # The query at in-plane angle 0: the renders are drawn in the query's own crop, so no rotation is needed.
     q, weight = encoder.query_features(query, np.zeros(1))[_MAP]
     renders = renderer.render_many(mesh, [np.asarray(p, np.float64) for p in poses], K_crop, (size, size),
