@@ -161,6 +161,7 @@ class PoseEstimator(CatalogEstimator):
         self._scanner = None  # whole-image LINE-2D box proposals, made on the first estimate without a detection
         self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
         self._final_encoder = self._own_encoder = None  # final_encoder_weight's encoder (the selector's if it has one)
+        self._verifier = None  # final_verifier's HeadVerifier, opened on first use
         if config.refiner != "classical" and self._learned is None:
             from .refine_learned import LearnedRefiner
 
@@ -170,6 +171,9 @@ class PoseEstimator(CatalogEstimator):
         """Free the GL context (when owned), the selector's and the learned refiner's sessions. Safe to call twice."""
         if hasattr(self._selector, "close"):
             self._selector.close()
+        if self._verifier is not None:
+            self._verifier.close()
+            self._verifier = None
         if self._own_encoder is not None:
             self._own_encoder.close()
             self._own_encoder = self._final_encoder = None
@@ -250,12 +254,14 @@ class PoseEstimator(CatalogEstimator):
         return [h.cam_from_obj for h in found]
 
     def _refine_hypotheses(self, query: ImageQuery, mesh: Mesh, starts: list, rng, trace: Optional[dict] = None,
-                           estimated_mask: bool = False, box: Optional[np.ndarray] = None) -> tuple:
+                           estimated_mask: bool = False, box: Optional[np.ndarray] = None,
+                           crop_box: Optional[np.ndarray] = None) -> tuple:
         """Refine every hypothesis a little, keep the best by render-and-compare, finish it (M in all).
 
         Returns (index of the winning start, its RefineState); ``trace`` (optional) receives each
         hypothesis' pose and agreement after the first iterations. ``box`` [x, y, w, h]: the detection box of
-        a query without a given mask (the box-only evidence of ``mask_iterate`` / ``final_encoder_weight``).
+        a query without a given mask (the box-only evidence of ``mask_iterate`` / ``final_encoder_weight``);
+        ``crop_box`` [x, y, w, h]: the box the query crop was made around (``final_verifier``).
         """
         c = self.config
         params = c.refine_params(with_mask=query.mask is not None)
@@ -275,17 +281,19 @@ class PoseEstimator(CatalogEstimator):
             scores = [a + c.appearance_weight * pose_appearance(
                 query.image, query.K, query.mask, mesh, self._renderer, s.cam_from_obj,
                 projected_bbox(mesh, s.cam_from_obj, query.K)) for a, s in zip(scores, states)]
+        if c.final_verifier != "none" and several and crop_box is not None:
+            scores = self._verified(query, mesh, states, scores, crop_box, trace)
         best_i = int(np.argmax(scores))
         if trace is not None:
             trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
         best = states[best_i]
         if c.flip_measure != "none" and several:
-            best_i, best = self._flip_check(query, mesh, states, scores, trace)
+            best_i, best = self._flip_check(query, mesh, states, scores, trace, self._flip_extra(query, mesh, crop_box))
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
         if c.flip_measure != "none" and c.flip_recheck and several:
-            best = self._flip_recheck(query, mesh, best, params, rng, trace)
+            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(query, mesh, crop_box))
         return best_i, best
 
     def _first_iterations(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> list:
@@ -345,6 +353,23 @@ class PoseEstimator(CatalogEstimator):
             query, states, params = first
         return query, states, scores, params
 
+    def _verified(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, crop_box: np.ndarray,
+                  trace: Optional[dict]) -> list:
+        """``scores`` plus ``final_verifier_weight`` times the verifier's logit of each hypothesis
+        (:mod:`refpose_cv.verifier`); the trace receives ``verifier`` (logits) and ``scores_before``."""
+        from .verifier import HeadVerifier, default_verifier_path, selection_encoder_of
+
+        c = self.config
+        if self._verifier is None:
+            self._verifier = HeadVerifier(selection_encoder_of(self._selector), crop_size=c.crop_size,
+                                          enlarge=c.crop_enlarge, input_size=c.encoder_input_size,
+                                          model_path=default_verifier_path() if c.final_verifier == "learned" else None)
+        logits = self._verifier.score(query.image, query.K, query.mask, crop_box, mesh, self._renderer,
+                                      [s.cam_from_obj for s in states])
+        if trace is not None:
+            trace.update(verifier=logits, scores_before=[float(v) for v in scores])
+        return [float(a) + c.final_verifier_weight * float(v) for a, v in zip(scores, logits)]
+
     def _open_encoder(self):
         """An encoder of its own for ``final_encoder_weight`` when the selector holds none (closed with the estimator)."""
         from .encoder import AppearanceEncoder
@@ -362,26 +387,40 @@ class PoseEstimator(CatalogEstimator):
             rest = 1
         return self._refine(query, state, mesh, self._flow, params, rest, rng)
 
-    def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict]) -> tuple:
+    def _flip_extra(self, query: ImageQuery, mesh: Mesh, crop_box: Optional[np.ndarray]):
+        """With ``final_verifier_flips``: a flip family (m, 4, 4) (its hypothesis first) -> the verifier's weighted
+        logits relative to the hypothesis' (which its score already holds), added to each candidate's rating."""
+        c = self.config
+        if c.final_verifier == "none" or not c.final_verifier_flips or crop_box is None or self._verifier is None:
+            return None
+
+        def relative(family):
+            v = self._verifier.score(query.image, query.K, query.mask, crop_box, mesh, self._renderer, list(family))
+            return c.final_verifier_weight * (v - v[0])
+
+        return relative
+
+    def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict],
+                    extra=None) -> tuple:
         """(index, RefineState) of the hypothesis, or silhouette-keeping flip of one, whose appearance explains
         the query best (:func:`refpose_cv.flips.choose_flip`); a flip is a new start and gets all M iterations."""
         from .flips import choose_flip
 
         pose, h, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer,
-                                    [s.cam_from_obj for s in states], scores, self.config.flip_params())
+                                    [s.cam_from_obj for s in states], scores, self.config.flip_params(), extra=extra)
         if trace is not None:
             trace["flip"] = (h, flip)
         state = states[h]
         return h, state if flip == 0 else RefineState(pose, 0, False, state.agreement)
 
     def _flip_recheck(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
-                      trace: Optional[dict]) -> RefineState:
+                      trace: Optional[dict], extra=None) -> RefineState:
         """The refined pose, or its flip refined M iterations when that one's appearance explains the query better:
         the refined pose is aligned better than the hypotheses were, so appearance is surer of it."""
         from .flips import choose_flip
 
         pose, _, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer, [state.cam_from_obj],
-                                    [state.agreement], self.config.flip_params())
+                                    [state.agreement], self.config.flip_params(), extra=extra)
         if trace is not None:
             trace["flip_recheck"] = flip
         if flip == 0:
@@ -467,7 +506,7 @@ class PoseEstimator(CatalogEstimator):
         t0 = time.perf_counter()
         # Box-only evidence needs the box whenever no mask was given (also when box_mask estimated one).
         best_i, best = self._refine_hypotheses(query, mesh, starts, rng, trace, estimated_mask,
-                                               box=bbox if mask is None else None)
+                                               box=bbox if mask is None else None, crop_box=bbox)
         if trace is not None:
             trace.update(coarse=np.stack(starts), best=best_i)
         timings["refinement"] = time.perf_counter() - t0
