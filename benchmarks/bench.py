@@ -120,9 +120,10 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
                                          default + (("workers", 2), ("hypothesis_rng", "own")),
                                          "the defaults on 2 threads, each hypothesis its own random stream, so "
                                          "their first iterations run in the threads")
-    # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check.
+    # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check,
+    # no encoder term and no verifier in the final choice.
     classical = (("selector", "classical"), ("keypoint_hypotheses", 0), ("flip_measure", "none"),
-                 ("final_encoder_weight", 0.0))
+                 ("final_encoder_weight", 0.0), ("final_verifier", "none"))
     for h in (4, 1):
         for m in (5, 0):
             name = f"classical-h{h}-m{m}"

@@ -221,7 +221,7 @@ class EstimatorConfig:
     consensus, thousands of flow and repeated silhouette correspondences, is recounted at every iteration)."""
 
     # -- a verifier for the final choice among the hypotheses (issue 9 item 3; refpose_cv.verifier; helper V) --
-    final_verifier: Literal["none", "head", "learned"] = "none"
+    final_verifier: Literal["none", "head", "learned"] = "learned"
     """After the hypotheses' first iterations, score each one's render against the query
     (:class:`refpose_cv.verifier.HeadVerifier`) and add ``final_verifier_weight`` times the logit to the scores
     they are compared by: "head", the selection head as it is (no training of its own); "learned", the verifier
@@ -229,7 +229,7 @@ class EstimatorConfig:
     (``models_onnx/verifier.onnx``, ``refpose train verifier``). "none": not computed."""
     final_verifier_weight: float = 0.1
     """With ``final_verifier``: weight of the verifier's logit added to the hypotheses' agreement (+ encoder term)."""
-    final_verifier_flips: bool = False
+    final_verifier_flips: bool = True
     """With ``final_verifier``: the flip check and recheck (``flip_measure``) also rate each silhouette-keeping flip
     candidate by the verifier (the weighted logit of its own render minus its hypothesis')."""
 

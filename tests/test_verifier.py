@@ -72,7 +72,8 @@ def test_estimator_with_the_verifier_and_switched_off(renderer, box_mesh, tmp_pa
     from refpose_cv.geometry import rotation_angle_deg
 
     img, K, T, mask = synthetic_query(renderer, box_mesh, np.random.default_rng(5))
-    base = EstimatorConfig(n_templates=64, keypoint_hypotheses=0)  # a smaller bank: the test stays fast
+    base = EstimatorConfig(n_templates=64, keypoint_hypotheses=0,  # a smaller bank: the test stays fast
+                           final_verifier="none", final_verifier_flips=False)  # off (the default is on)
     poses = {}
     for name, cfg in (("off", base), ("zero", base.with_(final_verifier="head", final_verifier_weight=0.0)),
                       ("on", base.with_(final_verifier="head", final_verifier_weight=1.0)),
