@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 import time
@@ -168,39 +169,21 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
     import dataclasses
 
     data_cfg = HeadDataConfig(seed=seed)
-    recipe = HeadRecipe(seed=seed)
     if smoke:
         data_cfg = dataclasses.replace(data_cfg, n_objects_procedural=2, n_objects_urdf=0, everyday=False,
                                        queries_per_object=3, n_templates=16, top_k=8)
-        recipe = dataclasses.replace(recipe, epochs=1, val_fraction=0.5)
     if queries_per_object is not None:
         data_cfg = dataclasses.replace(data_cfg, queries_per_object=queries_per_object)
-    changes = {k: v for k, v in dict(epochs=epochs, max_seconds=None if max_minutes is None else 60.0 * max_minutes)
-               .items() if v is not None}
-    recipe = dataclasses.replace(recipe, **changes)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    data_path = generate_head_data(out_dir / "head_data.npz", data_cfg, threads=threads,
-                                   max_seconds=None if max_data_minutes is None else 60.0 * max_data_minutes,
-                                   max_objects=max_objects,
-                                   on_object=lambda d, n, s: click.echo(f"queries: object {d}/{n} ({s:.1f} s)",
-                                                                        err=True))
-    t_data = time.perf_counter() - t0
+    recipe = _head_recipe(HeadRecipe(seed=seed), smoke, epochs, max_minutes)
+    data_path, t_data = _head_data(generate_head_data, out_dir / "head_data.npz", data_cfg, threads,
+                                   max_data_minutes, max_objects)
     summary = train_head(data_path, out_dir, recipe, resume=resume, threads=threads,
                          on_epoch=lambda e, h: click.echo(
                              f"epoch {e}: loss {h['train_loss']:.4f}, val hit@1 {h['val']['head_hit@1']:.3f} "
                              f"(training-free {h['val']['base_hit@1']:.3f}), hit@4 {h['val']['head_hit@4']:.3f} "
                              f"({h['val']['base_hit@4']:.3f})", err=True))
-    onnx_path, err = export_head_onnx(out_dir / "best.pt", out_dir / "selection_head.onnx",
-                                      metadata={"hardware": summary["hardware"],
-                                                "train_seconds": f"{summary['seconds']:.0f}",
-                                                "data": json.dumps(dataclasses.asdict(data_cfg))})
-    summary.update(data_seconds=t_data, data=dataclasses.asdict(data_cfg), onnx=str(onnx_path), onnx_max_abs_diff=err)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-    if install:
-        from models_onnx import model_path
-
-        shutil.copyfile(onnx_path, model_path("selection_head.onnx"))
+    onnx_path, err = _export_head_run(export_head_onnx, out_dir, "selection_head.onnx", summary, data_cfg, t_data,
+                                      metadata={}, install=install)
     click.echo(f"selection head: {summary['epochs']} epochs in {summary['seconds']:.0f} s ({summary['hardware']}) on "
                f"{summary['n_train_queries']} queries, data {t_data:.0f} s, best val {json.dumps(summary['best_val'])}, "
                f"|onnx - torch| {err:.1e} -> {onnx_path}")
@@ -241,40 +224,64 @@ def verifier(out_dir, queries_per_object, epochs, max_data_minutes, max_objects,
     import dataclasses
 
     data_cfg = VerifierDataConfig(seed=seed)
-    recipe = HeadRecipe(seed=seed)
     if smoke:
         data_cfg = dataclasses.replace(data_cfg, n_objects_procedural=2, n_objects_urdf=0, everyday=False,
                                        queries_per_object=3)
-        recipe = dataclasses.replace(recipe, epochs=1, val_fraction=0.5)
     if queries_per_object is not None:
         data_cfg = dataclasses.replace(data_cfg, queries_per_object=queries_per_object)
-    changes = {k: v for k, v in dict(epochs=epochs, max_seconds=None if max_minutes is None else 60.0 * max_minutes)
-               .items() if v is not None}
-    recipe = dataclasses.replace(recipe, **changes)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    data_path = generate_head_data(out_dir / "verifier_data.npz", data_cfg, threads=threads,
-                                   max_seconds=None if max_data_minutes is None else 60.0 * max_data_minutes,
-                                   max_objects=max_objects, make_queries=make_verifier_queries,
-                                   on_object=lambda d, n, s: click.echo(f"queries: object {d}/{n} ({s:.1f} s)",
-                                                                        err=True))
-    t_data = time.perf_counter() - t0
+    recipe = _head_recipe(HeadRecipe(seed=seed), smoke, epochs, max_minutes)
+    data_path, t_data = _head_data(functools.partial(generate_head_data, make_queries=make_verifier_queries),
+                                   out_dir / "verifier_data.npz", data_cfg, threads, max_data_minutes, max_objects)
     summary = train_head(data_path, out_dir, recipe, resume=resume, threads=threads, init=init,
                          on_epoch=lambda e, h: click.echo(
                              f"epoch {e}: loss {h['train_loss']:.4f}, val hit@1 {h['val']['head_hit@1']:.3f} "
                              f"(random order {h['val']['base_hit@1']:.3f})", err=True))
-    onnx_path, err = export_head_onnx(out_dir / "best.pt", out_dir / "verifier.onnx",
-                                      metadata={"model": "verifier", "input_builder": "refpose_cv.verifier.verifier_inputs",
-                                                "hardware": summary["hardware"],
-                                                "train_seconds": f"{summary['seconds']:.0f}",
-                                                "data": json.dumps(dataclasses.asdict(data_cfg))})
-    summary.update(data_seconds=t_data, data=dataclasses.asdict(data_cfg), onnx=str(onnx_path), onnx_max_abs_diff=err,
-                   init=None if init is None else str(init))
+    summary.update(init=None if init is None else str(init))
+    onnx_path, err = _export_head_run(export_head_onnx, out_dir, "verifier.onnx", summary, data_cfg, t_data,
+                                      metadata={"model": "verifier",
+                                                "input_builder": "refpose_cv.verifier.verifier_inputs"},
+                                      install=install)
+    click.echo(f"verifier: {summary['epochs']} epochs in {summary['seconds']:.0f} s ({summary['hardware']}) on "
+               f"{summary['n_train_queries']} queries, data {t_data:.0f} s, best val {json.dumps(summary['best_val'])}, "
+               f"|onnx - torch| {err:.1e} -> {onnx_path}")
+
+
+def _head_recipe(recipe, smoke: bool, epochs, max_minutes):
+    """The head trainer's recipe (selection head and verifier) with the command's --smoke, --epochs, --max-minutes."""
+    import dataclasses
+
+    if smoke:
+        recipe = dataclasses.replace(recipe, epochs=1, val_fraction=0.5)
+    changes = {k: v for k, v in dict(epochs=epochs, max_seconds=None if max_minutes is None else 60.0 * max_minutes)
+               .items() if v is not None}
+    return dataclasses.replace(recipe, **changes)
+
+
+def _head_data(generate, path: Path, data_cfg, threads: int, max_data_minutes, max_objects) -> tuple:
+    """(data path, seconds): ``generate`` (``generate_head_data`` or a partial of it) run into ``path``, resumable."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    data_path = generate(path, data_cfg, threads=threads,
+                         max_seconds=None if max_data_minutes is None else 60.0 * max_data_minutes,
+                         max_objects=max_objects,
+                         on_object=lambda d, n, s: click.echo(f"queries: object {d}/{n} ({s:.1f} s)", err=True))
+    return data_path, time.perf_counter() - t0
+
+
+def _export_head_run(export, out_dir: Path, onnx_name: str, summary: dict, data_cfg, t_data: float, *,
+                     metadata: dict, install: bool) -> tuple:
+    """Export OUT/best.pt to OUT/``onnx_name`` with the run's metadata, write OUT/summary.json, copy the file
+    into models_onnx/ with ``install``. Returns (onnx path, |onnx - torch|)."""
+    import dataclasses
+
+    data = dataclasses.asdict(data_cfg)
+    onnx_path, err = export(out_dir / "best.pt", out_dir / onnx_name,
+                            metadata={**metadata, "hardware": summary["hardware"],
+                                      "train_seconds": f"{summary['seconds']:.0f}", "data": json.dumps(data)})
+    summary.update(data_seconds=t_data, data=data, onnx=str(onnx_path), onnx_max_abs_diff=err)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     if install:
         from models_onnx import model_path
 
-        shutil.copyfile(onnx_path, model_path("verifier.onnx"))
-    click.echo(f"verifier: {summary['epochs']} epochs in {summary['seconds']:.0f} s ({summary['hardware']}) on "
-               f"{summary['n_train_queries']} queries, data {t_data:.0f} s, best val {json.dumps(summary['best_val'])}, "
-               f"|onnx - torch| {err:.1e} -> {onnx_path}")
+        shutil.copyfile(onnx_path, model_path(onnx_name))
+    return onnx_path, err
