@@ -156,19 +156,26 @@ def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, 
 @click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="Torch and onnxruntime CPU threads.")
+@click.option("--hard", is_flag=True, help="Harder queries, closer to real photographs (the second head's data, "
+                                           "refpose_cv.training.head_data.HARD_QUERIES): small objects, meshes as "
+                                           "clutter and occluders, light, lower resolution, JPEG.")
+@click.option("--extra-data", "extra_data", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="Also train on this head_data.npz of the same object list (e.g. the first head's; repeatable).")
+@click.option("--init", "init", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Start a fresh run from this checkpoint's weights (e.g. the first head's best.pt).")
 @click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/selection_head.onnx.")
 @fail_on_input_error
 def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed, threads,
-         install):
+         hard, extra_data, init, install):
     """Render queries, run the frozen encoder once, train the selection head, export OUT/selection_head.onnx."""
     try:
-        from refpose_cv.training.head_data import HeadDataConfig, generate_head_data
+        from refpose_cv.training.head_data import HARD_QUERIES, HeadDataConfig, generate_head_data
         from refpose_cv.training.head_train import HeadRecipe, export_head_onnx, train_head
     except ModuleNotFoundError as exc:
         raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
     import dataclasses
 
-    data_cfg = HeadDataConfig(seed=seed)
+    data_cfg = HeadDataConfig(seed=seed, **(HARD_QUERIES if hard else {}))
     if smoke:
         data_cfg = dataclasses.replace(data_cfg, n_objects_procedural=2, n_objects_urdf=0, everyday=False,
                                        queries_per_object=3, n_templates=16, top_k=8)
@@ -177,11 +184,12 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
     recipe = _head_recipe(HeadRecipe(seed=seed), smoke, epochs, max_minutes)
     data_path, t_data = _head_data(generate_head_data, out_dir / "head_data.npz", data_cfg, threads,
                                    max_data_minutes, max_objects)
-    summary = train_head(data_path, out_dir, recipe, resume=resume, threads=threads,
+    summary = train_head([data_path, *extra_data], out_dir, recipe, resume=resume, threads=threads, init=init,
                          on_epoch=lambda e, h: click.echo(
                              f"epoch {e}: loss {h['train_loss']:.4f}, val hit@1 {h['val']['head_hit@1']:.3f} "
                              f"(training-free {h['val']['base_hit@1']:.3f}), hit@4 {h['val']['head_hit@4']:.3f} "
                              f"({h['val']['base_hit@4']:.3f})", err=True))
+    summary.update(init=None if init is None else str(init), extra_data=[str(p) for p in extra_data])
     onnx_path, err = _export_head_run(export_head_onnx, out_dir, "selection_head.onnx", summary, data_cfg, t_data,
                                       metadata={}, install=install)
     click.echo(f"selection head: {summary['epochs']} epochs in {summary['seconds']:.0f} s ({summary['hardware']}) on "

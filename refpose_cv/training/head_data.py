@@ -13,6 +13,13 @@ ray as ``bop diagnose`` does, is within ``positive_deg`` of the truth.
 
 Objects: :func:`refpose_cv.training.data.object_set` ("train": pybullet_data's everyday meshes, random_urdfs
 ids < 500 and procedural shapes), never a benchmark's or a BOP set's objects.
+
+Harder queries, closer to real photographs (:data:`HARD_QUERIES`, the second head's data; all off by default,
+which renders the first head's data): objects as small as real detections (rendered small at 640 x 480, so the
+crop upsamples a low-resolution object), a per-query number of distractors drawn from procedural shapes and
+other training objects' meshes, mostly in front of the object (partial occlusion, with a minimum visible
+fraction), stronger specular light and colour cast, a lower effective resolution (area down- and linear
+up-sampling of the image), stronger noise and JPEG compression.
 """
 
 from __future__ import annotations
@@ -43,7 +50,8 @@ from ..synth import SynthConfig, load_photos, procedural_objects, render_image
 from ..templates import build_template_bank
 from .data import _jitter_box
 
-__all__ = ["HeadDataConfig", "make_object_queries", "generate_head_data", "candidate_errors_deg"]
+__all__ = ["HeadDataConfig", "HARD_QUERIES", "make_object_queries", "generate_head_data", "candidate_errors_deg",
+           "degrade_image", "query_synth_config"]
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +88,78 @@ class HeadDataConfig:
     """Queries with fewer visible pixels are redrawn."""
     seed: int = 0
     """Objects and renders."""
+    # -- harder queries, closer to real photographs (selection head v2; the defaults render the first head's data)
+    size_fraction: tuple = (0.2, 0.5)
+    """Projected object diameter / image height (uniform), rendered at 640 x 480: small objects are rendered at
+    their low resolution, and the crop upsamples them as it does real detections."""
+    distractors: tuple = (0, 2)
+    """Range (inclusive) of the number of distractors and occluders."""
+    distractors_per_query: bool = False
+    """Draw the number of distractors per query (else once per object, as the first head's data)."""
+    mesh_distractors: int = 0
+    """Other training objects (their textured meshes) added to the 4 procedural shapes of the distractor pool."""
+    occluder_prob: float = 0.7
+    """Probability that a distractor is placed in front of the object (near its centre)."""
+    min_visible_fraction: float = 0.0
+    """Queries whose visible mask is a smaller fraction of the whole silhouette are redrawn."""
+    specular_range: tuple = (0.0, 0.3)
+    """Specular light intensity range."""
+    color_jitter: float = 0.06
+    """Per-channel gain / offset jitter of the image (relative): white balance and exposure."""
+    noise_sigma: tuple = (0.0, 5.0)
+    """Gaussian noise standard deviation range, grey levels."""
+    degrade_prob: float = 0.0
+    """Probability of a lower effective resolution: the image area-downsampled by a factor in
+    ``degrade_factor`` and linearly upsampled back (a softer lens and sensor than the renderer's)."""
+    degrade_factor: tuple = (1.3, 2.5)
+    """Down-sampling factor range of ``degrade_prob``."""
+    jpeg_prob: float = 0.0
+    """Probability of JPEG compression of the image (after the degradation)."""
+    jpeg_quality: tuple = (35, 90)
+    """JPEG quality range (inclusive) of ``jpeg_prob``."""
+    render_seed: Optional[int] = None
+    """Seed of the renders (default ``seed``): another value gives other queries of the same objects."""
+
+
+HARD_QUERIES = dict(size_fraction=(0.08, 0.4), distractors=(1, 5), distractors_per_query=True, mesh_distractors=6,
+                    occluder_prob=0.85, min_visible_fraction=0.35, specular_range=(0.0, 0.6), color_jitter=0.15,
+                    noise_sigma=(0.0, 8.0), degrade_prob=0.6, degrade_factor=(1.3, 2.5), jpeg_prob=0.7,
+                    jpeg_quality=(35, 90), render_seed=1)
+"""The :class:`HeadDataConfig` changes of the second head's data (``refpose train head --hard``)."""
+
+
+def query_synth_config(config: HeadDataConfig, n_distractors: int) -> SynthConfig:
+    """The scene settings of one query: one object, ``n_distractors`` distractors, the config's size and light."""
+    return SynthConfig(objects_per_image=1, distractors=int(n_distractors), size_fraction=tuple(config.size_fraction),
+                       occluder_prob=config.occluder_prob, specular_range=tuple(config.specular_range),
+                       color_jitter=config.color_jitter, noise_sigma=tuple(config.noise_sigma))
+
+
+def degrade_image(rgb: np.ndarray, rng, config: HeadDataConfig) -> np.ndarray:
+    """A lower effective resolution (with ``degrade_prob``) and JPEG compression (with ``jpeg_prob``).
+
+    Parameters
+    ----------
+    rgb : ndarray (H, W, 3) uint8 BGR, the rendered image.
+    rng : numpy.random.Generator; not drawn from when both probabilities are 0.
+    config : HeadDataConfig
+
+    Returns
+    -------
+    ndarray (H, W, 3) uint8 BGR.
+    """
+    H, W = rgb.shape[:2]
+    out = rgb
+    if config.degrade_prob > 0 and rng.random() < config.degrade_prob:
+        f = float(rng.uniform(*config.degrade_factor))
+        small = cv2.resize(out, (max(1, round(W / f)), max(1, round(H / f))), interpolation=cv2.INTER_AREA)
+        out = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
+    if config.jpeg_prob > 0 and rng.random() < config.jpeg_prob:
+        q = int(rng.integers(int(config.jpeg_quality[0]), int(config.jpeg_quality[1]) + 1))
+        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, q])
+        if ok:
+            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    return out
 
 
 def candidate_errors_deg(R_gt: np.ndarray, template_R: np.ndarray, angles: np.ndarray, a_idx: np.ndarray,
@@ -95,8 +175,10 @@ def _render_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, dis
     """One query: (QueryCrop, crop K, cam_from_obj (4, 4) of the truth, has_mask), or None when too little is visible."""
     image = render_image(renderer, [obj], synth, rng, distractors=distractors, photos=photos)
     inst = image.instances[0]
-    if int(inst.mask_visib.sum()) < config.min_visible_px:
+    visible = int(inst.mask_visib.sum())
+    if visible < config.min_visible_px or visible < config.min_visible_fraction * max(1, int(inst.mask.sum())):
         return None
+    rgb = degrade_image(image.rgb, rng, config)
     bbox = _jitter_box(bbox_from_mask(inst.mask_visib), rng, config.box_jitter)
     H, W = image.rgb.shape[:2]
     x0, y0 = max(0.0, bbox[0]), max(0.0, bbox[1])
@@ -104,10 +186,10 @@ def _render_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, dis
     if bbox[2] < 4 or bbox[3] < 4:
         return None
     has_mask = bool(rng.random() < config.mask_fraction)
-    mask = inst.mask_visib if has_mask else box_object_mask(image.rgb, bbox)
+    mask = inst.mask_visib if has_mask else box_object_mask(rgb, bbox)
     crop = make_crop(bbox, image.K, size=config.crop_size, enlarge=config.crop_enlarge)
     q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST).astype(bool)
-    return QueryCrop(crop_image(image.rgb, crop), q_mask), crop.K, inst.cam_from_obj, has_mask
+    return QueryCrop(crop_image(rgb, crop), q_mask), crop.K, inst.cam_from_obj, has_mask
 
 
 def _query_record(selector: EncoderSelector, bank, q: tuple, angles: np.ndarray, config: HeadDataConfig) -> dict:
@@ -125,8 +207,19 @@ def _query_record(selector: EncoderSelector, bank, q: tuple, angles: np.ndarray,
             "base_z": standardize(base).ravel()[top], "has_mask": has_mask}
 
 
-def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1) -> dict:
-    """All queries of one object (one renderer, one template bank, one encoder session).
+def _distractor_pool(obj, others, rng, config: HeadDataConfig, photos) -> list:
+    """4 procedural shapes plus ``mesh_distractors`` of the other training objects (never ``obj`` itself)."""
+    pool = procedural_objects(4, rng, diameter_range=(40.0, 200.0), texture_size=128, photos=photos)
+    others = [o for o in others if o is not obj]
+    if config.mesh_distractors and others:
+        pick = rng.choice(len(others), size=min(config.mesh_distractors, len(others)), replace=False)
+        pool += [others[int(i)] for i in pick]
+    return pool
+
+
+def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1, others=()) -> dict:
+    """All queries of one object (one renderer, one template bank, one encoder session); ``others``: the other
+    training objects, the pool of ``config.mesh_distractors``.
 
     Returns
     -------
@@ -135,9 +228,10 @@ def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1) 
     """
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
-    synth = SynthConfig(objects_per_image=1, distractors=int(rng.integers(0, 3)), size_fraction=(0.2, 0.5))
+    lo, hi = (int(v) for v in config.distractors)
+    synth = query_synth_config(config, rng.integers(lo, hi + 1))
     photos = load_photos()
-    distractors = procedural_objects(4, rng, diameter_range=(40.0, 200.0), texture_size=128, photos=photos)
+    distractors = _distractor_pool(obj, others, rng, config, photos)
     angles = inplane_angles(config.n_inplane)
     recs = []
     with EncoderSelector(AppearanceEncoder(intra_op_num_threads=threads)) as selector, Renderer() as renderer:
@@ -145,6 +239,8 @@ def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1) 
                                    TemplateParams(config.n_templates, config.crop_size, config.crop_enlarge),
                                    use_cache=False)
         for _ in range(config.queries_per_object):
+            if config.distractors_per_query:
+                synth = query_synth_config(config, rng.integers(lo, hi + 1))
             for _attempt in range(5):
                 q = _render_query(renderer, obj, rng, config, synth, photos, distractors)
                 if q is not None:
@@ -153,6 +249,12 @@ def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1) 
     out = {k: np.stack([r[k] for r in recs]) for k in ("inputs", "err", "base_z", "has_mask")}
     out["seconds"] = time.perf_counter() - t0
     return out
+
+
+def _stamped(text: str, config) -> str:
+    """A parts folder's stored configuration with the fields it predates at their defaults (the behaviour it was
+    made with), as sorted JSON."""
+    return json.dumps({**asdict(type(config)()), **json.loads(text)}, sort_keys=True)
 
 
 def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=None, threads: int = 1,
@@ -165,8 +267,9 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
     ``objects`` defaults to ``object_set("train", ...)`` with the config's counts; ``on_object(done, total,
     seconds)`` reports progress. With ``max_seconds``, no new object is started after that much wall time
     (the objects done so far are written; a later call goes on). ``max_objects`` keeps the first objects only.
-    ``make_queries(obj, seed, config, threads=)``: one object's records (default :func:`make_object_queries`;
-    the verifier's data, :mod:`refpose_cv.training.verifier_data`, passes its own).
+    ``make_queries(obj, seed, config, threads=, others=)``: one object's records (default
+    :func:`make_object_queries`; the verifier's data, :mod:`refpose_cv.training.verifier_data`, passes its own);
+    ``others`` is the whole object list (the pool of ``mesh_distractors``).
     """
     from .data import object_set
 
@@ -179,11 +282,12 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
     parts.mkdir(parents=True, exist_ok=True)
     # Parts of another configuration must not be mixed in.
     stamp, cfg_json = parts / "config.json", json.dumps(asdict(config), sort_keys=True)
-    if stamp.is_file() and stamp.read_text() != cfg_json:
+    if stamp.is_file() and _stamped(stamp.read_text(), config) != cfg_json:
         raise InputError(f"path: {parts} holds queries of another configuration ({stamp.read_text()}); "
                          "use another folder")
     stamp.write_text(cfg_json)
-    seeds = np.random.SeedSequence(config.seed).spawn(len(objects))
+    render_seed = config.seed if config.render_seed is None else config.render_seed
+    seeds = np.random.SeedSequence(render_seed).spawn(len(objects))
     results, t0 = [], time.perf_counter()
     for i, (obj, sq) in enumerate(zip(objects, seeds)):
         part = parts / f"obj_{i:04d}.npz"
@@ -191,7 +295,7 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
             if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
                 log.info("stopping after %d of %d objects (max_seconds)", i, len(objects))
                 break
-            res = make_queries(obj, sq, config, threads=threads)
+            res = make_queries(obj, sq, config, threads=threads, others=objects)
             write_npz_atomic(part, res)
         with np.load(part) as z:
             results.append({k: z[k] for k in z.files})

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ..errors import InputError
 from ..selection.encoder_head import HEAD_RADIUS, pair_prior
 from .train import split_objects
 from .onnx_metadata import write_metadata
@@ -125,10 +126,27 @@ def _validate(model, data: dict, idx: np.ndarray, positive_deg: float) -> dict:
     return res
 
 
-def _load(path) -> dict:
-    with np.load(path) as z:
-        data = {k: z[k] for k in ("inputs", "err", "base_z", "has_mask", "query_object")}
-        data["n_objects"] = len(z["object_source"])
+_KEYS = ("inputs", "err", "base_z", "has_mask", "query_object")
+
+
+def _load(paths) -> dict:
+    """One data file, or several of the same object list concatenated (object ``i`` of each file is object ``i``:
+    their ``object_source`` must agree where both have it)."""
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    parts, sources = [], []
+    for path in paths:
+        with np.load(path) as z:
+            parts.append({k: z[k] for k in _KEYS})
+            src = [str(s) for s in z["object_source"]]
+        common = min(len(src), len(sources))
+        if src[:common] != sources[:common]:
+            raise InputError(f"data_path: {path} lists other objects than {paths[0]}; pass files of one object list")
+        sources = sources if len(sources) >= len(src) else src
+        if parts[0]["inputs"].shape[1:] != parts[-1]["inputs"].shape[1:]:
+            raise InputError(f"data_path: {path} has pairs of shape {parts[-1]['inputs'].shape[1:]}, "
+                             f"{paths[0]} {parts[0]['inputs'].shape[1:]}")
+    data = {k: np.concatenate([p[k] for p in parts]) for k in _KEYS}
+    data["n_objects"] = len(sources)
     data["prior"] = pair_prior(data["base_z"])
     return data
 
@@ -184,7 +202,8 @@ def _epoch(model, opt, data: dict, train_idx: np.ndarray, recipe: HeadRecipe, rn
 
 def train_head(data_path, out_dir, recipe: HeadRecipe = HeadRecipe(), *, resume: bool = False, threads: int = 1,
                on_epoch=None, init=None) -> dict:
-    """Train the head on ``data_path`` (:func:`~refpose_cv.training.head_data.generate_head_data`); each epoch
+    """Train the head on ``data_path`` (:func:`~refpose_cv.training.head_data.generate_head_data`; or a list of
+    such files of the same object list, concatenated); each epoch
     writes ``OUT/checkpoint.pt``, the best validation epoch (mean of head hit@1 and hit@4) ``OUT/best.pt``.
     ``init``: a checkpoint whose weights a fresh (not resumed) run starts from.
 

@@ -84,10 +84,11 @@ def _errors_deg(poses: np.ndarray, cam_from_obj: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
 
 
-def make_verifier_queries(obj, seed, config: VerifierDataConfig, *, threads: int = 1) -> dict:
+def make_verifier_queries(obj, seed, config: VerifierDataConfig, *, threads: int = 1, others=()) -> dict:
     """All queries of one object, as :func:`refpose_cv.training.head_data.make_object_queries` returns them:
     ``inputs`` (Q, H, 27, h, w) float16, ``err`` (Q, H) float32 degrees, ``base_z`` (Q, H) zeros,
-    ``has_mask`` (Q,) bool, ``seconds`` (H = hypotheses per query)."""
+    ``has_mask`` (Q,) bool, ``seconds`` (H = hypotheses per query). ``others`` (the other objects) is unused:
+    the verifier's distractors are procedural."""
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     synth = SynthConfig(objects_per_image=1, distractors=int(rng.integers(0, 3)), size_fraction=(0.2, 0.5))
