@@ -9,7 +9,7 @@ from typing import Literal
 import numpy as np
 
 from .constants import MAX_CROP_SIZE
-from .errors import InputError
+from .errors import InputError, InputTypeError
 from .flow import FLOW_METHODS
 
 __all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams", "KeypointParams",
@@ -167,6 +167,9 @@ class EstimatorConfig:
     """``encoder_head`` selector: training-free top-K pairs the head re-ranks."""
     head_prior_weight: float = 0.0
     """``encoder_head`` selector: weight of the standardised training-free score added to the head's logit."""
+    # -- selection head v2 (issue 9, fifth session, branch head): which head file the selector loads
+    head_model: str = ""
+    """``encoder_head`` selector: the head's ONNX file; empty for the shipped ``models_onnx/selection_head.onnx``."""
     max_pnp_points: int = 1500
     """Correspondences sampled for each PnP."""
     hypothesis_separation_deg: float = 25.0
@@ -277,6 +280,8 @@ class EstimatorConfig:
             raise InputError(f"template_distance: expected more than 0.5 diameters, got {self.template_distance!r}")
         if self.selector not in SELECTOR_NAMES:
             raise InputError(f"selector: expected one of {', '.join(map(repr, SELECTOR_NAMES))}, got {self.selector!r}")
+        if not isinstance(self.head_model, str):
+            raise InputTypeError(f"head_model: expected a path string ('' for the shipped head), got {self.head_model!r}")
         if self.encoder_output not in ("feat8", "feat16", "both"):
             raise InputError(f"encoder_output: expected 'feat8', 'feat16' or 'both', got {self.encoder_output!r}")
         if self.encoder_input_size % 16:

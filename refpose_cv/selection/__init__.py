@@ -55,6 +55,7 @@ def selector_from_config(config) -> TemplateSelector:
         if config.selector == "encoder_head":
             from .encoder_head import EncoderHeadSelector
 
-            return EncoderHeadSelector(enc, top_k=config.head_top_k, prior_weight=config.head_prior_weight)
+            return EncoderHeadSelector(enc, top_k=config.head_top_k, prior_weight=config.head_prior_weight,
+                                       model_path=config.head_model or None)
         return CombinedSelector(enc, classical, classical_weight=config.encoder_classical_weight)
     return make_selector(config.selector)
