@@ -169,7 +169,8 @@ class EstimatorConfig:
     """``encoder_head`` selector: weight of the standardised training-free score added to the head's logit."""
     # -- selection head v2 (issue 9, fifth session, branch head): which head file the selector loads
     head_model: str = ""
-    """``encoder_head`` selector: the head's ONNX file; empty for the shipped ``models_onnx/selection_head.onnx``."""
+    """``encoder_head`` selector: the head's ONNX file; empty for the shipped ``models_onnx/selection_head.onnx``, a
+    bare file name for another shipped one (``"selection_head_v2.onnx"``), else a path."""
     max_pnp_points: int = 1500
     """Correspondences sampled for each PnP."""
     hypothesis_separation_deg: float = 25.0

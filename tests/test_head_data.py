@@ -146,5 +146,7 @@ def test_head_model_setting_picks_the_file(tmp_path):
     shutil.copyfile(default_head_path(), path)
     with selector_from_config(EstimatorConfig(selector="encoder_head", head_model=str(path))) as sel:
         assert sel.model_path == path
+    with selector_from_config(EstimatorConfig(selector="encoder_head", head_model="selection_head.onnx")) as sel:
+        assert sel.model_path == default_head_path()  # a bare name: a shipped file
     with pytest.raises(InputTypeError, match="head_model"):
         EstimatorConfig(head_model=1)

@@ -36,6 +36,19 @@ def make_selector(name: str, **kwargs) -> TemplateSelector:
     raise InputError(f"selector: expected one of {', '.join(map(repr, SELECTOR_NAMES))}, got {name!r}")
 
 
+def _head_file(name: str):
+    """``head_model``: None (the shipped default) when empty, a shipped file for a bare name, else the path."""
+    if not name:
+        return None
+    from pathlib import Path
+
+    if Path(name).name == name:
+        from models_onnx import model_path
+
+        return model_path(name)
+    return Path(name)
+
+
 def selector_from_config(config) -> TemplateSelector:
     """The selector an :class:`~refpose_cv.config.EstimatorConfig` names, with its options from the config."""
     from .classical import ClassicalSelector
@@ -56,6 +69,6 @@ def selector_from_config(config) -> TemplateSelector:
             from .encoder_head import EncoderHeadSelector
 
             return EncoderHeadSelector(enc, top_k=config.head_top_k, prior_weight=config.head_prior_weight,
-                                       model_path=config.head_model or None)
+                                       model_path=_head_file(config.head_model))
         return CombinedSelector(enc, classical, classical_weight=config.encoder_classical_weight)
     return make_selector(config.selector)
