@@ -282,7 +282,8 @@ class EstimatorConfig:
         if self.selector not in SELECTOR_NAMES:
             raise InputError(f"selector: expected one of {', '.join(map(repr, SELECTOR_NAMES))}, got {self.selector!r}")
         if not isinstance(self.head_model, str):
-            raise InputTypeError(f"head_model: expected a path string ('' for the shipped head), got {self.head_model!r}")
+            raise InputTypeError(f"head_model: expected a file name or path ('' for the shipped head), "
+                                 f"got {self.head_model!r}")
         if self.encoder_output not in ("feat8", "feat16", "both"):
             raise InputError(f"encoder_output: expected 'feat8', 'feat16' or 'both', got {self.encoder_output!r}")
         if self.encoder_input_size % 16:

@@ -91,8 +91,8 @@ def test_mesh_occluders_cover_part_of_the_object(renderer, objects, photos):
     # limit above its own, kept without one.
     i = next(k for k, (h, v) in enumerate(zip(hidden, visible)) if 0.1 < h < 0.9 and v > 2 * cfg.min_visible_px)
     for limit, dropped in ((1.0 - 0.5 * hidden[i], True), (0.0, False)):
-        q = _render_query(renderer, obj, np.random.default_rng([2, i]),
-                          dataclasses.replace(cfg, min_visible_fraction=limit), query_synth_config(cfg, 3), photos, pool)
+        limited = dataclasses.replace(cfg, min_visible_fraction=limit)
+        q = _render_query(renderer, obj, np.random.default_rng([2, i]), limited, query_synth_config(cfg, 3), photos, pool)
         assert (q is None) == dropped
 
 
