@@ -281,19 +281,21 @@ class PoseEstimator(CatalogEstimator):
             scores = [a + c.appearance_weight * pose_appearance(
                 query.image, query.K, query.mask, mesh, self._renderer, s.cam_from_obj,
                 projected_bbox(mesh, s.cam_from_obj, query.K)) for a, s in zip(scores, states)]
-        if c.final_verifier != "none" and several and crop_box is not None:
-            scores = self._verified(query, mesh, states, scores, crop_box, trace)
+        # The verifier's view of this query (crop encoded once, each pose scored once), for the choice and flips.
+        verify = self._query_verifier(query, mesh, crop_box) if c.final_verifier != "none" and several else None
+        if verify is not None:
+            scores = self._verified(verify, states, scores, trace)
         best_i = int(np.argmax(scores))
         if trace is not None:
             trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
         best = states[best_i]
         if c.flip_measure != "none" and several:
-            best_i, best = self._flip_check(query, mesh, states, scores, trace, self._flip_extra(query, mesh, crop_box))
+            best_i, best = self._flip_check(query, mesh, states, scores, trace, self._flip_extra(verify))
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
         if c.flip_measure != "none" and c.flip_recheck and several:
-            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(query, mesh, crop_box))
+            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(verify))
         return best_i, best
 
     def _first_iterations(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> list:
@@ -353,19 +355,25 @@ class PoseEstimator(CatalogEstimator):
             query, states, params = first
         return query, states, scores, params
 
-    def _verified(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, crop_box: np.ndarray,
-                  trace: Optional[dict]) -> list:
-        """``scores`` plus ``final_verifier_weight`` times the verifier's logit of each hypothesis
-        (:mod:`refpose_cv.verifier`); the trace receives ``verifier`` (logits) and ``scores_before``."""
+    def _query_verifier(self, query: ImageQuery, mesh: Mesh, crop_box: Optional[np.ndarray]):
+        """The ``final_verifier``'s :class:`~refpose_cv.verifier.QueryVerifier` of this query (the verifier opened on
+        first use), or None without a crop box."""
         from .verifier import HeadVerifier, default_verifier_path, selection_encoder_of
 
+        if crop_box is None:
+            return None
         c = self.config
         if self._verifier is None:
             self._verifier = HeadVerifier(selection_encoder_of(self._selector), crop_size=c.crop_size,
                                           enlarge=c.crop_enlarge, input_size=c.encoder_input_size,
                                           model_path=default_verifier_path() if c.final_verifier == "learned" else None)
-        logits = self._verifier.score(query.image, query.K, query.mask, crop_box, mesh, self._renderer,
-                                      [s.cam_from_obj for s in states])
+        return self._verifier.for_query(query.image, query.K, query.mask, crop_box, mesh, self._renderer)
+
+    def _verified(self, verify, states: list, scores: list, trace: Optional[dict]) -> list:
+        """``scores`` plus ``final_verifier_weight`` times the verifier's logit of each hypothesis
+        (:mod:`refpose_cv.verifier`); the trace receives ``verifier`` (logits) and ``scores_before``."""
+        c = self.config
+        logits = verify.score([s.cam_from_obj for s in states])
         if trace is not None:
             trace.update(verifier=logits, scores_before=[float(v) for v in scores])
         return [float(a) + c.final_verifier_weight * float(v) for a, v in zip(scores, logits)]
@@ -387,15 +395,18 @@ class PoseEstimator(CatalogEstimator):
             rest = 1
         return self._refine(query, state, mesh, self._flow, params, rest, rng)
 
-    def _flip_extra(self, query: ImageQuery, mesh: Mesh, crop_box: Optional[np.ndarray]):
+    def _flip_extra(self, verify):
         """With ``final_verifier_flips``: a flip family (m, 4, 4) (its hypothesis first) -> the verifier's weighted
-        logits relative to the hypothesis' (which its score already holds), added to each candidate's rating."""
+        logits relative to the hypothesis' (which its score already holds), added to each candidate's rating.
+        ``verify``: the query's :class:`~refpose_cv.verifier.QueryVerifier` or None."""
         c = self.config
-        if c.final_verifier == "none" or not c.final_verifier_flips or crop_box is None or self._verifier is None:
+        if verify is None or not c.final_verifier_flips:
             return None
 
         def relative(family):
-            v = self._verifier.score(query.image, query.K, query.mask, crop_box, mesh, self._renderer, list(family))
+            if len(family) == 1:  # the hypothesis alone: relative to itself, 0 without a render
+                return np.zeros(1)
+            v = verify.score(list(family))
             return c.final_verifier_weight * (v - v[0])
 
         return relative
@@ -406,8 +417,8 @@ class PoseEstimator(CatalogEstimator):
         the query best (:func:`refpose_cv.flips.choose_flip`); a flip is a new start and gets all M iterations."""
         from .flips import choose_flip
 
-        pose, h, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer,
-                                    [s.cam_from_obj for s in states], scores, self.config.flip_params(), extra=extra)
+        pose, h, flip = choose_flip(query, mesh, self._renderer, [s.cam_from_obj for s in states], scores,
+                                    self.config.flip_params(), extra=extra)
         if trace is not None:
             trace["flip"] = (h, flip)
         state = states[h]
@@ -419,8 +430,8 @@ class PoseEstimator(CatalogEstimator):
         the refined pose is aligned better than the hypotheses were, so appearance is surer of it."""
         from .flips import choose_flip
 
-        pose, _, flip = choose_flip(query.image, query.K, query.mask, mesh, self._renderer, [state.cam_from_obj],
-                                    [state.agreement], self.config.flip_params(), extra=extra)
+        pose, _, flip = choose_flip(query, mesh, self._renderer, [state.cam_from_obj], [state.agreement],
+                                    self.config.flip_params(), extra=extra)
         if trace is not None:
             trace["flip_recheck"] = flip
         if flip == 0:

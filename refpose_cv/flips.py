@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from .appearance import gradient_ncc
-from .crop import crop_image, make_crop
+from .crop import ImageQuery, crop_image, make_crop
 from .geometry import validate_pose
 from .errors import InputError, InputTypeError
 from .mesh import Mesh
@@ -339,9 +339,8 @@ def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh) -> np.ndarray:
     return pose[None] @ np.concatenate([own, ray[None] @ own])
 
 
-def choose_flip(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], mesh: Mesh, renderer: Renderer,
-                poses: Sequence[np.ndarray], agreements: Sequence[float], params: FlipParams = FlipParams(), *,
-                extra=None) -> tuple:
+def choose_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: Sequence[np.ndarray],
+                agreements: Sequence[float], params: FlipParams = FlipParams(), *, extra=None) -> tuple:
     """Among refined hypotheses and their silhouette-keeping flips, the one whose appearance best explains the query.
 
     Each of the ``params.hypotheses`` best hypotheses (by agreement) and its flips that keep its outline
@@ -351,10 +350,12 @@ def choose_flip(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray]
 
     Parameters
     ----------
-    image_bgr : (H, W, 3) uint8; K : (3, 3); mask : (H, W) bool object mask or None.
+    query : the full image (H, W, 3) uint8, its camera K (3, 3) and the object's (H, W) bool mask or None.
     poses : n >= 1 (4, 4) ``cam_from_obj`` hypotheses, mm; agreements : their n render-and-compare scores.
     extra : optional callable, (m, 4, 4) poses -> (m,) float scores added to every candidate's rating (the
-        hypothesis itself included), e.g. a verifier's weighted logit (:mod:`refpose_cv.verifier`).
+        hypothesis itself included), e.g. a verifier's weighted logit (:mod:`refpose_cv.verifier`). It is called
+        once per family that has a candidate to rate, on the hypothesis first and then its candidates that keep
+        the outline and have enough pixels (the others are not rated, whatever it would add).
 
     Returns
     -------
@@ -372,12 +373,16 @@ def choose_flip(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray]
     base = None
     for h in order:
         family = flip_candidates(poses[h], mesh)
-        scores, ious, pixels = rate_poses(image_bgr, K, mask, mesh, renderer, family,
-                                          projected_bbox(mesh, family[0], K), params, min_iou=params.min_iou)
+        scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family,
+                                          projected_bbox(mesh, family[0], query.K), params, min_iou=params.min_iou)
         rated = agreements[h] + params.weight * scores
-        if extra is not None:
-            rated = rated + np.asarray(extra(family), np.float64)
-        rated[(ious < params.min_iou) | (pixels < params.min_pixels)] = -np.inf
+        unrated = (ious < params.min_iou) | (pixels < params.min_pixels)
+        keep = np.flatnonzero(~unrated)
+        if extra is not None and len(keep):
+            # Only what can win is scored: the hypothesis (first) and its rated candidates.
+            sub = np.concatenate([[0], keep[keep != 0]])
+            rated[sub] = rated[sub] + np.asarray(extra(family[sub]), np.float64)
+        rated[unrated] = -np.inf
         if base is None:  # the best hypothesis as it stands: what a candidate must beat
             base = rated[0] if pixels[0] >= params.min_pixels else np.inf
         i = int(np.argmax(rated))

@@ -35,7 +35,7 @@ from .selection.base import QueryCrop
 from .selection.encoder_head import HeadNotFoundError, default_head_path, pair_inputs
 from .templates import TEMPLATE_LIGHT
 
-__all__ = ["HeadVerifier", "selection_encoder_of", "verifier_inputs", "default_verifier_path"]
+__all__ = ["HeadVerifier", "QueryVerifier", "selection_encoder_of", "verifier_inputs", "default_verifier_path"]
 
 _MAP = "feat16"
 
@@ -110,21 +110,59 @@ class HeadVerifier(OnnxModel):
         -------
         (n,) float64 logits (0 entries for n = 0).
         """
-        session = self._live("net")
-        poses = [np.asarray(p, np.float64) for p in poses]
-        if not poses:
+        self._live("net")
+        if len(poses) == 0:
             return np.zeros(0, np.float64)
-        crop = make_crop(bbox, K, size=self.crop_size, enlarge=self.enlarge)
-        q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST).astype(bool)
-        x = verifier_inputs(self.encoder, QueryCrop(crop_image(image_bgr, crop), q_mask), crop.K, mesh, renderer,
-                            poses)
-        # prior 0: every render is scored as the best training-free pair would be (no table to standardise in).
-        logits = session.run(["logit"], {"pairs": x, "prior": np.zeros(len(x), np.float32)})[0]
-        return np.asarray(logits, np.float64).reshape(-1)
+        return self.for_query(image_bgr, K, mask, bbox, mesh, renderer).score(poses)
+
+    def for_query(self, image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray], bbox, mesh: Mesh,
+                  renderer: Renderer) -> "QueryVerifier":
+        """A :class:`QueryVerifier` of one query and object (arguments as :meth:`score`): it encodes the query crop
+        once and remembers each pose's logit, for the several calls of one estimate."""
+        return QueryVerifier(self, image_bgr, K, mask, bbox, mesh, renderer)
+
+
+class QueryVerifier:
+    """The verifier's logits for one query and object, the query crop encoded once and every pose scored once.
+
+    One estimate asks the verifier up to four times (its hypotheses, two flip families, the recheck's family),
+    always about the same query crop, and a flip family's first member is a hypothesis already scored. A pose's
+    logit does not depend on the other poses of its batch (each render, its encoding and the head's row are
+    computed alone; ``tests/test_speed5.py`` checks it bit for bit), so remembering it changes no result.
+    Built by :meth:`HeadVerifier.for_query`; lives as long as the estimate.
+    """
+
+    def __init__(self, verifier: HeadVerifier, image_bgr, K, mask, bbox, mesh: Mesh, renderer: Renderer):
+        self.verifier, self.mesh, self.renderer = verifier, mesh, renderer
+        self.crop = make_crop(bbox, K, size=verifier.crop_size, enlarge=verifier.enlarge)
+        q_mask = None if mask is None else crop_image(mask, self.crop, interpolation=cv2.INTER_NEAREST).astype(bool)
+        self.query = QueryCrop(crop_image(image_bgr, self.crop), q_mask)
+        self._query_features = None
+        self._logits: dict = {}
+        self.encoded = 0  # poses rendered and encoded so far (the memo's misses)
+
+    def score(self, poses: Sequence[np.ndarray]) -> np.ndarray:
+        """(n,) float64 logits of n (4, 4) ``cam_from_obj`` poses (mm); the poses not seen before are rendered
+        and encoded in one batch."""
+        session = self.verifier._live("net")
+        poses = [np.asarray(p, np.float64) for p in poses]
+        keys = [p.tobytes() for p in poses]
+        new = list(dict.fromkeys(k for k in keys if k not in self._logits))
+        if new:
+            if self._query_features is None:
+                self._query_features = self.verifier.encoder.query_features(self.query, np.zeros(1))[_MAP]
+            first = {k: p for k, p in zip(keys, poses)}
+            x = verifier_inputs(self.verifier.encoder, self.query, self.crop.K, self.mesh, self.renderer,
+                                [first[k] for k in new], query_features=self._query_features)
+            # prior 0: every render is scored as the best training-free pair would be (no table to standardise in).
+            logits = session.run(["logit"], {"pairs": x, "prior": np.zeros(len(x), np.float32)})[0]
+            self._logits.update(zip(new, np.asarray(logits, np.float64).reshape(-1)))
+            self.encoded += len(new)
+        return np.array([self._logits[k] for k in keys], np.float64)
 
 
 def verifier_inputs(encoder, query: QueryCrop, K_crop: np.ndarray, mesh: Mesh, renderer: Renderer,
-                    poses: Sequence[np.ndarray]) -> np.ndarray:
+                    poses: Sequence[np.ndarray], *, query_features: Optional[tuple] = None) -> np.ndarray:
     """The head's input (:func:`~refpose_cv.selection.encoder_head.pair_inputs`) for each pose's render in the
     query crop, against the query at in-plane angle 0.
 
@@ -133,6 +171,7 @@ def verifier_inputs(encoder, query: QueryCrop, K_crop: np.ndarray, mesh: Mesh, r
     encoder : an open EncoderSelector on "feat16".
     query : the query crop (S, S, 3) uint8 BGR and its (S, S) bool mask or None.
     K_crop : (3, 3) the crop's camera; poses : n >= 1 (4, 4) ``cam_from_obj``, mm.
+    query_features : ``encoder.query_features(query, [0])["feat16"]`` when computed before.
 
     Returns
     -------
@@ -141,7 +180,7 @@ def verifier_inputs(encoder, query: QueryCrop, K_crop: np.ndarray, mesh: Mesh, r
     """
     size = query.image.shape[0]
     # The query at in-plane angle 0: the renders are drawn in the query's own crop, so no rotation is needed.
-    q, weight = encoder.query_features(query, np.zeros(1))[_MAP]
+    q, weight = query_features if query_features is not None else encoder.query_features(query, np.zeros(1))[_MAP]
     renders = renderer.render_many(mesh, [np.asarray(p, np.float64) for p in poses], K_crop, (size, size),
                                    light=TEMPLATE_LIGHT)
     feats = encoder.template_features(np.stack([r.rgb for r in renders]), np.stack([r.mask for r in renders]))

@@ -4,6 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
+from refpose_cv.crop import ImageQuery
 from refpose_cv.errors import InputError, InputTypeError
 from refpose_cv.flips import FlipParams, appearance_measure, choose_flip, flip_candidates, flip_transforms, rate_poses
 from refpose_cv.geometry import make_pose, rotation_angle_deg
@@ -72,13 +73,13 @@ def test_choose_flip_turns_a_flipped_pose_back(renderer, printed_box):
         img, K, T, mask = _photo_like_query(renderer, printed_box, rng)
         flipped = T @ flip_transforms(printed_box)[axis]
         assert rotation_angle_deg(flipped[:3, :3], T[:3, :3]) > 170.0
-        pose, h, flip = choose_flip(img, K, mask, printed_box, renderer, [flipped], [0.5])
+        pose, h, flip = choose_flip(ImageQuery(img, K, mask), printed_box, renderer, [flipped], [0.5])
         assert (h, flip) == (0, axis + 1) and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
         # From the truth itself nothing changes; ranked second (lower outline agreement), the truth still wins,
         # as itself or as the flip of the first.
-        pose, h, flip = choose_flip(img, K, mask, printed_box, renderer, [T], [0.5])
+        pose, h, flip = choose_flip(ImageQuery(img, K, mask), printed_box, renderer, [T], [0.5])
         assert (h, flip) == (0, 0) and np.array_equal(pose, T)
-        pose, h, flip = choose_flip(img, K, mask, printed_box, renderer, [flipped, T], [0.55, 0.5])
+        pose, h, flip = choose_flip(ImageQuery(img, K, mask), printed_box, renderer, [flipped, T], [0.55, 0.5])
         assert (h, flip) != (0, 0) and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
 
 
@@ -89,13 +90,13 @@ def test_no_decision_without_printing_or_pixels(renderer, box_mesh, printed_box)
     plain = mesh_from_arrays(box_mesh.vertices, box_mesh.faces, vertex_colors=np.full((len(box_mesh.vertices), 3), 0.6))
     img, K, T, mask = _photo_like_query(renderer, plain, np.random.default_rng(2))
     flipped = T @ flip_transforms(plain)[0]
-    pose, h, flip = choose_flip(img, K, mask, plain, renderer, [flipped], [0.5])
+    pose, h, flip = choose_flip(ImageQuery(img, K, mask), plain, renderer, [flipped], [0.5])
     assert (h, flip) == (0, 0) and np.array_equal(pose, flipped)
     img, K, T, _ = _photo_like_query(renderer, printed_box, np.random.default_rng(2))
     tiny = np.zeros(img.shape[:2], bool)
     tiny[240:243, 320:323] = True
     flipped = T @ flip_transforms(printed_box)[0]
-    assert choose_flip(img, K, tiny, printed_box, renderer, [flipped], [0.5])[1:] == (0, 0)
+    assert choose_flip(ImageQuery(img, K, tiny), printed_box, renderer, [flipped], [0.5])[1:] == (0, 0)
 
 
 def test_bad_inputs_raise_naming_the_argument(box_mesh):
@@ -113,7 +114,7 @@ def test_bad_inputs_raise_naming_the_argument(box_mesh):
     with pytest.raises(InputError, match="cam_from_obj"):
         flip_candidates(np.full((4, 4), np.nan), box_mesh)
     with pytest.raises(InputError, match="agreements"):
-        choose_flip(img, np.eye(3), None, box_mesh, None, [np.eye(4)], [0.5, 0.2])
+        choose_flip(ImageQuery(img, np.eye(3), None), box_mesh, None, [np.eye(4)], [0.5, 0.2])
     with pytest.raises(InputTypeError, match="mesh"):
         flip_transforms("box.ply")
     from refpose_cv import EstimatorConfig
