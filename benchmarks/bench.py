@@ -120,6 +120,10 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
                                          default + (("workers", 2), ("hypothesis_rng", "own")),
                                          "the defaults on 2 threads, each hypothesis its own random stream, so "
                                          "their first iterations run in the threads")
+    # A speed lever of the fifth session (branch speed5), only when named: refinement's PnP RANSAC stops at 50
+    # iterations instead of 150 (other poses; its AR on the decision data is in RESULTS.md "Speed, fifth session").
+    out["default-r50"] = BenchVariant("default-r50", "refpose", default + (("refine_ransac_iterations", 50),),
+                                      "the defaults with refinement's PnP RANSAC at 50 iterations (150 default)")
     # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check,
     # no encoder term and no verifier in the final choice.
     classical = (("selector", "classical"), ("keypoint_hypotheses", 0), ("flip_measure", "none"),
