@@ -109,7 +109,7 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     the ONNX selector (default settings; only when ``models_onnx/template_classifier.onnx`` exists, or when
     ``include_onnx`` is True), and the LINE-2D peer."""
     out = {"default-h4-m5": BenchVariant("default-h4-m5", "refpose", (("hypotheses", 4), ("refine_iterations", 5)),
-                                         "RefPose defaults: encoder selector, keypoint hypotheses, flip check, "
+                                         "RefPose defaults: encoder selector + learned head v2, keypoint hypotheses, flip check, "
                                          "4 hypotheses, M=5 (the default)")}
     # The defaults on two threads (EstimatorConfig.workers): the same poses; with their own random streams the
     # hypotheses' first iterations run in the threads too (other poses, as another seed gives).

@@ -72,12 +72,15 @@ class EstimatorConfig:
     to ``crop_size``, so it changes only their perspective)."""
     refine_enlarge: float = 1.25
     """Crop side / projected-silhouette box side during refinement."""
-    selector: Literal["classical", "onnx", "encoder", "combined", "encoder_head"] = "encoder"
+    selector: Literal["classical", "onnx", "encoder", "combined", "encoder_head"] = "encoder_head"
     """Template selector: the classical score, the learned ONNX classifier, the frozen-encoder feature similarity
-    (``encoder``, :mod:`refpose_cv.selection.encoder_selector`) or that plus the classical score (``combined``).
-    Default "encoder" (with keypoint_hypotheses=2 and flip_measure="chroma") on the decision data, AR vs the
-    classical default: synthetic masks 0.382 -> 0.425, boxes 0.346 -> 0.415; ycbv-mini masks 0.433 -> 0.583,
-    boxes 0.396 -> 0.338 (benchmarks/RESULTS.md, "Defaults of 2026-12-13")."""
+    (``encoder``, :mod:`refpose_cv.selection.encoder_selector`), that plus the classical score (``combined``), or
+    the encoder's best pairs re-ranked by a learned head (``encoder_head``, with ``head_model``).
+    Default "encoder_head" with ``head_model="selection_head_v2.onnx"`` since the fifth session (with the learned
+    verifier on), AR vs "encoder": h6-syn masks 0.457 -> 0.456, boxes 0.415 -> 0.457; ycbv-mini masks 0.592 ->
+    0.583, boxes 0.338 -> 0.333; bench20 0.546 -> 0.604 (benchmarks/RESULTS.md, "Selection head v2 ...").
+    "encoder" was the default of 2026-12-13 (vs classical: synthetic masks 0.382 -> 0.425, boxes 0.346 -> 0.415;
+    ycbv-mini masks 0.433 -> 0.583, boxes 0.396 -> 0.338)."""
     refiner: Literal["classical", "learned", "hybrid"] = "classical"
     """Refinement: classical (DIS flow + PnP), learned (geometry network + relative-pose network, M steps) or
     hybrid (geometry network + PnP); the learned ones run models_onnx/geometry_net.onnx, relpose_net.onnx."""
@@ -168,9 +171,10 @@ class EstimatorConfig:
     head_prior_weight: float = 0.0
     """``encoder_head`` selector: weight of the standardised training-free score added to the head's logit."""
     # -- selection head v2 (issue 9, fifth session, branch head): which head file the selector loads
-    head_model: str = ""
-    """``encoder_head`` selector: the head's ONNX file; empty for the shipped ``models_onnx/selection_head.onnx``, a
-    bare file name for another shipped one (``"selection_head_v2.onnx"``), else a path."""
+    head_model: str = "selection_head_v2.onnx"
+    """``encoder_head`` selector: the head's ONNX file; empty for the shipped first head
+    ``models_onnx/selection_head.onnx``, a bare file name for another shipped one (default
+    ``"selection_head_v2.onnx"``, fifth session), else a path."""
     max_pnp_points: int = 1500
     """Correspondences sampled for each PnP."""
     hypothesis_separation_deg: float = 25.0

@@ -84,6 +84,9 @@ def test_head_selector_from_the_config():
     with selector_from_config(EstimatorConfig(selector="encoder_head", head_top_k=12, head_prior_weight=0.5)) as sel:
         assert isinstance(sel, EncoderHeadSelector) and sel.top_k == 12 and sel.prior_weight == 0.5
         assert sel.name == "encoder_head" and sel.cache_params() == sel.encoder.cache_params()
+        assert sel.model_path.name == "selection_head_v2.onnx" and sel.model_path.is_file()
+    # head_model="" is the first shipped head
+    with selector_from_config(EstimatorConfig(selector="encoder_head", head_model="")) as sel:
         assert sel.model_path == default_head_path()
 
 
