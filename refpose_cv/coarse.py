@@ -15,7 +15,7 @@ import numpy as np
 from .config import CoarseParams
 from .crop import ImageQuery
 from .flow import FlowEstimator, warp_geometry
-from .geometry import make_pose, rotation_about_z, rotation_angle_deg
+from .geometry import make_pose, ray_rotation, rotation_about_z, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import local_normalize, to_gray
 from .pnp import PnPResult, RansacParams, correspondences_from_map, pnp_seed, solve_pnp
@@ -25,7 +25,8 @@ from .selection.base import rotate_about_center
 from .templates import TemplateBank
 from .voting import medoid_vote
 
-__all__ = ["Candidate", "rank_candidates", "group_hypotheses", "coarse_pose", "coarse_poses", "CoarseResult"]
+__all__ = ["Candidate", "rank_candidates", "group_hypotheses", "keep_seeds", "seed_pose", "coarse_pose",
+           "coarse_poses", "CoarseResult"]
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,28 @@ def group_hypotheses(candidates: list, *, hypotheses: int, k: int, separation_de
                 used.add(c.template)
         groups.append(group)
     return groups
+
+
+def keep_seeds(logits: np.ndarray, scores: np.ndarray, *, hypotheses: int, keep_first: int = 0,
+               prior_weight: float = 0.0) -> list:
+    """Indices (ascending, so the selector's order is kept) of the ``hypotheses`` seeds to warp and refine.
+
+    Parameters
+    ----------
+    logits : (n,) float, the verifier's logit of each seed's pose (higher: its render matches the query).
+    scores : (n,) float, the selector's score of each seed, in the selector's order (best first).
+    hypotheses : how many seeds to keep; keep_first : the first this many are kept whatever their logit.
+    prior_weight : weight of the selector's score, standardised over the seeds, added to the logit.
+    """
+    logits, scores = np.asarray(logits, np.float64), np.asarray(scores, np.float64)
+    n = len(logits)
+    if n <= hypotheses:
+        return list(range(n))
+    spread = scores.std()
+    rank = logits + prior_weight * ((scores - scores.mean()) / spread if spread > 0 else 0.0)
+    kept = list(range(min(keep_first, hypotheses)))
+    rest = [int(i) for i in np.argsort(-rank[len(kept):], kind="stable") + len(kept)]
+    return sorted(kept + rest[:hypotheses - len(kept)])
 
 
 @dataclass(frozen=True)
@@ -200,3 +223,13 @@ def pose_from_candidate(cand: Candidate, bank: TemplateBank, mesh: Mesh, K_crop:
     z = distance * K_crop[0, 0] / bank.K[cand.template][0, 0]
     ray = np.linalg.solve(K_crop, [(bank.size - 1) / 2.0, (bank.size - 1) / 2.0, 1.0])
     return make_pose(cand.R, ray * z - cand.R @ mesh.center)
+
+
+def seed_pose(cand: Candidate, bank: TemplateBank, mesh: Mesh, K_crop: np.ndarray) -> np.ndarray:
+    """The ``cam_from_obj`` (4, 4) mm a candidate implies for the query crop, as seen along the crop's centre ray:
+    :func:`pose_from_candidate` with the rotation turned by the ray's rotation (a template is seen along the
+    optical axis; the crop's object is seen along the ray through the crop's centre), so its render in the crop
+    looks like the template turned by the candidate's in-plane angle. Used to rank seeds by their render."""
+    pose = pose_from_candidate(cand, bank, mesh, K_crop)
+    R = ray_rotation(K_crop, bank.size) @ cand.R
+    return make_pose(R, pose[:3, :3] @ mesh.center + pose[:3, 3] - R @ mesh.center)

@@ -26,7 +26,7 @@ _LOWER_BOUNDS = {
     "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
     "head_top_k": 1, "head_prior_weight": 0.0,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
-    "refine_ransac_iterations": 1, "workers": 1,
+    "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -241,6 +241,24 @@ class EstimatorConfig:
     """With ``final_verifier``: the flip check and recheck (``flip_measure``) also rate each silhouette-keeping flip
     candidate by the verifier (the weighted logit of its own render minus its hypothesis')."""
 
+    # -- more hypothesis seeds ranked by the verifier before the warping (issue 9; fifth session, helper M) --
+    hypothesis_seeds: int = 0
+    """Seed candidates formed before the warping (each at least ``hypothesis_separation_deg`` from the others,
+    with its top-k group); each seed's pose (``hypothesis_seed_pose``) is rendered in the query crop and scored
+    by the verifier (``final_verifier``'s network; the learned one when that is "none"), and only the
+    ``hypotheses`` best groups are warped and refined. 0: off (the first ``hypotheses`` seeds, as before);
+    otherwise at least ``hypotheses``."""
+    hypothesis_seed_pose: Literal["candidate", "warp"] = "candidate"
+    """With ``hypothesis_seeds``: the pose each seed is scored at. "candidate": the seed candidate's rough pose
+    (its rotation, the template's distance; no warping); "warp": the P0 of its group's full warping and PnP (every
+    seed's group is warped; the kept ones keep their P0)."""
+    hypothesis_seed_keep: int = 0
+    """With ``hypothesis_seeds``: the first this many seeds in the selector's order are kept whatever their
+    verifier score; the rest of the ``hypotheses`` are the remaining seeds with the highest score."""
+    hypothesis_seed_prior_weight: float = 0.0
+    """With ``hypothesis_seeds``: weight of the selector's score of each seed, standardised over the seeds,
+    added to its verifier logit when they are ranked."""
+
     # -- speed, fourth session (helper S): threads over the hypotheses --
     workers: int = 1
     """Threads of the coarse stage (every hypothesis' template warps and medoid vote, then their PnPs) and, with
@@ -306,6 +324,7 @@ class EstimatorConfig:
                      "mask_iterate_rank_only", "resolution_select", "resolution_render"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise InputError(f"{name}: expected True or False, got {getattr(self, name)!r}")
+        self._check_seeds()
         if self.hypothesis_rng not in ("shared", "own"):
             raise InputError(f"hypothesis_rng: expected 'shared' or 'own', got {self.hypothesis_rng!r}")
         if self.refine_pnp not in ("iterative", "sqpnp"):
@@ -321,6 +340,20 @@ class EstimatorConfig:
             raise InputError(f"keypoint_descriptor: expected sift|orb|teblid, got {self.keypoint_descriptor!r}")
         if not 0.0 < self.keypoint_ratio <= 1.0:
             raise InputError(f"keypoint_ratio: expected a ratio in (0, 1], got {self.keypoint_ratio!r}")
+
+    def _check_seeds(self) -> None:
+        """The fields of ``hypothesis_seeds`` (more seeds ranked by the verifier)."""
+        if self.hypothesis_seeds and self.hypothesis_seeds < self.hypotheses:
+            raise InputError(f"hypothesis_seeds: expected 0 (off) or at least hypotheses={self.hypotheses} seeds, "
+                             f"got {self.hypothesis_seeds!r}")
+        if self.hypothesis_seed_pose not in ("candidate", "warp"):
+            raise InputError(f"hypothesis_seed_pose: expected 'candidate' or 'warp', got {self.hypothesis_seed_pose!r}")
+        if not 0 <= self.hypothesis_seed_keep <= self.hypotheses:
+            raise InputError(f"hypothesis_seed_keep: expected 0 to hypotheses={self.hypotheses}, "
+                             f"got {self.hypothesis_seed_keep!r}")
+        if self.hypothesis_seed_prior_weight < 0:
+            raise InputError(f"hypothesis_seed_prior_weight: expected a weight >= 0, "
+                             f"got {self.hypothesis_seed_prior_weight!r}")
 
     def with_(self, **changes) -> "EstimatorConfig":
         """A copy with some fields changed (unknown names raise)."""

@@ -25,6 +25,7 @@ from typing import Optional
 import numpy as np
 
 from .bop.symmetry import get_symmetry_transformations
+from .geometry import ray_rotation
 
 __all__ = ["DiagnoseParams", "TargetDiagnosis", "symmetric_rotation_errors_deg", "ray_rotation",
            "diagnose_trace", "diagnose_bop", "summarize", "markdown_table", "records_to_dicts",
@@ -105,19 +106,6 @@ def symmetric_rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np
     tr = np.einsum("nij,sij->ns", R_est, truths)
     cos = np.clip((tr.max(axis=1) - 1.0) / 2.0, -1.0, 1.0)
     return np.degrees(np.arccos(cos))
-
-
-def ray_rotation(K_crop: np.ndarray, size: int) -> np.ndarray:
-    """(3, 3) float64: the smallest rotation taking the optical axis onto the ray through the crop's centre."""
-    d = np.linalg.solve(np.asarray(K_crop, dtype=np.float64), [(size - 1) / 2.0, (size - 1) / 2.0, 1.0])
-    d /= np.linalg.norm(d)
-    z = np.array([0.0, 0.0, 1.0])
-    v = np.cross(z, d)
-    s, c = np.linalg.norm(v), float(d @ z)
-    if s < 1e-12:
-        return np.eye(3)
-    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + vx + vx @ vx * ((1.0 - c) / (s * s))
 
 
 def _stage(final_err, first_hit, chosen_seed_err, coarse_err, hit_deg) -> str:

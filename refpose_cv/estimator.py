@@ -21,7 +21,7 @@ import numpy as np
 
 from .appearance import pose_appearance
 from .constants import MAX_BOX_TO_IMAGE
-from .coarse import coarse_poses, group_hypotheses, pose_from_candidate, rank_candidates
+from .coarse import coarse_poses, group_hypotheses, keep_seeds, pose_from_candidate, rank_candidates, seed_pose
 from .config import CoarseParams, EstimatorConfig
 from .crop import Crop, ImageQuery, bbox_from_mask, crop_image, make_crop, validate_bbox
 from .errors import DetectionError, ImageError, InputTypeError
@@ -220,7 +220,8 @@ class PoseEstimator(CatalogEstimator):
             if self.config.resolution_select and mesh is not None else bank.features
         scores = self._selector.score(QueryCrop(q_crop.image, q_crop.mask), features, angles)
         ranked = rank_candidates(scores, angles, bank, limit=params.candidate_limit)
-        groups = group_hypotheses(ranked, hypotheses=params.hypotheses, k=params.k,
+        # hypothesis_seeds: more seeds than hypotheses, the verifier keeps the best (_kept_seeds)
+        groups = group_hypotheses(ranked, hypotheses=max(params.hypotheses, self.config.hypothesis_seeds), k=params.k,
                                   separation_deg=params.separation_deg, neighbour_deg=params.neighbour_deg)
         if trace is not None:
             trace.update(crop_K=q_crop.K, ranked_R=np.stack([r.R for r in ranked[:16]]),
@@ -234,6 +235,23 @@ class PoseEstimator(CatalogEstimator):
                                pool=self._pool)
         return [co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, q_crop.K)
                 for co, group in zip(results, groups)]
+
+    def _kept_seeds(self, query: ImageQuery, bbox: np.ndarray, mesh: Mesh, groups: list, poses: list,
+                    trace: Optional[dict]) -> list:
+        """Indices of the ``hypotheses`` groups kept of the ``hypothesis_seeds`` ones: each seed's pose ``poses``
+        (4, 4) mm rendered in the query crop and scored by the verifier (:func:`~refpose_cv.coarse.keep_seeds`).
+        The trace's ``seeds_R`` become the kept seeds'; ``seed_pool`` receives every seed's rotation, logit,
+        selector score and whether it was kept."""
+        c = self.config
+        logits = self._verifier_model().score(query.image, query.K, query.mask, bbox, mesh, self._renderer, poses)
+        scores = np.array([g[0].score for g in groups])
+        kept = keep_seeds(logits, scores, hypotheses=c.hypotheses, keep_first=c.hypothesis_seed_keep,
+                          prior_weight=c.hypothesis_seed_prior_weight)
+        if trace is not None:
+            trace.update(seeds_R=np.stack([groups[i][0].R for i in kept]),
+                         seed_pool=dict(R=np.stack([g[0].R for g in groups]), logit=logits, score=scores,
+                                        kept=np.isin(np.arange(len(groups)), kept)))
+        return kept
 
     def _keypoint_starts(self, q_crop: ImageQuery, region: np.ndarray, key, bank: TemplateBank, mesh: Mesh, rng,
                          timings: dict) -> list:
@@ -357,18 +375,24 @@ class PoseEstimator(CatalogEstimator):
                   trace: Optional[dict]) -> list:
         """``scores`` plus ``final_verifier_weight`` times the verifier's logit of each hypothesis
         (:mod:`refpose_cv.verifier`); the trace receives ``verifier`` (logits) and ``scores_before``."""
+        c = self.config
+        logits = self._verifier_model().score(query.image, query.K, query.mask, crop_box, mesh, self._renderer,
+                                      [s.cam_from_obj for s in states])
+        if trace is not None:
+            trace.update(verifier=logits, scores_before=[float(v) for v in scores])
+        return [float(a) + c.final_verifier_weight * float(v) for a, v in zip(scores, logits)]
+
+    def _verifier_model(self):
+        """The HeadVerifier of ``final_verifier`` (the learned network also when it is "none", for
+        ``hypothesis_seeds``), opened on first use on the selector's encoder session."""
         from .verifier import HeadVerifier, default_verifier_path, selection_encoder_of
 
         c = self.config
         if self._verifier is None:
             self._verifier = HeadVerifier(selection_encoder_of(self._selector), crop_size=c.crop_size,
                                           enlarge=c.crop_enlarge, input_size=c.encoder_input_size,
-                                          model_path=default_verifier_path() if c.final_verifier == "learned" else None)
-        logits = self._verifier.score(query.image, query.K, query.mask, crop_box, mesh, self._renderer,
-                                      [s.cam_from_obj for s in states])
-        if trace is not None:
-            trace.update(verifier=logits, scores_before=[float(v) for v in scores])
-        return [float(a) + c.final_verifier_weight * float(v) for a, v in zip(scores, logits)]
+                                          model_path=None if c.final_verifier == "head" else default_verifier_path())
+        return self._verifier
 
     def _open_encoder(self):
         """An encoder of its own for ``final_encoder_weight`` when the selector holds none (closed with the estimator)."""
@@ -485,7 +509,9 @@ class PoseEstimator(CatalogEstimator):
             (:mod:`refpose_cv.diagnose`): ``crop_K`` (3, 3), ``ranked_R`` (n, 3, 3) rotations of the
             16 best candidates, ``seeds_R`` (h, 3, 3) of the hypotheses' seeds, ``coarse`` (h, 4, 4)
             P0 of each hypothesis, ``hypotheses`` [(pose (4, 4), agreement)] and ``best`` (index); with
-            ``keypoint_hypotheses`` also ``keypoint_from`` (the hypotheses from that index on came from keypoints).
+            ``keypoint_hypotheses`` also ``keypoint_from`` (the hypotheses from that index on came from keypoints);
+            with ``hypothesis_seeds`` also ``seed_pool`` (every seed's ``R`` (n, 3, 3), verifier ``logit``,
+            selector ``score`` and ``kept`` (n,) bool; ``seeds_R`` holds the kept ones).
 
         Returns
         -------
@@ -557,10 +583,17 @@ class PoseEstimator(CatalogEstimator):
 
         t0 = time.perf_counter()
         groups = self._select(q_crop, bank, params, trace, mesh)
+        seeds = c.hypothesis_seeds > 0 and len(groups) > c.hypotheses
+        if seeds and c.hypothesis_seed_pose == "candidate":  # rough seed poses ranked before any warping
+            poses = [seed_pose(g[0], bank, mesh, q_crop.K) for g in groups]
+            groups = [groups[i] for i in self._kept_seeds(query, bbox, mesh, groups, poses, trace)]
         timings["selection"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         starts = self._coarse_starts(q_crop, groups, bank, mesh, params, rng)
+        if seeds and c.hypothesis_seed_pose == "warp":  # every seed's P0 ranked, the kept ones keep theirs
+            kept = self._kept_seeds(query, bbox, mesh, groups, starts, trace)
+            groups, starts = [groups[i] for i in kept], [starts[i] for i in kept]
         timings["warping_pnp"] = time.perf_counter() - t0
         if c.keypoint_hypotheses > 0:  # keypoint poses join the template hypotheses (refpose_cv.keypoints)
             if trace is not None:

@@ -34,6 +34,7 @@ __all__ = [
     "rotation_angle_deg",
     "look_at_cam_from_obj",
     "rotation_about_z",
+    "ray_rotation",
 ]
 
 
@@ -166,3 +167,16 @@ def rotation_about_z(angle_rad: float) -> np.ndarray:
     """3x3 rotation about the camera's optical axis by ``angle_rad`` (image x towards y)."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def ray_rotation(K_crop: np.ndarray, size: int) -> np.ndarray:
+    """(3, 3) float64: the smallest rotation taking the optical axis onto the ray through the crop's centre."""
+    d = np.linalg.solve(np.asarray(K_crop, dtype=np.float64), [(size - 1) / 2.0, (size - 1) / 2.0, 1.0])
+    d /= np.linalg.norm(d)
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(z, d)
+    s, c = np.linalg.norm(v), float(d @ z)
+    if s < 1e-12:
+        return np.eye(3)
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx * ((1.0 - c) / (s * s))
