@@ -30,6 +30,21 @@ _LOWER_BOUNDS = {
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
+# Fields that take one of a few names, and the names (checked by EstimatorConfig.__post_init__).
+_FLOW_PRESETS = ("ultrafast", "fast", "medium")
+_CHOICES = {
+    "selector": SELECTOR_NAMES, "encoder_output": ("feat8", "feat16", "both"),
+    "refiner": ("classical", "learned", "hybrid"), "mask_iterate": ("none", "grabcut", "silhouette"),
+    "final_verifier": ("none", "head", "learned"), "box_mask": ("none", "grabcut"),
+    "flow_preset": _FLOW_PRESETS, "hypothesis_flow_preset": _FLOW_PRESETS,
+    "flow_method_warp": FLOW_METHODS, "flow_method_refine": FLOW_METHODS,
+    "hypothesis_rng": ("shared", "own"), "refine_pnp": ("iterative", "sqpnp"),
+    "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
+}
+# Fields that must be True or False.
+_FLAGS = ("flow_refine_last_only", "warp_fb_check", "final_encoder_black", "mask_iterate_rank_only",
+          "resolution_select", "resolution_render")
+
 
 def _check_int(name: str, value) -> None:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
@@ -291,6 +306,25 @@ class EstimatorConfig:
         for name, low in _LOWER_BOUNDS.items():
             if getattr(self, name) < low:
                 raise InputError(f"{name}: expected >= {low:g}, got {getattr(self, name)!r}")
+        for name, choices in _CHOICES.items():
+            if getattr(self, name) not in choices:
+                raise InputError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {getattr(self, name)!r}")
+        for name in _FLAGS:
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise InputError(f"{name}: expected True or False, got {getattr(self, name)!r}")
+        if not isinstance(self.head_model, str):
+            raise InputTypeError(f"head_model: expected a file name or path ('' for the shipped head), "
+                                 f"got {self.head_model!r}")
+        self._check_ranges()
+        self._check_seeds()
+        if self.flip_measure != "none":
+            self.flip_params()  # FlipParams checks the measure, margin and IoU
+        elif not (0.0 <= self.flip_min_iou <= 1.0 and self.flip_margin >= 0):
+            raise InputError(f"flip_min_iou, flip_margin: expected [0, 1] and >= 0, got {self.flip_min_iou!r}, "
+                             f"{self.flip_margin!r}")
+
+    def _check_ranges(self) -> None:
+        """Fields with a range of their own: sizes, weights and ratios."""
         for name in ("fb_threshold_px", "pnp_reproj_px", "keypoint_reproj_px"):
             if getattr(self, name) <= 0:
                 raise InputError(f"{name}: expected a positive number of pixels, got {getattr(self, name)!r}")
@@ -301,54 +335,13 @@ class EstimatorConfig:
             raise InputError(f"crop_size: {self.crop_size} px is above the off-screen render limit of {MAX_CROP_SIZE} px")
         if not self.template_distance > 0.5:
             raise InputError(f"template_distance: expected more than 0.5 diameters, got {self.template_distance!r}")
-        if self.selector not in SELECTOR_NAMES:
-            raise InputError(f"selector: expected one of {', '.join(map(repr, SELECTOR_NAMES))}, got {self.selector!r}")
-        if not isinstance(self.head_model, str):
-            raise InputTypeError(f"head_model: expected a file name or path ('' for the shipped head), "
-                                 f"got {self.head_model!r}")
-        if self.encoder_output not in ("feat8", "feat16", "both"):
-            raise InputError(f"encoder_output: expected 'feat8', 'feat16' or 'both', got {self.encoder_output!r}")
         if self.encoder_input_size % 16:
             raise InputError(f"encoder_input_size: expected a multiple of 16 pixels, got {self.encoder_input_size!r}")
         if not 0.0 <= self.encoder_outside_weight <= 1.0:
-            raise InputError(
-                f"encoder_outside_weight: expected a weight in [0, 1], got {self.encoder_outside_weight!r}")
-        if self.refiner not in ("classical", "learned", "hybrid"):
-            raise InputError(f"refiner: expected 'classical', 'learned' or 'hybrid', got {self.refiner!r}")
-        if self.mask_iterate not in ("none", "grabcut", "silhouette"):
-            raise InputError(f"mask_iterate: expected 'none', 'grabcut' or 'silhouette', got {self.mask_iterate!r}")
-        if self.final_encoder_weight < 0:
-            raise InputError(f"final_encoder_weight: expected a weight >= 0, got {self.final_encoder_weight!r}")
-        if self.final_verifier not in ("none", "head", "learned"):
-            raise InputError(f"final_verifier: expected 'none', 'head' or 'learned', got {self.final_verifier!r}")
-        if self.final_verifier_weight < 0:
-            raise InputError(f"final_verifier_weight: expected a weight >= 0, got {self.final_verifier_weight!r}")
-        if self.box_mask not in ("none", "grabcut"):
-            raise InputError(f"box_mask: expected 'none' or 'grabcut', got {self.box_mask!r}")
-        for name in ("flow_preset", "hypothesis_flow_preset"):
-            if getattr(self, name) not in ("ultrafast", "fast", "medium"):
-                raise InputError(f"{name}: expected ultrafast|fast|medium, got {getattr(self, name)!r}")
-        for name in ("flow_method_warp", "flow_method_refine"):
-            if getattr(self, name) not in FLOW_METHODS:
-                raise InputError(f"{name}: expected {'|'.join(FLOW_METHODS)}, got {getattr(self, name)!r}")
-        for name in ("flow_refine_last_only", "warp_fb_check", "final_encoder_black",
-                     "mask_iterate_rank_only", "resolution_select", "resolution_render"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise InputError(f"{name}: expected True or False, got {getattr(self, name)!r}")
-        self._check_seeds()
-        if self.hypothesis_rng not in ("shared", "own"):
-            raise InputError(f"hypothesis_rng: expected 'shared' or 'own', got {self.hypothesis_rng!r}")
-        if self.refine_pnp not in ("iterative", "sqpnp"):
-            raise InputError(f"refine_pnp: expected 'iterative' or 'sqpnp', got {self.refine_pnp!r}")
-        if self.flip_measure != "none":
-            self.flip_params()  # FlipParams checks the measure, margin and IoU
-        elif not (0.0 <= self.flip_min_iou <= 1.0 and self.flip_margin >= 0):
-            raise InputError(f"flip_min_iou, flip_margin: expected [0, 1] and >= 0, got {self.flip_min_iou!r}, "
-                             f"{self.flip_margin!r}")
-        if self.reference_background not in ("auto", "query", "mean", "black"):
-            raise InputError(f"reference_background: expected auto|query|mean|black, got {self.reference_background!r}")
-        if self.keypoint_descriptor not in ("sift", "orb", "teblid"):
-            raise InputError(f"keypoint_descriptor: expected sift|orb|teblid, got {self.keypoint_descriptor!r}")
+            raise InputError(f"encoder_outside_weight: expected a weight in [0, 1], got {self.encoder_outside_weight!r}")
+        for name in ("final_encoder_weight", "final_verifier_weight"):
+            if getattr(self, name) < 0:
+                raise InputError(f"{name}: expected a weight >= 0, got {getattr(self, name)!r}")
         if not 0.0 < self.keypoint_ratio <= 1.0:
             raise InputError(f"keypoint_ratio: expected a ratio in (0, 1], got {self.keypoint_ratio!r}")
 

@@ -10,6 +10,7 @@ from refpose_cv.crop import bbox_from_mask, make_crop
 from refpose_cv.errors import InputError
 from refpose_cv.geometry import ray_rotation, rotation_about_z, rotation_angle_deg
 from refpose_cv.selection import inplane_angles
+from refpose_cv.verifier import selection_encoder_of
 
 
 def test_keep_seeds_by_logit_first_kept_and_prior():
@@ -77,7 +78,7 @@ def test_the_true_seed_ranked_last_by_the_selector_is_kept(renderer, box_mesh, t
             kept = est._kept_seeds(ImageQuery(img, K, m), bbox, box_mesh, groups, poses, trace)
             assert len(kept) == 4 and 7 in kept, (m is None, np.round(trace["seed_pool"]["logit"], 2))
             assert trace["seed_pool"]["kept"].sum() == 4 and trace["seeds_R"].shape == (4, 3, 3)
-        assert est._verifier.encoder is est._selector  # the selector's encoder session, no second one
+        assert est._verifier.encoder is selection_encoder_of(est._selector)  # the selector's encoder session, no second one
 
 
 def test_seeds_kept_in_the_selectors_order_give_the_default_poses(renderer, box_mesh, tmp_path):
