@@ -138,32 +138,48 @@ def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, 
                f"|onnx - torch| {err:.1e} -> {onnx_path}")
 
 
+def _head_run_options(data_name: str, onnx_name: str, *, smoke: str, init: str):
+    """The options ``train head`` and ``train verifier`` share (the same recipe, data and export steps)."""
+    options = [
+        click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+                     help=f"Run folder: {data_name} (+ .parts/), checkpoint.pt, best.pt, {onnx_name}, summary.json."),
+        click.option("--queries-per-object", type=click.IntRange(min=1), default=None,
+                     help="Rendered queries per training object [default: 40]."),
+        click.option("--epochs", type=click.IntRange(min=1), default=None, help="Training epochs [default: 15]."),
+        click.option("--max-data-minutes", type=click.FloatRange(min=0.0), default=None,
+                     help="Start no new object's queries after this wall time (the rest: a later run)."),
+        click.option("--objects", "max_objects", type=click.IntRange(min=1), default=None,
+                     help="Use the first N training objects only [default: all 74]."),
+        click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
+                     help="Stop training after this wall time [default: 60]."),
+        click.option("--smoke", is_flag=True, help=smoke),
+        click.option("--resume", is_flag=True, help=f"Continue training from OUT/checkpoint.pt (same options); the "
+                                                    f"data always continues from OUT/{data_name}.parts/."),
+        click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training."),
+        click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+                     help="Torch and onnxruntime CPU threads."),
+        click.option("--init", "init", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+                     help=f"Start a fresh run from this checkpoint's weights (e.g. {init})."),
+        click.option("--install", is_flag=True, help=f"Also copy the ONNX file to models_onnx/{onnx_name}."),
+    ]
+
+    def apply(command):
+        for option in reversed(options):
+            command = option(command)
+        return command
+
+    return apply
+
+
 @train.command("head")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Run folder: head_data.npz (+ .parts/), checkpoint.pt, best.pt, selection_head.onnx, summary.json.")
-@click.option("--queries-per-object", type=click.IntRange(min=1), default=None,
-              help="Rendered queries per training object [default: 40].")
-@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Training epochs [default: 15].")
-@click.option("--max-data-minutes", type=click.FloatRange(min=0.0), default=None,
-              help="Start no new object's queries after this wall time (the rest: a later run).")
-@click.option("--objects", "max_objects", type=click.IntRange(min=1), default=None,
-              help="Use the first N training objects only [default: all 74].")
-@click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
-              help="Stop training after this wall time [default: 60].")
-@click.option("--smoke", is_flag=True, help="2 procedural objects, 3 queries each, 16 templates, 1 epoch: seconds.")
-@click.option("--resume", is_flag=True, help="Continue training from OUT/checkpoint.pt (same options); the data "
-                                             "always continues from OUT/head_data.npz.parts/.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
-@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Torch and onnxruntime CPU threads.")
+@_head_run_options("head_data.npz", "selection_head.onnx",
+                   smoke="2 procedural objects, 3 queries each, 16 templates, 1 epoch: seconds.",
+                   init="the first head's best.pt")
 @click.option("--hard", is_flag=True, help="Harder queries, closer to real photographs (the second head's data, "
                                            "refpose_cv.training.head_data.HARD_QUERIES): small objects, meshes as "
                                            "clutter and occluders, light, lower resolution, JPEG.")
 @click.option("--extra-data", "extra_data", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="Also train on this head_data.npz of the same object list (e.g. the first head's; repeatable).")
-@click.option("--init", "init", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
-              help="Start a fresh run from this checkpoint's weights (e.g. the first head's best.pt).")
-@click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/selection_head.onnx.")
 @fail_on_input_error
 def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed, threads,
          hard, extra_data, init, install):
@@ -198,26 +214,8 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
 
 
 @train.command("verifier")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Run folder: verifier_data.npz (+ .parts/), checkpoint.pt, best.pt, verifier.onnx, summary.json.")
-@click.option("--queries-per-object", type=click.IntRange(min=1), default=None,
-              help="Rendered queries per training object [default: 40].")
-@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Training epochs [default: 15].")
-@click.option("--max-data-minutes", type=click.FloatRange(min=0.0), default=None,
-              help="Start no new object's queries after this wall time (the rest: a later run).")
-@click.option("--objects", "max_objects", type=click.IntRange(min=1), default=None,
-              help="Use the first N training objects only [default: all 74].")
-@click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
-              help="Stop training after this wall time [default: 60].")
-@click.option("--smoke", is_flag=True, help="2 procedural objects, 3 queries each, 1 epoch: seconds.")
-@click.option("--resume", is_flag=True, help="Continue training from OUT/checkpoint.pt (same options); the data "
-                                             "always continues from OUT/verifier_data.npz.parts/.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
-@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Torch and onnxruntime CPU threads.")
-@click.option("--init", "init", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
-              help="Start a fresh run from this checkpoint's weights (e.g. the selection head's best.pt).")
-@click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/verifier.onnx.")
+@_head_run_options("verifier_data.npz", "verifier.onnx", smoke="2 procedural objects, 3 queries each, 1 epoch: seconds.",
+                   init="the selection head's best.pt")
 @fail_on_input_error
 def verifier(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed,
              threads, init, install):
