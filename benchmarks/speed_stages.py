@@ -22,10 +22,9 @@ import types
 
 import numpy as np
 
-from refpose_cv import PoseEstimator
 from refpose_cv.render import Renderer
 
-from speed_workers import _config, _same, _targets
+from speed_workers import _same, _targets, _warm_estimators
 
 STAGES = ("box_mask", "selection", "warping_pnp", "keypoints", "refinement", "total")
 
@@ -51,13 +50,7 @@ def main() -> None:
     specs = args.config or [""]
     targets = _targets(args.dataset, args.images, not args.no_masks)
     with Renderer() as renderer:
-        ests = [PoseEstimator.from_bop_models(os.path.join(args.dataset, "models"), config=_config(s),
-                                              cache_dir=args.cache, renderer=renderer) for s in specs]
-        for est in ests:  # banks, keypoints and first-call costs outside the timing
-            rgb, K, bbox, mask, obj = targets[0]
-            for t in targets:
-                est.template_bank(t[4])
-            est.estimate(rgb, K, bbox=bbox, mask=mask, obj_id=obj)
+        ests = _warm_estimators(args.dataset, args.cache, specs, targets, renderer)
         sums = np.zeros((len(specs), len(STAGES)))
         poses, load = [[] for _ in specs], []
         for rgb, K, bbox, mask, obj in targets:

@@ -54,6 +54,19 @@ def _targets(dataset: str, images: int, use_masks: bool) -> list:
     return out
 
 
+def _warm_estimators(dataset: str, cache: str, specs: list, targets: list, renderer) -> list:
+    """One estimator per configuration spec, with every target object's bank and keypoints built and one estimate
+    run, so the timed loop sees no first-use or first-call costs."""
+    ests = [PoseEstimator.from_bop_models(os.path.join(dataset, "models"), config=_config(s), cache_dir=cache,
+                                          renderer=renderer) for s in specs]
+    for est in ests:
+        rgb, K, bbox, mask, obj = targets[0]
+        for t in targets:
+            est.template_bank(t[4])
+        est.estimate(rgb, K, bbox=bbox, mask=mask, obj_id=obj)
+    return ests
+
+
 def _same(a: list, b: list) -> int:
     return sum((p is None and q is None) or (p is not None and q is not None and np.array_equal(p, q))
                for p, q in zip(a, b))
@@ -70,13 +83,7 @@ def main() -> None:
     specs = args.config or ["", "workers=2"]
     targets = _targets(args.dataset, args.images, not args.no_masks)
     with Renderer() as renderer:
-        ests = [PoseEstimator.from_bop_models(os.path.join(args.dataset, "models"), config=_config(s),
-                                              cache_dir=args.cache, renderer=renderer) for s in specs]
-        for est in ests:  # banks, keypoints and first-call costs outside the timing
-            rgb, K, bbox, mask, obj = targets[0]
-            for t in targets:
-                est.template_bank(t[4])
-            est.estimate(rgb, K, bbox=bbox, mask=mask, obj_id=obj)
+        ests = _warm_estimators(args.dataset, args.cache, specs, targets, renderer)
         wall, cpu, main_cpu = np.zeros(len(specs)), np.zeros(len(specs)), np.zeros(len(specs))
         poses, load = [[] for _ in specs], []
         for rgb, K, bbox, mask, obj in targets:
