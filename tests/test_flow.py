@@ -72,7 +72,7 @@ def test_warp_geometry_follows_the_flow_and_drops_pixels_outside():
 @pytest.mark.parametrize("field", ["flow_method_warp", "flow_method_refine"])
 def test_flow_method_choice_is_validated(field):
     assert getattr(EstimatorConfig().with_(**{field: "deepflow"}), field) == "deepflow"
-    with pytest.raises(InputError, match=field + r".*dis\|dis_var\|deepflow"):
+    with pytest.raises(InputError, match=field + r": expected one of 'dis', 'dis_var', 'deepflow'"):
         EstimatorConfig().with_(**{field: "raft"})
 
 
