@@ -92,8 +92,9 @@ def cache_key(mesh: Mesh, selector, params: TemplateParams) -> str:
     """The cache key of a template bank: a hash of every value the cached poses, cameras and features depend on.
 
     The mesh's content, the bank's parameters, the template light, the crop-framing constants, the
-    viewpoints themselves (unit distance), the shaders and the selector's name and ``cache_params()``
-    (its features' version). Changing any of them changes the key; nothing is bumped by hand.
+    viewpoints themselves (unit distance), the shaders and the selector's name (its ``cache_name`` where its
+    features are another selector's) and ``cache_params()`` (its features' version). Changing any of them changes
+    the key; nothing is bumped by hand.
     """
     viewpoints = template_poses(int(params.n_templates), np.zeros(3), 1.0)
     inputs = {
@@ -104,7 +105,7 @@ def cache_key(mesh: Mesh, selector, params: TemplateParams) -> str:
         "crop_max_vertices": int(TEMPLATE_CROP_MAX_VERTICES),
         "viewpoints": hashlib.sha1(np.ascontiguousarray(viewpoints.round(9)).tobytes()).hexdigest(),
         "shaders": shader_digest(),
-        "selector": selector.name,
+        "selector": getattr(selector, "cache_name", selector.name),
         "selector_params": getattr(selector, "cache_params", lambda: {})(),
         "stored": ["cam_from_obj", "K", "feat_*"],
     }

@@ -10,7 +10,7 @@ from refpose_cv.selection import QueryCrop, inplane_angles, selector_from_config
 from refpose_cv.selection.encoder_head import (EncoderHeadSelector, HeadNotFoundError, default_head_path,
                                                pair_inputs, pair_prior, rerank, top_pairs)
 from refpose_cv.selection.encoder_selector import EncoderSelector
-from refpose_cv.templates import build_template_bank
+from refpose_cv.templates import build_template_bank, cache_key
 
 
 def _unit(x, axis):
@@ -80,11 +80,15 @@ def test_head_selector_errors(tmp_path):
         sel.head_logits(np.zeros((1, 27, 8, 8), np.float32), np.zeros(1))
 
 
-def test_head_selector_from_the_config():
+def test_head_selector_from_the_config(box_mesh):
     with selector_from_config(EstimatorConfig(selector="encoder_head", head_top_k=12, head_prior_weight=0.5)) as sel:
         assert isinstance(sel, EncoderHeadSelector) and sel.top_k == 12 and sel.prior_weight == 0.5
         assert sel.name == "encoder_head" and sel.cache_params() == sel.encoder.cache_params()
         assert sel.model_path.name == "selection_head_v2.onnx" and sel.model_path.is_file()
+        # the head reads the encoder's template features as they are: one cached bank for both selectors
+        with selector_from_config(EstimatorConfig(selector="encoder")) as enc:
+            params = TemplateParams(n_templates=16)
+            assert cache_key(box_mesh, sel, params) == cache_key(box_mesh, enc, params)
     # head_model="" is the first shipped head
     with selector_from_config(EstimatorConfig(selector="encoder_head", head_model="")) as sel:
         assert sel.model_path == default_head_path()

@@ -152,6 +152,11 @@ class EncoderHeadSelector(OnnxModel):
         """The cached template features are the encoder's (the head runs at scoring time only)."""
         return self.encoder.cache_params()
 
+    @property
+    def cache_name(self) -> str:
+        """The name the template cache is keyed by: the encoder's, whose banks this selector reads as they are."""
+        return self.encoder.name
+
     def template_features(self, rgbs: np.ndarray, masks: np.ndarray) -> dict:
         return self.encoder.template_features(rgbs, masks)
 
