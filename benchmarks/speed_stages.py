@@ -15,7 +15,6 @@ Usage (the code measured is the one on ``PYTHONPATH``; run it once per worktree 
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 import types
@@ -24,7 +23,7 @@ import numpy as np
 
 from refpose_cv.render import Renderer
 
-from speed_workers import _same, _targets, _warm_estimators
+from speed_workers import _arguments, _same, _targets, _warm_estimators
 
 STAGES = ("box_mask", "selection", "warping_pnp", "keypoints", "refinement", "total")
 
@@ -36,13 +35,8 @@ def _cpu_clock(module) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("dataset")
-    ap.add_argument("--cache", required=True)
-    ap.add_argument("--images", type=int, default=4)
-    ap.add_argument("--no-masks", action="store_true")
+    ap = _arguments(__doc__)
     ap.add_argument("--poses", help="save every configuration's poses (npz) to compare runs of two branches")
-    ap.add_argument("--config", action="append", help="field=value[,field=value] (repeatable; first is the reference)")
     args = ap.parse_args()
     import refpose_cv.estimator as estimator_module
 

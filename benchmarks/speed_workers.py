@@ -67,19 +67,24 @@ def _warm_estimators(dataset: str, cache: str, specs: list, targets: list, rende
     return ests
 
 
+def _arguments(doc: str) -> argparse.ArgumentParser:
+    """The command line both speed scripts take: a BOP dataset, a cache, the images, masks, the configurations."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("dataset")
+    ap.add_argument("--cache", required=True)
+    ap.add_argument("--images", type=int, default=4)
+    ap.add_argument("--no-masks", action="store_true")
+    ap.add_argument("--config", action="append", help="field=value[,field=value] (repeatable; first is the reference)")
+    return ap
+
+
 def _same(a: list, b: list) -> int:
     return sum((p is None and q is None) or (p is not None and q is not None and np.array_equal(p, q))
                for p, q in zip(a, b))
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("dataset")
-    ap.add_argument("--cache", required=True)
-    ap.add_argument("--images", type=int, default=4)
-    ap.add_argument("--no-masks", action="store_true")
-    ap.add_argument("--config", action="append", help="field=value[,field=value] (repeatable; first is the reference)")
-    args = ap.parse_args()
+    args = _arguments(__doc__).parse_args()
     specs = args.config or ["", "workers=2"]
     targets = _targets(args.dataset, args.images, not args.no_masks)
     with Renderer() as renderer:
