@@ -291,3 +291,67 @@ def _export_head_run(export, out_dir: Path, onnx_name: str, summary: dict, data_
 
         shutil.copyfile(onnx_path, model_path(onnx_name))
     return onnx_path, err
+
+
+@train.command("segmenter")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Run folder: seg_data.npz (+ .parts/), best.pt, box_segmenter.onnx, summary.json.")
+@click.option("--queries-per-object", type=click.IntRange(min=1), default=None,
+              help="Rendered box crops per training object [default: 60].")
+@click.option("--objects", "max_objects", type=click.IntRange(min=2), default=None,
+              help="Use the first N training objects only [default: all 74].")
+@click.option("--max-data-minutes", type=click.FloatRange(min=0.0), default=None,
+              help="Start no new object's queries after this wall time (the rest: a later run, same OUT).")
+@click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
+              help="Stop training after this wall time [default: 15].")
+@click.option("--steps", type=click.IntRange(min=1), default=None, help="Optimiser steps [default: 6000].")
+@click.option("--smoke", is_flag=True, help="2 procedural objects, 4 crops each, 4 steps: seconds.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Torch and onnxruntime CPU threads.")
+@click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/box_segmenter.onnx.")
+@fail_on_input_error
+def segmenter(out_dir, queries_per_object, max_objects, max_data_minutes, max_minutes, steps, smoke, seed, threads,
+              install):
+    """Render box crops of the training objects with their visible masks, run the frozen encoder once, train the
+    box segmenter's decoder (box_mask="learned"), export OUT/box_segmenter.onnx."""
+    try:
+        from refpose_cv.training.data import object_set
+        from refpose_cv.training.seg_data import SegDataConfig, generate_seg_data
+        from refpose_cv.training.seg_train import SegRecipe, export_segmenter_onnx, train_segmenter
+    except ModuleNotFoundError as exc:
+        raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
+    import dataclasses
+
+    data_cfg = SegDataConfig(queries_per_object=4 if smoke else 60)
+    if queries_per_object is not None:
+        data_cfg = dataclasses.replace(data_cfg, queries_per_object=queries_per_object)
+    recipe = SegRecipe(seed=seed)
+    if smoke:
+        recipe = dataclasses.replace(recipe, max_steps=4, val_every=2, batch=4, val_fraction=0.5)
+    changes = {k: v for k, v in dict(max_steps=steps, max_seconds=None if max_minutes is None else 60.0 * max_minutes)
+               .items() if v is not None}
+    recipe = dataclasses.replace(recipe, **changes)
+    counts = dict(n_procedural=2, n_urdf=0, everyday=False) if smoke else dict(n_procedural=30, n_urdf=30)
+    objects = object_set("train", seed=seed, **counts)[:max_objects]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data_path = generate_seg_data(out_dir / "seg_data.npz", data_cfg, objects=objects, seed=seed, threads=threads,
+                                  max_seconds=None if max_data_minutes is None else 60.0 * max_data_minutes,
+                                  on_object=lambda d, n, s: click.echo(f"crops: object {d}/{n} ({s:.1f} s)", err=True))
+    summary = train_segmenter(data_path, out_dir, recipe, threads=threads, on_val=lambda s, h: click.echo(
+        f"step {s}: loss {h['loss']:.4f}, val IoU {h['iou']:.3f} (box filled {h['box_iou']:.3f})", err=True))
+    onnx_path, err = export_segmenter_onnx(out_dir / "best.pt", out_dir / "box_segmenter.onnx",
+                                           metadata={"hardware": summary["hardware"],
+                                                     "train_seconds": f"{summary['seconds']:.0f}",
+                                                     "data_seconds": f"{summary['data_seconds']:.0f}",
+                                                     "data": json.dumps(dataclasses.asdict(data_cfg))})
+    summary.update(data=dataclasses.asdict(data_cfg), onnx=str(onnx_path), onnx_max_abs_diff=err)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    if install:
+        from models_onnx import model_path
+
+        shutil.copyfile(onnx_path, model_path("box_segmenter.onnx"))
+    click.echo(f"box segmenter: {summary['steps']} steps in {summary['seconds']:.0f} s ({summary['hardware']}) on "
+               f"{summary['n_train_queries']} crops, data {summary['data_seconds']:.0f} s, best val IoU "
+               f"{summary['best_val']['iou']:.3f} (box filled {summary['best_val']['box_iou']:.3f}), "
+               f"|onnx - torch| {err:.1e} -> {onnx_path}")

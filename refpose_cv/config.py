@@ -35,7 +35,7 @@ _FLOW_PRESETS = ("ultrafast", "fast", "medium")
 _CHOICES = {
     "selector": SELECTOR_NAMES, "encoder_output": ("feat8", "feat16", "both"),
     "refiner": ("classical", "learned", "hybrid"), "mask_iterate": ("none", "grabcut", "silhouette"),
-    "final_verifier": ("none", "head", "learned"), "box_mask": ("none", "grabcut"),
+    "final_verifier": ("none", "head", "learned"), "box_mask": ("none", "grabcut", "learned", "learned_grabcut"),
     "flow_preset": _FLOW_PRESETS, "hypothesis_flow_preset": _FLOW_PRESETS,
     "flow_method_warp": FLOW_METHODS, "flow_method_refine": FLOW_METHODS,
     "hypothesis_rng": ("shared", "own"), "refine_pnp": ("iterative", "sqpnp"),
@@ -115,10 +115,13 @@ class EstimatorConfig:
     reference_background: Literal["auto", "query", "mean", "black"] = "auto"
     """What the rendered reference is pasted on before flow (see refine._reference_on_background);
     "auto": the query's mean colour with a mask, the query itself with a box only."""
-    box_mask: Literal["none", "grabcut"] = "grabcut"
+    # -- box_mask "learned" / "learned_grabcut": a learned mask from the box (issue 9 item 2, sixth session;
+    #    refpose_cv.boxseg, models_onnx/box_segmenter.onnx). Never used when a mask is given.
+    box_mask: Literal["none", "grabcut", "learned", "learned_grabcut"] = "grabcut"
     """With a box and no mask: "grabcut" estimates the object's mask inside the box
     (:func:`refpose_cv.objmask.box_object_mask`) and selection, warping, refinement and the score use it;
-    "none" uses the box alone. Box-only AR with "grabcut" (box_mask_contour_weight 0.5) vs "none": synthetic
+    "learned" estimates it with the trained box segmenter (:func:`refpose_cv.boxseg.learned_box_mask`),
+    "learned_grabcut" seeds GrabCut with the segmenter's probability; "none" uses the box alone. Box-only AR with "grabcut" (box_mask_contour_weight 0.5) vs "none": synthetic
     0.346 vs 0.275, ycbv-mini 0.396 vs 0.329 (benchmarks/RESULTS.md, "Real photographs")."""
     appearance_weight: float = 0.0
     """Weight of the gradient correlation between the query and each hypothesis' render

@@ -162,6 +162,7 @@ class PoseEstimator(CatalogEstimator):
         self._learned = learned_refiner  # the learned refiner's ONNX sessions (a missing model fails here)
         self._final_encoder = self._own_encoder = None  # final_encoder_weight's encoder (the selector's if it has one)
         self._verifier = None  # final_verifier's HeadVerifier, opened on first use
+        self._segmenter = None  # box_mask "learned"/"learned_grabcut": the BoxSegmenter, opened on first use
         if config.refiner != "classical" and self._learned is None:
             from .refine_learned import LearnedRefiner
 
@@ -174,6 +175,9 @@ class PoseEstimator(CatalogEstimator):
         if self._verifier is not None:
             self._verifier.close()
             self._verifier = None
+        if self._segmenter is not None:
+            self._segmenter.close()
+            self._segmenter = None
         if self._own_encoder is not None:
             self._own_encoder.close()
             self._own_encoder = self._final_encoder = None
@@ -575,10 +579,22 @@ class PoseEstimator(CatalogEstimator):
         estimated = mask is None and self.config.box_mask != "none"
         if estimated:
             t0 = time.perf_counter()
-            mask = box_object_mask(image, bbox)  # None when no plausible region: box only then
+            mask = self._box_mask(image, bbox)  # None when no plausible region: box only then
             estimated = mask is not None
             timings["box_mask"] = time.perf_counter() - t0
         return ImageQuery(image, K, mask), estimated
+
+    def _box_mask(self, image: np.ndarray, bbox: np.ndarray) -> Optional[np.ndarray]:
+        """(H, W) bool estimate of ``box_mask`` inside ``bbox`` [x, y, w, h] px of the (H, W, 3) uint8 BGR
+        ``image``, or None; "learned"/"learned_grabcut" open the box segmenter on first use."""
+        if self.config.box_mask == "grabcut":
+            return box_object_mask(image, bbox)
+        from .boxseg import BoxSegmenter, SegmenterParams, learned_box_mask
+
+        if self._segmenter is None:
+            self._segmenter = BoxSegmenter()
+        params = SegmenterParams(grabcut=self.config.box_mask == "learned_grabcut")
+        return learned_box_mask(image, bbox, self._segmenter, params=params)
 
     def _coarse_stage(self, query: ImageQuery, bbox: np.ndarray, target: tuple, rng, timings: dict,
                       trace: Optional[dict]) -> list:
