@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import fields
 from pathlib import Path
 
 import click
@@ -11,23 +10,6 @@ import click
 from .options import (
     estimator_options, fail_on_input_error, make_config, max_images_option, output_dir_option, split_option,
 )
-
-
-def apply_settings(config, settings: tuple):
-    """``config`` with ``KEY=VALUE`` settings applied (values parsed by the field's current type)."""
-    changes = {}
-    types = {f.name: type(getattr(config, f.name)) for f in fields(config)}
-    for item in settings:
-        key, sep, value = item.partition("=")
-        if not sep or key not in types:
-            raise click.BadParameter(f"expected FIELD=VALUE with a configuration field, got {item!r}",
-                                     param_hint="--set")
-        kind = types[key]
-        try:
-            changes[key] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
-        except ValueError as exc:
-            raise click.BadParameter(f"{key}: expected a {kind.__name__}, got {value!r}", param_hint="--set") from exc
-    return config.with_(**changes)
 
 
 @click.command("diagnose")
@@ -38,13 +20,11 @@ def apply_settings(config, settings: tuple):
 @click.option("--masks/--no-masks", default=True, show_default=True,
               help="Give the estimator the GT visible masks (where the dataset has mask_visib) or boxes only.")
 @max_images_option(help="Stop after this many images.")
-@click.option("--set", "settings", multiple=True, metavar="FIELD=VALUE",
-              help="Override an EstimatorConfig field (repeatable), e.g. --set box_mask=grabcut.")
 @click.option("--no-progress", is_flag=True, help="Hide the progress bar.")
 @estimator_options
 @fail_on_input_error
-def diagnose(dataset_dir, out_dir, split, masks, max_images, settings, no_progress, selector, hypotheses,
-             refine_iterations, n_templates, refiner, cache_dir, mesh_units):
+def diagnose(dataset_dir, out_dir, split, masks, max_images, no_progress, selector, hypotheses,
+             refine_iterations, n_templates, refiner, cache_dir, mesh_units, settings):
     """Diagnose every target of DATASET_DIR with GT detections: hit@1/4/16 of the ranked candidates
     (within 15 degrees, counting declared symmetries), flips, the stage where a target is lost, and the
     translation error of the coarse vs the refined pose, per object. Prints the table."""
@@ -53,7 +33,7 @@ def diagnose(dataset_dir, out_dir, split, masks, max_images, settings, no_progre
     from refpose_cv.diagnose import bop_estimates, diagnose_bop, markdown_table, records_to_dicts, summarize
     from refpose_cv.estimator import PoseEstimator
 
-    config = apply_settings(make_config(selector, hypotheses, refine_iterations, n_templates, refiner), settings)
+    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner, settings)
     with PoseEstimator.from_bop_models(Path(dataset_dir) / "models", config=config, cache_dir=cache_dir,
                                        mesh_units=mesh_units) as est:
         records = diagnose_bop(dataset_dir, est, split=split, use_masks=masks, max_images=max_images,

@@ -25,7 +25,7 @@ log = logging.getLogger("refpose.estimate")
 @estimator_options
 @fail_on_input_error
 def estimate(folder, out_dir, meshes_dir, no_overlay, detections_mode, selector, hypotheses, refine_iterations,
-             n_templates, refiner, cache_dir, mesh_units):
+             n_templates, refiner, cache_dir, mesh_units, settings):
     """Estimate the pose of every detection in FOLDER.
 
     FOLDER is MegaPose's example layout (image_rgb.png, camera_data.json, inputs/object_data.json,
@@ -39,6 +39,7 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, detections_mode, selector,
     from refpose_cv.inputs import find_mesh, read_folder
     from refpose_cv.viz import overlay
 
+    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner, settings)  # fail before reading
     folder = Path(folder)
     out = Path(out_dir)
     jobs = read_folder(folder, detections=detections_mode == "given")
@@ -47,7 +48,6 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, detections_mode, selector,
         jobs = [_undetected(job, mdir) for job in jobs]
     labels = sorted({d.label for j in jobs for d in j.detections})
     meshes = {label: find_mesh(mdir, label) for label in labels}
-    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner)
     records, n_ok, n_fail = [], 0, 0
     with PoseEstimator(meshes, config=config, cache_dir=cache_dir, mesh_units=mesh_units) as est:
         for res in iter_images(_tasks(jobs), est, keep_image=not no_overlay, progress=len(jobs) >= 2,

@@ -12,6 +12,7 @@ import functools
 import importlib.util
 import logging
 import sys
+from dataclasses import fields
 from importlib import import_module
 
 import click
@@ -19,7 +20,8 @@ import click
 from refpose_cv.errors import RefPoseError
 
 __all__ = [
-    "LazyGroup", "setup_logging", "fail_on_input_error", "estimator_options", "make_config", "refiner_option",
+    "LazyGroup", "setup_logging", "fail_on_input_error", "estimator_options", "make_config", "apply_settings",
+    "refiner_option",
     "selector_option", "templates_option", "mesh_units_option", "cache_option", "split_option", "targets_option",
     "max_images_option",
     "output_dir_option", "output_file_option", "output_dir_argument", "check_output_dir", "check_output_file",
@@ -209,16 +211,36 @@ def estimator_options(fn):
         templates_option(),
         cache_option(),
         mesh_units_option(),
+        click.option("--set", "settings", multiple=True, metavar="FIELD=VALUE",
+                     help="Override an EstimatorConfig field (repeatable), e.g. --set box_mask=none."),
     ]
     for o in reversed(opts):
         fn = o(fn)
     return fn
 
 
-def make_config(selector=None, hypotheses=None, refine_iterations=None, n_templates=None, refiner=None):
-    """EstimatorConfig from CLI values (None keeps the default)."""
+def make_config(selector=None, hypotheses=None, refine_iterations=None, n_templates=None, refiner=None,
+                settings: tuple = ()):
+    """EstimatorConfig from CLI values (None keeps the default), then the ``--set FIELD=VALUE`` settings."""
     from refpose_cv.config import EstimatorConfig
 
     changes = {k: v for k, v in dict(selector=selector, hypotheses=hypotheses, refine_iterations=refine_iterations,
                                      n_templates=n_templates, refiner=refiner).items() if v is not None}
-    return EstimatorConfig().with_(**changes)
+    return apply_settings(EstimatorConfig().with_(**changes), settings)
+
+
+def apply_settings(config, settings: tuple):
+    """``config`` with ``KEY=VALUE`` settings applied (values parsed by the field's current type)."""
+    changes = {}
+    types = {f.name: type(getattr(config, f.name)) for f in fields(config)}
+    for item in settings:
+        key, sep, value = item.partition("=")
+        if not sep or key not in types:
+            raise click.BadParameter(f"expected FIELD=VALUE with a configuration field, got {item!r}",
+                                     param_hint="--set")
+        kind = types[key]
+        try:
+            changes[key] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
+        except ValueError as exc:
+            raise click.BadParameter(f"{key}: expected a {kind.__name__}, got {value!r}", param_hint="--set") from exc
+    return config.with_(**changes)

@@ -98,8 +98,10 @@ def test_bop_estimate_then_eval(tmp_path, cache):
                                    "--width", "320", "--height", "240", "--seed", "3"])
     assert res.exit_code == 0, res.output
     csv = tmp_path / "res.csv"
-    res = CliRunner().invoke(cli, ["bop", "estimate", str(ds), "--out", str(csv), "--cache", cache, "--hypotheses", "2"])
+    res = CliRunner().invoke(cli, ["bop", "estimate", str(ds), "--out", str(csv), "--cache", cache, "--hypotheses", "2",
+                                   "--set", "keypoint_hypotheses=1", "--no-progress"])
     assert res.exit_code == 0, res.output
+    assert "images:" not in res.output, "--no-progress hides the bar"
     lines = csv.read_text().splitlines()
     assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time" and len(lines) >= 3
     times = {}
@@ -110,6 +112,7 @@ def test_bop_estimate_then_eval(tmp_path, cache):
     assert all(len(v) == 1 for v in times.values()), "one time per image"
     report = json.loads((tmp_path / "res.csv.report.json").read_text())
     assert report["n_images"] == 2 and "refinement" in report["stage_seconds_mean"]
+    assert report["config"]["hypotheses"] == 2 and report["config"]["keypoint_hypotheses"] == 1, "--set reaches the run"
     res = CliRunner().invoke(cli, ["bop", "eval", str(ds), str(csv), "--out", str(tmp_path / "s.json"), "--no-progress"])
     assert res.exit_code == 0, res.output
     assert res.output.startswith("AR: ")
@@ -120,6 +123,9 @@ def test_bop_estimate_then_eval(tmp_path, cache):
     (["templates", "/no/such/mesh.ply"], "not found"),
     (["bop", "estimate", "{empty}", "--out", "{empty}/x.csv"], "missing"),
     (["bop", "estimate", "{empty}", "--out", "x.csv", "--detections", "nofile.json"], "--detections"),
+    (["bop", "estimate", "{empty}", "--out", "{empty}/x.csv", "--set", "nonsense=1"], "--set"),
+    (["estimate", "{empty}", "--set", "hypotheses=many"], "hypotheses: expected a int"),
+    (["demo", "--out", "{empty}/d", "--set", "box_mask=magic"], "box_mask"),
 ])
 def test_cli_errors_are_clear(args, message, tmp_path):
     res = CliRunner().invoke(cli, [a.format(empty=tmp_path) for a in args])
