@@ -127,21 +127,20 @@ _KEYS = ("crop", "prior", "target", "feat8", "feat16")
 
 
 def generate_seg_data(path, config: SegDataConfig, *, objects=None, seed: int = 0, threads: int = 1,
-                      max_seconds: Optional[float] = None, on_object=None, n_procedural: int = 30,
-                      n_urdf: int = 30) -> Path:
+                      max_seconds: Optional[float] = None, on_object=None) -> Path:
     """Render every training object's segmenter queries and write them to ``path`` (.npz), resuming by object.
 
     Each object's queries go to ``<path>.parts/obj_XXXX.npz`` as they are done (an interrupted run goes on);
     they are then concatenated into ``path`` with ``query_object`` (Q,) int64 and ``seconds`` (float, the
-    generation's total). ``objects`` defaults to ``object_set("train", n_procedural=, n_urdf=, seed=)``; with
-    ``max_seconds`` no object is started after that much wall time; ``on_object(done, total, seconds)``
-    reports progress. Parts of another configuration in the folder raise :class:`InputError`.
+    generation's total). ``objects`` defaults to ``object_set("train", n_procedural=30, n_urdf=30, seed=seed)``
+    (all 74 training objects); with ``max_seconds`` no object is started after that much wall time;
+    ``on_object(done, total, seconds)`` reports progress. Parts of another configuration in the folder raise :class:`InputError`.
     """
     from .data import object_set
 
     path = Path(path)
     if objects is None:
-        objects = object_set("train", n_procedural=n_procedural, n_urdf=n_urdf, seed=seed)
+        objects = object_set("train", n_procedural=30, n_urdf=30, seed=seed)
     objects = list(objects)
     parts = path.with_name(path.name + ".parts")
     parts.mkdir(parents=True, exist_ok=True)
