@@ -121,7 +121,9 @@ class EstimatorConfig:
     """With a box and no mask: "grabcut" estimates the object's mask inside the box
     (:func:`refpose_cv.objmask.box_object_mask`) and selection, warping, refinement and the score use it;
     "learned" estimates it with the trained box segmenter (:func:`refpose_cv.boxseg.learned_box_mask`),
-    "learned_grabcut" seeds GrabCut with the segmenter's probability; "none" uses the box alone. Box-only AR with "grabcut" (box_mask_contour_weight 0.5) vs "none": synthetic
+    "learned_grabcut" seeds GrabCut with the segmenter's probability; "none" uses the box alone. Box-only AR,
+    grabcut -> learned_grabcut (benchmarks/RESULTS.md, "A learned mask from the box"): h6-syn 0.442 -> 0.436
+    (mean of 2 seeds), ycbv-mini 0.361 -> 0.408 (2 seeds), bench20 0.541 -> 0.580; "learned" alone does not pass. Box-only AR with "grabcut" (box_mask_contour_weight 0.5) vs "none": synthetic
     0.346 vs 0.275, ycbv-mini 0.396 vs 0.329 (benchmarks/RESULTS.md, "Real photographs")."""
     appearance_weight: float = 0.0
     """Weight of the gradient correlation between the query and each hypothesis' render
