@@ -75,8 +75,10 @@ def make_queries(dataset_dir, use_masks: bool, config: EstimatorConfig, max_imag
     return out
 
 
-def evaluate(dataset_dir, queries: list, config: EstimatorConfig, cache_dir) -> dict:
-    """hit@1/4/16 and mean selection seconds (wall and process CPU) of one configuration's selector."""
+def evaluate(dataset_dir, queries: list, config: EstimatorConfig, cache_dir, hits=(1, 4, 16)) -> dict:
+    """hit@k for each k of ``hits`` (default 1/4/16; at most ``config.candidate_limit``) and mean selection
+    seconds (wall and process CPU) of one configuration's selector."""
+    depth = max(hits)
     angles = inplane_angles(config.n_inplane)
     first, seconds, cpu = [], [], []
     sel = selector_from_config(config)
@@ -88,12 +90,12 @@ def evaluate(dataset_dir, queries: list, config: EstimatorConfig, cache_dir) -> 
             seconds.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
             ray = ray_rotation(K_crop, config.crop_size)
-            R16 = np.einsum("ij,njk->nik", ray, np.stack([c.R for c in ranked[:16]]))
-            hits = np.nonzero(symmetric_rotation_errors_deg(R16, R_gt, sym_R) < HIT_DEG)[0]
-            first.append(int(hits[0]) if len(hits) else -1)
+            Rk = np.einsum("ij,njk->nik", ray, np.stack([c.R for c in ranked[:depth]]))
+            hit = np.nonzero(symmetric_rotation_errors_deg(Rk, R_gt, sym_R) < HIT_DEG)[0]
+            first.append(int(hit[0]) if len(hit) else -1)
     getattr(sel, "close", lambda: None)()
     first = np.array(first)
-    res = {f"hit@{k}": float(np.mean((first >= 0) & (first < k))) for k in (1, 4, 16)}
+    res = {f"hit@{k}": float(np.mean((first >= 0) & (first < k))) for k in hits}
     res.update(n=len(first), sel_s=float(np.mean(seconds)), sel_cpu_s=float(np.mean(cpu)), first_hit=first.tolist())
     return res
 
@@ -106,17 +108,20 @@ def main() -> None:
     p.add_argument("--max-images", type=int, default=None)
     p.add_argument("--variant", action="append", required=True)
     p.add_argument("--out", default=None, help="JSON file of the results")
+    p.add_argument("--hits", default="1,4,16", help="comma-separated k of the hit@k columns (default 1,4,16)")
     a = p.parse_args()
+    hits = tuple(int(k) for k in a.hits.split(","))
     variants = [parse_variant(v) for v in a.variant]
     queries = make_queries(a.dataset, not a.no_masks, variants[0][1], a.max_images)
     results = {}
     print(f"{Path(a.dataset).name} {'boxes' if a.no_masks else 'masks'}: {len(queries)} targets")
-    print("| variant | hit@1 | hit@4 | hit@16 | selection s/obj (wall) | (CPU s, all threads) |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print("| variant | " + " | ".join(f"hit@{k}" for k in hits) + " | selection s/obj (wall) | (CPU s, all threads) |")
+    print("|---|" + "---:|" * (len(hits) + 2))
     for name, config in variants:
-        r = evaluate(a.dataset, queries, config, a.cache)
+        r = evaluate(a.dataset, queries, config, a.cache, hits)
         results[name] = r
-        print(f"| {name} | {r['hit@1']:.2f} | {r['hit@4']:.2f} | {r['hit@16']:.2f} | {r['sel_s']:.3f} | {r['sel_cpu_s']:.3f} |", flush=True)
+        cells = " | ".join(f"{r[f'hit@{k}']:.2f}" for k in hits)
+        print(f"| {name} | {cells} | {r['sel_s']:.3f} | {r['sel_cpu_s']:.3f} |", flush=True)
     if a.out:
         Path(a.out).write_text(json.dumps(results))
 

@@ -180,9 +180,13 @@ def _head_run_options(data_name: str, onnx_name: str, *, smoke: str, init: str):
                                            "clutter and occluders, light, lower resolution, JPEG.")
 @click.option("--extra-data", "extra_data", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="Also train on this head_data.npz of the same object list (e.g. the first head's; repeatable).")
+@click.option("--top-k", "top_k", type=click.IntRange(min=1), default=None,
+              help="Training-free top pairs kept per query [default: 32].")
+@click.option("--far-pairs", "far_pairs", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Random pairs from outside the top-k added per query as far negatives.")
 @fail_on_input_error
 def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed, threads,
-         hard, extra_data, init, install):
+         hard, extra_data, top_k, far_pairs, init, install):
     """Render queries, run the frozen encoder once, train the selection head, export OUT/selection_head.onnx."""
     try:
         from refpose_cv.training.head_data import HARD_QUERIES, HeadDataConfig, generate_head_data
@@ -197,6 +201,8 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
                                        queries_per_object=3, n_templates=16, top_k=8)
     if queries_per_object is not None:
         data_cfg = dataclasses.replace(data_cfg, queries_per_object=queries_per_object)
+    if top_k is not None or far_pairs:
+        data_cfg = dataclasses.replace(data_cfg, top_k=data_cfg.top_k if top_k is None else top_k, far_pairs=far_pairs)
     recipe = _head_recipe(HeadRecipe(seed=seed), smoke, epochs, max_minutes)
     data_path, t_data = _head_data(generate_head_data, out_dir / "head_data.npz", data_cfg, threads,
                                    max_data_minutes, max_objects)

@@ -201,3 +201,35 @@ def test_smoke_training_runs_resumes_and_exports(tmp_path):
     assert len(parts) == 2 and [p.stat().st_mtime_ns for p in parts] == stamps
     with EncoderHeadSelector(model_path=out / "selection_head.onnx", top_k=4) as sel:
         assert sel.head_logits(np.zeros((3, 27, 8, 8), np.float32), np.zeros(3)).shape == (3,)
+
+
+def test_head_over_every_pair_is_an_explicit_full_scoring(renderer, box_mesh, head_bank):
+    """top_k = A x N (every pair, in chunks of 512): the order is the head's logit over an explicit scoring of
+    all pairs, and a query that is template 77's own render ranks that template's pose (angle 0) first; a
+    wider list keeps the candidate table's shape and the top-K-above-the-rest contract."""
+    from refpose_cv.selection.encoder_selector import standardize
+
+    index, out = 77, head_bank.render(renderer, box_mesh, 77)
+    q, angles = QueryCrop(out.rgb, out.mask), inplane_angles(12)  # 12 x 128 pairs: 3 chunks
+    with EncoderHeadSelector(top_k=12 * head_bank.n) as sel:
+        scores = sel.score(q, head_bank.features, angles)
+        qf = sel.encoder.query_features(q, angles)
+        base = sel.encoder.score_query_features(qf, head_bank.features)
+        order = top_pairs(base, base.size)
+        a, n = np.divmod(order, base.shape[1])
+        x = pair_inputs(*qf["feat16"], head_bank.features["enc_feat_feat16"], head_bank.features["enc_mask_feat16"],
+                        a, n, side=sel.encoder.encoder.feature_size)
+        explicit = sel.head_logits(x, pair_prior(standardize(base).ravel()[order]))
+    wide = {}
+    for k in (64, 256):
+        with EncoderHeadSelector(top_k=k) as other:
+            wide[k] = other.score(q, head_bank.features, angles)
+    assert scores.shape == (12, head_bank.n) and scores.dtype == np.float32 and np.isfinite(scores).all()
+    np.testing.assert_allclose(scores.ravel()[order] - scores.max(), explicit - explicit.max(), atol=1e-4)
+    assert int(np.argmax(scores)) == index  # angle 0 (row 0), template ``index``
+    for k, s in wide.items():
+        top = top_pairs(base, k)
+        rest = np.setdiff1d(np.arange(base.size), top)
+        assert s.shape == base.shape and s.ravel()[rest].max() < s.ravel()[top].min()
+        np.testing.assert_array_equal(np.argsort(-s.ravel()[top], kind="stable"),
+                                      np.argsort(-explicit[:k], kind="stable"))

@@ -15,7 +15,7 @@ from refpose_cv.selection import selector_from_config
 from refpose_cv.selection.encoder_head import default_head_path
 from refpose_cv.synth import load_photos, procedural_objects, render_image
 from refpose_cv.training.head_data import (HARD_QUERIES, HeadDataConfig, _distractor_pool, _render_query,
-                                           degrade_image, generate_head_data, query_synth_config)
+                                           degrade_image, generate_head_data, kept_pairs, query_synth_config)
 
 
 def _detail(img: np.ndarray, mask=None) -> float:
@@ -150,3 +150,23 @@ def test_head_model_setting_picks_the_file(tmp_path):
         assert sel.model_path == default_head_path()  # a bare name: a shipped file
     with pytest.raises(InputTypeError, match="head_model"):
         EstimatorConfig(head_model=1)
+
+
+def test_kept_pairs_top_k_then_far_pairs():
+    """far_pairs = 0 keeps the top-K alone without a draw (the earlier heads' data and random stream); more
+    appends distinct pairs from outside the top-K, after it; both fields are validated."""
+    from refpose_cv.selection.encoder_head import top_pairs
+
+    rng = np.random.default_rng(3)
+    base = rng.normal(size=(36, 128)).astype(np.float32)
+    state = rng.bit_generator.state
+    np.testing.assert_array_equal(kept_pairs(base, HeadDataConfig(top_k=32), rng), top_pairs(base, 32))
+    assert rng.bit_generator.state == state
+    kept = kept_pairs(base, HeadDataConfig(top_k=96, far_pairs=32), rng)
+    assert kept.shape == (128,) and len(np.unique(kept)) == 128
+    np.testing.assert_array_equal(kept[:96], top_pairs(base, 96))
+    assert base.ravel()[kept[96:]].max() <= base.ravel()[kept[95]]
+    assert len(kept_pairs(base, HeadDataConfig(top_k=4600, far_pairs=32), rng)) == base.size  # no more than all
+    for field, bad in (("far_pairs", -1), ("far_pairs", 2.5), ("top_k", 0), ("top_k", True)):
+        with pytest.raises(InputError, match=field):
+            HeadDataConfig(**{field: bad})

@@ -33,6 +33,7 @@ HEAD_RADIUS = 2
 """Window radius r of the correlation volume, in stride-16 cells (5 x 5 window: 25 channels)."""
 
 _MAP = "feat16"
+_CHUNK = 512  # pairs per head run in EncoderHeadSelector.score
 
 
 class HeadNotFoundError(ModelNotFoundError):
@@ -182,9 +183,16 @@ class EncoderHeadSelector(OnnxModel):
         a, n = np.divmod(top, base.shape[1])
         q, weight = qf[_MAP]
         side = self.encoder.encoder.feature_size
-        x = pair_inputs(q, weight, features[f"enc_feat_{_MAP}"], features[f"enc_mask_{_MAP}"], a, n, side=side)
         z_top = standardize(base).ravel()[top]
-        head = self.head_logits(x, pair_prior(z_top)).astype(np.float64)
+        prior = pair_prior(z_top)
+        # In chunks: the inputs of a long list (all A x N pairs: ~0.5 GB at once) stay small; the head scores
+        # each pair on its own, so the logits do not depend on the chunking.
+        head = np.empty(len(top), np.float64)
+        for i in range(0, len(top), _CHUNK):
+            s = slice(i, i + _CHUNK)
+            x = pair_inputs(q, weight, features[f"enc_feat_{_MAP}"], features[f"enc_mask_{_MAP}"], a[s], n[s],
+                            side=side)
+            head[s] = self.head_logits(x, prior[s])
         if self.prior_weight:
             head = head + self.prior_weight * z_top
         return rerank(base, top, head)

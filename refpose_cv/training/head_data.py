@@ -50,7 +50,7 @@ from ..synth import SynthConfig, load_photos, procedural_objects, render_image
 from ..templates import build_template_bank
 from .data import _jitter_box
 
-__all__ = ["HeadDataConfig", "HARD_QUERIES", "make_object_queries", "generate_head_data", "candidate_errors_deg",
+__all__ = ["HeadDataConfig", "HARD_QUERIES", "make_object_queries", "kept_pairs", "generate_head_data", "candidate_errors_deg",
            "degrade_image", "query_synth_config"]
 
 log = logging.getLogger(__name__)
@@ -119,6 +119,17 @@ class HeadDataConfig:
     """JPEG quality range (inclusive) of ``jpeg_prob``."""
     render_seed: Optional[int] = None
     """Seed of the renders (default ``seed``): another value gives other queries of the same objects."""
+    # -- a wider list (sixth session, branch wide: the head re-ranking more than the encoder's top 32)
+    far_pairs: int = 0
+    """Pairs drawn uniformly (without replacement) from outside the training-free top ``top_k``, appended after
+    them: far negatives, so a head re-ranking a long list learns to keep such pairs down. 0 (default) keeps the
+    pairs and the random stream of the earlier heads' data."""
+
+    def __post_init__(self):
+        for name, low in (("top_k", 1), ("far_pairs", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise InputError(f"{name}: expected an integer >= {low}, got {value!r}")
 
 
 HARD_QUERIES = dict(size_fraction=(0.08, 0.4), distractors=(1, 5), distractors_per_query=True, mesh_distractors=6,
@@ -192,12 +203,25 @@ def _render_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, dis
     return QueryCrop(crop_image(rgb, crop), q_mask), crop.K, inst.cam_from_obj, has_mask
 
 
-def _query_record(selector: EncoderSelector, bank, q: tuple, angles: np.ndarray, config: HeadDataConfig) -> dict:
-    """The top-K pairs of one query: head inputs (K, 27, h, w) float16, labels, errors, training-free scores."""
+def kept_pairs(base: np.ndarray, config: HeadDataConfig, rng) -> np.ndarray:
+    """Flat indices of the pairs kept of a (A, N) training-free table: its ``top_k`` best, best first, then
+    ``far_pairs`` drawn from the others (``rng`` is not used when ``far_pairs`` is 0)."""
+    top = top_pairs(base, config.top_k)
+    if config.far_pairs <= 0:
+        return top
+    rest = np.setdiff1d(np.arange(base.size), top)
+    far = rng.choice(rest, size=min(int(config.far_pairs), len(rest)), replace=False)
+    return np.concatenate([top, far])
+
+
+def _query_record(selector: EncoderSelector, bank, q: tuple, angles: np.ndarray, config: HeadDataConfig,
+                  rng=None) -> dict:
+    """The kept pairs of one query (:func:`kept_pairs`): head inputs (K, 27, h, w) float16, labels, errors,
+    training-free scores."""
     query, K_crop, gt, has_mask = q
     qf = selector.query_features(query, angles)
     base = selector.score_query_features(qf, bank.features)
-    top = top_pairs(base, config.top_k)
+    top = kept_pairs(base, config, rng)
     a, n = np.divmod(top, base.shape[1])
     unit, weight = qf["feat16"]
     x = pair_inputs(unit, weight, bank.features["enc_feat_feat16"], bank.features["enc_mask_feat16"], a, n,
@@ -244,7 +268,7 @@ def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1, 
             for _attempt in range(5):
                 q = _render_query(renderer, obj, rng, config, synth, photos, distractors)
                 if q is not None:
-                    recs.append(_query_record(selector, bank, q, angles, config))
+                    recs.append(_query_record(selector, bank, q, angles, config, rng))
                     break
     out = {k: np.stack([r[k] for r in recs]) for k in ("inputs", "err", "base_z", "has_mask")}
     out["seconds"] = time.perf_counter() - t0
