@@ -168,7 +168,10 @@ class EstimatorConfig:
     # -- appearance-aware selection from a frozen ImageNet encoder (issue 9, item 3; selector "encoder"/"combined")
     encoder_output: Literal["feat8", "feat16", "both"] = "feat16"
     """Encoder feature map compared by the encoder selector: stride 16 (96 channels), stride 8 (32 channels) or
-    the mean of both similarities (the graph computes both in one run)."""
+    the mean of both similarities (the graph computes both in one run). With ``selector="encoder_head"``:
+    "feat16" or "both", the order whose top ``head_top_k`` pairs the head re-ranks (the head reads the stride-16
+    features either way; "both", sixth session, branch wide: benchmarks/RESULTS.md, "Selection past the top
+    32")."""
     encoder_input_size: int = 128
     """Side, in pixels, crops are resized to before encoding (a multiple of 16)."""
     encoder_outside_weight: float = 0.5

@@ -233,3 +233,36 @@ def test_head_over_every_pair_is_an_explicit_full_scoring(renderer, box_mesh, he
         assert s.shape == base.shape and s.ravel()[rest].max() < s.ravel()[top].min()
         np.testing.assert_array_equal(np.argsort(-s.ravel()[top], kind="stable"),
                                       np.argsort(-explicit[:k], kind="stable"))
+
+
+def test_head_on_the_pool_of_both_maps(renderer, box_mesh):
+    """encoder_output="both": the pairs re-ranked are the top-K of the mean of the stride-8 and stride-16
+    similarities (a pool the stride-16 order alone does not give), and the head still scores them on the
+    stride-16 inputs; the stride-8 map alone is refused."""
+    from test_encoder import _photo_query
+
+    from refpose_cv.selection.encoder_selector import standardize
+
+    config = EstimatorConfig(selector="encoder_head", encoder_output="both", head_top_k=24)
+    rng = np.random.default_rng(4)
+    rgb, mask, _ = _photo_query(renderer, box_mesh, random_rotation(rng), 2.0)
+    q, angles = QueryCrop(rgb, mask), inplane_angles(12)
+    with selector_from_config(config) as sel:
+        assert sel.encoder.maps == ("feat8", "feat16")
+        bank = build_template_bank(box_mesh, renderer, sel, TemplateParams(n_templates=32), use_cache=False)
+        scores = sel.score(q, bank.features, angles)
+        qf = sel.encoder.query_features(q, angles)
+        base = sel.encoder.score_query_features(qf, bank.features)
+        only16 = sel.encoder.score_query_features({"feat16": qf["feat16"]}, bank.features)
+        top = top_pairs(base, 24)
+        a, n = np.divmod(top, base.shape[1])
+        x = pair_inputs(*qf["feat16"], bank.features["enc_feat_feat16"], bank.features["enc_mask_feat16"], a, n,
+                        side=sel.encoder.encoder.feature_size)
+        explicit = sel.head_logits(x, pair_prior(standardize(base).ravel()[top]))
+    assert set(top) != set(top_pairs(only16, 24))  # the two pools differ on this query
+    rest = np.setdiff1d(np.arange(base.size), top)
+    assert scores.shape == base.shape and scores.ravel()[rest].max() < scores.ravel()[top].min()
+    np.testing.assert_array_equal(np.argsort(-scores.ravel()[top], kind="stable"),
+                                  np.argsort(-explicit, kind="stable"))
+    with pytest.raises(InputError, match="feat16"):
+        selector_from_config(EstimatorConfig(selector="encoder_head", encoder_output="feat8"))

@@ -116,7 +116,8 @@ class EncoderHeadSelector(OnnxModel):
 
     Parameters
     ----------
-    encoder : an :class:`~refpose_cv.selection.encoder_selector.EncoderSelector` comparing "feat16" with
+    encoder : an :class:`~refpose_cv.selection.encoder_selector.EncoderSelector` comparing "feat16" (or "both":
+        its order, the mean of both maps' similarities, chooses the pairs; the head reads the stride-16 ones) with
         ``angle_stride`` 1 (closed with this selector), or None for the default one.
     model_path : the head's ONNX file; default the shipped ``models_onnx/selection_head.onnx``.
     top_k : pairs re-ranked (the rest keep the training-free order below them).
@@ -136,10 +137,12 @@ class EncoderHeadSelector(OnnxModel):
         self._hold(head=open_model(path, what="the selection head", threads=threads, allow_spinning=False,
                                    hint="train it with 'refpose train head' (extra 'train')", error=HeadNotFoundError))
         self.encoder = encoder if encoder is not None else EncoderSelector(output="feat16")
-        if self.encoder.maps != (_MAP,) or self.encoder.angle_stride != 1:
+        # "both" (feat8 + feat16): the training-free order (the head's pool and prior) is the mean of the two
+        # maps' similarities; the head still reads the stride-16 features.
+        if _MAP not in self.encoder.maps or self.encoder.angle_stride != 1:
             self.close()
-            raise InputError(f"encoder: the head needs an EncoderSelector on 'feat16' with angle_stride 1, got "
-                             f"maps {self.encoder.maps} and angle_stride {self.encoder.angle_stride}")
+            raise InputError(f"encoder: the head needs an EncoderSelector on 'feat16' or 'both' with angle_stride 1, "
+                             f"got maps {self.encoder.maps} and angle_stride {self.encoder.angle_stride}")
         self.model_path, self.digest = path, file_digest(path)
         self.top_k, self.prior_weight = int(top_k), float(prior_weight)
 
