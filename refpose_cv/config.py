@@ -185,7 +185,9 @@ class EstimatorConfig:
     """``combined`` selector: weight of the standardised classical score added to the standardised encoder score."""
     # -- learned selection head re-ranking the encoder selector's best pairs (issue 9, item 3a; "encoder_head")
     head_top_k: int = 32
-    """``encoder_head`` selector: training-free top-K pairs the head re-ranks."""
+    """``encoder_head`` selector: training-free top-K pairs the head re-ranks (up to all A x N, scored in chunks;
+    64-4,608 measured in the sixth session: hit@4 flat, AR lower at 128 on h6-syn; benchmarks/RESULTS.md,
+    "Selection past the top 32")."""
     head_prior_weight: float = 0.0
     """``encoder_head`` selector: weight of the standardised training-free score added to the head's logit."""
     # -- selection head v2 (issue 9, fifth session, branch head): which head file the selector loads
