@@ -216,11 +216,19 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
 @train.command("verifier")
 @_head_run_options("verifier_data.npz", "verifier.onnx", smoke="2 procedural objects, 3 queries each, 1 epoch: seconds.",
                    init="the selection head's best.pt")
+@click.option("--pipeline", is_flag=True, help="Hypotheses from the real pipeline (verifier v2's data, "
+                                               "hypothesis_source='pipeline'): each query, half photo-like, is "
+                                               "estimated and its hypotheses, flip candidates and final pose kept.")
+@click.option("--extra-data", "extra_data", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="Also train on this verifier_data.npz of the same object list (e.g. the first verifier's).")
+@click.option("--name", "onnx_name", default="verifier.onnx", show_default=True,
+              help="File name of the exported network (and of --install's copy), e.g. verifier_v2.onnx.")
 @fail_on_input_error
 def verifier(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed,
-             threads, init, install):
-    """Render queries with hypotheses near the truth, flipped and far off, run the frozen encoder once, train the
-    verifier (the selection head's network on renders at the hypotheses), export OUT/verifier.onnx."""
+             threads, init, install, pipeline, extra_data, onnx_name):
+    """Render queries with hypotheses near the truth, flipped and far off (or, with --pipeline, the pipeline's
+    own), run the frozen encoder once, train the verifier (the selection head's network on renders at the
+    hypotheses), export OUT/verifier.onnx."""
     try:
         from refpose_cv.training.head_data import generate_head_data
         from refpose_cv.training.head_train import HeadRecipe, export_head_onnx, train_head
@@ -229,7 +237,7 @@ def verifier(out_dir, queries_per_object, epochs, max_data_minutes, max_objects,
         raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
     import dataclasses
 
-    data_cfg = VerifierDataConfig(seed=seed)
+    data_cfg = VerifierDataConfig(seed=seed, hypothesis_source="pipeline" if pipeline else "synthetic")
     if smoke:
         data_cfg = dataclasses.replace(data_cfg, n_objects_procedural=2, n_objects_urdf=0, everyday=False,
                                        queries_per_object=3)
@@ -238,12 +246,12 @@ def verifier(out_dir, queries_per_object, epochs, max_data_minutes, max_objects,
     recipe = _head_recipe(HeadRecipe(seed=seed), smoke, epochs, max_minutes)
     data_path, t_data = _head_data(functools.partial(generate_head_data, make_queries=make_verifier_queries),
                                    out_dir / "verifier_data.npz", data_cfg, threads, max_data_minutes, max_objects)
-    summary = train_head(data_path, out_dir, recipe, resume=resume, threads=threads, init=init,
+    summary = train_head([data_path, *extra_data], out_dir, recipe, resume=resume, threads=threads, init=init,
                          on_epoch=lambda e, h: click.echo(
                              f"epoch {e}: loss {h['train_loss']:.4f}, val hit@1 {h['val']['head_hit@1']:.3f} "
                              f"(random order {h['val']['base_hit@1']:.3f})", err=True))
-    summary.update(init=None if init is None else str(init))
-    onnx_path, err = _export_head_run(export_head_onnx, out_dir, "verifier.onnx", summary, data_cfg, t_data,
+    summary.update(init=None if init is None else str(init), extra_data=[str(p) for p in extra_data])
+    onnx_path, err = _export_head_run(export_head_onnx, out_dir, onnx_name, summary, data_cfg, t_data,
                                       metadata={"model": "verifier",
                                                 "input_builder": "refpose_cv.verifier.verifier_inputs"},
                                       install=install)

@@ -263,6 +263,11 @@ class EstimatorConfig:
     final_verifier_flips: bool = True
     """With ``final_verifier``: the flip check and recheck (``flip_measure``) also rate each silhouette-keeping flip
     candidate by the verifier (the weighted logit of its own render minus its hypothesis')."""
+    # -- verifier v2 (issue 9 item 3; sixth session, branch verify2): which verifier file "learned" loads
+    verifier_model: str = "verifier.onnx"
+    """``final_verifier="learned"`` (and ``hypothesis_seeds``): the verifier's ONNX file, a bare file name for a
+    shipped one (default the first, ``"verifier.onnx"``; ``"verifier_v2.onnx"``, trained with the pipeline's own
+    hypotheses as hard negatives), else a path."""
 
     # -- more hypothesis seeds ranked by the verifier before the warping (issue 9; fifth session, helper M) --
     hypothesis_seeds: int = 0
@@ -315,6 +320,7 @@ class EstimatorConfig:
         if not isinstance(self.head_model, str):
             raise InputTypeError(f"head_model: expected a file name or path ('' for the shipped head), "
                                  f"got {self.head_model!r}")
+        self._check_verifier_model()
         self._check_ranges()
         self._check_seeds()
         if self.flip_measure != "none":
@@ -322,6 +328,31 @@ class EstimatorConfig:
         elif not (0.0 <= self.flip_min_iou <= 1.0 and self.flip_margin >= 0):
             raise InputError(f"flip_min_iou, flip_margin: expected [0, 1] and >= 0, got {self.flip_min_iou!r}, "
                              f"{self.flip_margin!r}")
+
+    def _check_verifier_model(self) -> None:
+        """``verifier_model``: a non-empty file name or path; a bare name must be a shipped file."""
+        from pathlib import Path
+
+        if not isinstance(self.verifier_model, str) or not self.verifier_model:
+            raise InputTypeError(f"verifier_model: expected a shipped file name (e.g. 'verifier_v2.onnx') or a path, "
+                                 f"got {self.verifier_model!r}")
+        if Path(self.verifier_model).name == self.verifier_model:
+            from models_onnx import model_path
+
+            if not model_path(self.verifier_model).is_file():
+                raise InputError(f"verifier_model: no shipped verifier {self.verifier_model!r} in "
+                                 f"{model_path(self.verifier_model).parent} (expected e.g. 'verifier.onnx' or "
+                                 f"'verifier_v2.onnx', or a path)")
+
+    def verifier_path(self):
+        """The ``verifier_model`` file: a shipped file for a bare name, else the path (a Path)."""
+        from pathlib import Path
+
+        if Path(self.verifier_model).name == self.verifier_model:
+            from models_onnx import model_path
+
+            return model_path(self.verifier_model)
+        return Path(self.verifier_model)
 
     def _check_ranges(self) -> None:
         """Fields with a range of their own: sizes, weights and ratios."""

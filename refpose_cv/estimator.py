@@ -303,6 +303,8 @@ class PoseEstimator(CatalogEstimator):
         verify = self._query_verifier(query, mesh, crop_box) if c.final_verifier != "none" and several else None
         if verify is not None:
             scores = self._verified(verify, states, scores, trace)
+            if trace is not None:  # every pose it will score (hypotheses, flip candidates): verifier v2's data
+                trace["verifier_query"] = verify
         best_i = int(np.argmax(scores))
         if trace is not None:
             trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
@@ -376,13 +378,15 @@ class PoseEstimator(CatalogEstimator):
     def _verifier_model(self):
         """The HeadVerifier of ``final_verifier`` (the learned network also when it is "none", for
         ``hypothesis_seeds``), opened on first use on the selector's encoder session."""
-        from .verifier import HeadVerifier, default_verifier_path, selection_encoder_of
+        from .verifier import HeadVerifier, selection_encoder_of
 
         c = self.config
         if self._verifier is None:
+            head = c.final_verifier == "head"
             self._verifier = HeadVerifier(selection_encoder_of(self._selector), crop_size=c.crop_size,
                                           enlarge=c.crop_enlarge, input_size=c.encoder_input_size,
-                                          model_path=None if c.final_verifier == "head" else default_verifier_path())
+                                          model_path=None if head else c.verifier_path(),
+                                          argument="model_path" if head else "verifier_model")
         return self._verifier
 
     def _query_verifier(self, query: ImageQuery, mesh: Mesh, crop_box: Optional[np.ndarray]):

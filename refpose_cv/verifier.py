@@ -67,15 +67,17 @@ class HeadVerifier(OnnxModel):
         selection head ``models_onnx/selection_head.onnx``; :func:`default_verifier_path` for the learned verifier.
     crop_size, enlarge : the query crop (and the templates'): side in pixels and enlargement of the box.
     threads : onnxruntime intra-op threads of the head.
+    argument : the name a missing or unreadable ``model_path`` is reported under (e.g. the config field).
     """
 
     def __init__(self, encoder=None, *, model_path=None, crop_size: int = 256, enlarge: float = 1.4,
-                 input_size: int = 128, threads: int = 1):
+                 input_size: int = 128, threads: int = 1, argument: str = "model_path"):
         if not (isinstance(crop_size, (int, np.integer)) and crop_size >= 16) or not float(enlarge) >= 1.0:
             raise InputError(f"crop_size, enlarge: expected an int >= 16 and a factor >= 1, got {crop_size!r}, "
                              f"{enlarge!r}")
         path = Path(model_path) if model_path is not None else default_head_path()
         self._hold(net=open_model(path, what="the verifier's network", threads=threads, allow_spinning=False,
+                                  argument=argument,
                                   hint="the learned verifier: 'refpose train verifier --install' (extra 'train')",
                                   error=HeadNotFoundError))
         self._own = None
@@ -139,6 +141,7 @@ class QueryVerifier:
         self.query = QueryCrop(crop_image(image_bgr, self.crop), q_mask)
         self._query_features = None
         self._logits: dict = {}
+        self._poses: dict = {}  # the same keys -> the pose
         self.encoded = 0  # poses rendered and encoded so far (the memo's misses)
 
     def score(self, poses: Sequence[np.ndarray]) -> np.ndarray:
@@ -157,8 +160,16 @@ class QueryVerifier:
             # prior 0: every render is scored as the best training-free pair would be (no table to standardise in).
             logits = session.run(["logit"], {"pairs": x, "prior": np.zeros(len(x), np.float32)})[0]
             self._logits.update(zip(new, np.asarray(logits, np.float64).reshape(-1)))
+            self._poses.update((k, first[k]) for k in new)
             self.encoded += len(new)
         return np.array([self._logits[k] for k in keys], np.float64)
+
+    def scored(self) -> tuple:
+        """Every pose scored so far, in the order first seen: ((n, 4, 4) float64 ``cam_from_obj`` mm, (n,) float64
+        logits); the pipeline's own hypotheses and flip candidates (:mod:`refpose_cv.training.verifier_data`)."""
+        if not self._poses:
+            return np.zeros((0, 4, 4)), np.zeros(0)
+        return np.stack(list(self._poses.values())), np.array([self._logits[k] for k in self._poses], np.float64)
 
 
 def verifier_inputs(encoder, query: QueryCrop, K_crop: np.ndarray, mesh: Mesh, renderer: Renderer,

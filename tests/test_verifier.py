@@ -23,7 +23,8 @@ def _outline_keeping(renderer, mesh, K, shape, family):
     return [i for i in range(1, len(family)) if (sil[0] & sil[i]).sum() / (sil[0] | sil[i]).sum() >= 0.85]
 
 
-MODELS = ["head"] + (["learned"] if default_verifier_path().is_file() else [])
+MODELS = ["head"] + (["learned"] if default_verifier_path().is_file() else []) + (
+    ["verifier_v2.onnx"] if default_verifier_path().with_name("verifier_v2.onnx").is_file() else [])
 
 
 @pytest.mark.parametrize("which", MODELS)
@@ -31,7 +32,7 @@ def test_verifier_ranks_the_truth_above_its_flips_and_a_pose_60_deg_off(renderer
     """A textured box over a photograph, with its mask and with its box only: the true pose's logit beats every
     flip whose silhouette keeps IoU >= 0.85 with it (edges and outline cannot tell those apart) and a pose turned
     60 degrees away."""
-    path = default_verifier_path() if which == "learned" else None
+    path = {"learned": default_verifier_path(), "head": None}.get(which, default_verifier_path().with_name(which))
     rng = np.random.default_rng(4)
     with HeadVerifier(model_path=path) as v:
         for _ in range(3):

@@ -51,7 +51,8 @@ from ..templates import build_template_bank
 from .data import _jitter_box
 
 __all__ = ["HeadDataConfig", "HARD_QUERIES", "make_object_queries", "generate_head_data", "candidate_errors_deg",
-           "degrade_image", "query_synth_config"]
+           "degrade_image", "query_synth_config",
+           "render_scene_query"]
 
 log = logging.getLogger(__name__)
 
@@ -171,8 +172,10 @@ def candidate_errors_deg(R_gt: np.ndarray, template_R: np.ndarray, angles: np.nd
     return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
 
 
-def _render_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, distractors) -> Optional[tuple]:
-    """One query: (QueryCrop, crop K, cam_from_obj (4, 4) of the truth, has_mask), or None when too little is visible."""
+def render_scene_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, distractors) -> Optional[tuple]:
+    """One rendered query image before cropping: (image (H, W, 3) uint8 BGR after :func:`degrade_image`, its camera
+    K (3, 3), the jittered detection box [x, y, w, h] px, the instance (``mask_visib`` (H, W) bool,
+    ``cam_from_obj`` (4, 4) mm)), or None when too little is visible."""
     image = render_image(renderer, [obj], synth, rng, distractors=distractors, photos=photos)
     inst = image.instances[0]
     visible = int(inst.mask_visib.sum())
@@ -185,9 +188,18 @@ def _render_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, dis
     bbox = np.array([x0, y0, min(bbox[0] + bbox[2], W - 1) - x0, min(bbox[1] + bbox[3], H - 1) - y0])
     if bbox[2] < 4 or bbox[3] < 4:
         return None
+    return rgb, image.K, bbox, inst
+
+
+def _render_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, distractors) -> Optional[tuple]:
+    """One query: (QueryCrop, crop K, cam_from_obj (4, 4) of the truth, has_mask), or None when too little is visible."""
+    scene = render_scene_query(renderer, obj, rng, config, synth, photos, distractors)
+    if scene is None:
+        return None
+    rgb, K, bbox, inst = scene
     has_mask = bool(rng.random() < config.mask_fraction)
     mask = inst.mask_visib if has_mask else box_object_mask(rgb, bbox)
-    crop = make_crop(bbox, image.K, size=config.crop_size, enlarge=config.crop_enlarge)
+    crop = make_crop(bbox, K, size=config.crop_size, enlarge=config.crop_enlarge)
     q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST).astype(bool)
     return QueryCrop(crop_image(rgb, crop), q_mask), crop.K, inst.cam_from_obj, has_mask
 
@@ -301,7 +313,8 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
             results.append({k: z[k] for k in z.files})
         if on_object:
             on_object(i + 1, len(objects), float(results[-1]["seconds"]))
-    data = {k: np.concatenate([r[k] for r in results]) for k in ("inputs", "err", "base_z", "has_mask")}
+    keys = [k for k in results[0] if k != "seconds"]  # the head's four, + "kind" of the verifier's pipeline data
+    data = {k: np.concatenate([r[k] for r in results]) for k in keys}
     data["query_object"] = np.concatenate([np.full(len(r["err"]), i, np.int64) for i, r in enumerate(results)])
     data["object_source"] = np.array([o.source for o in objects[:len(results)]])
     data["config"] = np.array(json.dumps(asdict(config)))

@@ -21,11 +21,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Optional
 
 import cv2
 import numpy as np
 
 from ..encoder import AppearanceEncoder
+from ..errors import InputError
 from ..flips import flip_candidates
 from ..render import Renderer
 from ..selection.encoder_selector import EncoderSelector
@@ -33,7 +35,11 @@ from ..synth import SynthConfig, load_photos, procedural_objects
 from ..verifier import verifier_inputs
 from .head_data import HeadDataConfig, _render_query
 
-__all__ = ["VerifierDataConfig", "make_verifier_queries", "hypotheses_around"]
+__all__ = ["VerifierDataConfig", "make_verifier_queries", "hypotheses_around", "pipeline_poses", "KIND"]
+
+KIND = {"hypothesis": 0, "flip": 1, "final": 2, "synthetic": 3}
+"""``kind`` of a stored hypothesis of the "pipeline" data: a hypothesis after its first iterations, a flip
+candidate the pipeline's verifier rated, the final pose, a synthetic fill (:func:`hypotheses_around`)."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +58,15 @@ class VerifierDataConfig(HeadDataConfig):
     """Largest translation perturbation, fraction of the object's diameter."""
     far_deg: tuple = (20.0, 90.0)
     """Rotation range of the far poses, degrees."""
+    # -- verifier v2 (sixth session, branch verify2): the pipeline's own hypotheses as hard negatives
+    hypothesis_source: str = "synthetic"
+    """"synthetic": the hypotheses above, drawn around the truth (the first verifier's data). "pipeline": the real
+    :class:`~refpose_cv.estimator.PoseEstimator` (default configuration) estimates each query and its own poses
+    are kept (:func:`pipeline_poses`): the hypotheses after their first iterations, the flip candidates its
+    verifier rated, its final pose; ``positives + flips + far`` per query, filled up with the synthetic ones."""
+    hard_fraction: float = 0.5
+    """"pipeline": fraction of the queries rendered photo-like (:data:`~refpose_cv.training.head_data.HARD_QUERIES`,
+    the second head's data); the others as the first head's."""
 
 
 def _turned(cam_from_obj: np.ndarray, diameter: float, rng, lo_deg: float, hi_deg: float, trans_rel: float) -> np.ndarray:
@@ -87,8 +102,13 @@ def _errors_deg(poses: np.ndarray, cam_from_obj: np.ndarray) -> np.ndarray:
 def make_verifier_queries(obj, seed, config: VerifierDataConfig, *, threads: int = 1, others=()) -> dict:
     """All queries of one object, as :func:`refpose_cv.training.head_data.make_object_queries` returns them:
     ``inputs`` (Q, H, 27, h, w) float16, ``err`` (Q, H) float32 degrees, ``base_z`` (Q, H) zeros,
-    ``has_mask`` (Q,) bool, ``seconds`` (H = hypotheses per query). ``others`` (the other objects) is unused:
-    the verifier's distractors are procedural."""
+    ``has_mask`` (Q,) bool, ``seconds`` (H = hypotheses per query). ``others`` (the other objects): the pool of
+    the photo-like queries' mesh distractors ("pipeline" only; the synthetic data's distractors are procedural).
+    With ``hypothesis_source="pipeline"`` also ``kind`` (Q, H) int8 (:data:`KIND`)."""
+    if config.hypothesis_source == "pipeline":
+        return make_pipeline_queries(obj, seed, config, threads=threads, others=others)
+    if config.hypothesis_source != "synthetic":
+        raise InputError(f"hypothesis_source: expected 'synthetic' or 'pipeline', got {config.hypothesis_source!r}")
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     synth = SynthConfig(objects_per_image=1, distractors=int(rng.integers(0, 3)), size_fraction=(0.2, 0.5))
@@ -108,5 +128,93 @@ def make_verifier_queries(obj, seed, config: VerifierDataConfig, *, threads: int
                              "base_z": np.zeros(len(poses), np.float32), "has_mask": has_mask})
                 break
     out = {k: np.stack([r[k] for r in recs]) for k in ("inputs", "err", "base_z", "has_mask")}
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def pipeline_poses(scored: np.ndarray, n_hypotheses: int, final, gt: np.ndarray, mesh, rng,
+                   config: VerifierDataConfig) -> tuple:
+    """The ``positives + flips + far`` poses kept of one estimate, shuffled, and their :data:`KIND`.
+
+    Parameters
+    ----------
+    scored : (n, 4, 4) float64 mm, every pose the pipeline's verifier scored, in order (its ``n_hypotheses``
+        hypotheses first, then flip candidates); final : (4, 4) the final pose or None (the estimate failed).
+    gt : (4, 4) the truth, mm; rng : numpy Generator.
+
+    Returns
+    -------
+    ((H, 4, 4) float64 poses, (H,) int8 kinds): the final pose; one right pose of the pipeline's (within
+    ``positive_deg``) when it had one and the final is wrong; the others drawn at random from ``scored``;
+    synthetic ones (:func:`hypotheses_around`) when there are too few.
+    """
+    H = config.positives + config.flips + config.far
+    kinds = np.where(np.arange(len(scored)) < n_hypotheses, KIND["hypothesis"], KIND["flip"])
+    poses, kind = ([final], [KIND["final"]]) if final is not None else ([], [])
+    good = np.flatnonzero(_errors_deg(scored, gt) < config.positive_deg) if len(scored) else np.zeros(0, int)
+    first = []
+    if len(good) and not (final is not None and _errors_deg(final[None], gt)[0] < config.positive_deg):
+        first = [int(rng.choice(good))]
+    rest = [i for i in rng.permutation(len(scored)) if i not in first]
+    for i in (first + rest)[:H - len(poses)]:
+        poses.append(scored[i])
+        kind.append(kinds[i])
+    if len(poses) < H:
+        fill = hypotheses_around(gt, mesh, rng, config)[:H - len(poses)]
+        poses += list(fill)
+        kind += [KIND["synthetic"]] * len(fill)
+    order = rng.permutation(H)
+    return np.stack(poses)[order], np.asarray(kind, np.int8)[order]
+
+
+def _pipeline_record(est, scene: tuple, rng, config: VerifierDataConfig, mesh) -> Optional[dict]:
+    """One query estimated by the pipeline: its kept poses' verifier inputs and labels, or None when the pipeline
+    made a single hypothesis (its verifier did not run)."""
+    rgb, K, bbox, inst = scene
+    has_mask = bool(rng.random() < config.mask_fraction)
+    trace: dict = {}
+    res = est.estimate(rgb, K, bbox=bbox, mask=inst.mask_visib if has_mask else None, trace=trace)
+    vq = trace.get("verifier_query")
+    if vq is None:
+        return None
+    scored, _ = vq.scored()
+    poses, kind = pipeline_poses(scored, len(trace["hypotheses"]), res.cam_from_obj if res.success else None,
+                                 inst.cam_from_obj, mesh, rng, config)
+    # The verifier's own view: its query crop and mask (box only: the pipeline's estimated mask), as at run time.
+    x = verifier_inputs(vq.verifier.encoder, vq.query, vq.crop.K, mesh, vq.renderer, poses)
+    return {"inputs": x.astype(np.float16), "err": _errors_deg(poses, inst.cam_from_obj).astype(np.float32),
+            "base_z": np.zeros(len(poses), np.float32), "has_mask": has_mask, "kind": kind}
+
+
+def make_pipeline_queries(obj, seed, config: VerifierDataConfig, *, threads: int = 1, others=()) -> dict:
+    """:func:`make_verifier_queries` with ``hypothesis_source="pipeline"``: each query (the first head's recipe,
+    or with ``hard_fraction`` the photo-like one) estimated by the real pipeline (default configuration; half
+    with the visible mask, half box-only as the runtime runs), its own poses kept (:func:`pipeline_poses`)."""
+    import dataclasses
+
+    from ..config import EstimatorConfig
+    from ..estimator import PoseEstimator
+    from .head_data import HARD_QUERIES, _distractor_pool, query_synth_config, render_scene_query
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    photos = load_photos()
+    recipes = (config, dataclasses.replace(config, **HARD_QUERIES))
+    pools = [_distractor_pool(obj, others, rng, r, photos) for r in recipes]
+    recs = []
+    with Renderer() as renderer, PoseEstimator(obj.mesh, config=EstimatorConfig(), use_cache=False,
+                                               renderer=renderer) as est:
+        for _ in range(config.queries_per_object):
+            hard = int(rng.random() < config.hard_fraction)
+            lo, hi = (int(v) for v in recipes[hard].distractors)
+            synth = query_synth_config(recipes[hard], rng.integers(lo, hi + 1))
+            for _attempt in range(5):
+                scene = render_scene_query(renderer, obj, rng, recipes[hard], synth, photos, pools[hard])
+                rec = None if scene is None else _pipeline_record(est, scene, rng, config, obj.mesh)
+                if rec is not None:
+                    recs.append(rec)
+                    break
+    keys = ("inputs", "err", "base_z", "has_mask", "kind")
+    out = {k: np.stack([r[k] for r in recs]) for k in keys}
     out["seconds"] = time.perf_counter() - t0
     return out
