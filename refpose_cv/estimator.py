@@ -525,7 +525,9 @@ class PoseEstimator(CatalogEstimator):
             P0 of each hypothesis, ``hypotheses`` [(pose (4, 4), agreement)] and ``best`` (index); with
             ``keypoint_hypotheses`` also ``keypoint_from`` (the hypotheses from that index on came from keypoints);
             with ``hypothesis_seeds`` also ``seed_pool`` (every seed's ``R`` (n, 3, 3), verifier ``logit``,
-            selector ``score`` and ``kept`` (n,) bool; ``seeds_R`` holds the kept ones).
+            selector ``score`` and ``kept`` (n,) bool; ``seeds_R`` holds the kept ones); with ``final_verifier``
+            and several hypotheses also ``verifier`` (their logits), ``scores_before`` and ``verifier_query`` (the
+            :class:`~refpose_cv.verifier.QueryVerifier`: ``scored()`` gives every pose it rated, flip candidates too).
 
         Returns
         -------
