@@ -313,7 +313,8 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
             results.append({k: z[k] for k in z.files})
         if on_object:
             on_object(i + 1, len(objects), float(results[-1]["seconds"]))
-    keys = [k for k in results[0] if k != "seconds"]  # the head's four, + "kind" of the verifier's pipeline data
+    # The head's four arrays, + "kind" of the verifier's pipeline data (refpose_cv.training.verifier_data).
+    keys = ["inputs", "err", "base_z", "has_mask"] + (["kind"] if "kind" in results[0] else [])
     data = {k: np.concatenate([r[k] for r in results]) for k in keys}
     data["query_object"] = np.concatenate([np.full(len(r["err"]), i, np.int64) for i, r in enumerate(results)])
     data["object_source"] = np.array([o.source for o in objects[:len(results)]])
