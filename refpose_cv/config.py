@@ -269,10 +269,12 @@ class EstimatorConfig:
     """With ``final_verifier``: the flip check and recheck (``flip_measure``) also rate each silhouette-keeping flip
     candidate by the verifier (the weighted logit of its own render minus its hypothesis')."""
     # -- verifier v2 (issue 9 item 3; sixth session, branch verify2): which verifier file "learned" loads
-    verifier_model: str = "verifier.onnx"
+    verifier_model: str = "verifier_v2.onnx"
     """``final_verifier="learned"`` (and ``hypothesis_seeds``): the verifier's ONNX file, a bare file name for a
-    shipped one (default the first, ``"verifier.onnx"``; ``"verifier_v2.onnx"``, trained with the pipeline's own
-    hypotheses as hard negatives), else a path."""
+    shipped one (``"verifier.onnx"``, the first; ``"verifier_v2.onnx"``, trained with the pipeline's own
+    hypotheses as hard negatives), else a path. Default ``"verifier_v2.onnx"`` since the sixth session (decision
+    runs, AR v1 -> v2: h6-syn masks 0.456 -> 0.470, boxes 0.457 -> 0.466, ycbv-mini masks 0.583 -> 0.583, boxes
+    0.333 -> 0.396, bench20 0.604 -> 0.603; benchmarks/RESULTS.md, "Verifier v2 ...")."""
 
     # -- more hypothesis seeds ranked by the verifier before the warping (issue 9; fifth session, helper M) --
     hypothesis_seeds: int = 0
