@@ -41,7 +41,8 @@ _MAP = "feat16"
 
 
 def default_verifier_path() -> Path:
-    """The installed ``models_onnx/verifier.onnx`` (the learned verifier, ``refpose train verifier``)."""
+    """The installed ``models_onnx/verifier.onnx`` (the first learned verifier, ``refpose train verifier``; the
+    estimator's default is ``EstimatorConfig.verifier_model``, ``verifier_v2.onnx`` since the sixth session)."""
     from models_onnx import model_path
 
     return model_path("verifier.onnx")

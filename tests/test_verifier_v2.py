@@ -71,7 +71,8 @@ def test_verifier_model_setting_is_checked_and_picks_the_file(tmp_path):
     from refpose_cv import EstimatorConfig
     from refpose_cv.verifier import HeadVerifier, default_verifier_path
 
-    assert EstimatorConfig().verifier_path() == default_verifier_path()
+    assert EstimatorConfig().verifier_path() == default_verifier_path().with_name("verifier_v2.onnx")  # sixth session
+    assert EstimatorConfig(verifier_model="verifier.onnx").verifier_path() == default_verifier_path()
     assert EstimatorConfig(verifier_model="verifier_v2.onnx").verifier_path().name == "verifier_v2.onnx"
     assert EstimatorConfig(verifier_model=str(tmp_path / "v.onnx")).verifier_path() == tmp_path / "v.onnx"
     with pytest.raises(InputError, match="verifier_model.*'verifier_v3.onnx'"):
