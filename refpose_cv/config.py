@@ -173,7 +173,10 @@ class EstimatorConfig:
     # -- appearance-aware selection from a frozen ImageNet encoder (issue 9, item 3; selector "encoder"/"combined")
     encoder_output: Literal["feat8", "feat16", "both"] = "feat16"
     """Encoder feature map compared by the encoder selector: stride 16 (96 channels), stride 8 (32 channels) or
-    the mean of both similarities (the graph computes both in one run)."""
+    the mean of both similarities (the graph computes both in one run). With ``selector="encoder_head"``:
+    "feat16" or "both", the order whose top ``head_top_k`` pairs the head re-ranks (the head reads the stride-16
+    features either way; "both", sixth session, branch wide: benchmarks/RESULTS.md, "Selection past the top
+    32")."""
     encoder_input_size: int = 128
     """Side, in pixels, crops are resized to before encoding (a multiple of 16)."""
     encoder_outside_weight: float = 0.5
@@ -187,7 +190,9 @@ class EstimatorConfig:
     """``combined`` selector: weight of the standardised classical score added to the standardised encoder score."""
     # -- learned selection head re-ranking the encoder selector's best pairs (issue 9, item 3a; "encoder_head")
     head_top_k: int = 32
-    """``encoder_head`` selector: training-free top-K pairs the head re-ranks."""
+    """``encoder_head`` selector: training-free top-K pairs the head re-ranks (up to all A x N, scored in chunks;
+    64-4,608 measured in the sixth session: hit@4 flat, AR lower at 128 on h6-syn; benchmarks/RESULTS.md,
+    "Selection past the top 32")."""
     head_prior_weight: float = 0.0
     """``encoder_head`` selector: weight of the standardised training-free score added to the head's logit."""
     # -- selection head v2 (issue 9, fifth session, branch head): which head file the selector loads
@@ -268,6 +273,13 @@ class EstimatorConfig:
     final_verifier_flips: bool = True
     """With ``final_verifier``: the flip check and recheck (``flip_measure``) also rate each silhouette-keeping flip
     candidate by the verifier (the weighted logit of its own render minus its hypothesis')."""
+    # -- verifier v2 (issue 9 item 3; sixth session, branch verify2): which verifier file "learned" loads
+    verifier_model: str = "verifier_v2.onnx"
+    """``final_verifier="learned"`` (and ``hypothesis_seeds``): the verifier's ONNX file, a bare file name for a
+    shipped one (``"verifier.onnx"``, the first; ``"verifier_v2.onnx"``, trained with the pipeline's own
+    hypotheses as hard negatives), else a path. Default ``"verifier_v2.onnx"`` since the sixth session (decision
+    runs, AR v1 -> v2: h6-syn masks 0.456 -> 0.470, boxes 0.457 -> 0.466, ycbv-mini masks 0.583 -> 0.583, boxes
+    0.333 -> 0.396, bench20 0.604 -> 0.603; benchmarks/RESULTS.md, "Verifier v2 ...")."""
 
     # -- more hypothesis seeds ranked by the verifier before the warping (issue 9; fifth session, helper M) --
     hypothesis_seeds: int = 0
@@ -320,6 +332,7 @@ class EstimatorConfig:
         if not isinstance(self.head_model, str):
             raise InputTypeError(f"head_model: expected a file name or path ('' for the shipped head), "
                                  f"got {self.head_model!r}")
+        self._check_verifier_model()
         self._check_ranges()
         self._check_seeds()
         if self.flip_measure != "none":
@@ -327,6 +340,31 @@ class EstimatorConfig:
         elif not (0.0 <= self.flip_min_iou <= 1.0 and self.flip_margin >= 0):
             raise InputError(f"flip_min_iou, flip_margin: expected [0, 1] and >= 0, got {self.flip_min_iou!r}, "
                              f"{self.flip_margin!r}")
+
+    def _check_verifier_model(self) -> None:
+        """``verifier_model``: a non-empty file name or path; a bare name must be a shipped file."""
+        from pathlib import Path
+
+        if not isinstance(self.verifier_model, str) or not self.verifier_model:
+            raise InputTypeError(f"verifier_model: expected a shipped file name (e.g. 'verifier_v2.onnx') or a path, "
+                                 f"got {self.verifier_model!r}")
+        if Path(self.verifier_model).name == self.verifier_model:
+            from models_onnx import model_path
+
+            if not model_path(self.verifier_model).is_file():
+                raise InputError(f"verifier_model: no shipped verifier {self.verifier_model!r} in "
+                                 f"{model_path(self.verifier_model).parent} (expected e.g. 'verifier.onnx' or "
+                                 f"'verifier_v2.onnx', or a path)")
+
+    def verifier_path(self):
+        """The ``verifier_model`` file: a shipped file for a bare name, else the path (a Path)."""
+        from pathlib import Path
+
+        if Path(self.verifier_model).name == self.verifier_model:
+            from models_onnx import model_path
+
+            return model_path(self.verifier_model)
+        return Path(self.verifier_model)
 
     def _check_ranges(self) -> None:
         """Fields with a range of their own: sizes, weights and ratios."""
