@@ -124,7 +124,8 @@ class EstimatorConfig:
     "learned_grabcut" seeds GrabCut with the segmenter's probability; "none" uses the box alone. Box-only AR,
     grabcut -> learned_grabcut (benchmarks/RESULTS.md, "A learned mask from the box"): h6-syn 0.442 -> 0.436
     (mean of 2 seeds), ycbv-mini 0.360 -> 0.408 (2 seeds), bench20 0.541 -> 0.580; "learned" alone does not
-    pass. Box-only AR with "grabcut" (box_mask_contour_weight 0.5) vs "none": synthetic 0.346 vs 0.275, ycbv-mini 0.396 vs 0.329 (benchmarks/RESULTS.md, "Real photographs")."""
+    pass. Box-only AR with "grabcut" (box_mask_contour_weight 0.5) vs "none": synthetic 0.346 vs 0.275,
+    ycbv-mini 0.396 vs 0.329 (benchmarks/RESULTS.md, "Real photographs")."""
     appearance_weight: float = 0.0
     """Weight of the gradient correlation between the query and each hypothesis' render
     (:func:`refpose_cv.appearance.pose_appearance`) added to its agreement when the hypotheses are compared

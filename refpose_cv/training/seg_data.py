@@ -134,7 +134,8 @@ def generate_seg_data(path, config: SegDataConfig, *, objects=None, seed: int = 
     they are then concatenated into ``path`` with ``query_object`` (Q,) int64 and ``seconds`` (float, the
     generation's total). ``objects`` defaults to ``object_set("train", n_procedural=30, n_urdf=30, seed=seed)``
     (all 74 training objects); with ``max_seconds`` no object is started after that much wall time;
-    ``on_object(done, total, seconds)`` reports progress. Parts of another configuration in the folder raise :class:`InputError`.
+    ``on_object(done, total, seconds)`` reports progress. Parts of another configuration in the folder raise
+    :class:`InputError`.
     """
     from .data import object_set
 
