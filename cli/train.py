@@ -138,7 +138,7 @@ def refiner(net, out_dir, pairs_path, ablation, steps, batch_size, max_minutes, 
                f"|onnx - torch| {err:.1e} -> {onnx_path}")
 
 
-def _head_run_options(data_name: str, onnx_name: str, *, smoke: str, init: str):
+def _head_run_options(data_name: str, onnx_name: str, *, smoke: str, init: str, extra: str):
     """The options ``train head`` and ``train verifier`` share (the same recipe, data and export steps)."""
     options = [
         click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
@@ -161,6 +161,9 @@ def _head_run_options(data_name: str, onnx_name: str, *, smoke: str, init: str):
         click.option("--init", "init", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
                      help=f"Start a fresh run from this checkpoint's weights (e.g. {init})."),
         click.option("--install", is_flag=True, help=f"Also copy the ONNX file to models_onnx/{onnx_name}."),
+        click.option("--extra-data", "extra_data", multiple=True,
+                     type=click.Path(exists=True, dir_okay=False, path_type=Path),
+                     help=f"Also train on this {data_name} of the same object list (e.g. {extra}; repeatable)."),
     ]
 
     def apply(command):
@@ -174,19 +177,17 @@ def _head_run_options(data_name: str, onnx_name: str, *, smoke: str, init: str):
 @train.command("head")
 @_head_run_options("head_data.npz", "selection_head.onnx",
                    smoke="2 procedural objects, 3 queries each, 16 templates, 1 epoch: seconds.",
-                   init="the first head's best.pt")
+                   init="the first head's best.pt", extra="the first head's")
 @click.option("--hard", is_flag=True, help="Harder queries, closer to real photographs (the second head's data, "
                                            "refpose_cv.training.head_data.HARD_QUERIES): small objects, meshes as "
                                            "clutter and occluders, light, lower resolution, JPEG.")
-@click.option("--extra-data", "extra_data", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="Also train on this head_data.npz of the same object list (e.g. the first head's; repeatable).")
 @click.option("--top-k", "top_k", type=click.IntRange(min=1), default=None,
               help="Training-free top pairs kept per query [default: 32].")
 @click.option("--far-pairs", "far_pairs", type=click.IntRange(min=0), default=0, show_default=True,
               help="Random pairs from outside the top-k added per query as far negatives.")
 @fail_on_input_error
 def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed, threads,
-         hard, extra_data, top_k, far_pairs, init, install):
+         init, install, extra_data, hard, top_k, far_pairs):
     """Render queries, run the frozen encoder once, train the selection head, export OUT/selection_head.onnx."""
     try:
         from refpose_cv.training.head_data import HARD_QUERIES, HeadDataConfig, generate_head_data
@@ -221,17 +222,15 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
 
 @train.command("verifier")
 @_head_run_options("verifier_data.npz", "verifier.onnx", smoke="2 procedural objects, 3 queries each, 1 epoch: seconds.",
-                   init="the selection head's best.pt")
+                   init="the selection head's best.pt", extra="the first verifier's")
 @click.option("--pipeline", is_flag=True, help="Hypotheses from the real pipeline (verifier v2's data, "
                                                "hypothesis_source='pipeline'): each query, half photo-like, is "
                                                "estimated and its hypotheses, flip candidates and final pose kept.")
-@click.option("--extra-data", "extra_data", multiple=True, type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="Also train on this verifier_data.npz of the same object list (e.g. the first verifier's).")
 @click.option("--name", "onnx_name", default="verifier.onnx", show_default=True,
               help="File name of the exported network (and of --install's copy), e.g. verifier_v2.onnx.")
 @fail_on_input_error
 def verifier(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed,
-             threads, init, install, pipeline, extra_data, onnx_name):
+             threads, init, install, extra_data, pipeline, onnx_name):
     """Render queries with hypotheses near the truth, flipped and far off (or, with --pipeline, the pipeline's
     own), run the frozen encoder once, train the verifier (the selection head's network on renders at the
     hypotheses), export OUT/verifier.onnx."""

@@ -51,7 +51,7 @@ from ..templates import build_template_bank
 from .data import _jitter_box
 
 __all__ = ["HeadDataConfig", "HARD_QUERIES", "make_object_queries", "kept_pairs", "generate_head_data",
-           "candidate_errors_deg", "degrade_image", "query_synth_config", "render_scene_query"]
+           "candidate_errors_deg", "degrade_image", "query_synth_config", "render_scene_query", "object_parts"]
 
 log = logging.getLogger(__name__)
 
@@ -292,6 +292,29 @@ def _stamped(text: str, config) -> str:
     return json.dumps({**asdict(type(config)()), **json.loads(text)}, sort_keys=True)
 
 
+def object_parts(parts: Path, objects: list, seeds: list, make, *, max_seconds: Optional[float] = None,
+                 on_object=None) -> list:
+    """Each object's records, made by ``make(obj, seed_sequence)`` (a dict of arrays with ``seconds``) and kept in
+    ``parts/obj_XXXX.npz`` as soon as they are done, or read back from there (a run that was stopped goes on).
+
+    With ``max_seconds``, no new object is started after that much wall time (the list then ends early);
+    ``on_object(done, total, seconds)`` reports progress. Returns the records of the first objects, in order.
+    """
+    results, t0 = [], time.perf_counter()
+    for i, (obj, sq) in enumerate(zip(objects, seeds)):
+        part = parts / f"obj_{i:04d}.npz"
+        if not part.is_file():
+            if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
+                log.info("stopping after %d of %d objects (max_seconds)", i, len(objects))
+                break
+            write_npz_atomic(part, make(obj, sq))
+        with np.load(part) as z:
+            results.append({k: z[k] for k in z.files})
+        if on_object:
+            on_object(i + 1, len(objects), float(results[-1]["seconds"]))
+    return results
+
+
 def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=None, threads: int = 1,
                        max_seconds: Optional[float] = None, max_objects: Optional[int] = None,
                        make_queries=make_object_queries) -> Path:
@@ -323,19 +346,9 @@ def generate_head_data(path, config: HeadDataConfig, *, objects=None, on_object=
     stamp.write_text(cfg_json)
     render_seed = config.seed if config.render_seed is None else config.render_seed
     seeds = np.random.SeedSequence(render_seed).spawn(len(objects))
-    results, t0 = [], time.perf_counter()
-    for i, (obj, sq) in enumerate(zip(objects, seeds)):
-        part = parts / f"obj_{i:04d}.npz"
-        if not part.is_file():
-            if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
-                log.info("stopping after %d of %d objects (max_seconds)", i, len(objects))
-                break
-            res = make_queries(obj, sq, config, threads=threads, others=objects)
-            write_npz_atomic(part, res)
-        with np.load(part) as z:
-            results.append({k: z[k] for k in z.files})
-        if on_object:
-            on_object(i + 1, len(objects), float(results[-1]["seconds"]))
+    results = object_parts(parts, objects, seeds, lambda obj, sq: make_queries(obj, sq, config, threads=threads,
+                                                                                others=objects),
+                           max_seconds=max_seconds, on_object=on_object)
     # The head's four arrays, + "kind" of the verifier's pipeline data (refpose_cv.training.verifier_data).
     keys = ["inputs", "err", "base_z", "has_mask"] + (["kind"] if "kind" in results[0] else [])
     data = {k: np.concatenate([r[k] for r in results]) for k in keys}

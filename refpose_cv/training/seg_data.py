@@ -31,7 +31,7 @@ from ..errors import InputError
 from ..render import Renderer
 from ..synth import load_photos, render_image
 from .data import _jitter_box
-from .head_data import HARD_QUERIES, HeadDataConfig, _distractor_pool, degrade_image, query_synth_config
+from .head_data import HARD_QUERIES, HeadDataConfig, _distractor_pool, degrade_image, object_parts, query_synth_config
 
 __all__ = ["SegDataConfig", "generate_seg_data", "make_object_seg_queries", "seg_head_config"]
 
@@ -151,18 +151,9 @@ def generate_seg_data(path, config: SegDataConfig, *, objects=None, seed: int = 
         raise InputError(f"path: {parts} holds queries of another configuration; use another folder")
     stamp.write_text(cfg)
     seeds = np.random.SeedSequence(int(seed) + 1000).spawn(len(objects))
-    results, t0 = [], time.perf_counter()
-    for i, (obj, sq) in enumerate(zip(objects, seeds)):
-        part = parts / f"obj_{i:04d}.npz"
-        if not part.is_file():
-            if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
-                log.info("stopping after %d of %d objects (max_seconds)", i, len(objects))
-                break
-            write_npz_atomic(part, make_object_seg_queries(obj, sq, config, others=objects, threads=threads))
-        with np.load(part) as z:
-            results.append({k: z[k] for k in z.files})
-        if on_object:
-            on_object(i + 1, len(objects), float(results[-1]["seconds"]))
+    results = object_parts(parts, objects, seeds,
+                           lambda obj, sq: make_object_seg_queries(obj, sq, config, others=objects, threads=threads),
+                           max_seconds=max_seconds, on_object=on_object)
     if not results:
         raise InputError("max_seconds: no object was rendered in the time given")
     data = {k: np.concatenate([r[k] for r in results]) for k in _KEYS}
