@@ -42,7 +42,7 @@ _CHOICES = {
     "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
 }
 # Fields that must be True or False.
-_FLAGS = ("flow_refine_last_only", "warp_fb_check", "final_encoder_black", "mask_iterate_rank_only",
+_FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black", "mask_iterate_rank_only",
           "resolution_select", "resolution_render")
 
 
@@ -313,6 +313,16 @@ class EstimatorConfig:
     refine them at once with the results of the serial path (the results differ from "shared" as a change of
     ``seed`` would)."""
 
+    # -- depth of box-only estimates (issue 9, seventh session, branch depth; refpose_cv.box_depth) --
+    box_depth_bound: bool = False
+    """With a box and no given mask: every hypothesis' P0 whose projection is narrower or lower than the detection
+    box (the visible part lies inside the projection, so such a pose is too far away whatever the occlusion) is
+    moved along its viewing ray until its projection covers the box (:func:`refpose_cv.box_depth.bound_depth_by_box`).
+    A pose that covers the box is left alone: an occluded object is never pulled to its visible part's size."""
+    box_depth_tolerance: float = 0.05
+    """With ``box_depth_bound``: the share by which a projection may fall short of the box before it is moved, and
+    is left short after (detection boxes may be a little larger than the object); in [0, 0.5)."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -388,6 +398,8 @@ class EstimatorConfig:
                 raise InputError(f"{name}: expected a weight >= 0, got {getattr(self, name)!r}")
         if not 0.0 < self.keypoint_ratio <= 1.0:
             raise InputError(f"keypoint_ratio: expected a ratio in (0, 1], got {self.keypoint_ratio!r}")
+        if not 0.0 <= self.box_depth_tolerance < 0.5:
+            raise InputError(f"box_depth_tolerance: expected a share in [0, 0.5), got {self.box_depth_tolerance!r}")
 
     def _check_seeds(self) -> None:
         """The fields of ``hypothesis_seeds`` (more seeds ranked by the verifier)."""

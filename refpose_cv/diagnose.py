@@ -65,6 +65,7 @@ class TargetDiagnosis:
     from_keypoints : the winning hypothesis came from keypoints (``keypoint_hypotheses``), not from the
         template candidates; its seed is then its P0.
     keypoint_err : smallest error among the keypoint hypotheses' P0 (180 when there was none).
+    coarse_cam_from_obj : (4, 4) mm, the winning hypothesis' P0 (also when the final pose failed).
     """
 
     scene_id: int
@@ -88,6 +89,7 @@ class TargetDiagnosis:
     selection_seconds: float = 0.0
     from_keypoints: bool = False
     keypoint_err: float = 180.0
+    coarse_cam_from_obj: Optional[np.ndarray] = None
 
 
 def symmetric_rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np.ndarray) -> np.ndarray:
@@ -192,7 +194,8 @@ def _diagnose_image(est, ds, image, targets, use_masks, params, sym_cache) -> li
             out.append(TargetDiagnosis(t.scene_id, t.im_id, t.obj_id, mask is not None, bool(res.success),
                                        seconds=seconds, score=float(res.score),
                                        cam_from_obj=res.cam_from_obj if res.success else None,
-                                       selection_seconds=res.timings.get("selection", 0.0), **fields))
+                                       selection_seconds=res.timings.get("selection", 0.0),
+                                       coarse_cam_from_obj=trace["coarse"][int(trace["best"])].copy(), **fields))
     return out
 
 
@@ -272,6 +275,7 @@ def records_to_dicts(records: list) -> list:
     for r in records:
         d = asdict(r)
         d["cam_from_obj"] = None if r.cam_from_obj is None else r.cam_from_obj.tolist()
+        d["coarse_cam_from_obj"] = None if r.coarse_cam_from_obj is None else np.asarray(r.coarse_cam_from_obj).tolist()
         out.append(d)
     return out
 

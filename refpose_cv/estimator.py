@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from .appearance import pose_appearance
+from .box_depth import bound_depth_by_box
 from .constants import MAX_BOX_TO_IMAGE
 from .coarse import coarse_poses, group_hypotheses, keep_seeds, pose_from_candidate, rank_candidates, seed_pose
 from .config import CoarseParams, EstimatorConfig
@@ -548,6 +549,8 @@ class PoseEstimator(CatalogEstimator):
         query, estimated_mask = self._full_query(image, K, bbox, mask, timings)
         rng = np.random.default_rng(self.config.seed)
         starts = self._coarse_stage(query, bbox, (key, mesh, bank), rng, timings, trace)
+        if self.config.box_depth_bound and mask is None:  # box only: no P0 farther than its box allows
+            starts = [bound_depth_by_box(p, mesh, K, bbox, tolerance=self.config.box_depth_tolerance) for p in starts]
 
         t0 = time.perf_counter()
         # Box-only evidence needs the box whenever no mask was given (also when box_mask estimated one).
