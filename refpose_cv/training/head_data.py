@@ -12,7 +12,8 @@ hard negatives by construction). A pair is positive when ``Rz(angle) R_template`
 ray as ``bop diagnose`` does, is within ``positive_deg`` of the truth.
 
 Objects: :func:`refpose_cv.training.data.object_set` ("train": pybullet_data's everyday meshes, random_urdfs
-ids < 500 and procedural shapes), never a benchmark's or a BOP set's objects.
+ids < 500 and procedural shapes), never a BOP set's objects; the everyday meshes include the synthetic
+bench's bunny and torus (``refpose_cv.training.refine_data.BENCH_EVERYDAY``).
 
 Harder queries, closer to real photographs (:data:`HARD_QUERIES`, the second head's data; all off by default,
 which renders the first head's data): objects as small as real detections (rendered small at 640 x 480, so the
