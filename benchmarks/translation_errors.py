@@ -115,8 +115,11 @@ def summary(rows: list) -> dict:
     if not rows:
         return {"n": 0}
     d = np.array([r["depth"] for r in rows])
-    recall = lambda key: float(np.mean([[r[key] < th for th in MSSD_THRESHOLDS] for r in rows]))
-    return {"mssd_recall": recall("mssd"), "mssd_recall_depth_fixed": recall("mssd_depth_fixed"),"n": len(rows), "abs_depth": float(np.median(np.abs(d))), "signed_depth": float(np.median(d)),
+    def recall(key):
+        return float(np.mean([[r[key] < th for th in MSSD_THRESHOLDS] for r in rows]))
+
+    return {"mssd_recall": recall("mssd"), "mssd_recall_depth_fixed": recall("mssd_depth_fixed"),
+            "n": len(rows), "abs_depth": float(np.median(np.abs(d))), "signed_depth": float(np.median(d)),
             "abs_depth_rel": float(np.median(np.abs([r["depth_rel"] for r in rows]))),
             "across": float(np.median([r["across"] for r in rows])),
             "total": float(np.median([r["total"] for r in rows])),

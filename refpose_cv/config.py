@@ -42,8 +42,8 @@ _CHOICES = {
     "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
 }
 # Fields that must be True or False.
-_FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black", "mask_iterate_rank_only",
-          "resolution_select", "resolution_render")
+_FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
+          "mask_iterate_rank_only", "resolution_select", "resolution_render")
 
 
 def _check_int(name: str, value) -> None:

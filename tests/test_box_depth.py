@@ -38,8 +38,8 @@ def _occluded(mask, rng):
 def test_occluded_object_too_far_comes_back_within_the_bound(renderer, box_mesh):
     """Known truth: the helpers' box rendered at random poses, 30-45 % of its width hidden, its visible box. A P0
     at 1.25-1.5 times the true distance (as warped PnP gives one) is brought back to within 8 % of the truth
-    (the 5 % tolerance, 5.3 % in distance, plus the box's pixel rounding) where the visible box keeps the object's height. Without the bound the
-    error stays 25-50 %; a start at the truth or closer is left exactly as it is (occlusion never pulls an
+    (the 5 % tolerance, 5.3 % in distance, plus the box's pixel rounding) where the visible box keeps the
+    object's height. Without the bound the error stays 25-50 %; a start at the truth or closer is left exactly as it is (occlusion never pulls an
     object to its visible part's size)."""
     rng = np.random.default_rng(21)
     cases = 0
