@@ -117,7 +117,7 @@ class EstimatorConfig:
     "auto": the query's mean colour with a mask, the query itself with a box only."""
     # -- box_mask "learned" / "learned_grabcut": a learned mask from the box (issue 9 item 2, sixth session;
     #    refpose_cv.boxseg, models_onnx/box_segmenter.onnx). Never used when a mask is given.
-    box_mask: Literal["none", "grabcut", "learned", "learned_grabcut"] = "grabcut"
+    box_mask: Literal["none", "grabcut", "learned", "learned_grabcut"] = "learned_grabcut"
     """With a box and no mask: "grabcut" estimates the object's mask inside the box
     (:func:`refpose_cv.objmask.box_object_mask`) and selection, warping, refinement and the score use it;
     "learned" estimates it with the trained box segmenter (:func:`refpose_cv.boxseg.learned_box_mask`),
@@ -125,7 +125,9 @@ class EstimatorConfig:
     grabcut -> learned_grabcut (benchmarks/RESULTS.md, "A learned mask from the box"): h6-syn 0.442 -> 0.436
     (mean of 2 seeds), ycbv-mini 0.360 -> 0.408 (2 seeds), bench20 0.541 -> 0.580; "learned" alone does not
     pass. Box-only AR with "grabcut" (box_mask_contour_weight 0.5) vs "none": synthetic 0.346 vs 0.275,
-    ycbv-mini 0.396 vs 0.329 (benchmarks/RESULTS.md, "Real photographs")."""
+    ycbv-mini 0.396 vs 0.329 (benchmarks/RESULTS.md, "Real photographs"). "learned_grabcut" is the default since
+    the seventh session, with ``encoder_output="both"`` (benchmarks/RESULTS.md, "Defaults of the seventh
+    session")."""
     appearance_weight: float = 0.0
     """Weight of the gradient correlation between the query and each hypothesis' render
     (:func:`refpose_cv.appearance.pose_appearance`) added to its agreement when the hypotheses are compared
@@ -172,12 +174,13 @@ class EstimatorConfig:
     final_encoder_black: bool = False
     """With ``final_encoder_weight``: the query is blacked out away from the (estimated) mask before encoding."""
     # -- appearance-aware selection from a frozen ImageNet encoder (issue 9, item 3; selector "encoder"/"combined")
-    encoder_output: Literal["feat8", "feat16", "both"] = "feat16"
+    encoder_output: Literal["feat8", "feat16", "both"] = "both"
     """Encoder feature map compared by the encoder selector: stride 16 (96 channels), stride 8 (32 channels) or
     the mean of both similarities (the graph computes both in one run). With ``selector="encoder_head"``:
     "feat16" or "both", the order whose top ``head_top_k`` pairs the head re-ranks (the head reads the stride-16
     features either way; "both", sixth session, branch wide: benchmarks/RESULTS.md, "Selection past the top
-    32")."""
+    32"); the default since the seventh session, with ``box_mask="learned_grabcut"``: "Defaults of the seventh
+    session")."""
     encoder_input_size: int = 128
     """Side, in pixels, crops are resized to before encoding (a multiple of 16)."""
     encoder_outside_weight: float = 0.5
