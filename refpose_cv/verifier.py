@@ -49,10 +49,10 @@ def default_verifier_path() -> Path:
 
 
 def selection_encoder_of(selector):
-    """The :class:`~refpose_cv.selection.encoder_selector.EncoderSelector` on "feat16" that ``selector`` is or
-    holds (``encoder_head`` holds one), else None."""
+    """The :class:`~refpose_cv.selection.encoder_selector.EncoderSelector` computing "feat16" (alone or with
+    "feat8": ``encoder_output="both"``) that ``selector`` is or holds (``encoder_head`` holds one), else None."""
     for cand in (selector, getattr(selector, "encoder", None)):
-        if hasattr(cand, "query_features") and getattr(cand, "maps", None) == (_MAP,):
+        if hasattr(cand, "query_features") and _MAP in tuple(getattr(cand, "maps", ())):
             return cand
     return None
 
@@ -88,7 +88,7 @@ class HeadVerifier(OnnxModel):
             encoder = self._own = EncoderSelector(output=_MAP, input_size=input_size)
         elif selection_encoder_of(encoder) is not encoder:
             self.close()
-            raise InputError("encoder: expected an EncoderSelector comparing 'feat16'")
+            raise InputError("encoder: expected an EncoderSelector computing 'feat16'")
         self.encoder = encoder
         self.crop_size, self.enlarge = int(crop_size), float(enlarge)
 
