@@ -343,20 +343,29 @@ class Renderer(Closing):
             fbo.clear(0.0, 0.0, 0.0, -1.0, depth=1.0)
             gm.vao.render()
             buf = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32).reshape(height, width, 4)
-            mask = buf[..., 3] >= 0.0
-            geometry = np.where(mask[..., None], buf[..., :3], 0.0).astype(np.float32)
-            # Depth is z of the camera-frame point: cheaper to recompute than to read back.
-            r2, t2 = pose[2, :3].astype(np.float32), np.float32(pose[2, 3])
-            depth = np.where(mask, geometry @ r2 + t2, 0.0).astype(np.float32)
-            rgb = None
-            if color:
-                packed = np.where(mask, buf[..., 3], 0.0).astype(np.int32)
-                rgb = np.empty((height, width, 3), np.uint8)
-                rgb[..., 2] = packed & 255
-                rgb[..., 1] = (packed >> 8) & 255
-                rgb[..., 0] = (packed >> 16) & 255
-            out.append(RenderOutput(rgb=rgb, geometry=geometry, depth=depth, mask=mask))
+            out.append(_decoded(buf, pose, color))
         return out
+
+
+def _decoded(buf: np.ndarray, pose: np.ndarray, color: bool) -> RenderOutput:
+    """The RenderOutput of one read-back ``buf`` (H, W, 4) float32 (object point mm, packed colour; the clear value
+    (0, 0, 0, -1) where nothing was drawn) rendered at ``pose`` (4, 4) mm; ``rgb`` None without ``color``."""
+    alpha = buf[..., 3]
+    mask = alpha >= 0.0
+    # The clear value already holds G = 0 away from the object: a contiguous copy, no masking pass.
+    geometry = np.ascontiguousarray(buf[..., :3])
+    # Depth is z of the camera-frame point: cheaper to recompute than to read back.
+    r2, t2 = pose[2, :3].astype(np.float32), np.float32(pose[2, 3])
+    depth = geometry @ r2 + t2
+    depth[~mask] = 0.0
+    rgb = None
+    if color:
+        packed = np.maximum(alpha, np.float32(0.0)).astype(np.int32)  # r + 256 g + 65536 b, 0 off the object
+        rgb = np.empty(mask.shape + (3,), np.uint8)
+        rgb[..., 2] = packed  # the uint8 store keeps the low byte
+        rgb[..., 1] = packed >> 8
+        rgb[..., 0] = packed >> 16
+    return RenderOutput(rgb=rgb, geometry=geometry, depth=depth, mask=mask)
 
 
 @contextlib.contextmanager
