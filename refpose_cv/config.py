@@ -27,6 +27,7 @@ _LOWER_BOUNDS = {
     "head_top_k": 1, "head_prior_weight": 0.0,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
     "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
+    "hypothesis_prune_margin": 0.0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -312,6 +313,15 @@ class EstimatorConfig:
     ``"own"``, each hypothesis its own stream seeded from the shared one in order, so that ``workers`` threads
     refine them at once with the results of the serial path (the results differ from "shared" as a change of
     ``seed`` would)."""
+
+    # -- speed, seventh session (branch speed7): hypotheses that cannot win stop after their first iteration --
+    hypothesis_prune_margin: float = 0.0
+    """With several hypotheses and ``hypothesis_iterations`` >= 2: after every hypothesis' first iteration its
+    agreement is measured (on the render the next iteration makes anyway), and those more than this below the best
+    one's stop there and leave the comparison (no further iteration, verifier score or flip family; the trace
+    keeps them, ``pruned`` marks them). The survivors then get the rest of their iterations, one after the other
+    from the shared stream, so the results differ as a change of ``seed`` would even where nothing is pruned.
+    0: off (every hypothesis gets all its iterations, in the order before)."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""

@@ -291,10 +291,12 @@ class PoseEstimator(CatalogEstimator):
             params = dataclasses.replace(params, contour_weight=c.box_mask_contour_weight)
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
-        if several:
-            states = self._first_iterations(query, mesh, starts, c.hypothesis_refine_params(params), first, rng)
+        if several:  # hypothesis_prune_margin: only the starts ``kept`` are compared (and pruned ones stay in the trace)
+            everyone, kept = self._pruned_first(query, mesh, starts, c.hypothesis_refine_params(params), first, rng)
+            states = [everyone[i] for i in kept]
         else:
-            states = [self._finish(query, RefineState(starts[0]), mesh, params, first, rng)]
+            everyone, kept = [self._finish(query, RefineState(starts[0]), mesh, params, first, rng)], [0]
+            states = everyone
         scores = [s.agreement for s in states]
         if box is not None and several and (c.mask_iterate != "none" or c.final_encoder_weight > 0):
             query, states, scores, params = self._box_evidence(query, mesh, states, box, params, rng)
@@ -311,7 +313,8 @@ class PoseEstimator(CatalogEstimator):
                 trace["verifier_query"] = verify
         best_i = int(np.argmax(scores))
         if trace is not None:
-            trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
+            trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in everyone]
+            trace["pruned"] = ~np.isin(np.arange(len(everyone)), kept)
         best = states[best_i]
         if c.flip_measure != "none" and several:
             best_i, best = self._flip_check(query, mesh, states, scores, trace, self._flip_extra(verify))
@@ -320,7 +323,25 @@ class PoseEstimator(CatalogEstimator):
             best = self._finish(query, best, mesh, params, rest, rng)
         if c.flip_measure != "none" and c.flip_recheck and several:
             best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(verify))
-        return best_i, best
+        return kept[best_i], best
+
+    def _pruned_first(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> tuple:
+        """(RefineState of every start after its first ``iterations``, indices of the starts still compared).
+
+        With ``hypothesis_prune_margin`` (and ``iterations`` >= 2) every start gets one iteration first; those whose
+        agreement then lies more than the margin below the best one's stop there (pruned), the others get the rest
+        (a start that converged or whose PnP failed stops as it would have in one run). Without it, every start is
+        kept and refined as :meth:`_first_iterations` does."""
+        margin = self.config.hypothesis_prune_margin
+        if margin <= 0 or iterations < 2:
+            return self._first_iterations(query, mesh, starts, params, iterations, rng), list(range(len(starts)))
+        states = self._first_iterations(query, mesh, starts, params, 1, rng)
+        top = max(s.agreement for s in states)
+        kept = [i for i, s in enumerate(states) if s.agreement >= top - margin]
+        for i in kept:  # continues from the measuring render of the first iteration (RefineState.view)
+            if states[i].iterations == 1 and not states[i].converged:
+                states[i] = self._refine(query, states[i], mesh, self._flow_fast, params, iterations - 1, rng)
+        return states, kept
 
     def _first_iterations(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> list:
         """The RefineState of every start after its first ``iterations``; with worker threads (classical refiner)
@@ -526,7 +547,9 @@ class PoseEstimator(CatalogEstimator):
         trace : optional dict that receives the intermediate results, for diagnosis
             (:mod:`refpose_cv.diagnose`): ``crop_K`` (3, 3), ``ranked_R`` (n, 3, 3) rotations of the
             16 best candidates, ``seeds_R`` (h, 3, 3) of the hypotheses' seeds, ``coarse`` (h, 4, 4)
-            P0 of each hypothesis, ``hypotheses`` [(pose (4, 4), agreement)] and ``best`` (index); with
+            P0 of each hypothesis, ``hypotheses`` [(pose (4, 4), agreement)], ``pruned`` (h,) bool (the hypotheses
+            ``hypothesis_prune_margin`` stopped after one iteration; the compared ones are the others, and
+            ``verifier`` and ``scores_before`` below hold those only) and ``best`` (index); with
             ``keypoint_hypotheses`` also ``keypoint_from`` (the hypotheses from that index on came from keypoints);
             with ``hypothesis_seeds`` also ``seed_pool`` (every seed's ``R`` (n, 3, 3), verifier ``logit``,
             selector ``score`` and ``kept`` (n,) bool; ``seeds_R`` holds the kept ones); with ``final_verifier``
