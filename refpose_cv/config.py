@@ -24,7 +24,7 @@ _LOWER_BOUNDS = {
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
     "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1, "flip_hypotheses": 1,
     "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
-    "head_top_k": 1, "head_prior_weight": 0.0,
+    "head_top_k": 1, "head_prior_weight": 0.0, "flip_feature_weight": 0.0,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
     "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
 }
@@ -40,6 +40,7 @@ _CHOICES = {
     "flow_method_warp": FLOW_METHODS, "flow_method_refine": FLOW_METHODS,
     "hypothesis_rng": ("shared", "own"), "refine_pnp": ("iterative", "sqpnp"),
     "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
+    "flip_feature_descriptor": ("sift", "orb", "teblid"),
 }
 # Fields that must be True or False.
 _FLAGS = ("flow_refine_last_only", "warp_fb_check", "final_encoder_black", "mask_iterate_rank_only",
@@ -274,6 +275,13 @@ class EstimatorConfig:
     final_verifier_flips: bool = True
     """With ``final_verifier``: the flip check and recheck (``flip_measure``) also rate each silhouette-keeping flip
     candidate by the verifier (the weighted logit of its own render minus its hypothesis')."""
+    # -- local-feature flip evidence (issue 9's flip target; seventh session, branch flip7; refpose_cv.flip_features)
+    flip_feature_weight: float = 0.0
+    """With ``flip_measure``: the flip check and recheck add this weight times each rated candidate's (the
+    hypothesis' too) local-feature agreement with the query (:class:`refpose_cv.flip_features.QueryFeatures`:
+    query keypoints matched to the candidate's render at the place its pose puts them, n / (n + 10)). 0: off."""
+    flip_feature_descriptor: Literal["sift", "orb", "teblid"] = "sift"
+    """With ``flip_feature_weight``: the local feature of the query and the renders."""
     # -- verifier v2 (issue 9 item 3; sixth session, branch verify2): which verifier file "learned" loads
     verifier_model: str = "verifier_v2.onnx"
     """``final_verifier="learned"`` (and ``hypothesis_seeds``): the verifier's ONNX file, a bare file name for a

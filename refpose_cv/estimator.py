@@ -314,12 +314,13 @@ class PoseEstimator(CatalogEstimator):
             trace["hypotheses"] = [(s.cam_from_obj.copy(), float(s.agreement)) for s in states]
         best = states[best_i]
         if c.flip_measure != "none" and several:
-            best_i, best = self._flip_check(query, mesh, states, scores, trace, self._flip_extra(verify))
+            feats = self._flip_features(query, mesh, states[best_i], crop_box, estimated_mask)
+            best_i, best = self._flip_check(query, mesh, states, scores, trace, self._flip_extra(verify, feats))
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
         if c.flip_measure != "none" and c.flip_recheck and several:
-            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(verify))
+            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(verify, feats))
         return best_i, best
 
     def _first_iterations(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> list:
@@ -426,21 +427,39 @@ class PoseEstimator(CatalogEstimator):
             rest = 1
         return self._refine(query, state, mesh, self._flow, params, rest, rng)
 
-    def _flip_extra(self, verify):
-        """With ``final_verifier_flips``: a flip family (m, 4, 4) (its hypothesis first) -> the verifier's weighted
-        logits relative to the hypothesis' (which its score already holds), added to each candidate's rating.
-        ``verify``: the query's :class:`~refpose_cv.verifier.QueryVerifier` or None."""
+    def _flip_features(self, query: ImageQuery, mesh: Mesh, best: RefineState, crop_box: Optional[np.ndarray],
+                       estimated_mask: bool):
+        """With ``flip_feature_weight``: the query's :class:`~refpose_cv.flip_features.QueryFeatures` (keypoints
+        inside a given mask, else inside the box; the crop around the box, or the best hypothesis' projection)."""
+        from .flip_features import FeatureParams, QueryFeatures
+
         c = self.config
-        if verify is None or not c.final_verifier_flips:
+        if c.flip_feature_weight <= 0:
+            return None
+        box = crop_box if crop_box is not None else projected_bbox(mesh, best.cam_from_obj, query.K)
+        return QueryFeatures(query.image, query.K, None if estimated_mask else query.mask, box, mesh, self._renderer,
+                             FeatureParams(descriptor=c.flip_feature_descriptor))
+
+    def _flip_extra(self, verify, feats=None):
+        """A flip family (m, 4, 4) (its hypothesis first) -> what is added to each candidate's rating: with
+        ``final_verifier_flips`` the verifier's weighted logits relative to the hypothesis' (which its score
+        already holds), with ``feats`` (:meth:`_flip_features`) ``flip_feature_weight`` times each one's feature
+        agreement. ``verify``: the query's :class:`~refpose_cv.verifier.QueryVerifier` or None."""
+        c = self.config
+        verify = verify if c.final_verifier_flips else None
+        if verify is None and feats is None:
             return None
 
-        def relative(family):
-            if len(family) == 1:  # the hypothesis alone: relative to itself, 0 without a render
-                return np.zeros(1)
-            v = verify.score(list(family))
-            return c.final_verifier_weight * (v - v[0])
+        def extra(family):
+            out = np.zeros(len(family))
+            if verify is not None and len(family) > 1:  # the hypothesis alone: relative to itself, 0
+                v = verify.score(list(family))
+                out += c.final_verifier_weight * (v - v[0])
+            if feats is not None:
+                out += c.flip_feature_weight * feats.score(list(family))
+            return out
 
-        return relative
+        return extra
 
     def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict],
                     extra=None) -> tuple:
