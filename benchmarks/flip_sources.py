@@ -54,6 +54,9 @@ def target_row(rec, image, rgb, mesh, sym, renderer, use_masks: bool, args) -> d
     """Family errors, IoUs and the measures' ratings of one target."""
     g = _gt_instance(image, rec)
     final = np.asarray(rec["cam_from_obj"], np.float64)
+    if args.at_truth:  # the truth, a refined pose's error away, instead of the final pose
+        final = _perturbed(g.cam_from_obj, args.at_truth, np.random.default_rng(rec["im_id"] * 1000 + rec["obj_id"]))
+        rec = dict(rec, flip=False, best_hyp_err=0.0)
     fam = flip_candidates(final, mesh)
     err = symmetric_rotation_errors_deg(fam[:, :3, :3], g.R, sym)
     mask = image.load_mask_visib(g.gt_id) if use_masks else None
@@ -69,6 +72,17 @@ def target_row(rec, image, rgb, mesh, sym, renderer, use_masks: bool, args) -> d
             "final_err": rec["final_err"], "best_hyp_err": rec["best_hyp_err"], "err": err.tolist(),
             "iou": iou.tolist(), "chroma": np.nan_to_num(chroma, nan=0.0).tolist(), "counts": counts.tolist(),
             "n_query": qf.n_query, "s_chroma": t1 - t0, "s_features": t2 - t1}
+
+
+def _perturbed(pose: np.ndarray, deg: float, rng) -> np.ndarray:
+    """``pose`` (4, 4) turned ``deg`` degrees about a random axis through the camera-frame origin of the object."""
+    import cv2
+
+    axis = rng.normal(size=3)
+    dR, _ = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(deg))
+    out = pose.copy()
+    out[:3, :3] = dR @ pose[:3, :3]
+    return out
 
 
 def classify(row, min_iou: float) -> str:
@@ -102,6 +116,8 @@ def main() -> None:
     p.add_argument("--min-iou", type=float, default=0.85)
     p.add_argument("--weight", type=float, default=1.0, help="weight of the feature score in 'both'")
     p.add_argument("--feature", type=json.loads, default={}, help="FeatureParams fields as JSON")
+    p.add_argument("--at-truth", type=float, default=0.0, metavar="DEG",
+                   help="rate the truth's family (turned DEG degrees) instead of the final pose's")
     p.add_argument("--out")
     args = p.parse_args()
     ds = read_bop_dataset(args.dataset)
@@ -124,6 +140,20 @@ def main() -> None:
             json.dump({"report": report, "rows": rows}, f, indent=1)
 
 
+def _pairwise(cand, min_iou: float) -> dict:
+    """Over targets with a good member: how often its feature count beats / loses to every other member's."""
+    win = lose = 0
+    for r in cand:
+        err, iou, c = np.array(r["err"]), np.array(r["iou"]), np.array(r["counts"])
+        good = (err < 15) & (iou >= min_iou)
+        bad = ~good & (iou >= min_iou)
+        if not bad.any():
+            continue
+        win += int(c[good].max() > c[bad].max())
+        lose += int(c[good].max() < c[bad].max())
+    return {"feat_win": win, "feat_lose": lose}
+
+
 def summarize(rows, args) -> dict:
     half = FeatureParams(**args.feature).half_count
     by_obj = defaultdict(list)
@@ -139,7 +169,7 @@ def summarize(rows, args) -> dict:
         out[key] = {"n": len(rs), "flips": len(flipped), **{c: cls.get(c, 0) for c in CLASSES},
                     "n_cand": len(cand), **{f"right_{m}": int(sum(x[m] for x in pk)) for m in
                                             ("keep", "chroma", "features", "both")},
-                    "s_features": float(np.mean([r["s_features"] for r in rs]))}
+                    "s_features": float(np.mean([r["s_features"] for r in rs])), **_pairwise(cand, args.min_iou)}
     return out
 
 

@@ -46,7 +46,7 @@ class FeatureParams:
     half_count : the agreeing-match count that scores 0.5 (score = n / (n + half_count)).
     """
 
-    size: int = 192
+    size: int = 128
     enlarge: float = 1.2
     descriptor: Descriptor = "sift"
     max_query: int = 500
