@@ -44,7 +44,7 @@ _CHOICES = {
 }
 # Fields that must be True or False.
 _FLAGS = ("flow_refine_last_only", "warp_fb_check", "final_encoder_black", "mask_iterate_rank_only",
-          "resolution_select", "resolution_render")
+          "resolution_select", "resolution_render", "flip_recheck_refine")
 
 
 def _check_int(name: str, value) -> None:
@@ -282,6 +282,10 @@ class EstimatorConfig:
     query keypoints matched to the candidate's render at the place its pose puts them, n / (n + 10)). 0: off."""
     flip_feature_descriptor: Literal["sift", "orb", "teblid"] = "sift"
     """With ``flip_feature_weight``: the local feature of the query and the renders."""
+    flip_recheck_refine: bool = False
+    """With ``flip_recheck``: refine the final pose's best outline-keeping flip M iterations whether or not it is
+    rated above the pose, and keep it when, both aligned, it is rated more than ``flip_margin`` above
+    (agreement + appearance + verifier + features). Off: a flip replaces the pose only if rated above it as is."""
     # -- verifier v2 (issue 9 item 3; sixth session, branch verify2): which verifier file "learned" loads
     verifier_model: str = "verifier_v2.onnx"
     """``final_verifier="learned"`` (and ``hypothesis_seeds``): the verifier's ONNX file, a bare file name for a

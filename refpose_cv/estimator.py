@@ -480,6 +480,8 @@ class PoseEstimator(CatalogEstimator):
         the refined pose is aligned better than the hypotheses were, so appearance is surer of it."""
         from .flips import choose_flip
 
+        if self.config.flip_recheck_refine:
+            return self._flip_recheck_refined(query, mesh, state, params, rng, trace, extra)
         pose, _, flip = choose_flip(query, mesh, self._renderer, [state.cam_from_obj], [state.agreement],
                                     self.config.flip_params(), extra=extra)
         if trace is not None:
@@ -487,6 +489,29 @@ class PoseEstimator(CatalogEstimator):
         if flip == 0:
             return state
         return self._refine(query, RefineState(pose), mesh, self._flow, params, self.config.refine_iterations, rng)
+
+    def _flip_recheck_refined(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
+                              trace: Optional[dict], extra=None) -> RefineState:
+        """``flip_recheck_refine``: the refined pose's best outline-keeping flip (:func:`refpose_cv.flips.best_flip`)
+        refined M iterations, kept when, both aligned, it is rated (agreement + appearance + ``extra``) more than
+        ``flip_margin`` above the pose: a flip a few tens of degrees from the truth rates poorly until aligned."""
+        from .flips import best_flip, rate_poses
+
+        fp = self.config.flip_params()
+        flip = best_flip(query, mesh, self._renderer, state.cam_from_obj, fp, extra=extra)
+        if flip is None:
+            return state
+        other = self._refine(query, RefineState(flip), mesh, self._flow, params, self.config.refine_iterations, rng)
+        poses = np.stack([state.cam_from_obj, other.cam_from_obj])
+        app, _, _ = rate_poses(query.image, query.K, query.mask, mesh, self._renderer, poses,
+                               projected_bbox(mesh, poses[0], query.K), fp)
+        rated = np.array([state.agreement, other.agreement]) + fp.weight * np.nan_to_num(app)
+        if extra is not None:
+            rated = rated + np.asarray(extra(poses), np.float64)
+        won = bool(rated[1] > rated[0] + fp.margin)
+        if trace is not None:
+            trace["flip_recheck"] = int(won)
+        return other if won else state
 
     def _refine(self, query: ImageQuery, state: RefineState, mesh: Mesh, flow, params, iterations: int, rng):
         """The configured refiner (``config.refiner``) from ``state``: a RefineState."""

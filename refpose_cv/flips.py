@@ -37,7 +37,7 @@ from .render import Renderer
 from .templates import TEMPLATE_LIGHT
 
 __all__ = ["MEASURES", "FlipParams", "flip_transforms", "flip_candidates", "appearance_measure",
-           "render_on_crop", "rate_poses", "choose_flip"]
+           "render_on_crop", "rate_poses", "choose_flip", "best_flip"]
 
 #: Appearance measures :func:`appearance_measure` knows.
 MEASURES = ("chroma", "lncc", "census", "mi", "gradient")
@@ -391,3 +391,23 @@ def choose_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: Sequen
     if not best[0] > base + params.margin:
         return np.asarray(poses[order[0]], np.float64), int(order[0]), 0
     return best[3], best[1], best[2]
+
+
+def best_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, cam_from_obj: np.ndarray,
+              params: FlipParams = FlipParams(), *, extra=None) -> Optional[np.ndarray]:
+    """The flip of ``cam_from_obj`` (4, 4) mm that keeps its outline (IoU >= ``params.min_iou``) and whose
+    appearance (+ ``extra``, as in :func:`choose_flip`) explains the query best, whether or not it beats the pose
+    itself; None when no flip keeps the outline with enough pixels. Returns (4, 4) float64 ``cam_from_obj``, mm."""
+    from .refine import projected_bbox
+
+    family = flip_candidates(cam_from_obj, mesh)
+    scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family,
+                                      projected_bbox(mesh, family[0], query.K), params, min_iou=params.min_iou)
+    keep = np.flatnonzero((ious >= params.min_iou) & (pixels >= params.min_pixels))
+    keep = keep[keep != 0]
+    if not len(keep):
+        return None
+    rated = params.weight * np.nan_to_num(scores[keep])  # the outline agreement is the pose's for all of them
+    if extra is not None:
+        rated = rated + np.asarray(extra(family[np.concatenate([[0], keep])]), np.float64)[1:]
+    return family[keep[int(np.argmax(rated))]]

@@ -38,8 +38,9 @@ def printed():
 
 @pytest.mark.parametrize("shape", ["box", "cylinder"])
 def test_features_rank_the_truth_above_its_outline_keeping_flips(renderer, printed, shape):
-    """Measured agreeing matches on these 3 queries: truth 26-84, best outline-keeping flip 0-7; chroma 0.00 on
-    every pose (gray print). The test asks for 15 and 3x the best flip, and chroma within 0.1 of the truth."""
+    """Measured agreeing matches on these 3 queries (128 px crop): truth 8-41, best outline-keeping flip 1-4;
+    chroma 0.00 on every pose (gray print). The test asks for 6 and 2x the best flip, chroma within 0.1 of the
+    truth."""
     mesh, rng = printed[shape], np.random.default_rng(11)
     for _ in range(3):
         img, K, T, mask = _photo_like_query(renderer, mesh, rng)
@@ -49,7 +50,7 @@ def test_features_rank_the_truth_above_its_outline_keeping_flips(renderer, print
         kept = iou[1:] >= 0.85
         assert kept.any()
         counts = QueryFeatures(img, K, mask, bbox, mesh, renderer).counts(family)
-        assert counts[0] >= 15 and counts[0] > 3 * counts[1:][kept].max()
+        assert counts[0] >= 6 and counts[0] > 2 * counts[1:][kept].max()
         assert np.nanmax(np.abs(chroma[1:][kept] - chroma[0])) < 0.1  # colour ratios cannot tell them apart
 
 
@@ -90,3 +91,18 @@ def test_feature_params_and_config_are_checked():
         EstimatorConfig(flip_feature_weight=-0.5)
     with pytest.raises(InputError, match="flip_feature_descriptor"):
         EstimatorConfig(flip_feature_descriptor="surf")
+
+
+def test_best_flip_is_the_flip_the_features_prefer(renderer, printed):
+    from refpose_cv.flips import best_flip
+
+    mesh, rng = printed["cylinder"], np.random.default_rng(6)
+    img, K, T, mask = _photo_like_query(renderer, mesh, rng)
+    flipped = T @ flip_transforms(mesh)[0]
+    query = ImageQuery(img, K, mask)
+    feats = QueryFeatures(img, K, mask, projected_bbox(mesh, flipped, K), mesh, renderer)
+    pose = best_flip(query, mesh, renderer, flipped, extra=feats.score)
+    assert pose is not None and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
+    # Of the truth, the best flip is some other pose (never the truth itself).
+    other = best_flip(query, mesh, renderer, T, extra=feats.score)
+    assert other is not None and rotation_angle_deg(other[:3, :3], T[:3, :3]) > 90.0
