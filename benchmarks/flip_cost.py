@@ -8,7 +8,7 @@ before timing.
 
 Usage::
 
-    python benchmarks/flip_cost.py DATASET --cache DIR [--targets 12] [--no-masks]
+    python benchmarks/flip_cost.py DATASET --cache DIR [--targets 12] [--no-masks] [--variant "F=V,F=V" ...]
 """
 
 from __future__ import annotations
@@ -37,28 +37,53 @@ def instances(ds_dir: str, n: int, use_masks: bool) -> tuple:
     return ds, out
 
 
+def _config(variant: str) -> EstimatorConfig:
+    """An EstimatorConfig from "F=V,F=V" (values parsed as JSON where they can be, else strings); "" the default."""
+    import json
+
+    kw = {}
+    for item in filter(None, variant.split(",")):
+        k, v = item.split("=", 1)
+        try:
+            kw[k] = json.loads(v)
+        except ValueError:
+            kw[k] = v
+    return EstimatorConfig(**kw)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("dataset")
     p.add_argument("--cache", required=True)
     p.add_argument("--targets", type=int, default=12)
     p.add_argument("--masks", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--variant", action="append", default=None,
+                   help='configurations "F=V,F=V" to time ("" the default), each target by all in turn; '
+                        'default: flip_measure=none and flip_measure=chroma')
     args = p.parse_args()
+    variants = args.variant or ["flip_measure=none", "flip_measure=chroma"]
     ds, items = instances(args.dataset, args.targets, args.masks)
     meshes = {o: str(ds.model_path(o)) for o in sorted({g.obj_id for _, g, _ in items})}
-    for measure in ("none", "chroma"):
-        with PoseEstimator(meshes, config=EstimatorConfig(flip_measure=measure), cache_dir=args.cache) as est:
+    ests = [PoseEstimator(meshes, config=_config(v), cache_dir=args.cache) for v in variants]
+    cpu = np.zeros((len(variants), len(items)))
+    refine = np.zeros_like(cpu)
+    try:
+        for est in ests:
             for o in meshes:
                 est.template_bank(o)
-            cpu, refine = [], []
-            for image, g, mask in items:
-                rgb = image.load_rgb()
+        for j, (image, g, mask) in enumerate(items):  # interleaved: every variant sees the same load
+            rgb = image.load_rgb()
+            for i, est in enumerate(ests):
                 t0 = time.process_time()
                 res = est.estimate(rgb, image.K, bbox=g.bbox_visib, mask=mask, obj_id=g.obj_id)
-                cpu.append(time.process_time() - t0)
-                refine.append(res.timings.get("refinement", np.nan))
-        print(f"flip_measure={measure}: {len(cpu)} objects, CPU {np.mean(cpu):.3f} s/object, "
-              f"refinement stage {np.nanmean(refine):.3f} s (wall)")
+                cpu[i, j] = time.process_time() - t0
+                refine[i, j] = res.timings.get("refinement", np.nan)
+    finally:
+        for est in ests:
+            est.close()
+    for v, c, r in zip(variants, cpu, refine):
+        print(f"{v or 'default'}: {len(c)} objects, CPU {c.mean():.3f} s/object, "
+              f"refinement stage {np.nanmean(r):.3f} s (wall)")
 
 
 if __name__ == "__main__":

@@ -10,7 +10,9 @@ off, declared symmetries counted) is put in one class:
 * ``filtered``: a member is within 15 degrees but its outline differs (IoU below the threshold): never compared;
 * ``lost_hyp``: no family member is near the truth, but a hypothesis after its first iterations was (the choice
   or the flip check lost it);
-* ``never``: neither: the truth (or a flip of the final pose that reaches it) was never proposed.
+* ``near``: neither, but a member is within 45 degrees (a flip of the final pose is proposed, misaligned: its
+  rating sees it tens of degrees off);
+* ``never``: none of these: the truth (or a flip of the final pose that reaches it) was never proposed.
 
 Then, over every target whose family holds a member within 15 degrees that keeps the outline (flipped ones and
 correct ones alike), each measure picks the member it rates best among those that keep the outline: "right"
@@ -40,7 +42,7 @@ from refpose_cv.mesh import load_mesh
 from refpose_cv.refine import projected_bbox
 from refpose_cv.render import Renderer
 
-CLASSES = ("compared", "filtered", "lost_hyp", "never")
+CLASSES = ("compared", "filtered", "lost_hyp", "near", "never")
 
 
 def _gt_instance(image, rec):
@@ -91,7 +93,9 @@ def classify(row, min_iou: float) -> str:
         return "compared"
     if np.any(err < 15):
         return "filtered"
-    return "lost_hyp" if row["best_hyp_err"] < 15 else "never"
+    if row["best_hyp_err"] < 15:
+        return "lost_hyp"
+    return "near" if err.min() < 45 else "never"
 
 
 def picks(row, min_iou: float, half: float, weight: float) -> dict:
@@ -118,8 +122,13 @@ def main() -> None:
     p.add_argument("--feature", type=json.loads, default={}, help="FeatureParams fields as JSON")
     p.add_argument("--at-truth", type=float, default=0.0, metavar="DEG",
                    help="rate the truth's family (turned DEG degrees) instead of the final pose's")
+    p.add_argument("--rows", help="summarize the rows of a saved --out file (DATASET and RUN are ignored)")
     p.add_argument("--out")
     args = p.parse_args()
+    if args.rows:  # the table again from a saved --out file
+        rows = json.load(open(args.rows))["rows"]
+        print(json.dumps(summarize(rows, args), indent=1))
+        return
     ds = read_bop_dataset(args.dataset)
     recs = [r for r in json.load(open(f"{args.run}/diagnosis.json"))["targets"] if r["cam_from_obj"] is not None]
     meshes, syms, rows, scenes = {}, {}, [], {}
