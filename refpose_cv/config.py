@@ -285,7 +285,8 @@ class EstimatorConfig:
     flip_recheck_refine: bool = False
     """With ``flip_recheck``: refine the final pose's best outline-keeping flip M iterations whether or not it is
     rated above the pose, and keep it when, both aligned, it is rated more than ``flip_margin`` above
-    (agreement + appearance + verifier + features). Off: a flip replaces the pose only if rated above it as is."""
+    (agreement + appearance + verifier + features) and, with ``flip_feature_weight``, has more agreeing feature
+    matches than the pose. Off: a flip replaces the pose only if rated above it as is."""
     # -- verifier v2 (issue 9 item 3; sixth session, branch verify2): which verifier file "learned" loads
     verifier_model: str = "verifier_v2.onnx"
     """``final_verifier="learned"`` (and ``hypothesis_seeds``): the verifier's ONNX file, a bare file name for a

@@ -320,7 +320,7 @@ class PoseEstimator(CatalogEstimator):
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
         if c.flip_measure != "none" and c.flip_recheck and several:
-            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(verify, feats))
+            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(verify, feats), feats)
         return best_i, best
 
     def _first_iterations(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> list:
@@ -475,13 +475,13 @@ class PoseEstimator(CatalogEstimator):
         return h, state if flip == 0 else RefineState(pose, 0, False, state.agreement)
 
     def _flip_recheck(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
-                      trace: Optional[dict], extra=None) -> RefineState:
+                      trace: Optional[dict], extra=None, feats=None) -> RefineState:
         """The refined pose, or its flip refined M iterations when that one's appearance explains the query better:
         the refined pose is aligned better than the hypotheses were, so appearance is surer of it."""
         from .flips import choose_flip
 
         if self.config.flip_recheck_refine:
-            return self._flip_recheck_refined(query, mesh, state, params, rng, trace, extra)
+            return self._flip_recheck_refined(query, mesh, state, params, rng, trace, extra, feats)
         pose, _, flip = choose_flip(query, mesh, self._renderer, [state.cam_from_obj], [state.agreement],
                                     self.config.flip_params(), extra=extra)
         if trace is not None:
@@ -491,10 +491,12 @@ class PoseEstimator(CatalogEstimator):
         return self._refine(query, RefineState(pose), mesh, self._flow, params, self.config.refine_iterations, rng)
 
     def _flip_recheck_refined(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
-                              trace: Optional[dict], extra=None) -> RefineState:
+                              trace: Optional[dict], extra=None, feats=None) -> RefineState:
         """``flip_recheck_refine``: the refined pose's best outline-keeping flip (:func:`refpose_cv.flips.best_flip`)
         refined M iterations, kept when, both aligned, it is rated (agreement + appearance + ``extra``) more than
-        ``flip_margin`` above the pose: a flip a few tens of degrees from the truth rates poorly until aligned."""
+        ``flip_margin`` above the pose and, with ``feats``, has more agreeing feature matches (an untextured object,
+        where agreement noise alone would decide, keeps its pose): a flip tens of degrees off rates poorly until
+        aligned."""
         from .flips import best_flip, rate_poses
 
         fp = self.config.flip_params()
@@ -509,6 +511,9 @@ class PoseEstimator(CatalogEstimator):
         if extra is not None:
             rated = rated + np.asarray(extra(poses), np.float64)
         won = bool(rated[1] > rated[0] + fp.margin)
+        if won and feats is not None:
+            counts = feats.counts(list(poses))
+            won = bool(counts[1] > counts[0])
         if trace is not None:
             trace["flip_recheck"] = int(won)
         return other if won else state
