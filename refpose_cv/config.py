@@ -279,7 +279,8 @@ class EstimatorConfig:
     flip_feature_weight: float = 0.0
     """With ``flip_measure``: the flip check and recheck add this weight times each rated candidate's (the
     hypothesis' too) local-feature agreement with the query (:class:`refpose_cv.flip_features.QueryFeatures`:
-    query keypoints matched to the candidate's render at the place its pose puts them, n / (n + 10)). 0: off."""
+    query keypoints matched to the candidate's render at the place its pose puts them, beyond 4 taken for chance:
+    m / (m + 10)). 0: off."""
     flip_feature_descriptor: Literal["sift", "orb", "teblid"] = "sift"
     """With ``flip_feature_weight``: the local feature of the query and the renders."""
     flip_recheck_refine: bool = False

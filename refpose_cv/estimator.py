@@ -494,7 +494,7 @@ class PoseEstimator(CatalogEstimator):
                               trace: Optional[dict], extra=None, feats=None) -> RefineState:
         """``flip_recheck_refine``: the refined pose's best outline-keeping flip (:func:`refpose_cv.flips.best_flip`)
         refined M iterations, kept when, both aligned, it is rated (agreement + appearance + ``extra``) more than
-        ``flip_margin`` above the pose and, with ``feats``, has more agreeing feature matches (an untextured object,
+        ``flip_margin`` above the pose and, with ``feats``, has more feature evidence (an untextured object,
         where agreement noise alone would decide, keeps its pose): a flip tens of degrees off rates poorly until
         aligned."""
         from .flips import best_flip, rate_poses
@@ -512,7 +512,7 @@ class PoseEstimator(CatalogEstimator):
             rated = rated + np.asarray(extra(poses), np.float64)
         won = bool(rated[1] > rated[0] + fp.margin)
         if won and feats is not None:
-            counts = feats.counts(list(poses))
+            counts = feats.evidence(list(poses))
             won = bool(counts[1] > counts[0])
         if trace is not None:
             trace["flip_recheck"] = int(won)

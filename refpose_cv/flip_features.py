@@ -43,7 +43,9 @@ class FeatureParams:
     ratio : Lowe's ratio test between the two nearest render descriptors.
     radius : a match agrees with a pose when its query and render keypoints are within this fraction of
         ``size`` (it tolerates the few degrees a hypothesis is off after its first iterations).
-    half_count : the agreeing-match count that scores 0.5 (score = n / (n + half_count)).
+    half_count : the agreeing-match count above ``min_count`` that scores 0.5.
+    min_count : agreeing matches up to this many are taken for chance (a few appear on low-texture objects
+        under any pose): score = m / (m + half_count), m = max(n - min_count, 0).
     """
 
     size: int = 128
@@ -54,6 +56,7 @@ class FeatureParams:
     ratio: float = 0.85
     radius: float = 0.06
     half_count: float = 10.0
+    min_count: int = 4
 
     def __post_init__(self):
         if not (isinstance(self.size, (int, np.integer)) and 32 <= self.size <= 1024):
@@ -64,6 +67,8 @@ class FeatureParams:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise InputError(f"{name}: expected a finite value > 0, got {v!r}")
+        if not (isinstance(self.min_count, (int, np.integer)) and self.min_count >= 0):
+            raise InputError(f"min_count: expected an int >= 0, got {self.min_count!r}")
         for name in ("max_query", "max_render"):
             if not (isinstance(getattr(self, name), (int, np.integer)) and getattr(self, name) >= 1):
                 raise InputError(f"{name}: expected an int >= 1, got {getattr(self, name)!r}")
@@ -142,7 +147,11 @@ class QueryFeatures:
             out[i] = int(np.unique(qi[near]).size)
         return out
 
+    def evidence(self, poses: Sequence[np.ndarray]) -> np.ndarray:
+        """(n,) int: each pose's agreeing matches beyond chance, max(count - ``min_count``, 0)."""
+        return np.maximum(self.counts(poses) - self.params.min_count, 0)
+
     def score(self, poses: Sequence[np.ndarray]) -> np.ndarray:
-        """(n,) float64 in [0, 1): each pose's agreeing-match count n squashed, n / (n + ``half_count``)."""
-        n = self.counts(poses).astype(np.float64)
-        return n / (n + self.params.half_count)
+        """(n,) float64 in [0, 1): each pose's :meth:`evidence` m squashed, m / (m + ``half_count``)."""
+        m = self.evidence(poses).astype(np.float64)
+        return m / (m + self.params.half_count)
