@@ -87,6 +87,8 @@ def test_feature_params_and_config_are_checked():
         FeatureParams(descriptor="surf")
     with pytest.raises(InputError, match="radius"):
         FeatureParams(radius=0.0)
+    with pytest.raises(InputError, match="min_count"):
+        FeatureParams(min_count=-1)
     with pytest.raises(InputError, match="flip_feature_weight"):
         EstimatorConfig(flip_feature_weight=-0.5)
     with pytest.raises(InputError, match="flip_feature_descriptor"):
