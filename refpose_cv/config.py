@@ -43,8 +43,8 @@ _CHOICES = {
     "flip_feature_descriptor": ("sift", "orb", "teblid"),
 }
 # Fields that must be True or False.
-_FLAGS = ("flow_refine_last_only", "warp_fb_check", "final_encoder_black", "mask_iterate_rank_only",
-          "resolution_select", "resolution_render", "flip_recheck_refine")
+_FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
+          "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine")
 
 
 def _check_int(name: str, value) -> None:
@@ -118,7 +118,7 @@ class EstimatorConfig:
     "auto": the query's mean colour with a mask, the query itself with a box only."""
     # -- box_mask "learned" / "learned_grabcut": a learned mask from the box (issue 9 item 2, sixth session;
     #    refpose_cv.boxseg, models_onnx/box_segmenter.onnx). Never used when a mask is given.
-    box_mask: Literal["none", "grabcut", "learned", "learned_grabcut"] = "grabcut"
+    box_mask: Literal["none", "grabcut", "learned", "learned_grabcut"] = "learned_grabcut"
     """With a box and no mask: "grabcut" estimates the object's mask inside the box
     (:func:`refpose_cv.objmask.box_object_mask`) and selection, warping, refinement and the score use it;
     "learned" estimates it with the trained box segmenter (:func:`refpose_cv.boxseg.learned_box_mask`),
@@ -126,7 +126,9 @@ class EstimatorConfig:
     grabcut -> learned_grabcut (benchmarks/RESULTS.md, "A learned mask from the box"): h6-syn 0.442 -> 0.436
     (mean of 2 seeds), ycbv-mini 0.360 -> 0.408 (2 seeds), bench20 0.541 -> 0.580; "learned" alone does not
     pass. Box-only AR with "grabcut" (box_mask_contour_weight 0.5) vs "none": synthetic 0.346 vs 0.275,
-    ycbv-mini 0.396 vs 0.329 (benchmarks/RESULTS.md, "Real photographs")."""
+    ycbv-mini 0.396 vs 0.329 (benchmarks/RESULTS.md, "Real photographs"). "learned_grabcut" is the default since
+    the seventh session, with ``encoder_output="both"`` (benchmarks/RESULTS.md, "Defaults of the seventh
+    session")."""
     appearance_weight: float = 0.0
     """Weight of the gradient correlation between the query and each hypothesis' render
     (:func:`refpose_cv.appearance.pose_appearance`) added to its agreement when the hypotheses are compared
@@ -173,12 +175,13 @@ class EstimatorConfig:
     final_encoder_black: bool = False
     """With ``final_encoder_weight``: the query is blacked out away from the (estimated) mask before encoding."""
     # -- appearance-aware selection from a frozen ImageNet encoder (issue 9, item 3; selector "encoder"/"combined")
-    encoder_output: Literal["feat8", "feat16", "both"] = "feat16"
+    encoder_output: Literal["feat8", "feat16", "both"] = "both"
     """Encoder feature map compared by the encoder selector: stride 16 (96 channels), stride 8 (32 channels) or
     the mean of both similarities (the graph computes both in one run). With ``selector="encoder_head"``:
     "feat16" or "both", the order whose top ``head_top_k`` pairs the head re-ranks (the head reads the stride-16
     features either way; "both", sixth session, branch wide: benchmarks/RESULTS.md, "Selection past the top
-    32")."""
+    32"); the default since the seventh session, with ``box_mask="learned_grabcut"``: "Defaults of the seventh
+    session")."""
     encoder_input_size: int = 128
     """Side, in pixels, crops are resized to before encoding (a multiple of 16)."""
     encoder_outside_weight: float = 0.5
@@ -327,6 +330,16 @@ class EstimatorConfig:
     refine them at once with the results of the serial path (the results differ from "shared" as a change of
     ``seed`` would)."""
 
+    # -- depth of box-only estimates (issue 9, seventh session, branch depth; refpose_cv.box_depth) --
+    box_depth_bound: bool = False
+    """With a box and no given mask: every hypothesis' P0 whose projection is narrower or lower than the detection
+    box (the visible part lies inside the projection, so such a pose is too far away whatever the occlusion) is
+    moved along its viewing ray until its projection covers the box (:func:`refpose_cv.box_depth.bound_depth_by_box`).
+    A pose that covers the box is left alone: an occluded object is never pulled to its visible part's size."""
+    box_depth_tolerance: float = 0.05
+    """With ``box_depth_bound``: the share by which a projection may fall short of the box before it is moved, and
+    is left short after (detection boxes may be a little larger than the object); in [0, 0.5)."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -402,6 +415,8 @@ class EstimatorConfig:
                 raise InputError(f"{name}: expected a weight >= 0, got {getattr(self, name)!r}")
         if not 0.0 < self.keypoint_ratio <= 1.0:
             raise InputError(f"keypoint_ratio: expected a ratio in (0, 1], got {self.keypoint_ratio!r}")
+        if not 0.0 <= self.box_depth_tolerance < 0.5:
+            raise InputError(f"box_depth_tolerance: expected a share in [0, 0.5), got {self.box_depth_tolerance!r}")
 
     def _check_seeds(self) -> None:
         """The fields of ``hypothesis_seeds`` (more seeds ranked by the verifier)."""
