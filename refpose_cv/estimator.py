@@ -318,12 +318,13 @@ class PoseEstimator(CatalogEstimator):
             trace["pruned"] = ~np.isin(np.arange(len(everyone)), kept)
         best = states[best_i]
         if c.flip_measure != "none" and several:
-            best_i, best = self._flip_check(query, mesh, states, scores, trace, self._flip_extra(verify))
+            feats = self._flip_features(query, mesh, states[best_i], crop_box, estimated_mask)
+            best_i, best = self._flip_check(query, mesh, states, scores, trace, self._flip_extra(verify, feats))
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
         if c.flip_measure != "none" and c.flip_recheck and several:
-            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(verify))
+            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(verify, feats), feats)
         return kept[best_i], best
 
     def _pruned_first(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> tuple:
@@ -448,21 +449,39 @@ class PoseEstimator(CatalogEstimator):
             rest = 1
         return self._refine(query, state, mesh, self._flow, params, rest, rng)
 
-    def _flip_extra(self, verify):
-        """With ``final_verifier_flips``: a flip family (m, 4, 4) (its hypothesis first) -> the verifier's weighted
-        logits relative to the hypothesis' (which its score already holds), added to each candidate's rating.
-        ``verify``: the query's :class:`~refpose_cv.verifier.QueryVerifier` or None."""
+    def _flip_features(self, query: ImageQuery, mesh: Mesh, best: RefineState, crop_box: Optional[np.ndarray],
+                       estimated_mask: bool):
+        """With ``flip_feature_weight``: the query's :class:`~refpose_cv.flip_features.QueryFeatures` (keypoints
+        inside a given mask, else inside the box; the crop around the box, or the best hypothesis' projection)."""
+        from .flip_features import FeatureParams, QueryFeatures
+
         c = self.config
-        if verify is None or not c.final_verifier_flips:
+        if c.flip_feature_weight <= 0:
+            return None
+        box = crop_box if crop_box is not None else projected_bbox(mesh, best.cam_from_obj, query.K)
+        return QueryFeatures(query.image, query.K, None if estimated_mask else query.mask, box, mesh, self._renderer,
+                             FeatureParams(descriptor=c.flip_feature_descriptor))
+
+    def _flip_extra(self, verify, feats=None):
+        """A flip family (m, 4, 4) (its hypothesis first) -> what is added to each candidate's rating: with
+        ``final_verifier_flips`` the verifier's weighted logits relative to the hypothesis' (which its score
+        already holds), with ``feats`` (:meth:`_flip_features`) ``flip_feature_weight`` times each one's feature
+        agreement. ``verify``: the query's :class:`~refpose_cv.verifier.QueryVerifier` or None."""
+        c = self.config
+        verify = verify if c.final_verifier_flips else None
+        if verify is None and feats is None:
             return None
 
-        def relative(family):
-            if len(family) == 1:  # the hypothesis alone: relative to itself, 0 without a render
-                return np.zeros(1)
-            v = verify.score(list(family))
-            return c.final_verifier_weight * (v - v[0])
+        def extra(family):
+            out = np.zeros(len(family))
+            if verify is not None and len(family) > 1:  # the hypothesis alone: relative to itself, 0
+                v = verify.score(list(family))
+                out += c.final_verifier_weight * (v - v[0])
+            if feats is not None:
+                out += c.flip_feature_weight * feats.score(list(family))
+            return out
 
-        return relative
+        return extra
 
     def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict],
                     extra=None) -> tuple:
@@ -478,11 +497,13 @@ class PoseEstimator(CatalogEstimator):
         return h, state if flip == 0 else RefineState(pose, 0, False, state.agreement)
 
     def _flip_recheck(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
-                      trace: Optional[dict], extra=None) -> RefineState:
+                      trace: Optional[dict], extra=None, feats=None) -> RefineState:
         """The refined pose, or its flip refined M iterations when that one's appearance explains the query better:
         the refined pose is aligned better than the hypotheses were, so appearance is surer of it."""
         from .flips import choose_flip
 
+        if self.config.flip_recheck_refine:
+            return self._flip_recheck_refined(query, mesh, state, params, rng, trace, extra, feats)
         pose, _, flip = choose_flip(query, mesh, self._renderer, [state.cam_from_obj], [state.agreement],
                                     self.config.flip_params(), extra=extra)
         if trace is not None:
@@ -490,6 +511,34 @@ class PoseEstimator(CatalogEstimator):
         if flip == 0:
             return state
         return self._refine(query, RefineState(pose), mesh, self._flow, params, self.config.refine_iterations, rng)
+
+    def _flip_recheck_refined(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
+                              trace: Optional[dict], extra=None, feats=None) -> RefineState:
+        """``flip_recheck_refine``: the refined pose's best outline-keeping flip (:func:`refpose_cv.flips.best_flip`)
+        refined M iterations, kept when, both aligned, it is rated (agreement + appearance + ``extra``) more than
+        ``flip_margin`` above the pose and, with ``feats``, has more feature evidence (an untextured object,
+        where agreement noise alone would decide, keeps its pose): a flip tens of degrees off rates poorly until
+        aligned."""
+        from .flips import best_flip, rate_poses
+
+        fp = self.config.flip_params()
+        flip = best_flip(query, mesh, self._renderer, state.cam_from_obj, fp, extra=extra)
+        if flip is None:
+            return state
+        other = self._refine(query, RefineState(flip), mesh, self._flow, params, self.config.refine_iterations, rng)
+        poses = np.stack([state.cam_from_obj, other.cam_from_obj])
+        app, _, _ = rate_poses(query.image, query.K, query.mask, mesh, self._renderer, poses,
+                               projected_bbox(mesh, poses[0], query.K), fp)
+        rated = np.array([state.agreement, other.agreement]) + fp.weight * np.nan_to_num(app)
+        if extra is not None:
+            rated = rated + np.asarray(extra(poses), np.float64)
+        won = bool(rated[1] > rated[0] + fp.margin)
+        if won and feats is not None:
+            counts = feats.evidence(list(poses))
+            won = bool(counts[1] > counts[0])
+        if trace is not None:
+            trace["flip_recheck"] = int(won)
+        return other if won else state
 
     def _refine(self, query: ImageQuery, state: RefineState, mesh: Mesh, flow, params, iterations: int, rng):
         """The configured refiner (``config.refiner``) from ``state``: a RefineState."""
