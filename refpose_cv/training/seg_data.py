@@ -26,13 +26,13 @@ import numpy as np
 
 from ..atomic import write_npz_atomic
 from ..boxseg import SegmenterParams, box_crop, box_prior
-from ..crop import bbox_from_mask, crop_image
+from ..crop import crop_image
 from ..encoder import AppearanceEncoder
 from ..errors import InputError
 from ..render import Renderer
-from ..synth import load_photos, render_image
-from .data import _jitter_box
-from .head_data import HARD_QUERIES, HeadDataConfig, _distractor_pool, degrade_image, object_parts, query_synth_config
+from ..synth import load_photos
+from .head_data import (HARD_QUERIES, HeadDataConfig, _distractor_pool, object_parts, query_synth_config,
+                        render_scene_query)
 
 __all__ = ["SegDataConfig", "generate_seg_data", "make_object_seg_queries", "seg_head_config"]
 
@@ -65,18 +65,10 @@ def seg_head_config(config: SegDataConfig, seed: int) -> HeadDataConfig:
 def _render_seg_query(renderer, obj, rng, hc: HeadDataConfig, synth, photos, distractors,
                       params: SegmenterParams) -> Optional[tuple]:
     """(crop (S, S, 3) uint8 BGR, prior (S, S) uint8, target (S, S) uint8 0..255) of one query, or None."""
-    image = render_image(renderer, [obj], synth, rng, distractors=distractors, photos=photos)
-    inst = image.instances[0]
-    visible = int(inst.mask_visib.sum())
-    if visible < hc.min_visible_px or visible < hc.min_visible_fraction * max(1, int(inst.mask.sum())):
+    scene = render_scene_query(renderer, obj, rng, hc, synth, photos, distractors)
+    if scene is None:
         return None
-    rgb = degrade_image(image.rgb, rng, hc)
-    H, W = rgb.shape[:2]
-    bbox = _jitter_box(bbox_from_mask(inst.mask_visib), rng, hc.box_jitter)
-    x0, y0 = max(0.0, bbox[0]), max(0.0, bbox[1])
-    bbox = np.array([x0, y0, min(bbox[0] + bbox[2], W - 1) - x0, min(bbox[1] + bbox[3], H - 1) - y0])
-    if bbox[2] < 4 or bbox[3] < 4:
-        return None
+    rgb, _, bbox, inst = scene
     cropped = box_crop(rgb, bbox, params)
     if cropped is None:
         return None
