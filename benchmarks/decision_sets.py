@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import shutil
 import subprocess
 import sys
@@ -37,11 +36,11 @@ H8_URDFS, H8_SEED, URDF_SPLIT = 12, 80, 500
 
 
 def _texture_of(ply: Path):
-    """The texture file named in a PLY header, or None."""
-    with open(ply, "rb") as f:
-        head = f.read(2000).decode("latin-1")
-    m = re.search(r"comment TextureFile (\S+)", head)
-    return None if m is None else ply.parent / m.group(1)
+    """The texture file a PLY names (``refpose_cv.mesh``'s reference reader), or None."""
+    from refpose_cv.mesh import _referenced_files
+
+    textures = [Path(ref) for kind, ref in _referenced_files(str(ply)) if kind == "texture"]
+    return textures[0] if textures else None
 
 
 def h7_meshes(shared: Path, out: Path) -> list:
