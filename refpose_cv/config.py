@@ -41,7 +41,7 @@ _CHOICES = {
     "flow_method_warp": FLOW_METHODS, "flow_method_refine": FLOW_METHODS,
     "hypothesis_rng": ("shared", "own"), "refine_pnp": ("iterative", "sqpnp"),
     "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
-    "flip_feature_descriptor": ("sift", "orb", "teblid"),
+    "flip_feature_descriptor": ("sift", "orb", "teblid"), "silhouette_occlusion": ("off", "mask", "all"),
 }
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
@@ -349,6 +349,17 @@ class EstimatorConfig:
     box_depth_tolerance: float = 0.05
     """With ``box_depth_bound``: the share by which a projection may fall short of the box before it is moved, and
     is left short after (detection boxes may be a little larger than the object); in [0, 0.5)."""
+    # -- occlusion-aware silhouette term (issue 9, eighth session, branch occl8; refpose_cv.contour.boundary_trust)
+    silhouette_occlusion: Literal["off", "mask", "all"] = "off"
+    """Silhouette matches on a visible mask weighted by whether they are the object's own boundary: a match that
+    pulls the rendered contour inward by more than ``silhouette_inward_tol_px`` (an occluder's edge or a pose
+    error) weighs ``silhouette_inward_weight``, one on the image border's cut 0, the silhouette's total weight
+    unchanged (:func:`refpose_cv.contour.boundary_trust`). "mask": with a given mask; "all": also with the
+    estimated mask of ``box_mask`` / ``mask_iterate``; "off": every match weighs the same."""
+    silhouette_inward_weight: float = 0.25
+    """With ``silhouette_occlusion``: weight of an inward (ambiguous) match, in [0, 1]."""
+    silhouette_inward_tol_px: float = 2.0
+    """With ``silhouette_occlusion``: inward offsets up to this many crop pixels count as the object's own."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
@@ -427,6 +438,9 @@ class EstimatorConfig:
             raise InputError(f"keypoint_ratio: expected a ratio in (0, 1], got {self.keypoint_ratio!r}")
         if not 0.0 <= self.box_depth_tolerance < 0.5:
             raise InputError(f"box_depth_tolerance: expected a share in [0, 0.5), got {self.box_depth_tolerance!r}")
+        if not 0.0 <= self.silhouette_inward_weight <= 1.0 or not self.silhouette_inward_tol_px >= 0:
+            raise InputError(f"silhouette_inward_weight, silhouette_inward_tol_px: expected a weight in [0, 1] and "
+                             f">= 0 pixels, got {self.silhouette_inward_weight!r}, {self.silhouette_inward_tol_px!r}")
 
     def _check_seeds(self) -> None:
         """The fields of ``hypothesis_seeds`` (more seeds ranked by the verifier)."""
@@ -496,7 +510,17 @@ class EstimatorConfig:
                             background=background, pnp_solver=self.refine_pnp,
                             pnp_ransac_points=self.refine_pnp_points,
                             pnp_ransac_iterations=self.refine_ransac_iterations,
-                            match_resolution=self.resolution_render)
+                            match_resolution=self.resolution_render,
+                            occlusion_aware=with_mask and self.silhouette_occlusion != "off",
+                            occlusion_inward_weight=self.silhouette_inward_weight,
+                            occlusion_inward_tol_px=self.silhouette_inward_tol_px)
+
+    def estimated_mask_refine_params(self) -> "RefineParams":
+        """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
+        contour weighs ``box_mask_contour_weight``, and its boundary is trusted only with
+        ``silhouette_occlusion="all"``."""
+        return replace(self.refine_params(with_mask=True), contour_weight=self.box_mask_contour_weight,
+                       occlusion_aware=self.silhouette_occlusion == "all")
 
 
 @dataclass(frozen=True)
@@ -608,3 +632,11 @@ class RefineParams:
     match_resolution: bool = False
     """Degrade the reference render's appearance to the query crop's resolution when the crop is an enlargement
     (:func:`refpose_cv.resolution.degrade_to`)."""
+    # -- occlusion-aware silhouette term (issue 9, eighth session, branch occl8; refpose_cv.contour.boundary_trust)
+    occlusion_aware: bool = False
+    """Weight the silhouette matches on the query mask by whether they are the object's own boundary
+    (:func:`refpose_cv.contour.boundary_trust`); only where the view has a mask."""
+    occlusion_inward_weight: float = 0.25
+    """With ``occlusion_aware``: weight of a match that pulls the rendered contour inward (occluder or pose)."""
+    occlusion_inward_tol_px: float = 2.0
+    """With ``occlusion_aware``: inward offsets up to this many crop pixels count as the object's own."""

@@ -16,7 +16,7 @@ import numpy as np
 
 from .constants import CONTOUR_CANNY_THRESHOLDS
 
-__all__ = ["query_edges", "contour_correspondences"]
+__all__ = ["query_edges", "contour_correspondences", "contour_matches", "boundary_trust"]
 
 
 def query_edges(gray_u8: np.ndarray, mask: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
@@ -50,6 +50,25 @@ def contour_correspondences(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Match the reference silhouette to query edges along its normals.
 
+    The (image points, object points) of :func:`contour_matches` (see there for the arguments).
+    """
+    target, obj, _ = contour_matches(ref_mask, ref_geometry, edges, edge_dirs, search_px=search_px, step=step,
+                                     min_cos=min_cos)
+    return target, obj
+
+
+def contour_matches(
+    ref_mask: np.ndarray,
+    ref_geometry: np.ndarray,
+    edges: np.ndarray,
+    edge_dirs: np.ndarray,
+    *,
+    search_px: int = 12,
+    step: int = 2,
+    min_cos: float = 0.8,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Match the reference silhouette to query edges along its normals, with the signed offset of each match.
+
     Parameters
     ----------
     ref_mask : (S, S) bool reference silhouette; ref_geometry : (S, S, 3) float32 mm, its G.
@@ -60,12 +79,14 @@ def contour_correspondences(
 
     Returns
     -------
-    (image_points (n, 2) float64 px, object_points (n, 3) float64 mm).
+    (image_points (n, 2) float64 px, object_points (n, 3) float64 mm, offsets (n,) float64 px): each offset is
+    the distance from the silhouette point to its match along the outward normal (> 0: the query edge lies
+    outside the reference silhouette, < 0: inside it).
     """
     m = ref_mask.astype(np.uint8)
     contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
-        return np.zeros((0, 2)), np.zeros((0, 3))
+        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0)
     pts = np.concatenate([c.reshape(-1, 2) for c in contours])[::step]  # (n, 2) u, v inside the mask
     blur = cv2.GaussianBlur(m.astype(np.float32), (0, 0), 2.0)
     gx = cv2.Sobel(blur, cv2.CV_32F, 1, 0, ksize=3)[pts[:, 1], pts[:, 0]]
@@ -74,7 +95,7 @@ def contour_correspondences(
     keep = norm > 1e-6
     pts, normal = pts[keep], -np.stack([gx[keep], gy[keep]], 1) / norm[keep, None]  # outward normal
     if len(pts) == 0:
-        return np.zeros((0, 2)), np.zeros((0, 3))
+        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0)
     offsets = np.arange(-search_px, search_px + 1)
     order = np.argsort(np.abs(offsets), kind="stable")  # nearest first
     offsets = offsets[order]
@@ -91,4 +112,49 @@ def contour_correspondences(
     idx = np.nonzero(has)[0]
     target = cand[idx, first[idx]]
     obj = ref_geometry[pts[idx, 1], pts[idx, 0]].astype(np.float64)
-    return target.astype(np.float64), obj
+    return target.astype(np.float64), obj, offsets[first[idx]].astype(np.float64)
+
+
+def boundary_trust(
+    offsets: np.ndarray,
+    targets: np.ndarray,
+    *,
+    inward_tol_px: float,
+    inward_weight: float,
+    outside: Optional[np.ndarray] = None,
+    outside_px: int = 2,
+) -> np.ndarray:
+    """How far each silhouette match on a *visible* mask's boundary is the object's own outline.
+
+    A visible mask is the object's silhouette less what occluders (and the image border) hide: it never extends
+    past the object. A match that pushes the reference contour outward (``offset`` > -``inward_tol_px``) is
+    the object's own boundary; one that pulls it inward by more is ambiguous, an occluder's edge or a pose
+    error, and gets ``inward_weight``. A match on the mask's cut by the image border (within ``outside_px`` of
+    ``outside``, the crop's pixels beyond the image) is the border's, not the object's, and gets 0.
+
+    Parameters
+    ----------
+    offsets : (n,) float64 px, signed match offsets of :func:`contour_matches` (> 0 outward).
+    targets : (n, 2) float64 px, the matched query points (u, v) in the crop.
+    inward_tol_px : inward offsets up to this are trusted (pose noise), pixels.
+    inward_weight : weight of the ambiguous (inward) matches, in [0, 1].
+    outside : (S, S) bool, crop pixels outside the image, or None (no truncation known).
+    outside_px : a match this close to ``outside`` is on the border's cut, pixels.
+
+    Returns
+    -------
+    (n,) float64 weights in [0, 1].
+    """
+    offsets = np.asarray(offsets, dtype=np.float64)
+    out = offsets[offsets > 0]
+    # The outward matches measure the pose's own error: inward ones as far count as the object's too.
+    tol = max(float(inward_tol_px), float(np.quantile(out, 0.9)) if len(out) else 0.0)
+    w = np.where(offsets < -tol, float(inward_weight), 1.0)
+    if outside is not None and outside.any() and len(w):
+        k = 2 * int(outside_px) + 1
+        near = cv2.dilate(outside.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        s = outside.shape[0]
+        ui = np.clip(np.rint(targets[:, 0]).astype(int), 0, s - 1)
+        vi = np.clip(np.rint(targets[:, 1]).astype(int), 0, s - 1)
+        w = np.where(near[vi, ui], 0.0, w)
+    return w

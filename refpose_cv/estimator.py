@@ -289,7 +289,7 @@ class PoseEstimator(CatalogEstimator):
         c = self.config
         params = c.refine_params(with_mask=query.mask is not None)
         if estimated_mask:  # the mask of box_mask is an estimate: its contour weighs less than a given mask's
-            params = dataclasses.replace(params, contour_weight=c.box_mask_contour_weight)
+            params = c.estimated_mask_refine_params()
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
         if several:  # hypothesis_prune_margin: only the starts ``kept`` are compared (and pruned ones stay in the trace)
@@ -383,7 +383,7 @@ class PoseEstimator(CatalogEstimator):
                                  c.mask_iterate)
             if mask is not None:
                 query = ImageQuery(query.image, query.K, mask)
-                params = dataclasses.replace(c.refine_params(with_mask=True), contour_weight=c.box_mask_contour_weight)
+                params = c.estimated_mask_refine_params()
                 extra = min(c.mask_iterate_refine, max(c.refine_iterations - max(s.iterations for s in states), 0))
                 states = [self._refine(query, s, mesh, self._flow_fast, params, extra, rng) if extra else
                           dataclasses.replace(s, agreement=refine_classical(

@@ -16,7 +16,7 @@ import numpy as np
 
 from .config import RefineParams
 from .constants import BACKGROUND_RING_PX, RIM_ERODE_PX
-from .contour import contour_correspondences, query_edges
+from .contour import boundary_trust, contour_correspondences, contour_matches, query_edges
 from .crop import Crop, ImageQuery, crop_image, make_crop
 from .flow import FlowEstimator, warp_geometry
 from .geometry import project_points, rotation_angle_deg
@@ -200,6 +200,36 @@ def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: 
     return np.vstack([img_pts] + [c_img] * reps), np.vstack([obj_pts] + [c_obj] * reps)
 
 
+# -- occlusion-aware silhouette term (issue 9, eighth session, branch occl8): RefineParams.occlusion_aware --
+def _trusts_boundary(view: _View, params: RefineParams) -> bool:
+    """Whether this view's silhouette matches are weighted by :func:`~refpose_cv.contour.boundary_trust`."""
+    return params.occlusion_aware and params.contour_weight > 0 and view.mask is not None
+
+
+def _trusted_silhouette(view: _View, image_hw: tuple, params: RefineParams) -> tuple:
+    """The silhouette matches of a view on its (visible) mask with their trust: (image points (m, 2) px,
+    object points (m, 3) mm, weights (m,) in [0, 1]). ``image_hw``: (H, W) of the query image, whose border
+    cuts the mask where the crop extends past it."""
+    e, dirs = query_edges(view.norm, view.mask)
+    c_img, c_obj, offsets = contour_matches(view.ref.mask, view.ref.geometry, e, dirs)
+    inside = crop_image(np.ones(tuple(image_hw), np.uint8), view.crop, interpolation=cv2.INTER_NEAREST)
+    w = boundary_trust(offsets, c_img, inward_tol_px=params.occlusion_inward_tol_px,
+                       inward_weight=params.occlusion_inward_weight, outside=inside == 0)
+    return c_img, c_obj, w
+
+
+def _add_trusted_contour(img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette: tuple) -> tuple:
+    """The flow correspondences plus the weighted silhouette ones of :func:`_trusted_silhouette`, each repeated
+    in proportion to its weight; the silhouette's total stays ``weight`` times the flow correspondences' number
+    (with every weight 1, exactly the repetition of :func:`_add_contour`)."""
+    c_img, c_obj, w = silhouette
+    if not len(c_img) or not float(w.sum()) > 0:
+        return img_pts, obj_pts
+    base = max(int(np.ceil(weight * max(len(img_pts), 1) / float(w.sum()))), 1)
+    reps = np.rint(w * base).astype(int)
+    return np.vstack([img_pts, np.repeat(c_img, reps, axis=0)]), np.vstack([obj_pts, np.repeat(c_obj, reps, axis=0)])
+
+
 def _agreement(view: _View) -> float:
     """The render-and-compare score of a view (:func:`~refpose_cv.scoring.render_compare_score`).
 
@@ -238,8 +268,11 @@ def first_step(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Render
                params: RefineParams) -> FirstStep:
     """The :class:`FirstStep` of :func:`refine_classical` from ``pose`` (4, 4) mm (arguments as there)."""
     view = _view_at(query, pose, mesh, renderer, params)
-    return FirstStep(pose.copy(), view, _carried_geometry(view, flow, params),
-                     _silhouette(view) if params.contour_weight > 0 else None)
+    if _trusts_boundary(view, params):
+        silhouette = _trusted_silhouette(view, query.image.shape[:2], params)
+    else:
+        silhouette = _silhouette(view) if params.contour_weight > 0 else None
+    return FirstStep(pose.copy(), view, _carried_geometry(view, flow, params), silhouette)
 
 
 def _is_converged(pose: np.ndarray, new: np.ndarray, params: RefineParams) -> bool:
@@ -291,7 +324,10 @@ def refine_classical(
             memo = _ViewMemo(view, query, mesh, pose.copy(), params.size, params.enlarge, params.match_resolution)
             break
         img_pts, obj_pts = _flow_correspondences(view, flow, params, rng, step.carried if step else None)
-        if params.contour_weight > 0:
+        if _trusts_boundary(view, params):
+            img_pts, obj_pts = _add_trusted_contour(img_pts, obj_pts, params.contour_weight, step.silhouette if step
+                                                    else _trusted_silhouette(view, query.image.shape[:2], params))
+        elif params.contour_weight > 0:
             img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight,
                                             step.silhouette if step else None)
         res = solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng,
