@@ -42,6 +42,7 @@ _CHOICES = {
     "hypothesis_rng": ("shared", "own"), "refine_pnp": ("iterative", "sqpnp"),
     "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
     "flip_feature_descriptor": ("sift", "orb", "teblid"), "silhouette_occlusion": ("off", "mask", "all"),
+    "silhouette_slide": ("off", "mask", "all"),
 }
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
@@ -360,6 +361,11 @@ class EstimatorConfig:
     """With ``silhouette_occlusion``: weight of an inward (ambiguous) match, in [0, 1]."""
     silhouette_inward_tol_px: float = 2.0
     """With ``silhouette_occlusion``: inward offsets up to this many crop pixels count as the object's own."""
+    silhouette_slide: Literal["off", "mask", "all"] = "off"
+    """Silhouette matches on a mask moved along the contour by the flow's motion there, so that they fix the
+    contour along its normal only and do not hold the pose still along it
+    (:func:`refpose_cv.contour.tangential_motion`). "mask": with a given mask; "all": also with an estimated
+    mask and on the query's edges with a box only; "off": matches fixed along the contour too."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
@@ -513,14 +519,15 @@ class EstimatorConfig:
                             match_resolution=self.resolution_render,
                             occlusion_aware=with_mask and self.silhouette_occlusion != "off",
                             occlusion_inward_weight=self.silhouette_inward_weight,
-                            occlusion_inward_tol_px=self.silhouette_inward_tol_px)
+                            occlusion_inward_tol_px=self.silhouette_inward_tol_px,
+                            silhouette_slide=self.silhouette_slide == "all" or (with_mask and self.silhouette_slide == "mask"))
 
     def estimated_mask_refine_params(self) -> "RefineParams":
         """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
-        contour weighs ``box_mask_contour_weight``, and its boundary is trusted only with
-        ``silhouette_occlusion="all"``."""
+        contour weighs ``box_mask_contour_weight``, and ``silhouette_occlusion`` / ``silhouette_slide`` apply only
+        when "all"."""
         return replace(self.refine_params(with_mask=True), contour_weight=self.box_mask_contour_weight,
-                       occlusion_aware=self.silhouette_occlusion == "all")
+                       occlusion_aware=self.silhouette_occlusion == "all", silhouette_slide=self.silhouette_slide == "all")
 
 
 @dataclass(frozen=True)
@@ -640,3 +647,6 @@ class RefineParams:
     """With ``occlusion_aware``: weight of a match that pulls the rendered contour inward (occluder or pose)."""
     occlusion_inward_tol_px: float = 2.0
     """With ``occlusion_aware``: inward offsets up to this many crop pixels count as the object's own."""
+    silhouette_slide: bool = False
+    """Move each silhouette match along the contour by the flow's motion there
+    (:func:`refpose_cv.contour.tangential_motion`)."""

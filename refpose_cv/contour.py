@@ -16,7 +16,7 @@ import numpy as np
 
 from .constants import CONTOUR_CANNY_THRESHOLDS
 
-__all__ = ["query_edges", "contour_correspondences", "contour_matches", "boundary_trust"]
+__all__ = ["query_edges", "contour_correspondences", "contour_matches", "boundary_trust", "tangential_motion"]
 
 
 def query_edges(gray_u8: np.ndarray, mask: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
@@ -52,7 +52,7 @@ def contour_correspondences(
 
     The (image points, object points) of :func:`contour_matches` (see there for the arguments).
     """
-    target, obj, _ = contour_matches(ref_mask, ref_geometry, edges, edge_dirs, search_px=search_px, step=step,
+    target, obj, _, _ = contour_matches(ref_mask, ref_geometry, edges, edge_dirs, search_px=search_px, step=step,
                                      min_cos=min_cos)
     return target, obj
 
@@ -66,7 +66,7 @@ def contour_matches(
     search_px: int = 12,
     step: int = 2,
     min_cos: float = 0.8,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Match the reference silhouette to query edges along its normals, with the signed offset of each match.
 
     Parameters
@@ -79,14 +79,15 @@ def contour_matches(
 
     Returns
     -------
-    (image_points (n, 2) float64 px, object_points (n, 3) float64 mm, offsets (n,) float64 px): each offset is
-    the distance from the silhouette point to its match along the outward normal (> 0: the query edge lies
-    outside the reference silhouette, < 0: inside it).
+    (image_points (n, 2) float64 px, object_points (n, 3) float64 mm, offsets (n,) float64 px, normals (n, 2)
+    float64): each offset is the distance from the silhouette point to its match along the point's outward unit
+    normal (> 0: the query edge lies outside the reference silhouette, < 0: inside it); the silhouette point is
+    ``image_points - offsets[:, None] * normals``.
     """
     m = ref_mask.astype(np.uint8)
     contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
-        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0)
+        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2))
     pts = np.concatenate([c.reshape(-1, 2) for c in contours])[::step]  # (n, 2) u, v inside the mask
     blur = cv2.GaussianBlur(m.astype(np.float32), (0, 0), 2.0)
     gx = cv2.Sobel(blur, cv2.CV_32F, 1, 0, ksize=3)[pts[:, 1], pts[:, 0]]
@@ -95,7 +96,7 @@ def contour_matches(
     keep = norm > 1e-6
     pts, normal = pts[keep], -np.stack([gx[keep], gy[keep]], 1) / norm[keep, None]  # outward normal
     if len(pts) == 0:
-        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0)
+        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2))
     offsets = np.arange(-search_px, search_px + 1)
     order = np.argsort(np.abs(offsets), kind="stable")  # nearest first
     offsets = offsets[order]
@@ -112,7 +113,8 @@ def contour_matches(
     idx = np.nonzero(has)[0]
     target = cand[idx, first[idx]]
     obj = ref_geometry[pts[idx, 1], pts[idx, 0]].astype(np.float64)
-    return target.astype(np.float64), obj, offsets[first[idx]].astype(np.float64)
+    return (target.astype(np.float64), obj, offsets[first[idx]].astype(np.float64),
+            normal[idx].astype(np.float64))
 
 
 def boundary_trust(
@@ -158,3 +160,45 @@ def boundary_trust(
         vi = np.clip(np.rint(targets[:, 1]).astype(int), 0, s - 1)
         w = np.where(near[vi, ui], 0.0, w)
     return w
+
+
+def tangential_motion(
+    flow: np.ndarray,
+    valid: np.ndarray,
+    points: np.ndarray,
+    normals: np.ndarray,
+    *,
+    sigma_px: float = 8.0,
+    min_support: float = 0.05,
+) -> np.ndarray:
+    """The object's image motion along the silhouette at each contour point, from the flow inside it.
+
+    A silhouette match fixes where the contour lies along its normal only; as a point pair in PnP it also holds
+    the point still along the contour, which pins the pose where the outline alone cannot tell it (a straight
+    edge slides along itself). The flow near each point (``valid`` pixels, Gaussian-weighted) says how the
+    object moved there; its tangential part is added to the match, its normal part left to the edge.
+
+    Parameters
+    ----------
+    flow : (S, S, 2) float32 px, query -> reference (the reference point at q + f(q) is seen at q).
+    valid : (S, S) bool, pixels whose flow is trusted.
+    points : (n, 2) float64 px, contour points (u, v) on the reference silhouette.
+    normals : (n, 2) float64, their outward unit normals.
+    sigma_px : Gaussian radius of the local average, pixels.
+    min_support : points with less weighted valid area around them (share of a full neighbourhood) get 0.
+
+    Returns
+    -------
+    (n, 2) float64 px, the tangential displacement reference -> query at each point.
+    """
+    if not len(points) or not valid.any():
+        return np.zeros((len(points), 2))
+    v = valid.astype(np.float32)
+    wsum = cv2.GaussianBlur(v, (0, 0), sigma_px)
+    s = valid.shape[0]
+    ui = np.clip(np.rint(points[:, 0]).astype(int), 0, s - 1)
+    vi = np.clip(np.rint(points[:, 1]).astype(int), 0, s - 1)
+    support = wsum[vi, ui]
+    d = np.stack([cv2.GaussianBlur(-flow[..., c] * v, (0, 0), sigma_px)[vi, ui] for c in (0, 1)], 1).astype(np.float64)
+    d = np.where(support[:, None] >= min_support, d / np.maximum(support[:, None], 1e-9), 0.0)
+    return d - (d * normals).sum(1, keepdims=True) * normals

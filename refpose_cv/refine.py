@@ -16,7 +16,7 @@ import numpy as np
 
 from .config import RefineParams
 from .constants import BACKGROUND_RING_PX, RIM_ERODE_PX
-from .contour import boundary_trust, contour_correspondences, contour_matches, query_edges
+from .contour import boundary_trust, contour_correspondences, contour_matches, query_edges, tangential_motion
 from .crop import Crop, ImageQuery, crop_image, make_crop
 from .flow import FlowEstimator, warp_geometry
 from .geometry import project_points, rotation_angle_deg
@@ -200,32 +200,42 @@ def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: 
     return np.vstack([img_pts] + [c_img] * reps), np.vstack([obj_pts] + [c_obj] * reps)
 
 
-# -- occlusion-aware silhouette term (issue 9, eighth session, branch occl8): RefineParams.occlusion_aware --
-def _trusts_boundary(view: _View, params: RefineParams) -> bool:
-    """Whether this view's silhouette matches are weighted by :func:`~refpose_cv.contour.boundary_trust`."""
-    return params.occlusion_aware and params.contour_weight > 0 and view.mask is not None
+# -- own-boundary silhouette term (issue 9, eighth session, branch occl8): RefineParams.occlusion_aware, .slide --
+def _own_boundary(view: _View, params: RefineParams) -> bool:
+    """Whether this view's silhouette matches go through :func:`_trusted_silhouette` / :func:`_add_trusted_contour`
+    (``silhouette_slide``, or ``occlusion_aware`` where a mask is known)."""
+    return params.contour_weight > 0 and (params.silhouette_slide or (params.occlusion_aware and view.mask is not None))
 
 
 def _trusted_silhouette(view: _View, image_hw: tuple, params: RefineParams) -> tuple:
     """The silhouette matches of a view on its (visible) mask with their trust: (image points (m, 2) px,
-    object points (m, 3) mm, weights (m,) in [0, 1]). ``image_hw``: (H, W) of the query image, whose border
-    cuts the mask where the crop extends past it."""
+    object points (m, 3) mm, weights (m,) in [0, 1], normals (m, 2)). ``image_hw``: (H, W) of the query image,
+    whose border cuts the mask where the crop extends past it. Weights are 1 unless ``occlusion_aware`` (and a
+    mask); without a mask the matches are on the query's edges (:func:`~refpose_cv.contour.query_edges`)."""
     e, dirs = query_edges(view.norm, view.mask)
-    c_img, c_obj, offsets = contour_matches(view.ref.mask, view.ref.geometry, e, dirs)
+    c_img, c_obj, offsets, normals = contour_matches(view.ref.mask, view.ref.geometry, e, dirs)
+    if not (params.occlusion_aware and view.mask is not None):
+        return c_img, c_obj, np.ones(len(c_img)), normals, offsets
     inside = crop_image(np.ones(tuple(image_hw), np.uint8), view.crop, interpolation=cv2.INTER_NEAREST)
     w = boundary_trust(offsets, c_img, inward_tol_px=params.occlusion_inward_tol_px,
                        inward_weight=params.occlusion_inward_weight, outside=inside == 0)
-    return c_img, c_obj, w
+    return c_img, c_obj, w, normals, offsets
 
 
-def _add_trusted_contour(img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette: tuple) -> tuple:
-    """The flow correspondences plus the weighted silhouette ones of :func:`_trusted_silhouette`, each repeated
-    in proportion to its weight; the silhouette's total stays ``weight`` times the flow correspondences' number
-    (with every weight 1, exactly the repetition of :func:`_add_contour`)."""
-    c_img, c_obj, w = silhouette
+def _add_trusted_contour(img_pts: np.ndarray, obj_pts: np.ndarray, params: RefineParams, silhouette: tuple,
+                         carried: tuple) -> tuple:
+    """The flow correspondences plus the silhouette ones of :func:`_trusted_silhouette`, each repeated in
+    proportion to its weight, the silhouette's total ``contour_weight`` times the flow correspondences' number
+    (with every weight 1, exactly the repetition of :func:`_add_contour`); with ``silhouette_slide`` each match
+    moved along the contour by the flow's motion there (:func:`~refpose_cv.contour.tangential_motion`;
+    ``carried``: :func:`_carried_geometry` of the view)."""
+    c_img, c_obj, w, normals, offsets = silhouette
     if not len(c_img) or not float(w.sum()) > 0:
         return img_pts, obj_pts
-    base = max(int(np.ceil(weight * max(len(img_pts), 1) / float(w.sum()))), 1)
+    if params.silhouette_slide:
+        _, valid, f = carried
+        c_img = c_img + tangential_motion(f, valid, c_img - offsets[:, None] * normals, normals)
+    base = max(int(np.ceil(params.contour_weight * max(len(img_pts), 1) / float(w.sum()))), 1)
     reps = np.rint(w * base).astype(int)
     return np.vstack([img_pts, np.repeat(c_img, reps, axis=0)]), np.vstack([obj_pts, np.repeat(c_obj, reps, axis=0)])
 
@@ -268,7 +278,7 @@ def first_step(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Render
                params: RefineParams) -> FirstStep:
     """The :class:`FirstStep` of :func:`refine_classical` from ``pose`` (4, 4) mm (arguments as there)."""
     view = _view_at(query, pose, mesh, renderer, params)
-    if _trusts_boundary(view, params):
+    if _own_boundary(view, params):
         silhouette = _trusted_silhouette(view, query.image.shape[:2], params)
     else:
         silhouette = _silhouette(view) if params.contour_weight > 0 else None
@@ -323,10 +333,12 @@ def refine_classical(
             agreement = _agreement(view)
             memo = _ViewMemo(view, query, mesh, pose.copy(), params.size, params.enlarge, params.match_resolution)
             break
-        img_pts, obj_pts = _flow_correspondences(view, flow, params, rng, step.carried if step else None)
-        if _trusts_boundary(view, params):
-            img_pts, obj_pts = _add_trusted_contour(img_pts, obj_pts, params.contour_weight, step.silhouette if step
-                                                    else _trusted_silhouette(view, query.image.shape[:2], params))
+        own = _own_boundary(view, params)
+        carried = step.carried if step else (_carried_geometry(view, flow, params) if own else None)
+        img_pts, obj_pts = _flow_correspondences(view, flow, params, rng, carried)
+        if own:
+            img_pts, obj_pts = _add_trusted_contour(img_pts, obj_pts, params, step.silhouette if step else
+                                                    _trusted_silhouette(view, query.image.shape[:2], params), carried)
         elif params.contour_weight > 0:
             img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight,
                                             step.silhouette if step else None)
