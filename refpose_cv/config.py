@@ -520,14 +520,16 @@ class EstimatorConfig:
                             occlusion_aware=with_mask and self.silhouette_occlusion != "off",
                             occlusion_inward_weight=self.silhouette_inward_weight,
                             occlusion_inward_tol_px=self.silhouette_inward_tol_px,
-                            silhouette_slide=self.silhouette_slide == "all" or (with_mask and self.silhouette_slide == "mask"))
+                            silhouette_slide=self.silhouette_slide == "all"
+                            or (with_mask and self.silhouette_slide == "mask"))
 
     def estimated_mask_refine_params(self) -> "RefineParams":
         """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
         contour weighs ``box_mask_contour_weight``, and ``silhouette_occlusion`` / ``silhouette_slide`` apply only
         when "all"."""
         return replace(self.refine_params(with_mask=True), contour_weight=self.box_mask_contour_weight,
-                       occlusion_aware=self.silhouette_occlusion == "all", silhouette_slide=self.silhouette_slide == "all")
+                       occlusion_aware=self.silhouette_occlusion == "all",
+                       silhouette_slide=self.silhouette_slide == "all")
 
 
 @dataclass(frozen=True)
