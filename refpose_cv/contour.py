@@ -5,6 +5,12 @@ For points on the reference silhouette (whose 3D point is known from G_r), the n
 edge along the silhouette normal with a compatible orientation gives a 2D target (the
 classical moving-edges search of model-based trackers). With a query mask, the mask's own
 boundary is the edge map.
+
+Such a match fixes the contour along its normal only, yet PnP takes it as a point pair, which also holds the
+point still along the contour; :func:`tangential_motion` supplies that part from the flow
+(``EstimatorConfig.silhouette_slide``). On a visible mask, :func:`boundary_trust` weighs each match by whether
+it can be the object's own boundary rather than an occluder's or the image border's
+(``EstimatorConfig.silhouette_occlusion``).
 """
 
 from __future__ import annotations
