@@ -356,7 +356,8 @@ class EstimatorConfig:
     pulls the rendered contour inward by more than ``silhouette_inward_tol_px`` (an occluder's edge or a pose
     error) weighs ``silhouette_inward_weight``, one on the image border's cut 0, the silhouette's total weight
     unchanged (:func:`refpose_cv.contour.boundary_trust`). "mask": with a given mask; "all": also with the
-    estimated mask of ``box_mask`` / ``mask_iterate``; "off": every match weighs the same."""
+    estimated mask of ``box_mask`` / ``mask_iterate``; "off": every match weighs the same. Loses on 10-image
+    screens, alone (h8-m 0.227 -> 0.214 with weight 0) and with ``silhouette_slide`` (0.265 -> 0.248)."""
     silhouette_inward_weight: float = 0.25
     """With ``silhouette_occlusion``: weight of an inward (ambiguous) match, in [0, 1]."""
     silhouette_inward_tol_px: float = 2.0
@@ -365,7 +366,10 @@ class EstimatorConfig:
     """Silhouette matches on a mask moved along the contour by the flow's motion there, so that they fix the
     contour along its normal only and do not hold the pose still along it
     (:func:`refpose_cv.contour.tangential_motion`). "mask": with a given mask; "all": also with an estimated
-    mask and on the query's edges with a box only; "off": matches fixed along the contour too."""
+    mask and on the query's edges with a box only; "off": matches fixed along the contour too. AR "off" ->
+    "mask" (benchmarks/RESULTS.md, "Occlusion-aware silhouette term"): h7-m 0.714 -> 0.750, h8-m 0.569 -> 0.675,
+    h6-syn masks 0.489 -> 0.537, bench20 0.599 -> 0.622, ycbv-mini masks 0.479 -> 0.471; "all" on boxes: h7-b
+    0.709 -> 0.718, h8-b 0.585 -> 0.594, h6-syn 0.464 -> 0.438."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
