@@ -45,7 +45,8 @@ _CHOICES = {
 }
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
-          "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine")
+          "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
+          "refine_pnp_weighted")
 
 
 def _check_int(name: str, value) -> None:
@@ -340,6 +341,14 @@ class EstimatorConfig:
     from the shared stream, so the results differ as a change of ``seed`` would even where nothing is pruned.
     0: off (every hypothesis gets all its iterations, in the order before)."""
 
+    # -- speed, eighth session (branch speed8): refinement's PnP on unique, weighted correspondences --
+    refine_pnp_weighted: bool = False
+    """Refinement's PnPs on the unique correspondences, each silhouette point weighted by the copy count it had
+    (:func:`refpose_cv.pnp_weighted.solve_pnp_weighted`: weighted RANSAC with Gauss-Newton sample solves from the
+    current pose, then a weighted LM), instead of ``cv2.solvePnPRansac`` on ~5,000 points, 80 % of them copies
+    (:attr:`RefineParams.pnp_weighted`). The LM's minimum is the same; RANSAC's samples are others, so poses
+    differ as another RANSAC draw would (OpenCV's PnP RANSAC draws from a fixed seed). False: the copies."""
+
     # -- depth of box-only estimates (issue 9, seventh session, branch depth; refpose_cv.box_depth) --
     box_depth_bound: bool = False
     """With a box and no given mask: every hypothesis' P0 whose projection is narrower or lower than the detection
@@ -496,7 +505,7 @@ class EstimatorConfig:
                             background=background, pnp_solver=self.refine_pnp,
                             pnp_ransac_points=self.refine_pnp_points,
                             pnp_ransac_iterations=self.refine_ransac_iterations,
-                            match_resolution=self.resolution_render)
+                            match_resolution=self.resolution_render, pnp_weighted=self.refine_pnp_weighted)
 
 
 @dataclass(frozen=True)
@@ -608,3 +617,6 @@ class RefineParams:
     match_resolution: bool = False
     """Degrade the reference render's appearance to the query crop's resolution when the crop is an enlargement
     (:func:`refpose_cv.resolution.degrade_to`)."""
+    pnp_weighted: bool = False
+    """Solve each PnP on the unique correspondences with a weight each (the silhouette points' copy count):
+    :func:`refpose_cv.pnp_weighted.solve_pnp_weighted` instead of the repeated points' ``solve_pnp``."""

@@ -23,6 +23,7 @@ from .geometry import project_points, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import local_normalize, to_gray
 from .pnp import RansacParams, correspondences_from_map, solve_pnp
+from .pnp_weighted import solve_pnp_weighted
 from .render import Renderer, RenderOutput
 from .resolution import degrade_to, upsampling_factor
 from .scoring import render_compare_score
@@ -200,6 +201,38 @@ def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: 
     return np.vstack([img_pts] + [c_img] * reps), np.vstack([obj_pts] + [c_obj] * reps)
 
 
+def _contour_weights(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette=None) -> tuple:
+    """:func:`_add_contour` without the copies: (image points (n, 2) px, object points (n, 3) mm, weights (n,)
+    float64), the flow points of weight 1 and each silhouette point of weight equal to its copy count there
+    (times its own weight when ``silhouette`` carries a third array, (m,) float64 in [0, 1]), for
+    :func:`~refpose_cv.pnp_weighted.solve_pnp_weighted` (``RefineParams.pnp_weighted``)."""
+    c = silhouette if silhouette is not None else _silhouette(view)
+    ones = np.ones(len(img_pts))
+    if not len(c[0]):
+        return img_pts, obj_pts, ones
+    reps = max(int(np.ceil(weight * max(len(img_pts), 1) / len(c[0]))), 1)
+    c_w = np.full(len(c[0]), float(reps)) * (np.asarray(c[2], dtype=np.float64) if len(c) > 2 else 1.0)
+    return np.vstack([img_pts, c[0]]), np.vstack([obj_pts, c[1]]), np.concatenate([ones, c_w])
+
+
+def _solve(view: _View, pose: np.ndarray, img_pts: np.ndarray, obj_pts: np.ndarray, params: RefineParams, rng,
+           silhouette=None):
+    """One refinement PnP from ``pose`` on the flow correspondences plus the silhouette ones (when
+    ``params.contour_weight`` > 0): repeated (:func:`_add_contour`, :func:`~refpose_cv.pnp.solve_pnp`) or
+    weighted (``params.pnp_weighted``: :func:`_contour_weights`, :func:`~refpose_cv.pnp_weighted.solve_pnp_weighted`)."""
+    ransac = RansacParams(iterations=params.pnp_ransac_iterations, solver=params.pnp_solver,
+                          max_points=params.pnp_ransac_points)
+    if params.pnp_weighted:
+        w = np.ones(len(img_pts))
+        if params.contour_weight > 0:
+            img_pts, obj_pts, w = _contour_weights(view, img_pts, obj_pts, params.contour_weight, silhouette)
+        return solve_pnp_weighted(img_pts, obj_pts, w, view.crop.K, initial=pose, reproj_px=params.reproj_px,
+                                  rng=rng, ransac=ransac)
+    if params.contour_weight > 0:
+        img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight, silhouette)
+    return solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng, ransac=ransac)
+
+
 def _agreement(view: _View) -> float:
     """The render-and-compare score of a view (:func:`~refpose_cv.scoring.render_compare_score`).
 
@@ -291,12 +324,7 @@ def refine_classical(
             memo = _ViewMemo(view, query, mesh, pose.copy(), params.size, params.enlarge, params.match_resolution)
             break
         img_pts, obj_pts = _flow_correspondences(view, flow, params, rng, step.carried if step else None)
-        if params.contour_weight > 0:
-            img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight,
-                                            step.silhouette if step else None)
-        res = solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng,
-                        ransac=RansacParams(iterations=params.pnp_ransac_iterations, solver=params.pnp_solver,
-                                            max_points=params.pnp_ransac_points))
+        res = _solve(view, pose, img_pts, obj_pts, params, rng, step.silhouette if step else None)
         if not res.success:
             stop = True
             continue
