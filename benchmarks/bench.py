@@ -124,6 +124,10 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     # iterations instead of 150 (other poses; its AR on the decision data is in RESULTS.md "Speed, fifth session").
     out["default-r50"] = BenchVariant("default-r50", "refpose", default + (("refine_ransac_iterations", 50),),
                                       "the defaults with refinement's PnP RANSAC at 50 iterations (150 default)")
+    # A speed lever of the eighth session (branch speed8), only when named: refinement's PnP on the unique
+    # correspondences with a weight each (EstimatorConfig.refine_pnp_weighted; RESULTS.md "Speed, eighth session").
+    out["default-pw"] = BenchVariant("default-pw", "refpose", default + (("refine_pnp_weighted", True),),
+                                     "the defaults with refinement's PnP on unique, weighted correspondences")
     # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check,
     # no encoder term and no verifier in the final choice.
     classical = (("selector", "classical"), ("keypoint_hypotheses", 0), ("flip_measure", "none"),
