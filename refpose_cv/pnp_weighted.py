@@ -108,6 +108,17 @@ def _sample_models(obj, img, K, cum_w, R0, t0, rng, count: int) -> tuple:
     return R[good], t[good]
 
 
+def _inliers(R: np.ndarray, t: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray, thr2: float) -> np.ndarray:
+    """(b, n) bool: squared reprojection error under ``thr2`` px^2 and in front of the camera, at each of the poses
+    R (b, 3, 3), t (b, 3) (:func:`_project`'s arithmetic, without its stacked outputs)."""
+    p = obj @ np.swapaxes(R, -1, -2) + t[..., None, :]
+    z = p[..., 2]
+    zs = np.where(np.abs(z) > 1e-12, z, 1e-12)
+    du = (K[0, 0] * p[..., 0] + K[0, 1] * p[..., 1]) / zs + K[0, 2] - img[:, 0]
+    dv = (K[1, 1] * p[..., 1]) / zs + K[1, 2] - img[:, 1]
+    return (du * du + dv * dv < thr2) & (z > 0)
+
+
 def _weighted_ransac(obj, img, w, K, R0, t0, reproj_px: float, ransac: RansacParams, rng) -> Optional[tuple]:
     """Best (R (3, 3), t (3,), inlier mask (n,) bool) of the weighted RANSAC from (R0, t0), or None when no
     sample solved."""
@@ -122,8 +133,7 @@ def _weighted_ransac(obj, img, w, K, R0, t0, reproj_px: float, ransac: RansacPar
         done += count
         if not len(Rs):
             continue
-        uv, z, _ = _project(Rs, ts, obj, K)
-        inl = (np.sum((uv - img) ** 2, axis=-1) < thr2) & (z > 0)
+        inl = _inliers(Rs, ts, obj, img, K, thr2)
         scores = inl.astype(np.float64) @ w
         j = int(np.argmax(scores))
         if scores[j] > best_score:
