@@ -40,6 +40,7 @@ _CHOICES = {
     "flow_preset": _FLOW_PRESETS, "hypothesis_flow_preset": _FLOW_PRESETS,
     "flow_method_warp": FLOW_METHODS, "flow_method_refine": FLOW_METHODS,
     "hypothesis_rng": ("shared", "own"), "refine_pnp": ("iterative", "sqpnp"),
+    "refine_pnp_weighted_kernel": ("epnp", "gauss_newton"),
     "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
     "flip_feature_descriptor": ("sift", "orb", "teblid"),
 }
@@ -348,6 +349,9 @@ class EstimatorConfig:
     current pose, then a weighted LM), instead of ``cv2.solvePnPRansac`` on ~5,000 points, 80 % of them copies
     (:attr:`RefineParams.pnp_weighted`). The LM's minimum is the same; RANSAC's samples are others, so poses
     differ as another RANSAC draw would (OpenCV's PnP RANSAC draws from a fixed seed). False: the copies."""
+    refine_pnp_weighted_kernel: Literal["epnp", "gauss_newton"] = "epnp"
+    """With ``refine_pnp_weighted``: how its RANSAC solves a sample (:data:`refpose_cv.pnp_weighted.KERNELS`):
+    EPnP from scratch, as OpenCV, or Gauss-Newton steps from the current pose (faster, less AR on h7-photo masks)."""
 
     # -- depth of box-only estimates (issue 9, seventh session, branch depth; refpose_cv.box_depth) --
     box_depth_bound: bool = False
@@ -505,7 +509,8 @@ class EstimatorConfig:
                             background=background, pnp_solver=self.refine_pnp,
                             pnp_ransac_points=self.refine_pnp_points,
                             pnp_ransac_iterations=self.refine_ransac_iterations,
-                            match_resolution=self.resolution_render, pnp_weighted=self.refine_pnp_weighted)
+                            match_resolution=self.resolution_render, pnp_weighted=self.refine_pnp_weighted,
+                            pnp_weighted_kernel=self.refine_pnp_weighted_kernel)
 
 
 @dataclass(frozen=True)
@@ -620,3 +625,5 @@ class RefineParams:
     pnp_weighted: bool = False
     """Solve each PnP on the unique correspondences with a weight each (the silhouette points' copy count):
     :func:`refpose_cv.pnp_weighted.solve_pnp_weighted` instead of the repeated points' ``solve_pnp``."""
+    pnp_weighted_kernel: Literal["epnp", "gauss_newton"] = "epnp"
+    """With ``pnp_weighted``: how RANSAC solves a sample (:data:`refpose_cv.pnp_weighted.KERNELS`)."""

@@ -4,9 +4,9 @@ Refinement weighs its silhouette correspondences against the flow ones by repeat
 times the flow points' number: ~5,100 points per PnP, 80 % of them copies). :func:`solve_pnp_weighted` solves
 the same problem on the unique points with a weight each (a copy count, or any positive per-point weight):
 
-- RANSAC: samples of 5 points drawn with probability proportional to the weight, each solved by Gauss-Newton
-  steps from the starting pose (all samples of a batch at once; ``cv2.solvePnPRansac`` solves each by EPnP from
-  scratch, one call each), a model's consensus the weight sum of its inliers, the number of samples
+- RANSAC: samples of 5 points drawn with probability proportional to the weight, each solved by EPnP from
+  scratch (``kernel="epnp"``, as ``cv2.solvePnPRansac``'s kernel) or by Gauss-Newton steps from the starting pose
+  (``"gauss_newton"``: all samples of a batch at once in NumPy), a model's consensus the weight sum of its inliers, the number of samples
   adapted to the weighted inlier share at confidence 0.999 (OpenCV's rule), at most ``ransac.iterations``;
 - then a weighted Levenberg-Marquardt on the best model's inliers (:func:`refine_weighted_lm`), which minimises
   the same cost as an LM on the repeated points (sum of squared reprojection errors, each copy counted).
@@ -23,13 +23,17 @@ import cv2
 import numpy as np
 
 from .geometry import make_pose
+from .errors import InputError
 from .pnp import PnPResult, RansacParams, pnp_seed
 
-__all__ = ["solve_pnp_weighted", "refine_weighted_lm", "ransac_iterations_needed"]
+__all__ = ["solve_pnp_weighted", "refine_weighted_lm", "ransac_iterations_needed", "KERNELS"]
 
 _SAMPLE = 5  # points per RANSAC sample (EPnP), as OpenCV's PnP RANSAC
-_BATCH = 16  # samples solved and scored together
+_BATCH = {"gauss_newton": 16, "epnp": 8}  # samples solved and scored together, per kernel
 _KERNEL_STEPS = 3  # Gauss-Newton steps of a sample's solve
+KERNELS = ("epnp", "gauss_newton")
+"""How :func:`solve_pnp_weighted` solves a RANSAC sample: EPnP from scratch (OpenCV's kernel, one call per sample)
+or Gauss-Newton steps from the starting pose (all samples of a batch at once in NumPy; ~15 % faster per PnP)."""
 _CONFIDENCE = 0.999
 
 
@@ -88,11 +92,32 @@ def _rotations(omega: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * Kx + c * (Kx @ Kx)
 
 
+def _draw(cum_w: np.ndarray, rng, count: int) -> np.ndarray:
+    """(count, 5) indices of 5-point samples, each point drawn with probability proportional to its weight."""
+    picks = np.searchsorted(cum_w, rng.random((count, _SAMPLE)) * cum_w[-1], side="right")
+    return np.minimum(picks, len(cum_w) - 1)
+
+
+def _epnp_models(obj, img, K, cum_w, rng, count: int) -> tuple:
+    """Poses R (b, 3, 3), t (b, 3) of ``count`` weighted 5-point samples, each solved by EPnP (those that solved)."""
+    Rs, ts = [], []
+    for s in _draw(cum_w, rng, count):
+        try:
+            ok, rvec, tvec = cv2.solvePnP(obj[s], img[s], K, None, flags=cv2.SOLVEPNP_EPNP)
+        except cv2.error:  # a degenerate sample
+            ok = False
+        if ok and np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec)):
+            Rs.append(cv2.Rodrigues(rvec)[0])
+            ts.append(tvec.ravel())
+    if not Rs:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    return np.stack(Rs), np.stack(ts)
+
+
 def _sample_models(obj, img, K, cum_w, R0, t0, rng, count: int) -> tuple:
     """Poses R (b, 3, 3), t (b, 3) of ``count`` 5-point samples drawn with probability proportional to the weight,
     each solved by Gauss-Newton steps from (R0, t0) (all samples at once: the refinement's start is near)."""
-    picks = np.searchsorted(cum_w, rng.random((count, _SAMPLE)) * cum_w[-1], side="right")
-    picks = np.minimum(picks, len(cum_w) - 1)
+    picks = _draw(cum_w, rng, count)
     o, x = obj[picks], img[picks]  # (b, 5, 3), (b, 5, 2)
     R = np.broadcast_to(R0, (count, 3, 3)).copy()
     t = np.broadcast_to(t0, (count, 3)).copy()
@@ -119,17 +144,21 @@ def _inliers(R: np.ndarray, t: np.ndarray, obj: np.ndarray, img: np.ndarray, K: 
     return (du * du + dv * dv < thr2) & (z > 0)
 
 
-def _weighted_ransac(obj, img, w, K, R0, t0, reproj_px: float, ransac: RansacParams, rng) -> Optional[tuple]:
-    """Best (R (3, 3), t (3,), inlier mask (n,) bool) of the weighted RANSAC from (R0, t0), or None when no
-    sample solved."""
+def _weighted_ransac(obj, img, w, K, R0, t0, reproj_px: float, ransac: RansacParams, rng,
+                     kernel: str = "gauss_newton") -> Optional[tuple]:
+    """Best (R (3, 3), t (3,), inlier mask (n,) bool) of the weighted RANSAC (``kernel``: :data:`KERNELS`; the
+    Gauss-Newton one starts from (R0, t0)), or None when no sample solved."""
     cum_w = np.cumsum(w)
     total = cum_w[-1]
     thr2 = float(reproj_px) ** 2
     best, best_score = None, -1.0
     needed, done = ransac.iterations, 0
     while done < needed:
-        count = min(_BATCH, needed - done)
-        Rs, ts = _sample_models(obj, img, K, cum_w, R0, t0, rng, count)
+        count = min(_BATCH[kernel], needed - done)
+        if kernel == "epnp":
+            Rs, ts = _epnp_models(obj, img, K, cum_w, rng, count)
+        else:
+            Rs, ts = _sample_models(obj, img, K, cum_w, R0, t0, rng, count)
         done += count
         if not len(Rs):
             continue
@@ -206,6 +235,7 @@ def solve_pnp_weighted(
     reproj_px: float = 3.0,
     rng=None,
     ransac: RansacParams = RansacParams(),
+    kernel: str = "epnp",
 ) -> PnPResult:
     """Robust PnP with a weight per correspondence (module docstring): weighted RANSAC, then weighted LM.
 
@@ -220,12 +250,16 @@ def solve_pnp_weighted(
         OpenCV's seed), which seeds the samples' own stream, so the caller's stream advances alike.
     ransac : :class:`~refpose_cv.pnp.RansacParams` (``iterations`` and ``min_points``, counted in points;
         ``solver`` and ``max_points`` are not used).
+    kernel : how a sample is solved, one of :data:`KERNELS`: ``"epnp"`` (from scratch, as OpenCV) or
+        ``"gauss_newton"`` (from ``initial``).
 
     Returns
     -------
     :class:`~refpose_cv.pnp.PnPResult`; ``inlier_ratio`` is the weighted share of inliers, ``n_points`` the
     weight sum rounded (the repeated-points solve's count).
     """
+    if kernel not in KERNELS:
+        raise InputError(f"kernel: expected one of {KERNELS}, got {kernel!r}")
     w_all = np.asarray(weights, dtype=np.float64).reshape(-1)
     keep = w_all > 0
     obj = np.ascontiguousarray(np.asarray(object_points, dtype=np.float64)[keep])
@@ -239,7 +273,7 @@ def solve_pnp_weighted(
         return PnPResult(None, 0.0, n_eq, f"only {len(w)} distinct correspondences (need {_SAMPLE})")
     K = np.asarray(K, dtype=np.float64)
     initial = np.asarray(initial, dtype=np.float64)
-    found = _weighted_ransac(obj, img, w, K, initial[:3, :3], initial[:3, 3], reproj_px, ransac, local)
+    found = _weighted_ransac(obj, img, w, K, initial[:3, :3], initial[:3, 3], reproj_px, ransac, local, kernel)
     if found is None or found[2].sum() < ransac.min_points:
         return PnPResult(None, 0.0, n_eq, "RANSAC found no consistent pose")
     R0, t0, inl = found

@@ -227,7 +227,7 @@ def _solve(view: _View, pose: np.ndarray, img_pts: np.ndarray, obj_pts: np.ndarr
         if params.contour_weight > 0:
             img_pts, obj_pts, w = _contour_weights(view, img_pts, obj_pts, params.contour_weight, silhouette)
         return solve_pnp_weighted(img_pts, obj_pts, w, view.crop.K, initial=pose, reproj_px=params.reproj_px,
-                                  rng=rng, ransac=ransac)
+                                  rng=rng, ransac=ransac, kernel=params.pnp_weighted_kernel)
     if params.contour_weight > 0:
         img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight, silhouette)
     return solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng, ransac=ransac)

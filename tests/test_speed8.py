@@ -13,7 +13,7 @@ from refpose_cv.errors import RefPoseError
 from refpose_cv.geometry import make_pose, project_points, rotation_angle_deg, rvec_tvec_from_pose, \
     pose_from_rvec_tvec
 from refpose_cv.pnp import RansacParams, solve_pnp
-from refpose_cv.pnp_weighted import ransac_iterations_needed, refine_weighted_lm, solve_pnp_weighted
+from refpose_cv.pnp_weighted import KERNELS, ransac_iterations_needed, refine_weighted_lm, solve_pnp_weighted
 from refpose_cv.refine import _add_contour, _contour_weights
 
 from helpers import random_rotation
@@ -60,7 +60,8 @@ def test_weighted_lm_has_the_minimum_of_the_repeated_points_lm():
     assert _errors(make_pose(R, t), pose)[0] < 0.2
 
 
-def test_weighted_pnp_recovers_a_known_pose_and_agrees_with_the_repeated_solve():
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_weighted_pnp_recovers_a_known_pose_and_agrees_with_the_repeated_solve(kernel):
     """30 % outliers, integer weights 1-8 on a fifth of the points: the weighted solve and ``solve_pnp`` on the
     repeated points both find the true pose (0.3 degrees, 3 mm) and agree with each other to 0.05 degrees;
     the weighted inlier share matches the repeated one's to 0.01."""
@@ -71,7 +72,8 @@ def test_weighted_pnp_recovers_a_known_pose_and_agrees_with_the_repeated_solve()
         heavy = rng.random(len(obj)) < 0.2
         w[heavy] = rng.integers(1, 9, int(heavy.sum()))
         start = _near(pose, rng)
-        a = solve_pnp_weighted(img, obj, w, K, initial=start, reproj_px=3.0, rng=np.random.default_rng(0))
+        a = solve_pnp_weighted(img, obj, w, K, initial=start, reproj_px=3.0, rng=np.random.default_rng(0),
+                               kernel=kernel)
         rep = np.repeat(np.arange(len(obj)), w.astype(int))
         b = solve_pnp(img[rep], obj[rep], K, reproj_px=3.0, initial=start, rng=np.random.default_rng(0))
         assert a.success and b.success
@@ -81,7 +83,8 @@ def test_weighted_pnp_recovers_a_known_pose_and_agrees_with_the_repeated_solve()
         assert a.n_points == b.n_points == len(rep)
 
 
-def test_ransac_consensus_counts_weights_not_points():
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_ransac_consensus_counts_weights_not_points(kernel):
     """Two consistent groups: 100 points of weight 10 seen at pose A, 300 of weight 1 at pose B (6 degrees
     apart). By weight A wins (the solve ends within 1 degree of A); with all weights 1 the larger group B wins."""
     rng = np.random.default_rng(5)
@@ -92,8 +95,8 @@ def test_ransac_consensus_counts_weights_not_points():
     img += rng.normal(0.0, 0.3, img.shape)
     start = _near(pose_a, rng, deg=3.0, mm=0.0)  # between the two
     w = np.r_[np.full(100, 10.0), np.ones(300)]
-    by_weight = solve_pnp_weighted(img, obj, w, K, initial=start, rng=1)
-    by_count = solve_pnp_weighted(img, obj, np.ones(400), K, initial=start, rng=1)
+    by_weight = solve_pnp_weighted(img, obj, w, K, initial=start, rng=1, kernel=kernel)
+    by_count = solve_pnp_weighted(img, obj, np.ones(400), K, initial=start, rng=1, kernel=kernel)
     # (B's points near the rotation axis are inliers of A too and pull its LM a little: ends near A, not at it)
     assert _errors(by_weight.cam_from_obj, pose_a)[0] < 1.0 < 4.0 < _errors(by_weight.cam_from_obj, pose_b)[0]
     assert _errors(by_count.cam_from_obj, pose_b)[0] < 1.0 < 4.0 < _errors(by_count.cam_from_obj, pose_a)[0]
@@ -112,6 +115,8 @@ def test_the_callers_stream_advances_as_solve_pnps_and_failures_are_values():
     assert not few.success and "correspondences" in few.reason
     zero = solve_pnp_weighted(img, obj, np.zeros(len(obj)), K, initial=pose, rng=0)
     assert not zero.success
+    with pytest.raises(RefPoseError):
+        solve_pnp_weighted(img, obj, np.ones(len(obj)), K, initial=pose, rng=0, kernel="p3p")
     assert ransac_iterations_needed(1.0, 5, 150) == 0 and ransac_iterations_needed(0.0, 5, 150) == 150
     assert ransac_iterations_needed(0.7, 5, 150) == int(round(np.log(0.001) / np.log(1 - 0.7 ** 5)))
 
@@ -147,12 +152,14 @@ def test_config_flag():
     assert not EstimatorConfig().refine_params(with_mask=True).pnp_weighted
     with pytest.raises(RefPoseError):
         EstimatorConfig(refine_pnp_weighted="yes")
+    with pytest.raises(RefPoseError):
+        EstimatorConfig(refine_pnp_weighted_kernel="p3p")
 
 
 def test_refinement_with_weighted_pnp_converges_as_with_the_copies(renderer, box_mesh):
     """Real renders and DIS flow, a synthetic photo of the box: five classical refinement iterations from a start
-    5 degrees off end under half of it from the truth with the weighted PnP, within 0.5 degrees of the repeated
-    points' result (the silhouette term on: contour weight 5, as with a given mask)."""
+    5 degrees off end under half of it from the truth with the weighted PnP (either kernel), within 0.5 degrees of
+    the repeated points' result (the silhouette term on: contour weight 5, as with a given mask)."""
     from refpose_cv.crop import ImageQuery
     from refpose_cv.flow import FlowEstimator
     from refpose_cv.refine import RefineState, refine_classical
@@ -164,12 +171,14 @@ def test_refinement_with_weighted_pnp_converges_as_with_the_copies(renderer, box
     start = make_pose(truth[:3, :3] @ R, truth[:3, 3] * np.array([1.0, 1.0, 1.02]))
     query, flow = ImageQuery(image, K_q, mask), FlowEstimator()
     ends = {}
-    for weighted in (False, True):
-        params = EstimatorConfig(refine_pnp_weighted=weighted).refine_params(with_mask=True)
-        assert params.contour_weight > 0
-        ends[weighted] = refine_classical(query, RefineState(start), box_mesh, renderer, flow, params,
+    for weighted, kernel in ((False, "epnp"), (True, "epnp"), (True, "gauss_newton")):
+        cfg = EstimatorConfig(refine_pnp_weighted=weighted, refine_pnp_weighted_kernel=kernel)
+        params = cfg.refine_params(with_mask=True)
+        assert params.contour_weight > 0 and params.pnp_weighted_kernel == kernel
+        ends[weighted, kernel] = refine_classical(query, RefineState(start), box_mesh, renderer, flow, params,
                                           iterations=5, rng=np.random.default_rng(0))
-    assert ends[True].iterations >= 3
-    err = {w: rotation_angle_deg(s.cam_from_obj[:3, :3], truth[:3, :3]) for w, s in ends.items()}
-    assert err[True] < 2.5 and abs(err[True] - err[False]) < 0.5, err
-    assert np.linalg.norm(ends[True].cam_from_obj[:3, 3] - truth[:3, 3]) < 0.01 * truth[2, 3]
+    err = {k: rotation_angle_deg(s.cam_from_obj[:3, :3], truth[:3, :3]) for k, s in ends.items()}
+    for kernel in KERNELS:
+        assert ends[True, kernel].iterations >= 3
+        assert err[True, kernel] < 2.5 and abs(err[True, kernel] - err[False, "epnp"]) < 0.5, err
+        assert np.linalg.norm(ends[True, kernel].cam_from_obj[:3, 3] - truth[:3, 3]) < 0.01 * truth[2, 3]
