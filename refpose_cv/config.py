@@ -345,10 +345,12 @@ class EstimatorConfig:
     # -- speed, eighth session (branch speed8): refinement's PnP on unique, weighted correspondences --
     refine_pnp_weighted: bool = False
     """Refinement's PnPs on the unique correspondences, each silhouette point weighted by the copy count it had
-    (:func:`refpose_cv.pnp_weighted.solve_pnp_weighted`: weighted RANSAC with Gauss-Newton sample solves from the
-    current pose, then a weighted LM), instead of ``cv2.solvePnPRansac`` on ~5,000 points, 80 % of them copies
-    (:attr:`RefineParams.pnp_weighted`). The LM's minimum is the same; RANSAC's samples are others, so poses
-    differ as another RANSAC draw would (OpenCV's PnP RANSAC draws from a fixed seed). False: the copies."""
+    (:func:`refpose_cv.pnp_weighted.solve_pnp_weighted`: weighted RANSAC, samples solved as
+    ``refine_pnp_weighted_kernel`` says, then a weighted LM), instead of ``cv2.solvePnPRansac`` on ~5,000 points,
+    80 % of them copies (:attr:`RefineParams.pnp_weighted`). The LM's minimum is the same; RANSAC's samples are
+    others, so poses differ as another RANSAC draw would (OpenCV's PnP RANSAC draws from a fixed seed). With masks
+    -9 % CPU per object (EPnP kernel), AR-neutral on the decision sets (RESULTS.md "Speed, eighth session"); with
+    boxes no saving. False: the copies."""
     refine_pnp_weighted_kernel: Literal["epnp", "gauss_newton"] = "epnp"
     """With ``refine_pnp_weighted``: how its RANSAC solves a sample (:data:`refpose_cv.pnp_weighted.KERNELS`):
     EPnP from scratch, as OpenCV, or Gauss-Newton steps from the current pose (faster, less AR on h7-photo masks)."""
