@@ -46,12 +46,15 @@ class RansacParams:
         or ``"sqpnp"`` (closed form, no start; 3-4 x faster on thousands of points).
     max_points : RANSAC on at most this many correspondences drawn at random (0: all); the inliers of its pose
         are then counted on all of them before the Levenberg-Marquardt refinement.
+    weighted_kernel : how :func:`~refpose_cv.pnp_weighted.solve_pnp_weighted` solves a sample
+        (:data:`~refpose_cv.pnp_weighted.KERNELS`: ``"epnp"`` from scratch, ``"gauss_newton"`` from the start).
     """
 
     iterations: int = 150
     min_points: int = 12
     solver: Literal["iterative", "sqpnp"] = "iterative"
     max_points: int = 0
+    weighted_kernel: Literal["epnp", "gauss_newton"] = "epnp"
 
 
 def _ransac(obj, img, K, reproj_px: float, initial, ransac: RansacParams):

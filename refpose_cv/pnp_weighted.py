@@ -5,9 +5,10 @@ times the flow points' number: ~5,100 points per PnP, 80 % of them copies). :fun
 the same problem on the unique points with a weight each (a copy count, or any positive per-point weight):
 
 - RANSAC: samples of 5 points drawn with probability proportional to the weight, each solved by EPnP from
-  scratch (``kernel="epnp"``, as ``cv2.solvePnPRansac``'s kernel) or by Gauss-Newton steps from the starting pose
-  (``"gauss_newton"``: all samples of a batch at once in NumPy), a model's consensus the weight sum of its inliers, the number of samples
-  adapted to the weighted inlier share at confidence 0.999 (OpenCV's rule), at most ``ransac.iterations``;
+  scratch (``RansacParams.weighted_kernel="epnp"``, as ``cv2.solvePnPRansac``'s kernel) or by Gauss-Newton steps
+  from the starting pose (``"gauss_newton"``: all samples of a batch at once in NumPy), a model's consensus the
+  weight sum of its inliers, the number of samples adapted to the weighted inlier share at confidence 0.999
+  (OpenCV's rule), at most ``ransac.iterations``;
 - then a weighted Levenberg-Marquardt on the best model's inliers (:func:`refine_weighted_lm`), which minimises
   the same cost as an LM on the repeated points (sum of squared reprojection errors, each copy counted).
 
@@ -144,10 +145,13 @@ def _inliers(R: np.ndarray, t: np.ndarray, obj: np.ndarray, img: np.ndarray, K: 
     return (du * du + dv * dv < thr2) & (z > 0)
 
 
-def _weighted_ransac(obj, img, w, K, R0, t0, reproj_px: float, ransac: RansacParams, rng,
+def _weighted_ransac(points: tuple, K, start: tuple, reproj_px: float, ransac: RansacParams, rng,
                      kernel: str = "gauss_newton") -> Optional[tuple]:
-    """Best (R (3, 3), t (3,), inlier mask (n,) bool) of the weighted RANSAC (``kernel``: :data:`KERNELS`; the
-    Gauss-Newton one starts from (R0, t0)), or None when no sample solved."""
+    """Best (R (3, 3), t (3,), inlier mask (n,) bool) of the weighted RANSAC on ``points`` (object (n, 3) mm,
+    image (n, 2) px, weights (n,)), or None when no sample solved (``kernel``: :data:`KERNELS`; the Gauss-Newton
+    one starts from ``start``, (R (3, 3), t (3,)))."""
+    obj, img, w = points
+    R0, t0 = start
     cum_w = np.cumsum(w)
     total = cum_w[-1]
     thr2 = float(reproj_px) ** 2
@@ -235,7 +239,6 @@ def solve_pnp_weighted(
     reproj_px: float = 3.0,
     rng=None,
     ransac: RansacParams = RansacParams(),
-    kernel: str = "epnp",
 ) -> PnPResult:
     """Robust PnP with a weight per correspondence (module docstring): weighted RANSAC, then weighted LM.
 
@@ -249,17 +252,17 @@ def solve_pnp_weighted(
     rng : numpy Generator (or seed); one integer is drawn from it (as :func:`~refpose_cv.pnp.solve_pnp` draws
         OpenCV's seed), which seeds the samples' own stream, so the caller's stream advances alike.
     ransac : :class:`~refpose_cv.pnp.RansacParams` (``iterations`` and ``min_points``, counted in points;
-        ``solver`` and ``max_points`` are not used).
-    kernel : how a sample is solved, one of :data:`KERNELS`: ``"epnp"`` (from scratch, as OpenCV) or
-        ``"gauss_newton"`` (from ``initial``).
+        ``weighted_kernel``: how a sample is solved, one of :data:`KERNELS`, ``"epnp"`` from scratch as OpenCV or
+        ``"gauss_newton"`` from ``initial``; ``solver`` and ``max_points`` are not used).
 
     Returns
     -------
     :class:`~refpose_cv.pnp.PnPResult`; ``inlier_ratio`` is the weighted share of inliers, ``n_points`` the
     weight sum rounded (the repeated-points solve's count).
     """
+    kernel = ransac.weighted_kernel
     if kernel not in KERNELS:
-        raise InputError(f"kernel: expected one of {KERNELS}, got {kernel!r}")
+        raise InputError(f"ransac.weighted_kernel: expected one of {KERNELS}, got {kernel!r}")
     w_all = np.asarray(weights, dtype=np.float64).reshape(-1)
     keep = w_all > 0
     obj = np.ascontiguousarray(np.asarray(object_points, dtype=np.float64)[keep])
@@ -273,7 +276,7 @@ def solve_pnp_weighted(
         return PnPResult(None, 0.0, n_eq, f"only {len(w)} distinct correspondences (need {_SAMPLE})")
     K = np.asarray(K, dtype=np.float64)
     initial = np.asarray(initial, dtype=np.float64)
-    found = _weighted_ransac(obj, img, w, K, initial[:3, :3], initial[:3, 3], reproj_px, ransac, local, kernel)
+    found = _weighted_ransac((obj, img, w), K, (initial[:3, :3], initial[:3, 3]), reproj_px, ransac, local, kernel)
     if found is None or found[2].sum() < ransac.min_points:
         return PnPResult(None, 0.0, n_eq, "RANSAC found no consistent pose")
     R0, t0, inl = found

@@ -219,15 +219,16 @@ def _solve(view: _View, pose: np.ndarray, img_pts: np.ndarray, obj_pts: np.ndarr
            silhouette=None):
     """One refinement PnP from ``pose`` on the flow correspondences plus the silhouette ones (when
     ``params.contour_weight`` > 0): repeated (:func:`_add_contour`, :func:`~refpose_cv.pnp.solve_pnp`) or
-    weighted (``params.pnp_weighted``: :func:`_contour_weights`, :func:`~refpose_cv.pnp_weighted.solve_pnp_weighted`)."""
+    weighted (``params.pnp_weighted``: :func:`_contour_weights`,
+    :func:`~refpose_cv.pnp_weighted.solve_pnp_weighted`)."""
     ransac = RansacParams(iterations=params.pnp_ransac_iterations, solver=params.pnp_solver,
-                          max_points=params.pnp_ransac_points)
+                          max_points=params.pnp_ransac_points, weighted_kernel=params.pnp_weighted_kernel)
     if params.pnp_weighted:
         w = np.ones(len(img_pts))
         if params.contour_weight > 0:
             img_pts, obj_pts, w = _contour_weights(view, img_pts, obj_pts, params.contour_weight, silhouette)
         return solve_pnp_weighted(img_pts, obj_pts, w, view.crop.K, initial=pose, reproj_px=params.reproj_px,
-                                  rng=rng, ransac=ransac, kernel=params.pnp_weighted_kernel)
+                                  rng=rng, ransac=ransac)
     if params.contour_weight > 0:
         img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight, silhouette)
     return solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng, ransac=ransac)

@@ -73,7 +73,7 @@ def test_weighted_pnp_recovers_a_known_pose_and_agrees_with_the_repeated_solve(k
         w[heavy] = rng.integers(1, 9, int(heavy.sum()))
         start = _near(pose, rng)
         a = solve_pnp_weighted(img, obj, w, K, initial=start, reproj_px=3.0, rng=np.random.default_rng(0),
-                               kernel=kernel)
+                               ransac=RansacParams(weighted_kernel=kernel))
         rep = np.repeat(np.arange(len(obj)), w.astype(int))
         b = solve_pnp(img[rep], obj[rep], K, reproj_px=3.0, initial=start, rng=np.random.default_rng(0))
         assert a.success and b.success
@@ -95,8 +95,9 @@ def test_ransac_consensus_counts_weights_not_points(kernel):
     img += rng.normal(0.0, 0.3, img.shape)
     start = _near(pose_a, rng, deg=3.0, mm=0.0)  # between the two
     w = np.r_[np.full(100, 10.0), np.ones(300)]
-    by_weight = solve_pnp_weighted(img, obj, w, K, initial=start, rng=1, kernel=kernel)
-    by_count = solve_pnp_weighted(img, obj, np.ones(400), K, initial=start, rng=1, kernel=kernel)
+    ransac = RansacParams(weighted_kernel=kernel)
+    by_weight = solve_pnp_weighted(img, obj, w, K, initial=start, rng=1, ransac=ransac)
+    by_count = solve_pnp_weighted(img, obj, np.ones(400), K, initial=start, rng=1, ransac=ransac)
     # (B's points near the rotation axis are inliers of A too and pull its LM a little: ends near A, not at it)
     assert _errors(by_weight.cam_from_obj, pose_a)[0] < 1.0 < 4.0 < _errors(by_weight.cam_from_obj, pose_b)[0]
     assert _errors(by_count.cam_from_obj, pose_b)[0] < 1.0 < 4.0 < _errors(by_count.cam_from_obj, pose_a)[0]
@@ -116,7 +117,8 @@ def test_the_callers_stream_advances_as_solve_pnps_and_failures_are_values():
     zero = solve_pnp_weighted(img, obj, np.zeros(len(obj)), K, initial=pose, rng=0)
     assert not zero.success
     with pytest.raises(RefPoseError):
-        solve_pnp_weighted(img, obj, np.ones(len(obj)), K, initial=pose, rng=0, kernel="p3p")
+        solve_pnp_weighted(img, obj, np.ones(len(obj)), K, initial=pose, rng=0,
+                           ransac=RansacParams(weighted_kernel="p3p"))
     assert ransac_iterations_needed(1.0, 5, 150) == 0 and ransac_iterations_needed(0.0, 5, 150) == 150
     assert ransac_iterations_needed(0.7, 5, 150) == int(round(np.log(0.001) / np.log(1 - 0.7 ** 5)))
 
