@@ -23,6 +23,7 @@ from .geometry import project_points, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import local_normalize, to_gray
 from .pnp import RansacParams, correspondences_from_map, solve_pnp
+from .pnp_weighted import solve_pnp_weighted
 from .render import Renderer, RenderOutput
 from .resolution import degrade_to, upsampling_factor
 from .scoring import render_compare_score
@@ -202,16 +203,17 @@ def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: 
 
 # -- own-boundary silhouette term (issue 9, eighth session, branch occl8): RefineParams.occlusion_aware, .slide --
 def _own_boundary(view: _View, params: RefineParams) -> bool:
-    """Whether this view's silhouette matches go through :func:`_trusted_silhouette` / :func:`_add_trusted_contour`
-    (``silhouette_slide``, or ``occlusion_aware`` where a mask is known)."""
+    """Whether this view's silhouette matches are those of :func:`_trusted_silhouette`, made ready by
+    :func:`_own_silhouette` (``silhouette_slide``, or ``occlusion_aware`` where a mask is known)."""
     return params.contour_weight > 0 and (params.silhouette_slide or (params.occlusion_aware and view.mask is not None))
 
 
 def _trusted_silhouette(view: _View, image_hw: tuple, params: RefineParams) -> tuple:
     """The silhouette matches of a view on its (visible) mask with their trust: (image points (m, 2) px,
-    object points (m, 3) mm, weights (m,) in [0, 1], normals (m, 2)). ``image_hw``: (H, W) of the query image,
-    whose border cuts the mask where the crop extends past it. Weights are 1 unless ``occlusion_aware`` (and a
-    mask); without a mask the matches are on the query's edges (:func:`~refpose_cv.contour.query_edges`)."""
+    object points (m, 3) mm, weights (m,) in [0, 1], normals (m, 2), offsets (m,) px of
+    :func:`~refpose_cv.contour.contour_matches`). ``image_hw``: (H, W) of the query image, whose border cuts the
+    mask where the crop extends past it. Weights are 1 unless ``occlusion_aware`` (and a mask); without a mask the
+    matches are on the query's edges (:func:`~refpose_cv.contour.query_edges`)."""
     e, dirs = query_edges(view.norm, view.mask)
     c_img, c_obj, offsets, normals = contour_matches(view.ref.mask, view.ref.geometry, e, dirs)
     if not (params.occlusion_aware and view.mask is not None):
@@ -222,22 +224,65 @@ def _trusted_silhouette(view: _View, image_hw: tuple, params: RefineParams) -> t
     return c_img, c_obj, w, normals, offsets
 
 
-def _add_trusted_contour(img_pts: np.ndarray, obj_pts: np.ndarray, params: RefineParams, silhouette: tuple,
-                         carried: tuple) -> tuple:
-    """The flow correspondences plus the silhouette ones of :func:`_trusted_silhouette`, each repeated in
-    proportion to its weight, the silhouette's total ``contour_weight`` times the flow correspondences' number
-    (with every weight 1, exactly the repetition of :func:`_add_contour`); with ``silhouette_slide`` each match
-    moved along the contour by the flow's motion there (:func:`~refpose_cv.contour.tangential_motion`;
-    ``carried``: :func:`_carried_geometry` of the view)."""
+def _own_silhouette(params: RefineParams, silhouette: tuple, carried: tuple) -> tuple:
+    """The matches of :func:`_trusted_silhouette` as :func:`_solve` takes them: (image points (m, 2) px, object
+    points (m, 3) mm, weights (m,) float64 of mean 1, so that the silhouette's total weight stays
+    ``contour_weight`` times the flow correspondences'); with ``silhouette_slide`` each image point moved along
+    the contour by the flow's motion there (:func:`~refpose_cv.contour.tangential_motion`; ``carried``:
+    :func:`_carried_geometry` of the view)."""
     c_img, c_obj, w, normals, offsets = silhouette
     if not len(c_img) or not float(w.sum()) > 0:
-        return img_pts, obj_pts
+        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0)
     if params.silhouette_slide:
         _, valid, f = carried
         c_img = c_img + tangential_motion(f, valid, c_img - offsets[:, None] * normals, normals)
-    base = max(int(np.ceil(params.contour_weight * max(len(img_pts), 1) / float(w.sum()))), 1)
-    reps = np.rint(w * base).astype(int)
+    return c_img, c_obj, w * (len(w) / float(w.sum()))
+
+
+def _add_trusted_contour(img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette: tuple) -> tuple:
+    """The flow correspondences plus the weighted silhouette ones of :func:`_own_silhouette`, each repeated
+    its weight times the copy count of :func:`_add_contour` (rounded; with every weight 1, exactly that)."""
+    c_img, c_obj, w = silhouette
+    if not len(c_img):
+        return img_pts, obj_pts
+    reps = np.rint(w * max(int(np.ceil(weight * max(len(img_pts), 1) / len(c_img))), 1)).astype(int)
     return np.vstack([img_pts, np.repeat(c_img, reps, axis=0)]), np.vstack([obj_pts, np.repeat(c_obj, reps, axis=0)])
+
+
+def _contour_weights(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette=None) -> tuple:
+    """:func:`_add_contour` without the copies: (image points (n, 2) px, object points (n, 3) mm, weights (n,)
+    float64), the flow points of weight 1 and each silhouette point of weight equal to its copy count there
+    (times its own weight when ``silhouette`` carries a third array, (m,) float64 in [0, 1]), for
+    :func:`~refpose_cv.pnp_weighted.solve_pnp_weighted` (``RefineParams.pnp_weighted``)."""
+    c = silhouette if silhouette is not None else _silhouette(view)
+    ones = np.ones(len(img_pts))
+    if not len(c[0]):
+        return img_pts, obj_pts, ones
+    reps = max(int(np.ceil(weight * max(len(img_pts), 1) / len(c[0]))), 1)
+    c_w = np.full(len(c[0]), float(reps)) * (np.asarray(c[2], dtype=np.float64) if len(c) > 2 else 1.0)
+    return np.vstack([img_pts, c[0]]), np.vstack([obj_pts, c[1]]), np.concatenate([ones, c_w])
+
+
+def _solve(view: _View, pose: np.ndarray, img_pts: np.ndarray, obj_pts: np.ndarray, params: RefineParams, rng,
+           silhouette=None):
+    """One refinement PnP from ``pose`` on the flow correspondences plus the silhouette ones (when
+    ``params.contour_weight`` > 0): repeated (:func:`_add_contour`, :func:`~refpose_cv.pnp.solve_pnp`) or
+    weighted (``params.pnp_weighted``: :func:`_contour_weights`,
+    :func:`~refpose_cv.pnp_weighted.solve_pnp_weighted`). ``silhouette``: :func:`_silhouette` of the view, or the
+    weighted matches of :func:`_own_silhouette` (repeated by :func:`_add_trusted_contour`), or None."""
+    ransac = RansacParams(iterations=params.pnp_ransac_iterations, solver=params.pnp_solver,
+                          max_points=params.pnp_ransac_points, weighted_kernel=params.pnp_weighted_kernel)
+    if params.pnp_weighted:
+        w = np.ones(len(img_pts))
+        if params.contour_weight > 0:
+            img_pts, obj_pts, w = _contour_weights(view, img_pts, obj_pts, params.contour_weight, silhouette)
+        return solve_pnp_weighted(img_pts, obj_pts, w, view.crop.K, initial=pose, reproj_px=params.reproj_px,
+                                  rng=rng, ransac=ransac)
+    if params.contour_weight > 0 and silhouette is not None and len(silhouette) == 3:  # _own_silhouette's
+        img_pts, obj_pts = _add_trusted_contour(img_pts, obj_pts, params.contour_weight, silhouette)
+    elif params.contour_weight > 0:
+        img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight, silhouette)
+    return solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng, ransac=ransac)
 
 
 def _agreement(view: _View) -> float:
@@ -336,15 +381,11 @@ def refine_classical(
         own = _own_boundary(view, params)
         carried = step.carried if step else (_carried_geometry(view, flow, params) if own else None)
         img_pts, obj_pts = _flow_correspondences(view, flow, params, rng, carried)
+        silhouette = step.silhouette if step else None
         if own:
-            img_pts, obj_pts = _add_trusted_contour(img_pts, obj_pts, params, step.silhouette if step else
-                                                    _trusted_silhouette(view, query.image.shape[:2], params), carried)
-        elif params.contour_weight > 0:
-            img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight,
-                                            step.silhouette if step else None)
-        res = solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng,
-                        ransac=RansacParams(iterations=params.pnp_ransac_iterations, solver=params.pnp_solver,
-                                            max_points=params.pnp_ransac_points))
+            silhouette = _own_silhouette(params, silhouette if silhouette is not None else
+                                         _trusted_silhouette(view, query.image.shape[:2], params), carried)
+        res = _solve(view, pose, img_pts, obj_pts, params, rng, silhouette)
         if not res.success:
             stop = True
             continue
