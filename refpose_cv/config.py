@@ -377,8 +377,8 @@ class EstimatorConfig:
     """With ``silhouette_occlusion``: weight of an inward (ambiguous) match, in [0, 1]."""
     silhouette_inward_tol_px: float = 2.0
     """With ``silhouette_occlusion``: inward offsets up to this many crop pixels count as the object's own."""
-    silhouette_slide: Literal["off", "mask", "all"] = "off"
-    """Silhouette matches on a mask moved along the contour by the flow's motion there, so that they fix the
+    silhouette_slide: Literal["off", "mask", "all"] = "mask"
+    """Default "mask" since the eighth session. Silhouette matches on a mask moved along the contour by the flow's motion there, so that they fix the
     contour along its normal only and do not hold the pose still along it
     (:func:`refpose_cv.contour.tangential_motion`). "mask": with a given mask; "all": also with an estimated
     mask and on the query's edges with a box only; "off": matches fixed along the contour too. AR "off" ->

@@ -110,7 +110,7 @@ def test_own_boundary_term_refines_nearer_the_truth(renderer, box_mesh, occluded
     refined from 2-6 degrees off: the plain silhouette term holds the pose still along the contour and ends
     about where it started; the own-boundary term (slide + occlusion weights) ends within a fraction of it."""
     seeds = range(4)
-    plain = _refined_errors(renderer, box_mesh, EstimatorConfig(), occluded_share=occluded_share, seeds=seeds)
+    plain = _refined_errors(renderer, box_mesh, EstimatorConfig(silhouette_slide="off"), occluded_share=occluded_share, seeds=seeds)
     own = _refined_errors(renderer, box_mesh, EstimatorConfig(silhouette_slide="mask", silhouette_occlusion="mask"),
                           occluded_share=occluded_share, seeds=seeds)
     assert np.median(own) < 2.0
