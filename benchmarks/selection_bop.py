@@ -1,7 +1,8 @@
 """Selection alone on a BOP set: hit@1/4/16 and selection seconds of several selector settings, fast.
 
 The query crops are made once per target exactly as the estimator makes them (GT ``bbox_visib``, the GT
-visible mask or, with ``--no-masks``, the GrabCut estimate of ``box_mask="grabcut"``), then every variant
+visible mask or, with ``--no-masks``, the estimate of the first variant's ``box_mask``: GrabCut for "grabcut",
+the box segmenter for "learned" / "learned_grabcut" (the default), none for "none"), then every variant
 scores them. hit@k is counted as ``refpose bop diagnose`` counts it (the k best ranked candidates, within
 15 degrees up to the declared symmetries, compared after turning the crop's ray onto the optical axis), so
 the numbers match that command's columns without running warping and refinement.
@@ -46,8 +47,30 @@ def parse_variant(text: str) -> tuple:
     return name, base.with_(**changes)
 
 
+def box_masker(config: EstimatorConfig):
+    """(``mask_from_box(image, bbox)`` -> (H, W) bool or None, ``close()``) of ``config.box_mask``, as the
+    estimator estimates a box-only query's mask (``PoseEstimator._box_mask``)."""
+    if config.box_mask == "none":
+        return (lambda image, bbox: None), (lambda: None)
+    if config.box_mask == "grabcut":
+        return box_object_mask, (lambda: None)
+    from refpose_cv.boxseg import BoxSegmenter, SegmenterParams, learned_box_mask
+
+    segmenter = BoxSegmenter()
+    params = SegmenterParams(grabcut=config.box_mask == "learned_grabcut")
+    return (lambda image, bbox: learned_box_mask(image, bbox, segmenter, params=params)), segmenter.close
+
+
 def make_queries(dataset_dir, use_masks: bool, config: EstimatorConfig, max_images=None) -> list:
     """(obj_id, QueryCrop, crop K, R_gt, sym_R) of every target, cropped as the estimator crops them."""
+    mask_from_box, close = box_masker(config)
+    try:
+        return _make_queries(dataset_dir, use_masks, config, max_images, mask_from_box)
+    finally:
+        close()
+
+
+def _make_queries(dataset_dir, use_masks: bool, config: EstimatorConfig, max_images, mask_from_box) -> list:
     import cv2
 
     ds = read_bop_dataset(dataset_dir, split="test")
@@ -63,8 +86,8 @@ def make_queries(dataset_dir, use_masks: bool, config: EstimatorConfig, max_imag
             if t.obj_id not in syms:
                 syms[t.obj_id] = get_symmetry_transformations(ds.models_info[t.obj_id], 0.01)[0]
             for g, bbox, mask in _instances(image, t.obj_id, t.inst_count, use_masks):
-                if mask is None and config.box_mask == "grabcut":
-                    mask = box_object_mask(rgb, bbox)
+                if mask is None:
+                    mask = mask_from_box(rgb, np.asarray(bbox, np.float64))
                 if bbox is None:
                     ys, xs = np.nonzero(mask)
                     bbox = [xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1]

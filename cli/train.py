@@ -185,9 +185,19 @@ def _head_run_options(data_name: str, onnx_name: str, *, smoke: str, init: str, 
               help="Training-free top pairs kept per query [default: 32].")
 @click.option("--far-pairs", "far_pairs", type=click.IntRange(min=0), default=0, show_default=True,
               help="Random pairs from outside the top-k added per query as far negatives.")
+@click.option("--encoder-output", "encoder_output", type=click.Choice(["feat16", "both"]), default="feat16",
+              show_default=True, help="The training-free order whose top-k pairs are kept: the stride-16 similarity "
+                                      "(the earlier heads' data) or the stride-8 + stride-16 one (the estimator's "
+                                      "default encoder_output).")
+@click.option("--box-mask", "box_mask", type=click.Choice(["grabcut", "learned_grabcut"]), default="grabcut",
+              show_default=True, help="Mask estimate of the box-only queries (learned_grabcut: the estimator's "
+                                      "default box_mask).")
+@click.option("--render-seed", "render_seed", type=int, default=None,
+              help="Seed of the renders only (other queries of the same objects, split and training unchanged) "
+                   "[default: --seed; 1 with --hard].")
 @fail_on_input_error
 def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed, threads,
-         init, install, extra_data, hard, top_k, far_pairs):
+         init, install, extra_data, hard, top_k, far_pairs, encoder_output, box_mask, render_seed):
     """Render queries, run the frozen encoder once, train the selection head, export OUT/selection_head.onnx."""
     try:
         from refpose_cv.training.head_data import HARD_QUERIES, HeadDataConfig, generate_head_data
@@ -196,7 +206,8 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
         raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
     import dataclasses
 
-    data_cfg = HeadDataConfig(seed=seed, **(HARD_QUERIES if hard else {}))
+    data_cfg = HeadDataConfig(seed=seed, encoder_output=encoder_output, box_mask=box_mask,
+                              **(HARD_QUERIES if hard else {}))
     if smoke:
         data_cfg = dataclasses.replace(data_cfg, n_objects_procedural=2, n_objects_urdf=0, everyday=False,
                                        queries_per_object=3, n_templates=16, top_k=8)
@@ -204,6 +215,8 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
         data_cfg = dataclasses.replace(data_cfg, queries_per_object=queries_per_object)
     if top_k is not None or far_pairs:
         data_cfg = dataclasses.replace(data_cfg, top_k=data_cfg.top_k if top_k is None else top_k, far_pairs=far_pairs)
+    if render_seed is not None:
+        data_cfg = dataclasses.replace(data_cfg, render_seed=render_seed)
     recipe = _head_recipe(HeadRecipe(seed=seed), smoke, epochs, max_minutes)
     data_path, t_data = _head_data(generate_head_data, out_dir / "head_data.npz", data_cfg, threads,
                                    max_data_minutes, max_objects)

@@ -203,6 +203,33 @@ def test_smoke_training_runs_resumes_and_exports(tmp_path):
         assert sel.head_logits(np.zeros((3, 27, 8, 8), np.float32), np.zeros(3)).shape == (3,)
 
 
+def test_smoke_training_on_the_run_time_order_records_it(tmp_path):
+    """``refpose train head --smoke --encoder-output both --box-mask learned_grabcut``: the run trains and
+    exports, its summary and the ONNX metadata record the data's order and box mask, and the same folder with
+    the default order is refused (its parts are of another configuration)."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import json
+
+    import onnx
+    from click.testing import CliRunner
+
+    from cli.main import cli
+
+    out = tmp_path / "run"
+    args = ["train", "head", "--smoke", "--out", str(out), "--threads", "1"]
+    res = CliRunner().invoke(cli, args + ["--encoder-output", "both", "--box-mask", "learned_grabcut"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["data"]["encoder_output"] == "both" and summary["data"]["box_mask"] == "learned_grabcut"
+    meta = {p.key: p.value for p in onnx.load(str(out / "selection_head.onnx")).metadata_props}
+    assert json.loads(meta["data"])["encoder_output"] == "both"
+    with np.load(out / "head_data.npz") as z:
+        assert z["inputs"].shape == (6, 8, 27, 8, 8) and json.loads(str(z["config"]))["encoder_output"] == "both"
+    res = CliRunner().invoke(cli, args + ["--resume"])
+    assert res.exit_code != 0 and "another configuration" in res.output
+
+
 def test_head_over_every_pair_is_an_explicit_full_scoring(renderer, box_mesh, head_bank):
     """top_k = A x N (every pair, in chunks of 512): the order is the head's logit over an explicit scoring of
     all pairs, and a query that is template 77's own render ranks that template's pose (angle 0) first; a

@@ -170,3 +170,67 @@ def test_kept_pairs_top_k_then_far_pairs():
     for field, bad in (("far_pairs", -1), ("far_pairs", 2.5), ("top_k", 0), ("top_k", True)):
         with pytest.raises(InputError, match=field):
             HeadDataConfig(**{field: bad})
+
+
+def test_pairs_of_the_both_order_are_the_run_time_ones(renderer, box_mesh):
+    """encoder_output="both": a query's kept pairs, their head inputs and priors are exactly the run-time
+    selector's (the estimator's default encoder_output) top-K, its inputs and priors; the default config keeps
+    the stride-16 order of the earlier heads' data (another pool on this query)."""
+    from test_encoder import _photo_query
+
+    from helpers import random_rotation
+    from refpose_cv.config import TemplateParams
+    from refpose_cv.selection import inplane_angles
+    from refpose_cv.selection.base import QueryCrop
+    from refpose_cv.selection.encoder_head import pair_inputs, pair_prior, top_pairs
+    from refpose_cv.selection.encoder_selector import standardize
+    from refpose_cv.templates import build_template_bank
+    from refpose_cv.training.head_data import _query_record, data_selector
+
+    rng = np.random.default_rng(4)
+    rgb, mask, R = _photo_query(renderer, box_mesh, random_rotation(rng), 2.0)
+    q, angles, K = QueryCrop(rgb, mask), inplane_angles(12), np.array([[900.0, 0, 128], [0, 900.0, 128], [0, 0, 1]])
+    gt = np.eye(4)
+    gt[:3, :3] = R
+    both, old = HeadDataConfig(encoder_output="both", top_k=24), HeadDataConfig(top_k=24)
+    with selector_from_config(EstimatorConfig(head_top_k=24)) as run, data_selector(both) as dsel, \
+            data_selector(old) as osel:
+        assert run.encoder.maps == dsel.maps == ("feat8", "feat16") and osel.maps == ("feat16",)
+        bank = build_template_bank(box_mesh, renderer, run, TemplateParams(n_templates=32), use_cache=False)
+        rec = _query_record(dsel, bank, (q, K, gt, True), angles, both)
+        rec_old = _query_record(osel, bank, (q, K, gt, True), angles, old)
+        qf = run.encoder.query_features(q, angles)
+        base = run.encoder.score_query_features(qf, bank.features)
+        top = top_pairs(base, 24)
+        a, n = np.divmod(top, base.shape[1])
+        x = pair_inputs(*qf["feat16"], bank.features["enc_feat_feat16"], bank.features["enc_mask_feat16"], a, n,
+                        side=run.encoder.encoder.feature_size)
+        only16 = run.encoder.score_query_features({"feat16": qf["feat16"]}, bank.features)
+        x16 = pair_inputs(*qf["feat16"], bank.features["enc_feat_feat16"], bank.features["enc_mask_feat16"],
+                          *np.divmod(top_pairs(only16, 24), base.shape[1]), side=run.encoder.encoder.feature_size)
+    np.testing.assert_array_equal(rec["inputs"], x.astype(np.float16))
+    np.testing.assert_allclose(pair_prior(rec["base_z"]), pair_prior(standardize(base).ravel()[top]), atol=1e-6)
+    np.testing.assert_array_equal(rec_old["inputs"], x16.astype(np.float16))
+    np.testing.assert_array_equal(rec_old["base_z"], standardize(only16).ravel()[top_pairs(only16, 24)])
+    assert not np.array_equal(rec["inputs"], rec_old["inputs"])  # the two orders keep other pairs here
+    assert rec["err"].shape == (24,) and np.all((rec["err"] >= 0) & (rec["err"] <= 180))
+
+
+def test_data_order_and_box_mask_options_are_checked_and_stamped(tmp_path):
+    """Both new fields are validated; a parts folder of the default configuration refuses the "both" one (and
+    the other way round), so the two kinds of pairs are never mixed."""
+    for field, bad in (("encoder_output", "feat8"), ("box_mask", "learned")):
+        with pytest.raises(InputError, match=field):
+            HeadDataConfig(**{field: bad})
+    objs = [SimpleNamespace(source=f"o{i}") for i in range(2)]
+    generate_head_data(tmp_path / "d.npz", HeadDataConfig(queries_per_object=1), objects=objs,
+                       make_queries=_fake_queries)
+    for changes in ({"encoder_output": "both"}, {"box_mask": "learned_grabcut"}):
+        with pytest.raises(InputError, match="another configuration"):
+            generate_head_data(tmp_path / "d.npz", HeadDataConfig(queries_per_object=1, **changes), objects=objs,
+                               make_queries=_fake_queries)
+    generate_head_data(tmp_path / "e.npz", HeadDataConfig(queries_per_object=1, encoder_output="both"), objects=objs,
+                       make_queries=_fake_queries)
+    with pytest.raises(InputError, match="another configuration"):
+        generate_head_data(tmp_path / "e.npz", HeadDataConfig(queries_per_object=1), objects=objs,
+                           make_queries=_fake_queries)

@@ -3,13 +3,17 @@
 A query is rendered as :func:`refpose_cv.training.data.sample_query` renders them (a training object at a
 uniform random rotation over a photo or procedural background, light, occluders, sensor effects, detector
 jitter), and cropped as the estimator crops. Half the queries keep their visible mask, half only their box
-with the GrabCut estimate the estimator makes (``box_mask="grabcut"``). The frozen encoder runs ONCE here:
+with the estimate the estimator makes (``box_mask``: "grabcut" by default, as the earlier heads' data, or
+"learned_grabcut", the estimator's default since the seventh session). The frozen encoder runs ONCE here:
 what is stored per pair is the head's input (:func:`~refpose_cv.selection.encoder_head.pair_inputs`, float16),
 so training runs the head only.
 
 Pairs: the training-free encoder selector's top-K of each query (the pairs the head re-ranks at run time:
-hard negatives by construction). A pair is positive when ``Rz(angle) R_template``, turned onto the crop's
-ray as ``bop diagnose`` does, is within ``positive_deg`` of the truth.
+hard negatives by construction), in the order of ``encoder_output``: the stride-16 similarity (default, the
+heads up to v3) or the mean of the stride-8 and stride-16 ones ("both", the estimator's default since the
+seventh session; selection head v4). The head's inputs are the stride-16 correlations either way. A pair is
+positive when ``Rz(angle) R_template``, turned onto the crop's ray as ``bop diagnose`` does, is within
+``positive_deg`` of the truth.
 
 Objects: :func:`refpose_cv.training.data.object_set` ("train": pybullet_data's everyday meshes, random_urdfs
 ids < 500 and procedural shapes), never a BOP set's objects; the everyday meshes include the synthetic
@@ -25,6 +29,7 @@ up-sampling of the image), stronger noise and JPEG compression.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
@@ -51,7 +56,7 @@ from ..synth import SynthConfig, load_photos, procedural_objects, render_image
 from ..templates import build_template_bank
 from .data import _jitter_box
 
-__all__ = ["HeadDataConfig", "HARD_QUERIES", "make_object_queries", "kept_pairs", "generate_head_data",
+__all__ = ["HeadDataConfig", "HARD_QUERIES", "make_object_queries", "kept_pairs", "generate_head_data", "data_selector",
            "candidate_errors_deg", "degrade_image", "query_synth_config", "render_scene_query", "object_parts"]
 
 log = logging.getLogger(__name__)
@@ -125,12 +130,25 @@ class HeadDataConfig:
     """Pairs drawn uniformly (without replacement) from outside the training-free top ``top_k``, appended after
     them: far negatives, so a head re-ranking a long list learns to keep such pairs down. 0 (default) keeps the
     pairs and the random stream of the earlier heads' data."""
+    # -- the run-time order and box masks (eighth session, branch head8: selection head v4)
+    encoder_output: str = "feat16"
+    """The training-free order whose top ``top_k`` pairs are kept (and whose standardised scores are the head's
+    prior): "feat16" (default: the earlier heads' data) or "both" (the mean of the stride-8 and stride-16
+    similarities, the estimator's ``encoder_output`` since the seventh session). The head's inputs are the
+    stride-16 correlations either way, as at run time."""
+    box_mask: str = "grabcut"
+    """The mask estimate of the queries that keep only their box: "grabcut" (default: the earlier heads' data,
+    :func:`~refpose_cv.objmask.box_object_mask`) or "learned_grabcut" (the estimator's ``box_mask`` since the
+    seventh session: the box segmenter's probability seeding GrabCut, :func:`~refpose_cv.boxseg.learned_box_mask`)."""
 
     def __post_init__(self):
         for name, low in (("top_k", 1), ("far_pairs", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise InputError(f"{name}: expected an integer >= {low}, got {value!r}")
+        for name, allowed in (("encoder_output", ("feat16", "both")), ("box_mask", ("grabcut", "learned_grabcut"))):
+            if getattr(self, name) not in allowed:
+                raise InputError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
 
 
 HARD_QUERIES = dict(size_fraction=(0.08, 0.4), distractors=(1, 5), distractors_per_query=True, mesh_distractors=6,
@@ -202,14 +220,16 @@ def render_scene_query(renderer, obj, rng, config: HeadDataConfig, synth, photos
     return rgb, image.K, bbox, inst
 
 
-def _render_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, distractors) -> Optional[tuple]:
-    """One query: (QueryCrop, crop K, cam_from_obj (4, 4) of the truth, has_mask), or None when too little is visible."""
+def _render_query(renderer, obj, rng, config: HeadDataConfig, synth, photos, distractors,
+                  mask_from_box=box_object_mask) -> Optional[tuple]:
+    """One query: (QueryCrop, crop K, cam_from_obj (4, 4) of the truth, has_mask), or None when too little is
+    visible. ``mask_from_box(image, bbox)``: the (H, W) bool mask estimate (or None) of a box-only query."""
     scene = render_scene_query(renderer, obj, rng, config, synth, photos, distractors)
     if scene is None:
         return None
     rgb, K, bbox, inst = scene
     has_mask = bool(rng.random() < config.mask_fraction)
-    mask = inst.mask_visib if has_mask else box_object_mask(rgb, bbox)
+    mask = inst.mask_visib if has_mask else mask_from_box(rgb, bbox)
     crop = make_crop(bbox, K, size=config.crop_size, enlarge=config.crop_enlarge)
     q_mask = None if mask is None else crop_image(mask, crop, interpolation=cv2.INTER_NEAREST).astype(bool)
     return QueryCrop(crop_image(rgb, crop), q_mask), crop.K, inst.cam_from_obj, has_mask
@@ -232,7 +252,7 @@ def _query_record(selector: EncoderSelector, bank, q: tuple, angles: np.ndarray,
     training-free scores."""
     query, K_crop, gt, has_mask = q
     qf = selector.query_features(query, angles)
-    base = selector.score_query_features(qf, bank.features)
+    base = selector.score_query_features(qf, bank.features)  # the order of config.encoder_output
     top = kept_pairs(base, config, rng)
     a, n = np.divmod(top, base.shape[1])
     unit, weight = qf["feat16"]
@@ -253,6 +273,24 @@ def _distractor_pool(obj, others, rng, config: HeadDataConfig, photos) -> list:
     return pool
 
 
+def data_selector(config: HeadDataConfig, threads: int = 1) -> EncoderSelector:
+    """The training-free selector whose order gives the kept pairs: ``config.encoder_output``'s maps, the
+    estimator's other encoder settings (input size 128, outside weight 0.5, no black background)."""
+    return EncoderSelector(AppearanceEncoder(intra_op_num_threads=threads), output=config.encoder_output)
+
+
+def _box_masker(config: HeadDataConfig, stack: contextlib.ExitStack, threads: int):
+    """The ``mask_from_box(image, bbox)`` of ``config.box_mask``; "learned_grabcut" opens the box segmenter in
+    ``stack`` (closed with it)."""
+    if config.box_mask == "grabcut":
+        return box_object_mask
+    from ..boxseg import BoxSegmenter, SegmenterParams, learned_box_mask
+
+    segmenter = stack.enter_context(BoxSegmenter(threads=threads))
+    params = SegmenterParams(grabcut=True)
+    return lambda image, bbox: learned_box_mask(image, bbox, segmenter, params=params)
+
+
 def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1, others=()) -> dict:
     """All queries of one object (one renderer, one template bank, one encoder session); ``others``: the other
     training objects, the pool of ``config.mesh_distractors``.
@@ -270,7 +308,10 @@ def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1, 
     distractors = _distractor_pool(obj, others, rng, config, photos)
     angles = inplane_angles(config.n_inplane)
     recs = []
-    with EncoderSelector(AppearanceEncoder(intra_op_num_threads=threads)) as selector, Renderer() as renderer:
+    with contextlib.ExitStack() as stack:
+        selector = stack.enter_context(data_selector(config, threads))
+        renderer = stack.enter_context(Renderer())
+        mask_from_box = _box_masker(config, stack, threads)
         bank = build_template_bank(obj.mesh, renderer, selector,
                                    TemplateParams(config.n_templates, config.crop_size, config.crop_enlarge),
                                    use_cache=False)
@@ -278,7 +319,7 @@ def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1, 
             if config.distractors_per_query:
                 synth = query_synth_config(config, rng.integers(lo, hi + 1))
             for _attempt in range(5):
-                q = _render_query(renderer, obj, rng, config, synth, photos, distractors)
+                q = _render_query(renderer, obj, rng, config, synth, photos, distractors, mask_from_box)
                 if q is not None:
                     recs.append(_query_record(selector, bank, q, angles, config, rng))
                     break
