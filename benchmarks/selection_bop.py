@@ -29,7 +29,6 @@ from refpose_cv.config import EstimatorConfig
 from refpose_cv.crop import crop_image, make_crop
 from refpose_cv.diagnose import _instances, ray_rotation, symmetric_rotation_errors_deg
 from refpose_cv.estimator import PoseEstimator
-from refpose_cv.objmask import box_object_mask
 from refpose_cv.selection import QueryCrop, inplane_angles, selector_from_config
 
 HIT_DEG = 15.0
@@ -50,15 +49,11 @@ def parse_variant(text: str) -> tuple:
 def box_masker(config: EstimatorConfig):
     """(``mask_from_box(image, bbox)`` -> (H, W) bool or None, ``close()``) of ``config.box_mask``, as the
     estimator estimates a box-only query's mask (``PoseEstimator._box_mask``)."""
-    if config.box_mask == "none":
-        return (lambda image, bbox: None), (lambda: None)
-    if config.box_mask == "grabcut":
-        return box_object_mask, (lambda: None)
-    from refpose_cv.boxseg import BoxSegmenter, SegmenterParams, learned_box_mask
+    from refpose_cv.boxseg import BoxSegmenter, estimate_box_mask
 
-    segmenter = BoxSegmenter()
-    params = SegmenterParams(grabcut=config.box_mask == "learned_grabcut")
-    return (lambda image, bbox: learned_box_mask(image, bbox, segmenter, params=params)), segmenter.close
+    segmenter = BoxSegmenter() if config.box_mask.startswith("learned") else None
+    close = segmenter.close if segmenter is not None else (lambda: None)
+    return (lambda image, bbox: estimate_box_mask(config.box_mask, image, bbox, segmenter)), close
 
 
 def make_queries(dataset_dir, use_masks: bool, config: EstimatorConfig, max_images=None) -> list:

@@ -26,11 +26,11 @@ import numpy as np
 from .crop import validate_bbox
 from .encoder import AppearanceEncoder
 from .errors import InputError
-from .objmask import BoxMaskParams, _box_crop, _grabcut_to_image, _largest_components, _mask_to_image
+from .objmask import BoxMaskParams, box_object_mask, _box_crop, _grabcut_to_image, _largest_components, _mask_to_image
 from .onnx_session import ModelNotFoundError, OnnxModel, file_digest, open_model
 
 __all__ = ["SegmenterParams", "BoxSegmenter", "SegmenterNotFoundError", "box_crop", "box_prior",
-           "default_segmenter_path", "learned_box_mask"]
+           "default_segmenter_path", "learned_box_mask", "estimate_box_mask"]
 
 
 class SegmenterNotFoundError(ModelNotFoundError):
@@ -198,3 +198,29 @@ def learned_box_mask(image_bgr: np.ndarray, bbox, segmenter: BoxSegmenter, *,
     if fg.sum() < params.min_fraction * (rect[2] - rect[0]) * (rect[3] - rect[1]):
         return None
     return _mask_to_image(_largest_components(fg, params.keep_component), crop, (H, W))
+
+
+def estimate_box_mask(method: str, image_bgr: np.ndarray, bbox, segmenter: Optional[BoxSegmenter] = None
+                      ) -> Optional[np.ndarray]:
+    """The object's visible mask inside a detection box by the named method (``EstimatorConfig.box_mask``).
+
+    Parameters
+    ----------
+    method : "none" (no estimate), "grabcut" (:func:`~refpose_cv.objmask.box_object_mask`), "learned" (the
+        segmenter's thresholded probability) or "learned_grabcut" (its probability seeding GrabCut).
+    image_bgr : (H, W, 3) uint8 BGR image; bbox : [x, y, w, h] detection box, pixels.
+    segmenter : an open :class:`BoxSegmenter`, needed by the "learned" methods (the caller owns its session).
+
+    Returns
+    -------
+    (H, W) bool mask, or None ("none", or no plausible region found).
+    """
+    if method == "none":
+        return None
+    if method == "grabcut":
+        return box_object_mask(image_bgr, bbox)
+    if method not in ("learned", "learned_grabcut"):
+        raise InputError(f"method: expected 'none', 'grabcut', 'learned' or 'learned_grabcut', got {method!r}")
+    if segmenter is None:
+        raise InputError(f"segmenter: box mask method {method!r} needs an open BoxSegmenter, got None")
+    return learned_box_mask(image_bgr, bbox, segmenter, params=SegmenterParams(grabcut=method == "learned_grabcut"))

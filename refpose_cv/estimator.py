@@ -30,7 +30,6 @@ from .flow import FlowEstimator
 from .keypoints import TemplateKeypointCollector, box_region, cached_template_keypoints, keypoint_hypotheses
 from .geometry import validate_K, validate_pose
 from .objects import CatalogEstimator
-from .objmask import box_object_mask
 from .parallel import ConcurrentFlow, WorkerPool
 from .plausibility import pose_implausibility
 from .mesh import Mesh
@@ -668,14 +667,11 @@ class PoseEstimator(CatalogEstimator):
     def _box_mask(self, image: np.ndarray, bbox: np.ndarray) -> Optional[np.ndarray]:
         """(H, W) bool estimate of ``box_mask`` inside ``bbox`` [x, y, w, h] px of the (H, W, 3) uint8 BGR
         ``image``, or None; "learned"/"learned_grabcut" open the box segmenter on first use."""
-        if self.config.box_mask == "grabcut":
-            return box_object_mask(image, bbox)
-        from .boxseg import BoxSegmenter, SegmenterParams, learned_box_mask
+        from .boxseg import BoxSegmenter, estimate_box_mask
 
-        if self._segmenter is None:
+        if self.config.box_mask.startswith("learned") and self._segmenter is None:
             self._segmenter = BoxSegmenter()
-        params = SegmenterParams(grabcut=self.config.box_mask == "learned_grabcut")
-        return learned_box_mask(image, bbox, self._segmenter, params=params)
+        return estimate_box_mask(self.config.box_mask, image, bbox, self._segmenter)
 
     def _coarse_stage(self, query: ImageQuery, bbox: np.ndarray, target: tuple, rng, timings: dict,
                       trace: Optional[dict]) -> list:

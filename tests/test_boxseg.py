@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 
 from refpose_cv.boxseg import (BoxSegmenter, SegmenterNotFoundError, SegmenterParams, box_crop, box_prior,
-                               default_segmenter_path, learned_box_mask)
+                               default_segmenter_path, estimate_box_mask, learned_box_mask)
 from refpose_cv.config import EstimatorConfig
 from refpose_cv.crop import bbox_from_mask
 from refpose_cv.errors import InputError
+from refpose_cv.objmask import box_object_mask
 
 from helpers import synthetic_query
 
@@ -70,6 +71,22 @@ def test_probability_shapes_and_bad_inputs(segmenter):
     flat = np.full((120, 160, 3), 128, np.uint8)
     out = learned_box_mask(flat, [40, 30, 60, 50], segmenter)
     assert out is None or (out.shape == (120, 160) and out.dtype == bool)
+
+
+@needs_model
+def test_estimate_box_mask_is_each_named_method(renderer, box_mesh, segmenter):
+    """estimate_box_mask gives each ``box_mask`` method's own mask, and names what a bad call lacks."""
+    img, K, T, mask = synthetic_query(renderer, box_mesh, np.random.default_rng(3))
+    box = np.asarray(bbox_from_mask(mask), np.float64)
+    assert estimate_box_mask("none", img, box) is None
+    assert np.array_equal(estimate_box_mask("grabcut", img, box), box_object_mask(img, box))
+    for method, grabcut in (("learned", False), ("learned_grabcut", True)):
+        expected = learned_box_mask(img, box, segmenter, params=SegmenterParams(grabcut=grabcut))
+        assert np.array_equal(estimate_box_mask(method, img, box, segmenter), expected)
+    with pytest.raises(InputError, match="segmenter"):
+        estimate_box_mask("learned", img, box)
+    with pytest.raises(InputError, match="method"):
+        estimate_box_mask("snake", img, box, segmenter)
 
 
 def test_params_crop_and_config_validation(tmp_path):

@@ -284,11 +284,10 @@ def _box_masker(config: HeadDataConfig, stack: contextlib.ExitStack, threads: in
     ``stack`` (closed with it)."""
     if config.box_mask == "grabcut":
         return box_object_mask
-    from ..boxseg import BoxSegmenter, SegmenterParams, learned_box_mask
+    from ..boxseg import BoxSegmenter, estimate_box_mask
 
     segmenter = stack.enter_context(BoxSegmenter(threads=threads))
-    params = SegmenterParams(grabcut=True)
-    return lambda image, bbox: learned_box_mask(image, bbox, segmenter, params=params)
+    return lambda image, bbox: estimate_box_mask(config.box_mask, image, bbox, segmenter)
 
 
 def make_object_queries(obj, seed, config: HeadDataConfig, *, threads: int = 1, others=()) -> dict:
