@@ -27,7 +27,7 @@ _LOWER_BOUNDS = {
     "head_top_k": 1, "head_prior_weight": 0.0, "flip_feature_weight": 0.0,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
     "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
-    "hypothesis_prune_margin": 0.0,
+    "hypothesis_prune_margin": 0.0, "hypothesis_keep": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -342,6 +342,13 @@ class EstimatorConfig:
     keeps them, ``pruned`` marks them). The survivors then get the rest of their iterations, one after the other
     from the shared stream, so the results differ as a change of ``seed`` would even where nothing is pruned.
     0: off (every hypothesis gets all its iterations, in the order before)."""
+
+    # -- speed, ninth session (branch speed9): only the best few hypotheses after their first iteration go on --
+    hypothesis_keep: int = 0
+    """With several hypotheses and ``hypothesis_iterations`` >= 2: after every hypothesis' first iteration only the
+    this many with the highest agreement (ties: the earlier start) go on to the rest of their iterations, the
+    verifier and the flip check; the others are pruned as by ``hypothesis_prune_margin`` (both may be set: a start
+    must pass both). 0: off."""
 
     # -- speed, eighth session (branch speed8): refinement's PnP on unique, weighted correspondences --
     refine_pnp_weighted: bool = False

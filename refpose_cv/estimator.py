@@ -329,16 +329,15 @@ class PoseEstimator(CatalogEstimator):
     def _pruned_first(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> tuple:
         """(RefineState of every start after its first ``iterations``, indices of the starts still compared).
 
-        With ``hypothesis_prune_margin`` (and ``iterations`` >= 2) every start gets one iteration first; those whose
-        agreement then lies more than the margin below the best one's stop there (pruned), the others get the rest
+        With ``hypothesis_prune_margin`` or ``hypothesis_keep`` (and ``iterations`` >= 2) every start gets one
+        iteration first; those :func:`kept_hypotheses` drops stop there (pruned), the others get the rest
         (a start that converged or whose PnP failed stops as it would have in one run). Without it, every start is
         kept and refined as :meth:`_first_iterations` does."""
-        margin = self.config.hypothesis_prune_margin
-        if margin <= 0 or iterations < 2:
+        margin, keep = self.config.hypothesis_prune_margin, self.config.hypothesis_keep
+        if (margin <= 0 and keep <= 0) or iterations < 2:
             return self._first_iterations(query, mesh, starts, params, iterations, rng), list(range(len(starts)))
         states = self._first_iterations(query, mesh, starts, params, 1, rng)
-        top = max(s.agreement for s in states)
-        kept = [i for i, s in enumerate(states) if s.agreement >= top - margin]
+        kept = kept_hypotheses([s.agreement for s in states], margin, keep)
         for i in kept:  # continues from the measuring render of the first iteration (RefineState.view)
             if states[i].iterations == 1 and not states[i].converged:
                 states[i] = self._refine(query, states[i], mesh, self._flow_fast, params, iterations - 1, rng)
@@ -704,6 +703,18 @@ class PoseEstimator(CatalogEstimator):
             starts = starts + self._keypoint_starts(q_crop, _object_region(q_crop, crop, bbox), key, bank, mesh, rng,
                                                     timings)
         return starts
+
+
+def kept_hypotheses(agreements, margin: float, keep: int) -> list:
+    """Indices, ascending, of the hypotheses that go on after their first iteration: those whose agreement is
+    within ``margin`` of the best (``margin`` <= 0: all) and among the ``keep`` highest (ties: the earlier
+    index; ``keep`` <= 0: all). ``agreements``: (n,) floats, one per hypothesis, in the starts' order."""
+    a = np.asarray(agreements, dtype=np.float64)
+    ok = np.ones(len(a), bool) if margin <= 0 else a >= a.max() - margin
+    if 0 < keep < len(a):
+        order = np.argsort(-a, kind="stable")
+        ok &= np.isin(np.arange(len(a)), order[:keep])
+    return [int(i) for i in np.flatnonzero(ok)]
 
 
 def _object_region(q_crop: ImageQuery, crop: Crop, bbox: np.ndarray) -> np.ndarray:
