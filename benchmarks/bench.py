@@ -128,6 +128,14 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     # correspondences with a weight each (EstimatorConfig.refine_pnp_weighted; RESULTS.md "Speed, eighth session").
     out["default-pw"] = BenchVariant("default-pw", "refpose", default + (("refine_pnp_weighted", True),),
                                      "the defaults with refinement's PnP on unique, weighted correspondences")
+    # Speed levers of the ninth session (branch speed9), only when named: only the best 2 hypotheses after their
+    # first iteration go on, the hypotheses' iterations at 192 px (RESULTS.md "Speed, ninth session"); -pw: and
+    # refinement's PnP on weighted unique correspondences.
+    fast = default + (("hypothesis_keep", 2), ("hypothesis_refine_size", 192))
+    out["default-k2"] = BenchVariant("default-k2", "refpose", fast,
+                                     "the defaults, the best 2 hypotheses after one iteration go on, at 192 px")
+    out["default-k2pw"] = BenchVariant("default-k2pw", "refpose", fast + (("refine_pnp_weighted", True),),
+                                       "default-k2 with refinement's PnP on unique, weighted correspondences")
     # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check,
     # no encoder term and no verifier in the final choice.
     classical = (("selector", "classical"), ("keypoint_hypotheses", 0), ("flip_measure", "none"),
