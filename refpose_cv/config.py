@@ -39,7 +39,8 @@ _CHOICES = {
     "final_verifier": ("none", "head", "learned"), "box_mask": ("none", "grabcut", "learned", "learned_grabcut"),
     "flow_preset": _FLOW_PRESETS, "hypothesis_flow_preset": _FLOW_PRESETS,
     "flow_method_warp": FLOW_METHODS, "flow_method_refine": FLOW_METHODS,
-    "hypothesis_rng": ("shared", "own"), "refine_pnp": ("iterative", "sqpnp"),
+    "hypothesis_rng": ("shared", "own"), "hypothesis_keep_score": ("agreement", "verifier"),
+    "refine_pnp": ("iterative", "sqpnp"),
     "refine_pnp_weighted_kernel": ("epnp", "gauss_newton"),
     "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
     "flip_feature_descriptor": ("sift", "orb", "teblid"), "silhouette_occlusion": ("off", "mask", "all"),
@@ -349,6 +350,9 @@ class EstimatorConfig:
     this many with the highest agreement (ties: the earlier start) go on to the rest of their iterations, the
     verifier and the flip check; the others are pruned as by ``hypothesis_prune_margin`` (both may be set: a start
     must pass both). 0: off."""
+    hypothesis_keep_score: Literal["agreement", "verifier"] = "agreement"
+    """What ``hypothesis_keep`` / ``hypothesis_prune_margin`` rank after the first iteration: the agreement, or the
+    agreement plus ``final_verifier_weight`` times the verifier's logit (as the final choice; with a verifier)."""
 
     # -- speed, eighth session (branch speed8): refinement's PnP on unique, weighted correspondences --
     refine_pnp_weighted: bool = False

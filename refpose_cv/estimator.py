@@ -285,14 +285,18 @@ class PoseEstimator(CatalogEstimator):
         a query without a given mask (the box-only evidence of ``mask_iterate`` / ``final_encoder_weight``);
         ``crop_box`` [x, y, w, h]: the box the query crop was made around (``final_verifier``).
         """
-        c = self.config
+        c, first_query = self.config, query
         params = c.refine_params(with_mask=query.mask is not None)
         if estimated_mask:  # the mask of box_mask is an estimate: its contour weighs less than a given mask's
             params = c.estimated_mask_refine_params()
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
+        # hypothesis_keep_score="verifier": the verifier's view made before the pruning, which ranks by it too
+        early = (self._query_verifier(query, mesh, crop_box) if several and c.hypothesis_keep_score == "verifier"
+                 and c.final_verifier != "none" else None)
         if several:  # hypothesis_prune_margin: only the starts ``kept`` are compared (and pruned ones stay in the trace)
-            everyone, kept = self._pruned_first(query, mesh, starts, c.hypothesis_refine_params(params), first, rng)
+            everyone, kept = self._pruned_first(query, mesh, starts, c.hypothesis_refine_params(params), first, rng,
+                                                early)
             states = [everyone[i] for i in kept]
         else:
             everyone, kept = [self._finish(query, RefineState(starts[0]), mesh, params, first, rng)], [0]
@@ -306,7 +310,8 @@ class PoseEstimator(CatalogEstimator):
                 query.image, query.K, query.mask, mesh, self._renderer, s.cam_from_obj,
                 projected_bbox(mesh, s.cam_from_obj, query.K)) for a, s in zip(scores, states)]
         # The verifier's view of this query (crop encoded once, each pose scored once), for the choice and flips.
-        verify = self._query_verifier(query, mesh, crop_box) if c.final_verifier != "none" and several else None
+        verify = early if early is not None and query is first_query else (
+            self._query_verifier(query, mesh, crop_box) if c.final_verifier != "none" and several else None)
         if verify is not None:
             scores = self._verified(verify, states, scores, trace)
             if trace is not None:  # every pose it will score (hypotheses, flip candidates): verifier v2's data
@@ -326,18 +331,24 @@ class PoseEstimator(CatalogEstimator):
             best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(verify, feats), feats)
         return kept[best_i], best
 
-    def _pruned_first(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng) -> tuple:
+    def _pruned_first(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng,
+                      verify=None) -> tuple:
         """(RefineState of every start after its first ``iterations``, indices of the starts still compared).
 
         With ``hypothesis_prune_margin`` or ``hypothesis_keep`` (and ``iterations`` >= 2) every start gets one
         iteration first; those :func:`kept_hypotheses` drops stop there (pruned), the others get the rest
         (a start that converged or whose PnP failed stops as it would have in one run). Without it, every start is
-        kept and refined as :meth:`_first_iterations` does."""
+        kept and refined as :meth:`_first_iterations` does. ``verify`` (``hypothesis_keep_score="verifier"``): the
+        query's verifier; the pruning then ranks agreement + ``final_verifier_weight`` x its logit, as the final
+        choice does."""
         margin, keep = self.config.hypothesis_prune_margin, self.config.hypothesis_keep
         if (margin <= 0 and keep <= 0) or iterations < 2:
             return self._first_iterations(query, mesh, starts, params, iterations, rng), list(range(len(starts)))
         states = self._first_iterations(query, mesh, starts, params, 1, rng)
-        kept = kept_hypotheses([s.agreement for s in states], margin, keep)
+        ranked = [s.agreement for s in states]
+        if verify is not None:
+            ranked = self._verified(verify, states, ranked, None)
+        kept = kept_hypotheses(ranked, margin, keep)
         for i in kept:  # continues from the measuring render of the first iteration (RefineState.view)
             if states[i].iterations == 1 and not states[i].converged:
                 states[i] = self._refine(query, states[i], mesh, self._flow_fast, params, iterations - 1, rng)
