@@ -59,7 +59,8 @@ def far_starts(renderer, box_mesh):
 
 
 def _estimator(box_mesh, renderer, tmp_path, **kw) -> PoseEstimator:
-    cfg = EstimatorConfig(selector="classical", keypoint_hypotheses=0, flip_measure="none", final_verifier="none",
+    kw = {"final_verifier": "none", **kw}
+    cfg = EstimatorConfig(selector="classical", keypoint_hypotheses=0, flip_measure="none",
                           final_encoder_weight=0.0, **kw)
     return PoseEstimator(box_mesh, renderer=renderer, config=cfg, cache_dir=tmp_path)
 
@@ -100,3 +101,30 @@ def test_off_path_is_every_start_refined_in_one_run(renderer, box_mesh, far_star
     assert kept == [0, 1, 2, 3]
     for got, want in zip(states, by_hand):
         assert np.array_equal(got.cam_from_obj, want.cam_from_obj) and got.agreement == want.agreement
+
+
+def test_keep_score_verifier_ranks_as_the_final_choice(renderer, box_mesh, far_starts, tmp_path):
+    """hypothesis_keep_score="verifier": the starts kept after one iteration are the best 2 by agreement plus
+    final_verifier_weight times the verifier's logit at their one-iteration poses (the real verifier network); the
+    whole choice runs with it and prunes two of four."""
+    from refpose_cv.crop import bbox_from_mask
+    from refpose_cv.verifier import default_verifier_path
+
+    if not default_verifier_path().is_file():
+        pytest.skip("models_onnx/verifier.onnx not installed")
+    query, truth, starts = far_starts
+    with _estimator(box_mesh, renderer, tmp_path, hypothesis_keep=2, hypothesis_keep_score="verifier",
+                    final_verifier="learned") as est:
+        crop_box = bbox_from_mask(query.mask)
+        params = est.config.hypothesis_refine_params(est.config.refine_params(with_mask=True))
+        verify = est._query_verifier(query, est.mesh(), crop_box)
+        states, kept = est._pruned_first(query, est.mesh(), starts, params, 2, np.random.default_rng(0), verify)
+        once = est._first_iterations(query, est.mesh(), starts, params, 1, np.random.default_rng(0))
+        logits = verify.score([s.cam_from_obj for s in once])
+        trace = {}
+        best_i, best = est._refine_hypotheses(query, est.mesh(), starts, np.random.default_rng(0), trace,
+                                              crop_box=crop_box)
+    w = est.config.final_verifier_weight
+    assert kept == kept_hypotheses([s.agreement + w * v for s, v in zip(once, logits)], 0.0, 2)
+    assert np.ptp(logits) > 0 and trace["pruned"].sum() == 2 and best_i in kept
+    assert rotation_angle_deg(best.cam_from_obj[:3, :3], truth[:3, :3]) < 2.0
