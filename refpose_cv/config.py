@@ -349,10 +349,12 @@ class EstimatorConfig:
     """With several hypotheses and ``hypothesis_iterations`` >= 2: after every hypothesis' first iteration only the
     this many with the highest agreement (ties: the earlier start) go on to the rest of their iterations, the
     verifier and the flip check; the others are pruned as by ``hypothesis_prune_margin`` (both may be set: a start
-    must pass both). 0: off."""
+    must pass both). 0: off. keep=2 saves ~6 % CPU per object on the bench (masks); ranked by agreement it loses
+    h8-clutter masks 0.675 -> 0.632 (benchmarks/RESULTS.md "Speed, ninth session")."""
     hypothesis_keep_score: Literal["agreement", "verifier"] = "agreement"
     """What ``hypothesis_keep`` / ``hypothesis_prune_margin`` rank after the first iteration: the agreement, or the
-    agreement plus ``final_verifier_weight`` times the verifier's logit (as the final choice; with a verifier)."""
+    agreement plus ``final_verifier_weight`` times the verifier's logit (as the final choice; with a verifier).
+    With keep=2, "verifier" is within the seed noise on h7/h8 boxes and masks but its mean is -0.004 (off)."""
 
     # -- speed, eighth session (branch speed8): refinement's PnP on unique, weighted correspondences --
     refine_pnp_weighted: bool = False
