@@ -128,14 +128,16 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     # correspondences with a weight each (EstimatorConfig.refine_pnp_weighted; RESULTS.md "Speed, eighth session").
     out["default-pw"] = BenchVariant("default-pw", "refpose", default + (("refine_pnp_weighted", True),),
                                      "the defaults with refinement's PnP on unique, weighted correspondences")
-    # Speed levers of the ninth session (branch speed9), only when named: only the best 2 hypotheses after their
-    # first iteration go on, the hypotheses' iterations at 192 px (RESULTS.md "Speed, ninth session"); -pw: and
-    # refinement's PnP on weighted unique correspondences.
-    fast = default + (("hypothesis_keep", 2), ("hypothesis_refine_size", 192))
-    out["default-k2"] = BenchVariant("default-k2", "refpose", fast,
-                                     "the defaults, the best 2 hypotheses after one iteration go on, at 192 px")
-    out["default-k2pw"] = BenchVariant("default-k2pw", "refpose", fast + (("refine_pnp_weighted", True),),
-                                       "default-k2 with refinement's PnP on unique, weighted correspondences")
+    # Speed levers of the ninth session (branch speed9), only when named (RESULTS.md "Speed, ninth session"):
+    # -k2, only the best 2 hypotheses by agreement + verifier after their first iteration go on; -k2fast, that
+    # with every other lever measured (192 px hypothesis iterations, weighted PnP, 750 flow points, no recheck).
+    k2 = default + (("hypothesis_keep", 2), ("hypothesis_keep_score", "verifier"))
+    out["default-k2"] = BenchVariant("default-k2", "refpose", k2,
+                                     "the defaults, the best 2 hypotheses after one iteration go on")
+    out["default-k2fast"] = BenchVariant(
+        "default-k2fast", "refpose", k2 + (("hypothesis_refine_size", 160), ("refine_pnp_weighted", True),
+                                           ("max_pnp_points", 750), ("flip_recheck", False)),
+        "default-k2 at 160 px, weighted PnP, 750 flow points, no flip recheck (the fastest measured)")
     # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check,
     # no encoder term and no verifier in the final choice.
     classical = (("selector", "classical"), ("keypoint_hypotheses", 0), ("flip_measure", "none"),

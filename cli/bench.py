@@ -26,8 +26,8 @@ from .options import fail_on_input_error, output_dir_option, refiner_option, tem
               help="Comma-separated variant names (default: all available; quick: classical-h1-m0,line2d). "
                    "Names: default-h4-m5 (the defaults), default-w2 and default-own-w2 (the defaults on 2 threads), "
                    "default-r50 (refinement's RANSAC at 50 iterations), default-pw (refinement's PnP on weighted unique "
-                   "correspondences), default-k2 (the best 2 hypotheses after one iteration go on, at 192 px), default-k2pw "
-                   "(default-k2 with default-pw's PnP; these six only when named), "
+                   "correspondences), default-k2 (the best 2 hypotheses after one iteration go on), default-k2fast "
+                   "(default-k2 with every speed lever measured; these six only when named), "
                    "classical-h{4,1}-m{5,0}, onnx-h4-m5 (when models_onnx/template_classifier.onnx exists), line2d.")
 @templates_option(help="Override N (templates / viewpoints) of every variant (quick: 32).")
 @refiner_option(help="Override the refiner of every RefPose variant: classical | learned | hybrid.")

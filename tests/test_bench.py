@@ -157,17 +157,18 @@ def test_available_variants():
     available_variants, DEFAULT_VARIANTS = load_bench_module().available_variants, load_bench_module().DEFAULT_VARIANTS
     v = available_variants(include_onnx=False)
     assert {"default-h4-m5", "classical-h4-m5", "classical-h1-m5", "classical-h4-m0", "classical-h1-m0", "line2d",
-            "default-w2", "default-own-w2", "default-r50", "default-pw", "default-k2", "default-k2pw"} == set(v)
+            "default-w2", "default-own-w2", "default-r50", "default-pw", "default-k2", "default-k2fast"} == set(v)
     assert v["classical-h1-m0"].config().hypotheses == 1 and v["classical-h1-m0"].config().refine_iterations == 0
     assert v["line2d"].config(n_templates=16).n_templates == 16
     assert v["default-w2"].config().workers == 2 and v["default-w2"].config().hypothesis_rng == "shared"
     assert v["default-own-w2"].config().hypothesis_rng == "own"
     assert v["default-r50"].config().refine_ransac_iterations == 50 and "default-r50" not in DEFAULT_VARIANTS
     assert v["default-pw"].config().refine_pnp_weighted and "default-pw" not in DEFAULT_VARIANTS
-    k2, k2pw = v["default-k2"].config(), v["default-k2pw"].config()
-    assert (k2.hypothesis_keep, k2.hypothesis_refine_size, k2.refine_pnp_weighted) == (2, 192, False)
-    assert (k2pw.hypothesis_keep, k2pw.hypothesis_refine_size, k2pw.refine_pnp_weighted) == (2, 192, True)
-    assert "default-k2" not in DEFAULT_VARIANTS and "default-k2pw" not in DEFAULT_VARIANTS
+    k2, fast = v["default-k2"].config(), v["default-k2fast"].config()
+    assert (k2.hypothesis_keep, k2.hypothesis_keep_score, k2.hypothesis_refine_size) == (2, "verifier", 0)
+    assert (fast.hypothesis_keep, fast.hypothesis_refine_size, fast.refine_pnp_weighted, fast.max_pnp_points,
+            fast.flip_recheck) == (2, 160, True, 750, False)
+    assert "default-k2" not in DEFAULT_VARIANTS and "default-k2fast" not in DEFAULT_VARIANTS
     assert "onnx-h4-m5" in available_variants(include_onnx=True)
 
 
