@@ -27,7 +27,7 @@ _LOWER_BOUNDS = {
     "head_top_k": 1, "head_prior_weight": 0.0, "flip_feature_weight": 0.0,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
     "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
-    "hypothesis_prune_margin": 0.0,
+    "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -377,6 +377,17 @@ class EstimatorConfig:
     """With ``silhouette_occlusion``: weight of an inward (ambiguous) match, in [0, 1]."""
     silhouette_inward_tol_px: float = 2.0
     """With ``silhouette_occlusion``: inward offsets up to this many crop pixels count as the object's own."""
+    # -- flips refined before they are compared (issue 9's flip target; ninth session, branch flip9) --
+    flip_refine_top: int = 0
+    """With ``flip_recheck``: the recheck refines the final pose's this many best outline-keeping flips (rated by
+    appearance + verifier, :func:`refpose_cv.flips.top_flips`) ``flip_refine_iterations`` iterations each before
+    it compares them with the pose (agreement + appearance + verifier, all of them on one crop): a flip tens of
+    degrees off rates poorly only because it is misaligned. The best refined flip replaces the pose when rated more
+    than ``flip_margin`` above it, and gets the rest of its M iterations. 0: off (the flips are compared as they
+    are, and a winner is refined M iterations)."""
+    flip_refine_iterations: int = 2
+    """With ``flip_refine_top``: the iterations (hypothesis size, the hypotheses' flow) each refined flip gets
+    before the comparison; at most ``refine_iterations``."""
     silhouette_slide: Literal["off", "mask", "all"] = "mask"
     """Default "mask" since the eighth session. Silhouette matches on a mask moved along the contour by the flow's motion there, so that they fix the
     contour along its normal only and do not hold the pose still along it

@@ -503,6 +503,8 @@ class PoseEstimator(CatalogEstimator):
 
         if self.config.flip_recheck_refine:
             return self._flip_recheck_refined(query, mesh, state, params, rng, trace, extra, feats)
+        if self.config.flip_refine_top > 0:
+            return self._flip_recheck_top(query, mesh, state, params, rng, trace, extra)
         pose, _, flip = choose_flip(query, mesh, self._renderer, [state.cam_from_obj], [state.agreement],
                                     self.config.flip_params(), extra=extra)
         if trace is not None:
@@ -538,6 +540,37 @@ class PoseEstimator(CatalogEstimator):
         if trace is not None:
             trace["flip_recheck"] = int(won)
         return other if won else state
+
+    def _flip_recheck_top(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
+                          trace: Optional[dict], extra=None) -> RefineState:
+        """``flip_refine_top``: the final pose's best outline-keeping flips (:func:`refpose_cv.flips.top_flips`),
+        each refined ``flip_refine_iterations`` iterations as a hypothesis is, then rated with the pose on one crop
+        (agreement + appearance + ``extra``); the best replaces the pose when rated more than ``flip_margin``
+        above it and is finished to M iterations. The trace's ``flip_recheck``: 0 (kept) or the winner's rank + 1."""
+        from .flips import rate_poses, top_flips
+
+        c, fp = self.config, self.config.flip_params()
+        flips = top_flips(query, mesh, self._renderer, state.cam_from_obj, fp, c.flip_refine_top, extra=extra)
+        k = min(c.flip_refine_iterations, c.refine_iterations)
+        others = [self._refine(query, RefineState(f), mesh, self._flow_fast, c.hypothesis_refine_params(params), k,
+                               rng) for f in flips]
+        won = 0
+        if others:
+            poses = np.stack([state.cam_from_obj] + [o.cam_from_obj for o in others])
+            app, _, pixels = rate_poses(query.image, query.K, query.mask, mesh, self._renderer, poses,
+                                        projected_bbox(mesh, poses[0], query.K), fp)
+            rated = np.array([state.agreement] + [o.agreement for o in others]) + fp.weight * np.nan_to_num(app)
+            if extra is not None:
+                rated = rated + np.asarray(extra(poses), np.float64)
+            rated[pixels < fp.min_pixels] = -np.inf
+            i = int(np.argmax(rated[1:])) + 1
+            won = i if pixels[0] >= fp.min_pixels and rated[i] > rated[0] + fp.margin else 0
+        if trace is not None:
+            trace["flip_recheck"] = won
+        if not won:
+            return state
+        best, rest = others[won - 1], c.refine_iterations - others[won - 1].iterations
+        return self._finish(query, best, mesh, params, rest, rng) if rest > 0 and not best.converged else best
 
     def _refine(self, query: ImageQuery, state: RefineState, mesh: Mesh, flow, params, iterations: int, rng):
         """The configured refiner (``config.refiner``) from ``state``: a RefineState."""

@@ -37,7 +37,7 @@ from .render import Renderer
 from .templates import TEMPLATE_LIGHT
 
 __all__ = ["MEASURES", "FlipParams", "flip_transforms", "flip_candidates", "appearance_measure",
-           "render_on_crop", "rate_poses", "choose_flip", "best_flip"]
+           "render_on_crop", "rate_poses", "choose_flip", "best_flip", "top_flips"]
 
 #: Appearance measures :func:`appearance_measure` knows.
 MEASURES = ("chroma", "lncc", "census", "mi", "gradient")
@@ -398,16 +398,29 @@ def best_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, cam_from_obj: n
     """The flip of ``cam_from_obj`` (4, 4) mm that keeps its outline (IoU >= ``params.min_iou``) and whose
     appearance (+ ``extra``, as in :func:`choose_flip`) explains the query best, whether or not it beats the pose
     itself; None when no flip keeps the outline with enough pixels. Returns (4, 4) float64 ``cam_from_obj``, mm."""
+    top = top_flips(query, mesh, renderer, cam_from_obj, params, 1, extra=extra)
+    return top[0] if top else None
+
+
+def top_flips(query: ImageQuery, mesh: Mesh, renderer: Renderer, cam_from_obj: np.ndarray,
+              params: FlipParams = FlipParams(), n: int = 2, *, extra=None) -> list:
+    """The ``n`` flips of ``cam_from_obj`` (4, 4) mm that keep its outline (IoU >= ``params.min_iou``, enough
+    pixels) rated best by appearance (+ ``extra``, as in :func:`choose_flip`), best first, whether or not they
+    beat the pose itself. Returns a list of at most ``n`` (4, 4) float64 ``cam_from_obj``, mm (empty when no flip
+    keeps the outline)."""
     from .refine import projected_bbox
 
+    if not (isinstance(n, (int, np.integer)) and n >= 1):
+        raise InputError(f"n: expected an int >= 1, got {n!r}")
     family = flip_candidates(cam_from_obj, mesh)
     scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family,
                                       projected_bbox(mesh, family[0], query.K), params, min_iou=params.min_iou)
     keep = np.flatnonzero((ious >= params.min_iou) & (pixels >= params.min_pixels))
     keep = keep[keep != 0]
     if not len(keep):
-        return None
+        return []
     rated = params.weight * np.nan_to_num(scores[keep])  # the outline agreement is the pose's for all of them
     if extra is not None:
         rated = rated + np.asarray(extra(family[np.concatenate([[0], keep])]), np.float64)[1:]
-    return family[keep[int(np.argmax(rated))]]
+    order = np.argsort(-rated, kind="stable")[:n]
+    return [family[keep[i]] for i in order]
