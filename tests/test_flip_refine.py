@@ -1,0 +1,90 @@
+"""Flips refined before they are compared (``flip_refine_top``): a printed box posed at a flip of the truth that is
+also tens of degrees misaligned (the *near* class of benchmarks/flip_sources.py) is turned back by the recheck."""
+
+import cv2
+import numpy as np
+import pytest
+
+from refpose_cv import EstimatorConfig, PoseEstimator
+from refpose_cv.crop import ImageQuery
+from refpose_cv.errors import InputError
+from refpose_cv.flips import best_flip, flip_transforms, top_flips
+from refpose_cv.geometry import rotation_angle_deg
+from refpose_cv.refine import RefineState, refine_classical
+
+from test_flips import _photo_like_query, printed_box  # noqa: F401  (the module fixture)
+
+_CFG = dict(n_templates=16, selector="classical", keypoint_hypotheses=0)
+
+
+def _turned(mesh, pose: np.ndarray, deg: float, rng) -> np.ndarray:
+    """``pose`` (4, 4) turned ``deg`` degrees about a random object axis through the mesh's box centre."""
+    axis = rng.normal(size=3)
+    R, _ = cv2.Rodrigues(axis / np.linalg.norm(axis) * np.radians(deg))
+    c = 0.5 * (np.asarray(mesh.bbox_min, np.float64) + np.asarray(mesh.bbox_max, np.float64))
+    out = pose.copy()
+    out[:3, :3] = pose[:3, :3] @ R
+    out[:3, 3] = pose[:3, :3] @ (c - R @ c) + pose[:3, 3]
+    return out
+
+
+def _measured(est, query, mesh, renderer, pose, params) -> RefineState:
+    """``pose`` as the recheck receives it: a RefineState with its agreement measured (no iteration)."""
+    return refine_classical(query, RefineState(pose), mesh, renderer, est._flow, params, iterations=0,
+                            rng=np.random.default_rng(0))
+
+
+def test_a_misaligned_flip_is_turned_back_and_the_truth_kept(renderer, printed_box, tmp_path):
+    """Measured (seed 5, 4 queries, a flip about one of the box's axes turned 15 degrees more, 160-180 degrees
+    from the truth): the refined recheck ends 14.9, 2.0, 1.8, 3.9 degrees from the truth (mean 5.6); the default
+    recheck (``flip_refine_top=0``, its winner refined M iterations) 14.1, 24.9, 10.9, 14.4 (mean 16.1).
+    Started at the truth, it keeps the pose."""
+    config = EstimatorConfig(flip_refine_top=2, **_CFG)
+    rng, errors = np.random.default_rng(5), []
+    with PoseEstimator(printed_box, renderer=renderer, cache_dir=tmp_path, config=config) as est:
+        params = config.refine_params(with_mask=True)
+        for k in range(4):
+            img, K, T, mask = _photo_like_query(renderer, printed_box, rng)
+            query = ImageQuery(img, K, mask)
+            start = _turned(printed_box, T @ flip_transforms(printed_box)[k % 3], 15.0, rng)
+            assert rotation_angle_deg(start[:3, :3], T[:3, :3]) > 160.0
+            trace = {}
+            out = est._flip_recheck(query, printed_box, _measured(est, query, printed_box, renderer, start, params),
+                                    params, np.random.default_rng(1), trace)
+            errors.append(rotation_angle_deg(out.cam_from_obj[:3, :3], T[:3, :3]))
+            assert trace["flip_recheck"] >= 1 and errors[-1] < 20.0
+            assert out.iterations == config.refine_iterations or out.converged  # the winner was finished
+            truth = _measured(est, query, printed_box, renderer, T, params)
+            trace = {}
+            kept = est._flip_recheck(query, printed_box, truth, params, np.random.default_rng(1), trace)
+            assert trace["flip_recheck"] == 0 and kept is truth
+    assert np.mean(errors) < 8.0
+
+
+def test_top_flips_are_ranked_and_checked(renderer, printed_box):
+    img, K, T, mask = _photo_like_query(renderer, printed_box, np.random.default_rng(6))
+    query = ImageQuery(img, K, mask)
+    flipped = T @ flip_transforms(printed_box)[0]
+    top = top_flips(query, printed_box, renderer, flipped, n=3)
+    assert 1 <= len(top) <= 3
+    np.testing.assert_array_equal(top[0], best_flip(query, printed_box, renderer, flipped))
+    assert rotation_angle_deg(top[0][:3, :3], T[:3, :3]) < 1.0  # chroma sees the printing right way round
+    assert all(rotation_angle_deg(p[:3, :3], flipped[:3, :3]) > 170.0 for p in top)  # flips, never the pose
+    with pytest.raises(InputError, match="n"):
+        top_flips(query, printed_box, renderer, flipped, n=0)
+    with pytest.raises(InputError, match="flip_refine_top"):
+        EstimatorConfig(flip_refine_top=-1)
+    with pytest.raises(InputError, match="flip_refine_iterations"):
+        EstimatorConfig(flip_refine_iterations=0)
+
+
+def test_off_path_is_the_default(renderer, printed_box, tmp_path):
+    """flip_refine_top=0 (the default) never reads flip_refine_iterations: the estimate is the default's bit for bit."""
+    img, K, T, mask = _photo_like_query(renderer, printed_box, np.random.default_rng(7))
+    poses = []
+    for config in (EstimatorConfig(**_CFG), EstimatorConfig(flip_refine_iterations=4, **_CFG)):
+        with PoseEstimator(printed_box, renderer=renderer, cache_dir=tmp_path, config=config) as est:
+            res = est.estimate(img, K, mask=mask)
+            assert res.success
+            poses.append(res.cam_from_obj)
+    np.testing.assert_array_equal(poses[0], poses[1])
