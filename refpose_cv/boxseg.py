@@ -23,6 +23,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .boxsnap import SnapParams, snap_mask_to_edges
 from .crop import validate_bbox
 from .encoder import AppearanceEncoder
 from .errors import InputError
@@ -200,8 +201,8 @@ def learned_box_mask(image_bgr: np.ndarray, bbox, segmenter: BoxSegmenter, *,
     return _mask_to_image(_largest_components(fg, params.keep_component), crop, (H, W))
 
 
-def estimate_box_mask(method: str, image_bgr: np.ndarray, bbox, segmenter: Optional[BoxSegmenter] = None
-                      ) -> Optional[np.ndarray]:
+def estimate_box_mask(method: str, image_bgr: np.ndarray, bbox, segmenter: Optional[BoxSegmenter] = None,
+                      snap: Optional[SnapParams] = None) -> Optional[np.ndarray]:
     """The object's visible mask inside a detection box by the named method (``EstimatorConfig.box_mask``).
 
     Parameters
@@ -210,6 +211,8 @@ def estimate_box_mask(method: str, image_bgr: np.ndarray, bbox, segmenter: Optio
         segmenter's thresholded probability) or "learned_grabcut" (its probability seeding GrabCut).
     image_bgr : (H, W, 3) uint8 BGR image; bbox : [x, y, w, h] detection box, pixels.
     segmenter : an open :class:`BoxSegmenter`, needed by the "learned" methods (the caller owns its session).
+    snap : with :class:`~refpose_cv.boxsnap.SnapParams`, the mask's boundary is then moved onto the image's
+        nearby edges (:func:`~refpose_cv.boxsnap.snap_mask_to_edges`; ``EstimatorConfig.box_mask_snap``).
 
     Returns
     -------
@@ -217,10 +220,15 @@ def estimate_box_mask(method: str, image_bgr: np.ndarray, bbox, segmenter: Optio
     """
     if method == "none":
         return None
-    if method == "grabcut":
-        return box_object_mask(image_bgr, bbox)
-    if method not in ("learned", "learned_grabcut"):
+    if method not in ("grabcut", "learned", "learned_grabcut"):
         raise InputError(f"method: expected 'none', 'grabcut', 'learned' or 'learned_grabcut', got {method!r}")
-    if segmenter is None:
+    if method.startswith("learned") and segmenter is None:
         raise InputError(f"segmenter: box mask method {method!r} needs an open BoxSegmenter, got None")
-    return learned_box_mask(image_bgr, bbox, segmenter, params=SegmenterParams(grabcut=method == "learned_grabcut"))
+    if method == "grabcut":
+        mask = box_object_mask(image_bgr, bbox)
+    else:
+        mask = learned_box_mask(image_bgr, bbox, segmenter, params=SegmenterParams(grabcut=method == "learned_grabcut"))
+    if mask is None or snap is None:
+        return mask
+    snapped = snap_mask_to_edges(image_bgr, mask, bbox, params=snap)
+    return mask if snapped is None or not snapped.mask.any() else snapped.mask

@@ -48,7 +48,7 @@ _CHOICES = {
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
           "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
-          "refine_pnp_weighted")
+          "refine_pnp_weighted", "box_mask_snap")
 
 
 def _check_int(name: str, value) -> None:
@@ -385,6 +385,16 @@ class EstimatorConfig:
     "mask" (benchmarks/RESULTS.md, "Occlusion-aware silhouette term"): h7-m 0.714 -> 0.750, h8-m 0.569 -> 0.675,
     h6-syn masks 0.489 -> 0.537, bench20 0.599 -> 0.622, ycbv-mini masks 0.479 -> 0.471; "all" on boxes: h7-b
     0.709 -> 0.718, h8-b 0.585 -> 0.594, h6-syn 0.464 -> 0.438."""
+    # -- box-mask boundary snapping (issue 9, ninth session, branch box9; refpose_cv.boxsnap). Box-only queries:
+    #    a given mask is never changed.
+    box_mask_snap: bool = False
+    """With a box and no mask: move each boundary point of the estimated mask of ``box_mask`` along its normal to
+    the strongest confident colour edge within ``box_mask_snap_radius``
+    (:func:`refpose_cv.boxsnap.snap_mask_to_edges`), before selection, refinement and the final score use it
+    (benchmarks/RESULTS.md, "Box-mask boundary, ninth session")."""
+    box_mask_snap_radius: float = 4.0
+    """With ``box_mask_snap``: the search radius along the normal, in pixels of the box mask's 128-pixel crop
+    (at least 3 image pixels)."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
@@ -440,8 +450,17 @@ class EstimatorConfig:
             return model_path(self.verifier_model)
         return Path(self.verifier_model)
 
+    def box_snap_params(self):
+        """The :class:`~refpose_cv.boxsnap.SnapParams` of ``box_mask_snap``, or None when it is off."""
+        from .boxsnap import SnapParams
+
+        return SnapParams(radius=self.box_mask_snap_radius, min_radius_px=3.0) if self.box_mask_snap else None
+
     def _check_ranges(self) -> None:
         """Fields with a range of their own: sizes, weights and ratios."""
+        if self.box_mask_snap_radius <= 0:
+            raise InputError(f"box_mask_snap_radius: expected a positive radius in crop pixels, "
+                             f"got {self.box_mask_snap_radius!r}")
         for name in ("fb_threshold_px", "pnp_reproj_px", "keypoint_reproj_px"):
             if getattr(self, name) <= 0:
                 raise InputError(f"{name}: expected a positive number of pixels, got {getattr(self, name)!r}")

@@ -671,7 +671,8 @@ class PoseEstimator(CatalogEstimator):
 
         if self.config.box_mask.startswith("learned") and self._segmenter is None:
             self._segmenter = BoxSegmenter()
-        return estimate_box_mask(self.config.box_mask, image, bbox, self._segmenter)
+        return estimate_box_mask(self.config.box_mask, image, bbox, self._segmenter,
+                                 snap=self.config.box_snap_params())
 
     def _coarse_stage(self, query: ImageQuery, bbox: np.ndarray, target: tuple, rng, timings: dict,
                       trace: Optional[dict]) -> list:
