@@ -46,8 +46,8 @@ class SnapParams:
     smooth : half-window of the running median of the offsets along the contour, in crop pixels.
     """
 
-    radius: float = 2.0
-    min_radius_px: float = 2.0
+    radius: float = 4.0
+    min_radius_px: float = 3.0
     crop_size: int = 128
     enlarge: float = 1.4
     step: float = 0.5

@@ -454,7 +454,7 @@ class EstimatorConfig:
         """The :class:`~refpose_cv.boxsnap.SnapParams` of ``box_mask_snap``, or None when it is off."""
         from .boxsnap import SnapParams
 
-        return SnapParams(radius=self.box_mask_snap_radius, min_radius_px=3.0) if self.box_mask_snap else None
+        return SnapParams(radius=self.box_mask_snap_radius) if self.box_mask_snap else None
 
     def _check_ranges(self) -> None:
         """Fields with a range of their own: sizes, weights and ratios."""
