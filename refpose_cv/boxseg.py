@@ -31,7 +31,7 @@ from .objmask import BoxMaskParams, box_object_mask, _box_crop, _grabcut_to_imag
 from .onnx_session import ModelNotFoundError, OnnxModel, file_digest, open_model
 
 __all__ = ["SegmenterParams", "BoxSegmenter", "SegmenterNotFoundError", "box_crop", "box_prior",
-           "default_segmenter_path", "learned_box_mask", "estimate_box_mask"]
+           "default_segmenter_path", "learned_box_mask", "estimate_box_mask", "snapped_box_mask"]
 
 
 class SegmenterNotFoundError(ModelNotFoundError):
@@ -224,11 +224,19 @@ def estimate_box_mask(method: str, image_bgr: np.ndarray, bbox, segmenter: Optio
         raise InputError(f"method: expected 'none', 'grabcut', 'learned' or 'learned_grabcut', got {method!r}")
     if method.startswith("learned") and segmenter is None:
         raise InputError(f"segmenter: box mask method {method!r} needs an open BoxSegmenter, got None")
+    return snapped_box_mask(method, image_bgr, bbox, segmenter, snap)[0]
+
+
+def snapped_box_mask(method: str, image_bgr: np.ndarray, bbox, segmenter: Optional[BoxSegmenter],
+                     snap: Optional[SnapParams]) -> tuple:
+    """(mask, :class:`~refpose_cv.boxsnap.SnapResult` or None) of :func:`estimate_box_mask` (checked ``method``
+    among "grabcut", "learned", "learned_grabcut"): the (H, W) bool mask, snapped when ``snap`` is given and its
+    snap found a contour to move, or None when no plausible region was found."""
     if method == "grabcut":
         mask = box_object_mask(image_bgr, bbox)
     else:
         mask = learned_box_mask(image_bgr, bbox, segmenter, params=SegmenterParams(grabcut=method == "learned_grabcut"))
     if mask is None or snap is None:
-        return mask
+        return mask, None
     snapped = snap_mask_to_edges(image_bgr, mask, bbox, params=snap)
-    return mask if snapped is None or not snapped.mask.any() else snapped.mask
+    return (mask, None) if snapped is None or not snapped.mask.any() else (snapped.mask, snapped)

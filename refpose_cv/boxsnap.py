@@ -27,7 +27,7 @@ import numpy as np
 from .crop import validate_bbox
 from .errors import InputError
 
-__all__ = ["SnapParams", "SnapResult", "snap_mask_to_edges"]
+__all__ = ["SnapParams", "SnapResult", "snap_mask_to_edges", "untrusted_boundary"]
 
 
 @dataclass(frozen=True)
@@ -76,12 +76,14 @@ class SnapResult:
 
     mask : (H, W) bool, the snapped mask.
     points : (N, 2) float64, the contour points before the move, image pixels (x, y).
+    moved : (N, 2) float64, the same points after the move (on the snapped mask's edge), image pixels.
     offsets : (N,) float64, the (smoothed) move of each point along its outward normal, image pixels.
     confidence : (N,) float64 in [0, 1], each point's edge confidence (0 where it did not qualify).
     """
 
     mask: np.ndarray
     points: np.ndarray
+    moved: np.ndarray
     offsets: np.ndarray
     confidence: np.ndarray
 
@@ -177,7 +179,7 @@ def snap_mask_to_edges(image_bgr: np.ndarray, mask: np.ndarray, bbox, *,
     if params.blur_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), params.blur_px)
     half = int(round(params.smooth * radius / params.radius))  # the smoothing window in image pixels
-    moved, all_p, all_o, all_c = [], [], [], []
+    moved, all_p, all_m, all_o, all_c = [], [], [], [], []
     lo = np.array([box[0] - 0.5 - x0, box[1] - 0.5 - y0])
     hi = np.array([box[0] + box[2] - 0.5 - x0, box[1] + box[3] - 0.5 - y0])
     for p, n in zip(contours, normals):
@@ -187,11 +189,39 @@ def snap_mask_to_edges(image_bgr: np.ndarray, mask: np.ndarray, bbox, *,
         q = np.clip(base + (off - 0.5)[:, None] * n, lo, hi)  # back to the centres of the outermost pixels
         moved.append(np.round(q * 16).astype(np.int32).reshape(-1, 1, 2))
         all_p.append(base + [x0, y0])
+        all_m.append(np.clip(base + off[:, None] * n, lo, hi) + [x0, y0])
         all_o.append(off)
         all_c.append(conf)
     out_sub = np.zeros(sub.shape, np.uint8)
     cv2.fillPoly(out_sub, moved, 1, lineType=cv2.LINE_8, shift=4)  # holes stay holes: polygons fill even-odd
     out = np.zeros(mask.shape, bool)
     out[y0:y1, x0:x1] = out_sub.astype(bool)
-    return SnapResult(mask=out, points=np.concatenate(all_p), offsets=np.concatenate(all_o),
-                      confidence=np.concatenate(all_c))
+    return SnapResult(mask=out, points=np.concatenate(all_p), moved=np.concatenate(all_m),
+                      offsets=np.concatenate(all_o), confidence=np.concatenate(all_c))
+
+
+def untrusted_boundary(result: SnapResult, *, band_px: float = 3.0) -> np.ndarray:
+    """Where the snapped mask's boundary has no image edge to support it (``box_mask_snap_trust``).
+
+    A boundary point whose profile held no confident edge (``confidence`` 0) is as likely clutter, shadow or an
+    occluder's region as the object's outline; the silhouette term then ignores the mask's boundary there.
+
+    Parameters
+    ----------
+    result : a :class:`SnapResult`.
+    band_px : how far from such a point the boundary counts as unsupported, image pixels.
+
+    Returns
+    -------
+    (H, W) bool: pixels within ``band_px`` of an unsupported point and nearer to it than to any supported one.
+    """
+    shape = result.mask.shape
+    ok = result.confidence > 0
+    dist = []
+    for sel in (ok, ~ok):
+        canvas = np.full(shape, 255, np.uint8)
+        q = np.rint(result.moved[sel]).astype(np.int64)
+        q = q[(q[:, 0] >= 0) & (q[:, 0] < shape[1]) & (q[:, 1] >= 0) & (q[:, 1] < shape[0])]
+        canvas[q[:, 1], q[:, 0]] = 0
+        dist.append(cv2.distanceTransform(canvas, cv2.DIST_L2, 3) if len(q) else np.full(shape, np.inf, np.float32))
+    return (dist[1] <= band_px) & (dist[1] < dist[0])

@@ -48,7 +48,7 @@ _CHOICES = {
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
           "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
-          "refine_pnp_weighted", "box_mask_snap")
+          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust")
 
 
 def _check_int(name: str, value) -> None:
@@ -395,6 +395,9 @@ class EstimatorConfig:
     box_mask_snap_radius: float = 4.0
     """With ``box_mask_snap``: the search radius along the normal, in pixels of the box mask's 128-pixel crop
     (at least 3 image pixels)."""
+    box_mask_snap_trust: bool = False
+    """With ``box_mask_snap``: the silhouette term ignores the snapped mask's boundary where no confident image
+    edge supports it (:func:`refpose_cv.boxsnap.untrusted_boundary`); the mask itself is used as it is."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""

@@ -58,12 +58,15 @@ class ImageQuery:
     mask : (H, W) bool visible mask of the object, or None when only a box is known.
     upsampling : pixels of ``image`` per pixel of the camera image it was resampled from: a crop's upsampling
         factor s (:func:`refpose_cv.resolution.upsampling_factor`); 1 for the camera image itself.
+    untrusted : (H, W) bool, where an estimated mask's boundary is not to be matched by the silhouette term
+        (``box_mask_snap_trust``, :func:`refpose_cv.boxsnap.untrusted_boundary`), or None (all of it trusted).
     """
 
     image: np.ndarray
     K: Optional[np.ndarray]
     mask: Optional[np.ndarray] = None
     upsampling: float = 1.0
+    untrusted: Optional[np.ndarray] = None
 
 
 def validate_bbox(bbox, image_size: tuple, *, name: str = "bbox") -> np.ndarray:

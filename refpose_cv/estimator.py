@@ -657,22 +657,28 @@ class PoseEstimator(CatalogEstimator):
         ``box_mask`` on, the mask is estimated inside ``bbox`` (``timings["box_mask"]``, seconds); where no
         plausible region is found the query stays box-only (mask None)."""
         estimated = mask is None and self.config.box_mask != "none"
+        untrusted = None
         if estimated:
             t0 = time.perf_counter()
-            mask = self._box_mask(image, bbox)  # None when no plausible region: box only then
+            mask, untrusted = self._box_mask(image, bbox)  # None when no plausible region: box only then
             estimated = mask is not None
             timings["box_mask"] = time.perf_counter() - t0
-        return ImageQuery(image, K, mask), estimated
+        return ImageQuery(image, K, mask, untrusted=untrusted), estimated
 
-    def _box_mask(self, image: np.ndarray, bbox: np.ndarray) -> Optional[np.ndarray]:
-        """(H, W) bool estimate of ``box_mask`` inside ``bbox`` [x, y, w, h] px of the (H, W, 3) uint8 BGR
-        ``image``, or None; "learned"/"learned_grabcut" open the box segmenter on first use."""
-        from .boxseg import BoxSegmenter, estimate_box_mask
+    def _box_mask(self, image: np.ndarray, bbox: np.ndarray) -> tuple:
+        """((H, W) bool estimate of ``box_mask`` inside ``bbox`` [x, y, w, h] px of the (H, W, 3) uint8 BGR
+        ``image`` or None, its (H, W) bool untrusted boundary or None); "learned"/"learned_grabcut" open the box
+        segmenter on first use. The boundary is snapped with ``box_mask_snap``, marked with ``box_mask_snap_trust``."""
+        from .boxseg import BoxSegmenter, estimate_box_mask, snapped_box_mask
+        from .boxsnap import untrusted_boundary
 
-        if self.config.box_mask.startswith("learned") and self._segmenter is None:
+        c = self.config
+        if c.box_mask.startswith("learned") and self._segmenter is None:
             self._segmenter = BoxSegmenter()
-        return estimate_box_mask(self.config.box_mask, image, bbox, self._segmenter,
-                                 snap=self.config.box_snap_params())
+        if not (c.box_mask_snap and c.box_mask_snap_trust):
+            return estimate_box_mask(c.box_mask, image, bbox, self._segmenter, snap=c.box_snap_params()), None
+        mask, snapped = snapped_box_mask(c.box_mask, image, bbox, self._segmenter, c.box_snap_params())
+        return mask, None if snapped is None else untrusted_boundary(snapped)
 
     def _coarse_stage(self, query: ImageQuery, bbox: np.ndarray, target: tuple, rng, timings: dict,
                       trace: Optional[dict]) -> list:

@@ -95,7 +95,8 @@ class _View:
 
     crop : the crop; rgb : (S, S, 3) uint8 query crop; norm : (S, S) uint8, its locally normalised gray;
     mask : (S, S) bool query mask or None; ref : the (sharp) render at the pose; upsampling : the factor s the
-    reference's appearance is degraded by before it is compared with the query (1: compared sharp).
+    reference's appearance is degraded by before it is compared with the query (1: compared sharp);
+    untrusted : (S, S) bool, the query's ``untrusted`` mask boundary on the crop, or None.
     """
 
     crop: Crop
@@ -104,6 +105,7 @@ class _View:
     mask: Optional[np.ndarray]
     ref: RenderOutput
     upsampling: float = 1.0
+    untrusted: Optional[np.ndarray] = None
 
 
 @dataclass(frozen=True)
@@ -133,7 +135,8 @@ def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer
     ref = renderer.render(mesh, pose, crop.K, (params.size, params.size), light=TEMPLATE_LIGHT)
     # Resolution matching: an enlarged crop holds less detail than the sharp render.
     s = upsampling_factor(crop) if params.match_resolution else 1.0
-    return _View(crop, q_rgb, local_normalize(to_gray(q_rgb)), q_mask, ref, s)
+    untrusted = None if query.untrusted is None else crop_image(query.untrusted, crop, interpolation=cv2.INTER_NEAREST)
+    return _View(crop, q_rgb, local_normalize(to_gray(q_rgb)), q_mask, ref, s, untrusted)
 
 
 def _carried_geometry(view: _View, flow: FlowEstimator, params: RefineParams) -> tuple:
@@ -184,8 +187,15 @@ def rounding_shift(flow: np.ndarray, img_pts: np.ndarray) -> np.ndarray:
 
 def _silhouette(view: _View) -> tuple:
     """The silhouette correspondences of a view: (image points (m, 2) px, object points (m, 3) mm)."""
-    e, dirs = query_edges(view.norm, view.mask)
+    e, dirs = _view_edges(view)
     return contour_correspondences(view.ref.mask, view.ref.geometry, e, dirs)
+
+
+def _view_edges(view: _View) -> tuple:
+    """The query edges the silhouette is matched to (:func:`~refpose_cv.contour.query_edges`), less the mask
+    boundary the query marks ``untrusted`` (``box_mask_snap_trust``)."""
+    e, dirs = query_edges(view.norm, view.mask)
+    return (e if view.untrusted is None else e & ~view.untrusted), dirs
 
 
 def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette=None) -> tuple:
@@ -214,7 +224,7 @@ def _trusted_silhouette(view: _View, image_hw: tuple, params: RefineParams) -> t
     :func:`~refpose_cv.contour.contour_matches`). ``image_hw``: (H, W) of the query image, whose border cuts the
     mask where the crop extends past it. Weights are 1 unless ``occlusion_aware`` (and a mask); without a mask the
     matches are on the query's edges (:func:`~refpose_cv.contour.query_edges`)."""
-    e, dirs = query_edges(view.norm, view.mask)
+    e, dirs = _view_edges(view)
     c_img, c_obj, offsets, normals = contour_matches(view.ref.mask, view.ref.geometry, e, dirs)
     if not (params.occlusion_aware and view.mask is not None):
         return c_img, c_obj, np.ones(len(c_img)), normals, offsets
