@@ -110,7 +110,8 @@ def test_snapped_learned_mask_of_a_render_over_clutter(renderer, box_mesh):
 @needs_model
 def test_off_path_is_the_estimate_itself(renderer, box_mesh, tmp_path):
     """``box_mask_snap`` off (the default): the estimator's box mask is exactly estimate_box_mask's without
-    snapping; on: it is the snapped one."""
+    snapping (and ``box_mask_snap_trust`` alone changes nothing); on: it is the snapped one, with its untrusted
+    boundary only with ``box_mask_snap_trust``."""
     from refpose_cv import PoseEstimator
 
     img, K, T, mask = synthetic_query(renderer, box_mesh, np.random.default_rng(5))
@@ -120,8 +121,37 @@ def test_off_path_is_the_estimate_itself(renderer, box_mesh, tmp_path):
         plain = estimate_box_mask("learned_grabcut", img, box, seg)
         snapped = estimate_box_mask("learned_grabcut", img, box, seg,
                                     snap=EstimatorConfig(box_mask_snap=True).box_snap_params())
-    for on, expected in ((False, plain), (True, snapped)):
+    for on, trust, expected in ((False, False, plain), (False, True, plain), (True, False, snapped),
+                                (True, True, snapped)):
         with PoseEstimator(box_mesh, renderer=renderer, cache_dir=tmp_path,
-                           config=EstimatorConfig(box_mask_snap=on)) as est:
+                           config=EstimatorConfig(box_mask_snap=on, box_mask_snap_trust=trust)) as est:
             query, estimated = est._full_query(img, K, box, None, {})
             assert estimated and np.array_equal(query.mask, expected)
+            assert (query.untrusted is None) == (not (on and trust))
+            if on and trust:
+                assert query.untrusted.shape == mask.shape and query.untrusted.dtype == bool
+
+
+def test_untrusted_boundary_is_where_no_edge_supports_the_mask():
+    """A mask of a disc plus a flat extension over the background: the extension's outer boundary (no image
+    edge) is untrusted, the disc's own boundary is not; refinement's silhouette edges leave the untrusted out."""
+    from refpose_cv.boxsnap import untrusted_boundary
+    from refpose_cv.crop import ImageQuery
+    from refpose_cv.refine import _View, _view_edges
+
+    img, truth = _disc_scene(50.0)
+    mask = truth.copy()
+    mask[98:138, 160:225] = True  # past the disc's right edge (x ~ 210) over flat background
+    res = snap_mask_to_edges(img, mask, [100, 60, 130, 120])
+    untrusted = untrusted_boundary(res)
+    m8 = res.mask.astype(np.uint8)
+    edge = res.mask & ~(cv2.erode(m8, np.ones((3, 3), np.uint8)) > 0)
+    xx = np.mgrid[:240, :320][1]
+    ext, disc = edge & (xx > 214), edge & (xx < 150)
+    assert ext.sum() > 30 and (ext & untrusted).sum() >= 0.9 * ext.sum()
+    assert disc.sum() > 80 and (disc & untrusted).sum() <= 0.05 * disc.sum()
+    assert ImageQuery(img, np.eye(3)).untrusted is None
+    view = _View(crop=None, rgb=img, norm=cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), mask=res.mask, ref=None)
+    full, _ = _view_edges(view)
+    cut, _ = _view_edges(_View(crop=None, rgb=img, norm=view.norm, mask=res.mask, ref=None, untrusted=untrusted))
+    assert np.array_equal(cut, full & ~untrusted) and (full & untrusted).sum() > 30
