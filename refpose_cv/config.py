@@ -390,14 +390,17 @@ class EstimatorConfig:
     box_mask_snap: bool = False
     """With a box and no mask: move each boundary point of the estimated mask of ``box_mask`` along its normal to
     the strongest confident colour edge within ``box_mask_snap_radius``
-    (:func:`refpose_cv.boxsnap.snap_mask_to_edges`), before selection, refinement and the final score use it
+    (:func:`refpose_cv.boxsnap.snap_mask_to_edges`), before selection, refinement and the final score use it.
+    Mask IoU +0.002 to +0.004 (h7-photo, h8-clutter, h6-syn, ycbv-mini); box-only AR h7-b 0.709 -> 0.700, h8-b
+    0.585 -> 0.602, h6-syn 0.458 -> 0.451 (two draws), ycbv-mini 0.396 -> 0.454: no better than a random draw
     (benchmarks/RESULTS.md, "Box-mask boundary, ninth session")."""
     box_mask_snap_radius: float = 4.0
     """With ``box_mask_snap``: the search radius along the normal, in pixels of the box mask's 128-pixel crop
     (at least 3 image pixels)."""
     box_mask_snap_trust: bool = False
     """With ``box_mask_snap``: the silhouette term ignores the snapped mask's boundary where no confident image
-    edge supports it (:func:`refpose_cv.boxsnap.untrusted_boundary`); the mask itself is used as it is."""
+    edge supports it (:func:`refpose_cv.boxsnap.untrusted_boundary`); the mask itself is used as it is. Loses on
+    10-image screens (h8-b 0.245 -> 0.233, h7-b 0.186 -> 0.183 against the snap alone)."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
