@@ -2,9 +2,10 @@
 
 The box mask (:mod:`refpose_cv.boxseg`, :mod:`refpose_cv.objmask`) is found on a 128-pixel crop of the enlarged
 box, so its boundary is quantised to crop pixels and GrabCut's smoothness rounds it inward at corners and thin
-parts; on the decision sets and on real photographs it lies about one crop pixel inside the object (RESULTS.md,
-"Box-mask boundary, ninth session"). Here every boundary point of the mask moves along its outward normal, at
-the image's own resolution, to the strongest colour edge within ``radius`` crop pixels:
+parts (its extent is 3-5 % short of the GT mask's on the decision sets; where it runs along the object it is on
+the GT edge to about 0.3 px: RESULTS.md, "Box-mask boundary, ninth session"). Here every boundary point of the
+mask moves along its outward normal, at the image's own resolution, to the strongest colour edge within
+``radius`` crop pixels:
 
 1. the outward normal of each contour point from the gradient of the blurred mask (holes too);
 2. the colour profile along the normal, sampled every ``step`` pixels of the image (bilinear, lightly blurred),
