@@ -27,7 +27,7 @@ _LOWER_BOUNDS = {
     "head_top_k": 1, "head_prior_weight": 0.0, "flip_feature_weight": 0.0,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
     "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
-    "hypothesis_prune_margin": 0.0, "hypothesis_keep": 0,
+    "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1, "hypothesis_keep": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -49,7 +49,7 @@ _CHOICES = {
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
           "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
-          "refine_pnp_weighted")
+          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust")
 
 
 def _check_int(name: str, value) -> None:
@@ -390,6 +390,17 @@ class EstimatorConfig:
     """With ``silhouette_occlusion``: weight of an inward (ambiguous) match, in [0, 1]."""
     silhouette_inward_tol_px: float = 2.0
     """With ``silhouette_occlusion``: inward offsets up to this many crop pixels count as the object's own."""
+    # -- flips refined before they are compared (issue 9's flip target; ninth session, branch flip9) --
+    flip_refine_top: int = 0
+    """With ``flip_recheck``: the recheck refines the final pose's this many best outline-keeping flips (rated by
+    appearance + verifier, :func:`refpose_cv.flips.top_flips`) ``flip_refine_iterations`` iterations each before
+    it compares them with the pose (agreement + appearance + verifier, all of them on one crop): a flip tens of
+    degrees off rates poorly only because it is misaligned. The best refined flip replaces the pose when rated more
+    than ``flip_margin`` above it, and gets the rest of its M iterations. 0: off (the flips are compared as they
+    are, and a winner is refined M iterations)."""
+    flip_refine_iterations: int = 2
+    """With ``flip_refine_top``: the iterations (hypothesis size, the hypotheses' flow) each refined flip gets
+    before the comparison; at most ``refine_iterations``."""
     silhouette_slide: Literal["off", "mask", "all"] = "mask"
     """Default "mask" since the eighth session. Silhouette matches on a mask moved along the contour by the flow's motion there, so that they fix the
     contour along its normal only and do not hold the pose still along it
@@ -398,6 +409,22 @@ class EstimatorConfig:
     "mask" (benchmarks/RESULTS.md, "Occlusion-aware silhouette term"): h7-m 0.714 -> 0.750, h8-m 0.569 -> 0.675,
     h6-syn masks 0.489 -> 0.537, bench20 0.599 -> 0.622, ycbv-mini masks 0.479 -> 0.471; "all" on boxes: h7-b
     0.709 -> 0.718, h8-b 0.585 -> 0.594, h6-syn 0.464 -> 0.438."""
+    # -- box-mask boundary snapping (issue 9, ninth session, branch box9; refpose_cv.boxsnap). Box-only queries:
+    #    a given mask is never changed.
+    box_mask_snap: bool = False
+    """With a box and no mask: move each boundary point of the estimated mask of ``box_mask`` along its normal to
+    the strongest confident colour edge within ``box_mask_snap_radius``
+    (:func:`refpose_cv.boxsnap.snap_mask_to_edges`), before selection, refinement and the final score use it.
+    Mask IoU +0.002 to +0.004 (h7-photo, h8-clutter, h6-syn, ycbv-mini); box-only AR h7-b 0.709 -> 0.700, h8-b
+    0.585 -> 0.602, h6-syn 0.458 -> 0.451 (two draws), ycbv-mini 0.396 -> 0.454: no better than a random draw
+    (benchmarks/RESULTS.md, "Box-mask boundary, ninth session")."""
+    box_mask_snap_radius: float = 4.0
+    """With ``box_mask_snap``: the search radius along the normal, in pixels of the box mask's 128-pixel crop
+    (at least 3 image pixels)."""
+    box_mask_snap_trust: bool = False
+    """With ``box_mask_snap``: the silhouette term ignores the snapped mask's boundary where no confident image
+    edge supports it (:func:`refpose_cv.boxsnap.untrusted_boundary`); the mask itself is used as it is. Loses on
+    10-image screens (h8-b 0.245 -> 0.233, h7-b 0.186 -> 0.183 against the snap alone)."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
@@ -453,8 +480,17 @@ class EstimatorConfig:
             return model_path(self.verifier_model)
         return Path(self.verifier_model)
 
+    def box_snap_params(self):
+        """The :class:`~refpose_cv.boxsnap.SnapParams` of ``box_mask_snap``, or None when it is off."""
+        from .boxsnap import SnapParams
+
+        return SnapParams(radius=self.box_mask_snap_radius) if self.box_mask_snap else None
+
     def _check_ranges(self) -> None:
         """Fields with a range of their own: sizes, weights and ratios."""
+        if self.box_mask_snap_radius <= 0:
+            raise InputError(f"box_mask_snap_radius: expected a positive radius in crop pixels, "
+                             f"got {self.box_mask_snap_radius!r}")
         for name in ("fb_threshold_px", "pnp_reproj_px", "keypoint_reproj_px"):
             if getattr(self, name) <= 0:
                 raise InputError(f"{name}: expected a positive number of pixels, got {getattr(self, name)!r}")

@@ -513,6 +513,8 @@ class PoseEstimator(CatalogEstimator):
 
         if self.config.flip_recheck_refine:
             return self._flip_recheck_refined(query, mesh, state, params, rng, trace, extra, feats)
+        if self.config.flip_refine_top > 0:
+            return self._flip_recheck_top(query, mesh, state, params, rng, trace, extra)
         pose, _, flip = choose_flip(query, mesh, self._renderer, [state.cam_from_obj], [state.agreement],
                                     self.config.flip_params(), extra=extra)
         if trace is not None:
@@ -548,6 +550,37 @@ class PoseEstimator(CatalogEstimator):
         if trace is not None:
             trace["flip_recheck"] = int(won)
         return other if won else state
+
+    def _flip_recheck_top(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
+                          trace: Optional[dict], extra=None) -> RefineState:
+        """``flip_refine_top``: the final pose's best outline-keeping flips (:func:`refpose_cv.flips.top_flips`),
+        each refined ``flip_refine_iterations`` iterations as a hypothesis is, then rated with the pose on one crop
+        (agreement + appearance + ``extra``); the best replaces the pose when rated more than ``flip_margin``
+        above it and is finished to M iterations. The trace's ``flip_recheck``: 0 (kept) or the winner's rank + 1."""
+        from .flips import rate_poses, top_flips
+
+        c, fp = self.config, self.config.flip_params()
+        flips = top_flips(query, mesh, self._renderer, state.cam_from_obj, fp, c.flip_refine_top, extra=extra)
+        k = min(c.flip_refine_iterations, c.refine_iterations)
+        others = [self._refine(query, RefineState(f), mesh, self._flow_fast, c.hypothesis_refine_params(params), k,
+                               rng) for f in flips]
+        won = 0
+        if others:
+            poses = np.stack([state.cam_from_obj] + [o.cam_from_obj for o in others])
+            app, _, pixels = rate_poses(query.image, query.K, query.mask, mesh, self._renderer, poses,
+                                        projected_bbox(mesh, poses[0], query.K), fp)
+            rated = np.array([state.agreement] + [o.agreement for o in others]) + fp.weight * np.nan_to_num(app)
+            if extra is not None:
+                rated = rated + np.asarray(extra(poses), np.float64)
+            rated[pixels < fp.min_pixels] = -np.inf
+            i = int(np.argmax(rated[1:])) + 1
+            won = i if pixels[0] >= fp.min_pixels and rated[i] > rated[0] + fp.margin else 0
+        if trace is not None:
+            trace["flip_recheck"] = won
+        if not won:
+            return state
+        best, rest = others[won - 1], c.refine_iterations - others[won - 1].iterations
+        return self._finish(query, best, mesh, params, rest, rng) if rest > 0 and not best.converged else best
 
     def _refine(self, query: ImageQuery, state: RefineState, mesh: Mesh, flow, params, iterations: int, rng):
         """The configured refiner (``config.refiner``) from ``state``: a RefineState."""
@@ -667,21 +700,28 @@ class PoseEstimator(CatalogEstimator):
         ``box_mask`` on, the mask is estimated inside ``bbox`` (``timings["box_mask"]``, seconds); where no
         plausible region is found the query stays box-only (mask None)."""
         estimated = mask is None and self.config.box_mask != "none"
+        untrusted = None
         if estimated:
             t0 = time.perf_counter()
-            mask = self._box_mask(image, bbox)  # None when no plausible region: box only then
+            mask, untrusted = self._box_mask(image, bbox)  # None when no plausible region: box only then
             estimated = mask is not None
             timings["box_mask"] = time.perf_counter() - t0
-        return ImageQuery(image, K, mask), estimated
+        return ImageQuery(image, K, mask, untrusted=untrusted), estimated
 
-    def _box_mask(self, image: np.ndarray, bbox: np.ndarray) -> Optional[np.ndarray]:
-        """(H, W) bool estimate of ``box_mask`` inside ``bbox`` [x, y, w, h] px of the (H, W, 3) uint8 BGR
-        ``image``, or None; "learned"/"learned_grabcut" open the box segmenter on first use."""
-        from .boxseg import BoxSegmenter, estimate_box_mask
+    def _box_mask(self, image: np.ndarray, bbox: np.ndarray) -> tuple:
+        """((H, W) bool estimate of ``box_mask`` inside ``bbox`` [x, y, w, h] px of the (H, W, 3) uint8 BGR
+        ``image`` or None, its (H, W) bool untrusted boundary or None); "learned"/"learned_grabcut" open the box
+        segmenter on first use. The boundary is snapped with ``box_mask_snap``, marked with ``box_mask_snap_trust``."""
+        from .boxseg import BoxSegmenter, estimate_box_mask, snapped_box_mask
+        from .boxsnap import untrusted_boundary
 
-        if self.config.box_mask.startswith("learned") and self._segmenter is None:
+        c = self.config
+        if c.box_mask.startswith("learned") and self._segmenter is None:
             self._segmenter = BoxSegmenter()
-        return estimate_box_mask(self.config.box_mask, image, bbox, self._segmenter)
+        if not (c.box_mask_snap and c.box_mask_snap_trust):
+            return estimate_box_mask(c.box_mask, image, bbox, self._segmenter, snap=c.box_snap_params()), None
+        mask, snapped = snapped_box_mask(c.box_mask, image, bbox, self._segmenter, c.box_snap_params())
+        return mask, None if snapped is None else untrusted_boundary(snapped)
 
     def _coarse_stage(self, query: ImageQuery, bbox: np.ndarray, target: tuple, rng, timings: dict,
                       trace: Optional[dict]) -> list:
