@@ -27,7 +27,7 @@ _LOWER_BOUNDS = {
     "head_top_k": 1, "head_prior_weight": 0.0, "flip_feature_weight": 0.0,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
     "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
-    "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1,
+    "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1, "hypothesis_keep": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -39,7 +39,8 @@ _CHOICES = {
     "final_verifier": ("none", "head", "learned"), "box_mask": ("none", "grabcut", "learned", "learned_grabcut"),
     "flow_preset": _FLOW_PRESETS, "hypothesis_flow_preset": _FLOW_PRESETS,
     "flow_method_warp": FLOW_METHODS, "flow_method_refine": FLOW_METHODS,
-    "hypothesis_rng": ("shared", "own"), "refine_pnp": ("iterative", "sqpnp"),
+    "hypothesis_rng": ("shared", "own"), "hypothesis_keep_score": ("agreement", "verifier"),
+    "refine_pnp": ("iterative", "sqpnp"),
     "refine_pnp_weighted_kernel": ("epnp", "gauss_newton"),
     "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
     "flip_feature_descriptor": ("sift", "orb", "teblid"), "silhouette_occlusion": ("off", "mask", "all"),
@@ -342,6 +343,18 @@ class EstimatorConfig:
     keeps them, ``pruned`` marks them). The survivors then get the rest of their iterations, one after the other
     from the shared stream, so the results differ as a change of ``seed`` would even where nothing is pruned.
     0: off (every hypothesis gets all its iterations, in the order before)."""
+
+    # -- speed, ninth session (branch speed9): only the best few hypotheses after their first iteration go on --
+    hypothesis_keep: int = 0
+    """With several hypotheses and ``hypothesis_iterations`` >= 2: after every hypothesis' first iteration only the
+    this many with the highest agreement (ties: the earlier start) go on to the rest of their iterations, the
+    verifier and the flip check; the others are pruned as by ``hypothesis_prune_margin`` (both may be set: a start
+    must pass both). 0: off. keep=2 saves ~6 % CPU per object on the bench (masks); ranked by agreement it loses
+    h8-clutter masks 0.675 -> 0.632 (benchmarks/RESULTS.md "Speed, ninth session")."""
+    hypothesis_keep_score: Literal["agreement", "verifier"] = "agreement"
+    """What ``hypothesis_keep`` / ``hypothesis_prune_margin`` rank after the first iteration: the agreement, or the
+    agreement plus ``final_verifier_weight`` times the verifier's logit (as the final choice; with a verifier).
+    With keep=2, "verifier" is within the seed noise on h7/h8 boxes and masks but its mean is -0.004 (off)."""
 
     # -- speed, eighth session (branch speed8): refinement's PnP on unique, weighted correspondences --
     refine_pnp_weighted: bool = False
