@@ -129,15 +129,17 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     out["default-pw"] = BenchVariant("default-pw", "refpose", default + (("refine_pnp_weighted", True),),
                                      "the defaults with refinement's PnP on unique, weighted correspondences")
     # Speed levers of the ninth session (branch speed9), only when named (RESULTS.md "Speed, ninth session"):
-    # -k2, only the best 2 hypotheses by agreement + verifier after their first iteration go on; -k2fast, that
-    # with every other lever measured (192 px hypothesis iterations, weighted PnP, 750 flow points, no recheck).
+    # -k2, only the best 2 hypotheses by agreement + verifier after their first iteration go on; -k2fast, the
+    # `--preset fast` (that with every other lever measured: 160 px hypothesis iterations, weighted PnP, 750 flow
+    # points, no recheck; refpose_cv.presets).
+    from refpose_cv.presets import PRESETS
+
     k2 = default + (("hypothesis_keep", 2), ("hypothesis_keep_score", "verifier"))
     out["default-k2"] = BenchVariant("default-k2", "refpose", k2,
                                      "the defaults, the best 2 hypotheses after one iteration go on")
-    out["default-k2fast"] = BenchVariant(
-        "default-k2fast", "refpose", k2 + (("hypothesis_refine_size", 160), ("refine_pnp_weighted", True),
-                                           ("max_pnp_points", 750), ("flip_recheck", False)),
-        "default-k2 at 160 px, weighted PnP, 750 flow points, no flip recheck (the fastest measured)")
+    out["default-k2fast"] = BenchVariant("default-k2fast", "refpose", default + tuple(PRESETS["fast"].items()),
+                                         "the fast preset (--preset fast): default-k2 at 160 px, weighted PnP, "
+                                         "750 flow points, no flip recheck")
     # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check,
     # no encoder term and no verifier in the final choice.
     classical = (("selector", "classical"), ("keypoint_hypotheses", 0), ("flip_measure", "none"),

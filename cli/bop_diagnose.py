@@ -24,7 +24,7 @@ from .options import (
 @estimator_options
 @fail_on_input_error
 def diagnose(dataset_dir, out_dir, split, masks, max_images, no_progress, selector, hypotheses,
-             refine_iterations, n_templates, refiner, cache_dir, mesh_units, settings):
+             refine_iterations, n_templates, refiner, cache_dir, mesh_units, preset, settings):
     """Diagnose every target of DATASET_DIR with GT detections: hit@1/4/16 of the ranked candidates
     (within 15 degrees, counting declared symmetries), flips, the stage where a target is lost, and the
     translation error of the coarse vs the refined pose, per object. Prints the table."""
@@ -33,7 +33,7 @@ def diagnose(dataset_dir, out_dir, split, masks, max_images, no_progress, select
     from refpose_cv.diagnose import bop_estimates, diagnose_bop, markdown_table, records_to_dicts, summarize
     from refpose_cv.estimator import PoseEstimator
 
-    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner, settings)
+    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner, settings, preset)
     with PoseEstimator.from_bop_models(Path(dataset_dir) / "models", config=config, cache_dir=cache_dir,
                                        mesh_units=mesh_units) as est:
         records = diagnose_bop(dataset_dir, est, split=split, use_masks=masks, max_images=max_images,
@@ -42,9 +42,10 @@ def diagnose(dataset_dir, out_dir, split, masks, max_images, no_progress, select
     out.mkdir(parents=True, exist_ok=True)
     n_masked = sum(r.masked for r in records)
     head = (f"{Path(dataset_dir).name}: {len(records)} targets, {n_masked} with masks; "
-            f"settings {list(settings) or 'default'}")
+            f"preset {preset}, settings {list(settings) or 'default'}")
     table = markdown_table(records)
-    write_json_atomic(out / "diagnosis.json", {"dataset": str(dataset_dir), "masks": masks, "settings": list(settings),
+    write_json_atomic(out / "diagnosis.json", {"dataset": str(dataset_dir), "masks": masks, "preset": preset,
+                                               "settings": list(settings),
                                                "summary": summarize(records), "targets": records_to_dicts(records)})
     write_text_atomic(out / "diagnosis.md", head + "\n\n" + table + "\n")
     write_bop_results(out / "results.csv", bop_estimates(records))

@@ -40,7 +40,7 @@ from .options import (
 @estimator_options
 @fail_on_input_error
 def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, resume, scheduler, workers, no_progress,
-             selector, hypotheses, refine_iterations, n_templates, refiner, cache_dir, mesh_units, settings):
+             selector, hypotheses, refine_iterations, n_templates, refiner, cache_dir, mesh_units, preset, settings):
     """Estimate every target of DATASET_DIR and write a BOP19 CSV (scene_id,im_id,obj_id,score,R,t,time).
 
     A per-object timing and failure report is written beside it (OUT.report.json, "complete": true). While
@@ -57,7 +57,7 @@ def estimate(dataset_dir, split, detections, out_csv, targets_file, max_images, 
     on_dask = _dask_scheduler(scheduler, workers)
     if on_dask is not None:  # the workers may run elsewhere, in other folders: absolute paths
         dataset_dir, cache_dir = str(Path(dataset_dir).resolve()), cache_dir and str(Path(cache_dir).resolve())
-    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner, settings)
+    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner, settings, preset)
     factory = functools.partial(PoseEstimator.from_bop_models, config=config, cache_dir=cache_dir, mesh_units=mesh_units)
     options = BopRunOptions(split=split, detections=detections, targets_file=targets_file, max_images=max_images,
                             resume=resume, report_extra={"config": config.__dict__},

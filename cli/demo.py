@@ -16,7 +16,7 @@ from .options import estimator_options, fail_on_input_error, make_config, max_im
 @estimator_options
 @fail_on_input_error
 def demo(out_dir, max_images, selector, hypotheses, refine_iterations, n_templates, refiner, cache_dir, mesh_units,
-         settings):
+         preset, settings):
     """Estimate the poses in the shipped demo set and compare them with the ground truth.
 
     Prints, per object, the rotation error (deg), the translation error (mm), the score and the
@@ -37,7 +37,7 @@ def demo(out_dir, max_images, selector, hypotheses, refine_iterations, n_templat
     out = Path(out_dir)
     ds = read_bop_dataset(demo_dataset_dir())
     targets = ds.load_targets()
-    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner, settings)
+    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner, settings, preset)
     by_image: dict = {}
     for t in targets:
         by_image.setdefault((t.scene_id, t.im_id), []).append(t)

@@ -25,7 +25,7 @@ log = logging.getLogger("refpose.estimate")
 @estimator_options
 @fail_on_input_error
 def estimate(folder, out_dir, meshes_dir, no_overlay, detections_mode, selector, hypotheses, refine_iterations,
-             n_templates, refiner, cache_dir, mesh_units, settings):
+             n_templates, refiner, cache_dir, mesh_units, preset, settings):
     """Estimate the pose of every detection in FOLDER.
 
     FOLDER is MegaPose's example layout (image_rgb.png, camera_data.json, inputs/object_data.json,
@@ -39,7 +39,7 @@ def estimate(folder, out_dir, meshes_dir, no_overlay, detections_mode, selector,
     from refpose_cv.inputs import find_mesh, read_folder
     from refpose_cv.viz import overlay
 
-    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner, settings)  # fail before reading
+    config = make_config(selector, hypotheses, refine_iterations, n_templates, refiner, settings, preset)  # fail before reading
     folder = Path(folder)
     out = Path(out_dir)
     jobs = read_folder(folder, detections=detections_mode == "given")

@@ -211,6 +211,9 @@ def estimator_options(fn):
         templates_option(),
         cache_option(),
         mesh_units_option(),
+        click.option("--preset", type=click.Choice(["default", "fast"]), default="default", show_default=True,
+                     help="Speed preset: 'fast' trades some accuracy for ~20 % less CPU per object "
+                          "(benchmarks/RESULTS.md, 'A fast preset'); --set and the options above apply on top."),
         click.option("--set", "settings", multiple=True, metavar="FIELD=VALUE",
                      help="Override an EstimatorConfig field (repeatable), e.g. --set box_mask=none."),
     ]
@@ -220,13 +223,14 @@ def estimator_options(fn):
 
 
 def make_config(selector=None, hypotheses=None, refine_iterations=None, n_templates=None, refiner=None,
-                settings: tuple = ()):
-    """EstimatorConfig from CLI values (None keeps the default), then the ``--set FIELD=VALUE`` settings."""
-    from refpose_cv.config import EstimatorConfig
+                settings: tuple = (), preset: str = "default"):
+    """EstimatorConfig of the ``--preset``, then the CLI values (None keeps the preset's), then the
+    ``--set FIELD=VALUE`` settings."""
+    from refpose_cv.presets import preset_config
 
     changes = {k: v for k, v in dict(selector=selector, hypotheses=hypotheses, refine_iterations=refine_iterations,
                                      n_templates=n_templates, refiner=refiner).items() if v is not None}
-    return apply_settings(EstimatorConfig().with_(**changes), settings)
+    return apply_settings(preset_config(preset).with_(**changes), settings)
 
 
 def apply_settings(config, settings: tuple):
