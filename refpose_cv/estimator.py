@@ -530,7 +530,7 @@ class PoseEstimator(CatalogEstimator):
         ``flip_margin`` above the pose and, with ``feats``, has more feature evidence (an untextured object,
         where agreement noise alone would decide, keeps its pose): a flip tens of degrees off rates poorly until
         aligned."""
-        from .flips import best_flip, rate_poses
+        from .flips import best_flip, rate_aligned
 
         fp = self.config.flip_params()
         flip = best_flip(query, mesh, self._renderer, state.cam_from_obj, fp, extra=extra)
@@ -538,11 +538,8 @@ class PoseEstimator(CatalogEstimator):
             return state
         other = self._refine(query, RefineState(flip), mesh, self._flow, params, self.config.refine_iterations, rng)
         poses = np.stack([state.cam_from_obj, other.cam_from_obj])
-        app, _, _ = rate_poses(query.image, query.K, query.mask, mesh, self._renderer, poses,
-                               projected_bbox(mesh, poses[0], query.K), fp)
-        rated = np.array([state.agreement, other.agreement]) + fp.weight * np.nan_to_num(app)
-        if extra is not None:
-            rated = rated + np.asarray(extra(poses), np.float64)
+        rated, _ = rate_aligned(query, mesh, self._renderer, poses, [state.agreement, other.agreement], fp,
+                                extra=extra)
         won = bool(rated[1] > rated[0] + fp.margin)
         if won and feats is not None:
             counts = feats.evidence(list(poses))
@@ -557,7 +554,7 @@ class PoseEstimator(CatalogEstimator):
         each refined ``flip_refine_iterations`` iterations as a hypothesis is, then rated with the pose on one crop
         (agreement + appearance + ``extra``); the best replaces the pose when rated more than ``flip_margin``
         above it and is finished to M iterations. The trace's ``flip_recheck``: 0 (kept) or the winner's rank + 1."""
-        from .flips import rate_poses, top_flips
+        from .flips import rate_aligned, top_flips
 
         c, fp = self.config, self.config.flip_params()
         flips = top_flips(query, mesh, self._renderer, state.cam_from_obj, fp, c.flip_refine_top, extra=extra)
@@ -567,11 +564,8 @@ class PoseEstimator(CatalogEstimator):
         won = 0
         if others:
             poses = np.stack([state.cam_from_obj] + [o.cam_from_obj for o in others])
-            app, _, pixels = rate_poses(query.image, query.K, query.mask, mesh, self._renderer, poses,
-                                        projected_bbox(mesh, poses[0], query.K), fp)
-            rated = np.array([state.agreement] + [o.agreement for o in others]) + fp.weight * np.nan_to_num(app)
-            if extra is not None:
-                rated = rated + np.asarray(extra(poses), np.float64)
+            rated, pixels = rate_aligned(query, mesh, self._renderer, poses,
+                                         [state.agreement] + [o.agreement for o in others], fp, extra=extra)
             rated[pixels < fp.min_pixels] = -np.inf
             i = int(np.argmax(rated[1:])) + 1
             won = i if pixels[0] >= fp.min_pixels and rated[i] > rated[0] + fp.margin else 0
@@ -712,16 +706,14 @@ class PoseEstimator(CatalogEstimator):
         """((H, W) bool estimate of ``box_mask`` inside ``bbox`` [x, y, w, h] px of the (H, W, 3) uint8 BGR
         ``image`` or None, its (H, W) bool untrusted boundary or None); "learned"/"learned_grabcut" open the box
         segmenter on first use. The boundary is snapped with ``box_mask_snap``, marked with ``box_mask_snap_trust``."""
-        from .boxseg import BoxSegmenter, estimate_box_mask, snapped_box_mask
+        from .boxseg import BoxSegmenter, snapped_box_mask
         from .boxsnap import untrusted_boundary
 
         c = self.config
         if c.box_mask.startswith("learned") and self._segmenter is None:
             self._segmenter = BoxSegmenter()
-        if not (c.box_mask_snap and c.box_mask_snap_trust):
-            return estimate_box_mask(c.box_mask, image, bbox, self._segmenter, snap=c.box_snap_params()), None
         mask, snapped = snapped_box_mask(c.box_mask, image, bbox, self._segmenter, c.box_snap_params())
-        return mask, None if snapped is None else untrusted_boundary(snapped)
+        return mask, untrusted_boundary(snapped) if snapped is not None and c.box_mask_snap_trust else None
 
     def _coarse_stage(self, query: ImageQuery, bbox: np.ndarray, target: tuple, rng, timings: dict,
                       trace: Optional[dict]) -> list:

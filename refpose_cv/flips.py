@@ -37,7 +37,7 @@ from .render import Renderer
 from .templates import TEMPLATE_LIGHT
 
 __all__ = ["MEASURES", "FlipParams", "flip_transforms", "flip_candidates", "appearance_measure",
-           "render_on_crop", "rate_poses", "choose_flip", "best_flip", "top_flips"]
+           "render_on_crop", "rate_poses", "rate_aligned", "choose_flip", "best_flip", "top_flips"]
 
 #: Appearance measures :func:`appearance_measure` knows.
 MEASURES = ("chroma", "lncc", "census", "mi", "gradient")
@@ -337,6 +337,31 @@ def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh) -> np.ndarray:
     ray_cam = pose[:3, :3] @ c + pose[:3, 3]
     ray = _half_turn(pose[:3, :3].T @ (ray_cam / max(np.linalg.norm(ray_cam), 1e-9)), c)
     return pose[None] @ np.concatenate([own, ray[None] @ own])
+
+
+def rate_aligned(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: np.ndarray, agreements,
+                 params: FlipParams = FlipParams(), *, extra=None) -> tuple:
+    """Rate poses that were each refined on their own (a pose and its refined flips), on one crop around the first.
+
+    Each is rated ``its own agreement + params.weight * appearance`` (no appearance counts 0) ``+ extra(poses)``.
+
+    Parameters
+    ----------
+    poses : (n, 4, 4) ``cam_from_obj``, mm; agreements : (n,) their render-and-compare scores.
+    extra : optional callable, (n, 4, 4) poses -> (n,) float scores added to every rating (e.g. a verifier's).
+
+    Returns
+    -------
+    (rated (n,) float64, pixels (n,) int: each render's pixel count on the crop, as :func:`rate_poses`)
+    """
+    from .refine import projected_bbox
+
+    app, _, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, poses,
+                                projected_bbox(mesh, poses[0], query.K), params)
+    rated = np.asarray(agreements, np.float64) + params.weight * np.nan_to_num(app)
+    if extra is not None:
+        rated = rated + np.asarray(extra(poses), np.float64)
+    return rated, pixels
 
 
 def choose_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: Sequence[np.ndarray],
