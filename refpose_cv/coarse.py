@@ -125,9 +125,11 @@ class CoarseResult:
     mask: np.ndarray
 
 
-def _warp_candidate(q_norm, q_mask, cand: Candidate, tpl: RenderOutput, flow: FlowEstimator, fb_check: bool):
-    """G of one candidate template (``tpl``: its render) carried onto the (unrotated) query crop; returns (G, valid)."""
-    t_norm = local_normalize(to_gray(tpl.rgb))
+def _warp_candidate(q_norm, q_mask, cand: Candidate, tpl: RenderOutput, flow: FlowEstimator, fb_check: bool,
+                    t_norm=None):
+    """G of one candidate template (``tpl``: its render) carried onto the (unrotated) query crop; returns (G, valid).
+    ``t_norm``: the template's locally normalised gray (S, S) uint8, when computed before."""
+    t_norm = local_normalize(to_gray(tpl.rgb)) if t_norm is None else t_norm
     q_rot = rotate_about_center(q_norm, cand.angle)
     if fb_check:
         f, ok = flow.flow_checked(q_rot, t_norm)
@@ -143,6 +145,32 @@ def _warp_candidate(q_norm, q_mask, cand: Candidate, tpl: RenderOutput, flow: Fl
     return g, valid
 
 
+class _Warps:
+    """The warps of one query crop, each (template, in-plane angle) computed once: neighbouring hypotheses' groups
+    share candidates (on the bench ~4 of the 16 per estimate), and a warp depends only on the candidate, its render
+    and the query, so the repeated ones are the same arrays (DIS is deterministic).
+
+    q_norm : (S, S) uint8, the query crop's locally normalised gray; q_mask : (S, S) bool or None.
+    """
+
+    def __init__(self, q_norm: np.ndarray, q_mask, fb_check: bool):
+        self.q_norm, self.q_mask, self.fb_check = q_norm, q_mask, fb_check
+        self._warps: dict = {}  # (template, angle) -> (G (S, S, 3) float32 mm, valid (S, S) bool), read-only
+        self._norms: dict = {}  # template -> its render's locally normalised gray (S, S) uint8
+
+    def warp(self, cand: Candidate, tpl: RenderOutput, flow: FlowEstimator) -> tuple:
+        """:func:`_warp_candidate` of ``cand`` (its render ``tpl``), computed on its first request."""
+        key = (int(cand.template), float(cand.angle))
+        out = self._warps.get(key)
+        if out is None:
+            t_norm = self._norms.get(key[0])
+            if t_norm is None:
+                t_norm = self._norms[key[0]] = local_normalize(to_gray(tpl.rgb))
+            out = self._warps[key] = _warp_candidate(self.q_norm, self.q_mask, cand, tpl, flow, self.fb_check,
+                                                     t_norm)
+        return out
+
+
 def coarse_pose(
     query: ImageQuery,
     group: list,
@@ -153,6 +181,7 @@ def coarse_pose(
     params: CoarseParams,
     *,
     rng,
+    warps: "_Warps | None" = None,
 ) -> CoarseResult:
     """P0 from one group of k candidates.
 
@@ -165,12 +194,14 @@ def coarse_pose(
     params : :class:`~refpose_cv.config.CoarseParams` (``reproj_px``, ``max_points``, ``fb_check`` and
         ``match_resolution`` are used here).
     rng : numpy Generator of the point sampling and RANSAC.
+    warps : the query's :class:`_Warps` shared with the other groups of this query (:func:`coarse_poses`);
+        None: this group's own.
     """
     # Resolution matching: templates degraded to the crop's resolution (query.upsampling s) before flow.
     upsampling = query.upsampling if params.match_resolution else 1.0
-    q_norm = local_normalize(to_gray(query.image))
-    g, m = _vote(q_norm, query.mask, group, _renders(bank, renderer, mesh, group, upsampling), flow,
-                 params.fb_check)
+    if warps is None:
+        warps = _Warps(local_normalize(to_gray(query.image)), query.mask, params.fb_check)
+    g, m = _vote(warps, group, _renders(bank, renderer, mesh, group, upsampling), flow)
     img_pts, obj_pts = correspondences_from_map(g, m, max_points=params.max_points, rng=rng)
     pnp = solve_pnp(img_pts, obj_pts, query.K, reproj_px=params.reproj_px, rng=rng)
     return CoarseResult(pnp, m)
@@ -185,9 +216,9 @@ def _renders(bank: TemplateBank, renderer: Renderer, mesh: Mesh, group: list, up
     return [dataclasses.replace(t, rgb=degrade_to(t.rgb, upsampling)) for t in tpls]
 
 
-def _vote(q_norm, q_mask, group: list, tpls: list, flow: FlowEstimator, fb_check: bool) -> tuple:
+def _vote(warps: _Warps, group: list, tpls: list, flow: FlowEstimator) -> tuple:
     """G_q (S, S, 3) float32 mm and its mask (S, S) bool: the medoid of the group's warped template maps."""
-    gs, vs = zip(*[_warp_candidate(q_norm, q_mask, c, t, flow, fb_check) for c, t in zip(group, tpls)])
+    gs, vs = zip(*[warps.warp(c, t, flow) for c, t in zip(group, tpls)])
     return medoid_vote(np.stack(gs), np.stack(vs))
 
 
@@ -197,15 +228,16 @@ def coarse_poses(query: ImageQuery, groups: list, bank: TemplateBank, mesh: Mesh
 
     With a :class:`~refpose_cv.parallel.WorkerPool`, the groups' warps and votes run in its threads, then their
     PnPs; the result is the serial one: the templates are rendered, and the random draws (point sampling, each
-    RANSAC's seed) made, here in the serial order, and every thread has its own flow estimator.
+    RANSAC's seed) made, here in the serial order, and every thread has its own flow estimator. The query is
+    normalised once and a candidate shared by several groups warped once (:class:`_Warps`; in threads, two may
+    warp it at once: the same arrays).
     """
+    warps = _Warps(local_normalize(to_gray(query.image)), query.mask, params.fb_check)
     if pool is None:
-        return [coarse_pose(query, g, bank, mesh, renderer, flow, params, rng=rng) for g in groups]
-    q_norm = local_normalize(to_gray(query.image))
+        return [coarse_pose(query, g, bank, mesh, renderer, flow, params, rng=rng, warps=warps) for g in groups]
     upsampling = query.upsampling if params.match_resolution else 1.0  # resolution matching
     tpls = [_renders(bank, renderer, mesh, g, upsampling) for g in groups]  # the bank's memo as serially
-    votes = pool.map(lambda job: _vote(q_norm, query.mask, job[0], job[1], pool.flow(flow), params.fb_check),
-                     list(zip(groups, tpls)))
+    votes = pool.map(lambda job: _vote(warps, job[0], job[1], pool.flow(flow)), list(zip(groups, tpls)))
     draws = []
     for g, m in votes:
         img_pts, obj_pts = correspondences_from_map(g, m, max_points=params.max_points, rng=rng)
