@@ -15,6 +15,7 @@ import weakref
 from dataclasses import dataclass
 from typing import Iterator, Optional, Sequence
 
+import cv2
 import numpy as np
 
 from .closing import Closing
@@ -352,19 +353,18 @@ def _decoded(buf: np.ndarray, pose: np.ndarray, color: bool) -> RenderOutput:
     (0, 0, 0, -1) where nothing was drawn) rendered at ``pose`` (4, 4) mm; ``rgb`` None without ``color``."""
     alpha = buf[..., 3]
     mask = alpha >= 0.0
-    # The clear value already holds G = 0 away from the object: a contiguous copy, no masking pass.
-    geometry = np.ascontiguousarray(buf[..., :3])
+    # The clear value already holds G = 0 away from the object: a contiguous copy, no masking pass (OpenCV's
+    # channel copy: the same values as NumPy's strided one, ~10x faster).
+    geometry = cv2.cvtColor(buf, cv2.COLOR_RGBA2RGB)
     # Depth is z of the camera-frame point: cheaper to recompute than to read back.
     r2, t2 = pose[2, :3].astype(np.float32), np.float32(pose[2, 3])
     depth = geometry @ r2 + t2
     depth[~mask] = 0.0
     rgb = None
     if color:
-        packed = np.maximum(alpha, np.float32(0.0)).astype(np.int32)  # r + 256 g + 65536 b, 0 off the object
-        rgb = np.empty(mask.shape + (3,), np.uint8)
-        rgb[..., 2] = packed  # the uint8 store keeps the low byte
-        rgb[..., 1] = packed >> 8
-        rgb[..., 0] = packed >> 16
+        packed = np.maximum(alpha, np.float32(0.0)).astype("<i4")  # r + 256 g + 65536 b, 0 off the object
+        # Its little-endian bytes are (r, g, b, 0): OpenCV's channel swap gives BGR (the same bytes as shifts).
+        rgb = cv2.cvtColor(packed.view(np.uint8).reshape(mask.shape + (4,)), cv2.COLOR_RGBA2BGR)
     return RenderOutput(rgb=rgb, geometry=geometry, depth=depth, mask=mask)
 
 
