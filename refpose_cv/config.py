@@ -28,6 +28,7 @@ _LOWER_BOUNDS = {
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
     "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
     "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1, "hypothesis_keep": 0,
+    "hypothesis_k_rest": 0, "flip_size": 16,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -49,7 +50,7 @@ _CHOICES = {
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
           "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
-          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust")
+          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check")
 
 
 def _check_int(name: str, value) -> None:
@@ -426,6 +427,19 @@ class EstimatorConfig:
     edge supports it (:func:`refpose_cv.boxsnap.untrusted_boundary`); the mask itself is used as it is. Loses on
     10-image screens (h8-b 0.245 -> 0.233, h7-b 0.186 -> 0.183 against the snap alone)."""
 
+    # -- speed, tenth session (issue 9's speed target; branch speed10): fewer flows, warps and pixels; all off
+    hypothesis_fb_check: bool = True
+    """The competing hypotheses' first ``hypothesis_iterations`` (and ``flip_refine_top``'s flips): False computes
+    one DIS direction (query -> reference) per iteration and keeps every flow pixel, instead of the two directions
+    and the forward-backward check (``fb_threshold_px``); RANSAC is left to reject the inconsistent ones. The
+    winner's finishing iterations keep the check."""
+    hypothesis_k_rest: int = 0
+    """With > 0: every hypothesis but the first (the selector's best) warps only the first ``hypothesis_k_rest``
+    of its ``k`` candidates in the coarse stage (its P0 is the medoid of fewer maps); 0: all ``k``."""
+    flip_size: int = 128
+    """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
+    (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs)."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -556,7 +570,7 @@ class EstimatorConfig:
         from .flips import FlipParams
 
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
-                          hypotheses=self.flip_hypotheses)
+                          hypotheses=self.flip_hypotheses, size=self.flip_size)
 
     def keypoint_params(self) -> "KeypointParams":
         """The parameters of the keypoint hypotheses (the one place they are derived)."""
@@ -568,6 +582,8 @@ class EstimatorConfig:
         """``params`` (of :meth:`refine_params`) for the competing hypotheses' first iterations: at
         ``hypothesis_refine_size`` pixels, the inlier threshold scaled alike (the same angle on the object)."""
         size = self.hypothesis_refine_size or params.size
+        if not self.hypothesis_fb_check:
+            params = replace(params, fb_check=False)
         if size == params.size:
             return params
         return replace(params, size=size, reproj_px=params.reproj_px * size / params.size)
@@ -726,3 +742,6 @@ class RefineParams:
     silhouette_slide: bool = False
     """Move each silhouette match along the contour by the flow's motion there
     (:func:`refpose_cv.contour.tangential_motion`)."""
+    fb_check: bool = True
+    """Flow in both directions with the forward-backward check; False: the forward flow alone, every pixel kept
+    (``EstimatorConfig.hypothesis_fb_check``)."""

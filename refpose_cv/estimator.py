@@ -234,8 +234,11 @@ class PoseEstimator(CatalogEstimator):
 
     def _coarse_starts(self, q_crop: ImageQuery, groups: list, bank: TemplateBank, mesh: Mesh,
                        params: CoarseParams, rng) -> list:
-        """P0 (4, 4) of every hypothesis; where PnP fails, the seed candidate's rough pose."""
-        results = coarse_poses(q_crop, groups, bank, mesh, self._renderer, self._flow_warp, params, rng=rng,
+        """P0 (4, 4) of every hypothesis; where PnP fails, the seed candidate's rough pose. With
+        ``hypothesis_k_rest`` every group but the first warps only its first candidates."""
+        rest = self.config.hypothesis_k_rest
+        warped = [g if i == 0 or rest <= 0 else g[:rest] for i, g in enumerate(groups)]
+        results = coarse_poses(q_crop, warped, bank, mesh, self._renderer, self._flow_warp, params, rng=rng,
                                pool=self._pool)
         return [co.pnp.cam_from_obj if co.pnp.success else pose_from_candidate(group[0], bank, mesh, q_crop.K)
                 for co, group in zip(results, groups)]

@@ -146,7 +146,11 @@ def _carried_geometry(view: _View, flow: FlowEstimator, params: RefineParams) ->
     # Degraded after it is put on its background, so that its rim blends with that background as the query's does.
     r = local_normalize(to_gray(degrade_to(_reference_on_background(ref.rgb, ref.mask, view.rgb, params.background),
                                            view.upsampling)))
-    f, ok = flow.flow_checked(view.norm, r)
+    if params.fb_check:
+        f, ok = flow.flow_checked(view.norm, r)
+    else:
+        f = flow.flow(view.norm, r)
+        ok = np.ones(f.shape[:2], bool)
     # Pixels on the rim and in flat regions carry unreliable flow: keep the inner, textured ones.
     inner = cv2.erode(ref.mask.astype(np.uint8), np.ones((RIM_ERODE_PX, RIM_ERODE_PX), np.uint8)).astype(bool)
     g, valid = warp_geometry(ref.geometry, inner & _textured(r, inner), f, ok)
