@@ -44,3 +44,94 @@ def test_shared_warps_give_each_group_its_own_warps(renderer, printed_box, query
     for a, b in zip(shared, alone):
         assert a.pnp.success == b.pnp.success and np.array_equal(a.mask, b.mask)
         assert a.pnp.success and np.array_equal(a.pnp.cam_from_obj, b.pnp.cam_from_obj)
+
+
+# -- the speed levers of this session (EstimatorConfig hypothesis_fb_check, hypothesis_k_rest, flip_size; all off)
+
+
+def test_speed_lever_fields_are_checked_and_reach_their_stages():
+    """Invalid values raise naming the field; the defaults change nothing (the check on, every candidate warped,
+    the flip crop of 128 px) and each value reaches its stage's parameters."""
+    from refpose_cv.errors import InputError
+
+    for bad in (dict(hypothesis_fb_check="no"), dict(hypothesis_k_rest=-1), dict(hypothesis_k_rest=1.5),
+                dict(flip_size=8), dict(flip_size=True)):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            EstimatorConfig(**bad)
+    base = EstimatorConfig()
+    params = base.refine_params(with_mask=True)
+    assert params.fb_check and base.hypothesis_refine_params(params) is params
+    assert base.flip_params().size == 128 and base.hypothesis_k_rest == 0
+    off = EstimatorConfig(hypothesis_fb_check=False, hypothesis_refine_size=160)
+    hyp = off.hypothesis_refine_params(off.refine_params(with_mask=True))
+    assert not hyp.fb_check and hyp.size == 160 and off.refine_params(with_mask=True).fb_check
+    assert EstimatorConfig(flip_size=64).flip_params().size == 64
+
+
+class _CountingFlow:
+    """A FlowEstimator that counts its one-direction flows."""
+
+    def __init__(self, flow):
+        self._flow, self.calls = flow, 0
+
+    def flow(self, a, b):
+        self.calls += 1
+        return self._flow.flow(a, b)
+
+    def flow_checked(self, a, b):
+        f_ab = self.flow(a, b)
+        return f_ab, self._flow.consistent(f_ab, self.flow(b, a))
+
+
+def test_one_flow_direction_keeps_every_pixel_and_still_converges(renderer, box_mesh):
+    """fb_check=False: one flow per iteration instead of two, the carried G valid on a superset of the checked
+    pixels; five iterations from 4 degrees off still end within 2 degrees of the truth (as the checked flow does here)."""
+    import dataclasses
+
+    import cv2
+
+    from refpose_cv.crop import ImageQuery
+    from refpose_cv.flow import FlowEstimator
+    from refpose_cv.geometry import make_pose, rotation_angle_deg
+    from refpose_cv.refine import RefineState, _carried_geometry, _view_at, refine_classical
+
+    image, K, truth, mask = synthetic_query(renderer, box_mesh, np.random.default_rng(11))
+    query = ImageQuery(image, K, mask)
+    R, _ = cv2.Rodrigues(np.deg2rad(4.0) * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0))
+    start = make_pose(truth[:3, :3] @ R, truth[:3, 3] * np.array([1.0, 1.0, 1.02]))
+    checked = EstimatorConfig().refine_params(with_mask=True)
+    one = dataclasses.replace(checked, fb_check=False)
+    view = _view_at(query, start, box_mesh, renderer, checked)
+    counts, valids = [], []
+    for params in (checked, one):
+        flow = _CountingFlow(FlowEstimator(preset="fast"))
+        valids.append(_carried_geometry(view, flow, params)[1])
+        counts.append(flow.calls)
+    assert counts == [2, 1] and valids[1].sum() > valids[0].sum() and not (valids[0] & ~valids[1]).any()
+    flow = _CountingFlow(FlowEstimator(preset="fast"))
+    state = refine_classical(query, RefineState(start), box_mesh, renderer, flow, one, iterations=5,
+                             rng=np.random.default_rng(0))
+    assert flow.calls == state.iterations >= 1 and rotation_angle_deg(state.cam_from_obj[:3, :3], truth[:3, :3]) < 2.0
+
+
+def test_k_rest_warps_the_first_group_whole_and_the_others_cut(renderer, printed_box, query, tmp_path, monkeypatch):
+    """hypothesis_k_rest=1: the coarse stage gets the first group with all its candidates (at most k) and every
+    other group with its first candidate only; off, every group whole."""
+    import refpose_cv.estimator as estimator_module
+
+    seen = []
+    real = estimator_module.coarse_poses
+
+    def recording(q, groups, *args, **kwargs):
+        seen.append([len(g) for g in groups])
+        return real(q, groups, *args, **kwargs)
+
+    monkeypatch.setattr(estimator_module, "coarse_poses", recording)
+    img, K, _, mask = query
+    for rest in (0, 1):
+        cfg = EstimatorConfig(n_templates=32, hypothesis_k_rest=rest, keypoint_hypotheses=0)
+        with PoseEstimator(printed_box, renderer=renderer, config=cfg, cache_dir=tmp_path) as est:
+            assert est.estimate(img, K, mask=mask).success
+    whole, cut = seen
+    assert len(whole) == len(cut) >= 2 and whole[0] == cut[0] >= 2 and max(whole) <= EstimatorConfig().k
+    assert max(whole[1:]) >= 2 and cut[1:] == [1] * (len(cut) - 1)
