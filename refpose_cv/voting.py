@@ -37,7 +37,12 @@ def medoid_vote(candidates: np.ndarray, valid: np.ndarray, *, min_votes: int = 1
     # Work on the voting pixels only: (k, P, 3) candidates, (k, k, P) pairwise distances.
     cp = c[:, mask]
     vp = v[:, mask]
-    d = np.sqrt(((cp[:, None] - cp[None, :]) ** 2).sum(-1))
+    # Each pair's distance computed once: the same float32 values both ways ((a - b)^2 = (b - a)^2), 0 on the diagonal.
+    k = len(cp)
+    d = np.zeros((k, k, cp.shape[1]), np.float32)
+    for i in range(k):
+        for j in range(i + 1, k):
+            d[i, j] = d[j, i] = np.sqrt(((cp[i] - cp[j]) ** 2).sum(-1))
     cost = np.where(vp, (d * vp[None, :]).sum(axis=1), np.inf)
     best = np.argmin(cost, axis=0)
     out[mask] = cp[best, np.arange(cp.shape[1])]

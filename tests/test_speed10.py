@@ -46,6 +46,33 @@ def test_shared_warps_give_each_group_its_own_warps(renderer, printed_box, query
         assert a.pnp.success and np.array_equal(a.pnp.cam_from_obj, b.pnp.cam_from_obj)
 
 
+def _all_pairs_medoid(c, v):
+    """The medoid vote before this session, written out: every ordered pair's distance computed."""
+    mask = v.sum(axis=0) >= 1
+    out = np.zeros(c.shape[1:], np.float32)
+    cp, vp = c[:, mask], v[:, mask]
+    d = np.sqrt(((cp[:, None] - cp[None, :]) ** 2).sum(-1))
+    cost = np.where(vp, (d * vp[None, :]).sum(axis=1), np.inf)
+    out[mask] = cp[np.argmin(cost, axis=0), np.arange(cp.shape[1])]
+    return out, mask
+
+
+def test_medoid_vote_equals_the_all_pairs_formula():
+    """medoid_vote with each pair's distance once gives the all-pairs medoid bit for bit (1 to 5 candidates,
+    tied candidates, signed zeros, pixels nobody votes for)."""
+    from refpose_cv.voting import medoid_vote
+
+    rng = np.random.default_rng(5)
+    for k in range(1, 6):
+        c = (rng.normal(size=(k, 40, 48, 3)) * 50).astype(np.float32)
+        c[:, ::5] = c[:1, ::5]  # ties
+        c[:, 1, :, 0] = -0.0
+        v = rng.random((k, 40, 48)) < 0.6
+        got, want = medoid_vote(c, v), _all_pairs_medoid(c, v)
+        assert np.array_equal(got[1], want[1]) and np.array_equal(got[0], want[0]) and (~got[1]).any()
+        assert np.array_equal(np.signbit(got[0]), np.signbit(want[0]))
+
+
 # -- the speed levers of this session (EstimatorConfig hypothesis_fb_check, hypothesis_k_rest, flip_size; all off)
 
 
