@@ -83,10 +83,12 @@ def _reference_on_background(ref_rgb, ref_mask, query_rgb, background: str) -> n
     if background == "mean":
         ring = cv2.dilate(ref_mask.astype(np.uint8), np.ones((BACKGROUND_RING_PX, BACKGROUND_RING_PX), np.uint8)).astype(bool) & ~ref_mask
         fill = query_rgb[ring].mean(axis=0) if ring.any() else query_rgb.reshape(-1, 3).mean(axis=0)
-        bg = np.broadcast_to(fill.astype(np.uint8), query_rgb.shape)
+        out = np.empty(query_rgb.shape, np.uint8)
+        out[...] = fill.astype(np.uint8)
     else:
-        bg = query_rgb
-    return np.where(ref_mask[..., None], ref_rgb, bg)
+        out = np.array(query_rgb, np.uint8, order="C")
+    # OpenCV's masked copy: np.where(ref_mask[..., None], ref_rgb, background) bit for bit, ~2x faster.
+    return cv2.copyTo(np.ascontiguousarray(ref_rgb), np.ascontiguousarray(ref_mask, bool).view(np.uint8), out)
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,28 @@ def test_medoid_vote_equals_the_all_pairs_formula():
         assert np.array_equal(np.signbit(got[0]), np.signbit(want[0]))
 
 
+def test_reference_on_background_equals_the_where_formula():
+    """The masked copy gives np.where(mask, reference, background) bit for bit: the query's mean ring colour,
+    the query itself, black; empty, partial and full masks; a non-contiguous query."""
+    import cv2
+
+    from refpose_cv.constants import BACKGROUND_RING_PX
+    from refpose_cv.refine import _reference_on_background
+
+    rng = np.random.default_rng(6)
+    q = np.asfortranarray(rng.integers(0, 256, (64, 64, 3), dtype=np.uint8))
+    r = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    part = np.zeros((64, 64), bool)
+    part[10:40, 20:50] = True
+    for mask in (part, np.zeros_like(part), np.ones_like(part)):
+        ring = cv2.dilate(mask.astype(np.uint8), np.ones((BACKGROUND_RING_PX,) * 2, np.uint8)).astype(bool) & ~mask
+        fill = (q[ring] if ring.any() else q.reshape(-1, 3)).mean(axis=0).astype(np.uint8)
+        for background, bg in (("mean", np.broadcast_to(fill, q.shape)), ("query", q), ("black", None)):
+            want = r if bg is None else np.where(mask[..., None], r, bg)
+            got = _reference_on_background(r, mask, q, background)
+            assert got.dtype == np.uint8 and np.array_equal(got, want), background
+
+
 # -- the speed levers of this session (EstimatorConfig hypothesis_fb_check, hypothesis_k_rest, flip_size; all off)
 
 
