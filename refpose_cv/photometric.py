@@ -30,9 +30,16 @@ def local_normalize(gray: np.ndarray, *, sigma: float = 6.0, mask: np.ndarray | 
     mask : optional (H, W) bool; pixels outside are set to 128 (no structure).
     """
     mu = cv2.GaussianBlur(gray, (0, 0), sigma)
-    var = cv2.GaussianBlur(gray * gray, (0, 0), sigma) - mu * mu
-    z = (gray - mu) / np.sqrt(np.maximum(var, 0.0) + 0.02**2)
-    out = np.clip(128.0 + 32.0 * z, 0, 255).astype(np.uint8)
+    var = cv2.GaussianBlur(gray * gray, (0, 0), sigma)
+    # z = (gray - mu) / sqrt(max(var - mu^2, 0) + 0.02^2) and 128 + 32 z, in place (the same float32 operations).
+    var -= mu * mu
+    np.maximum(var, np.float32(0.0), out=var)
+    var += np.float32(0.02**2)
+    z = gray - mu
+    z /= np.sqrt(var, out=var)
+    z *= np.float32(32.0)
+    z += np.float32(128.0)
+    out = np.clip(z, 0, 255, out=z).astype(np.uint8)
     if mask is not None:
         out[~mask] = 128
     return out

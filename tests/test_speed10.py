@@ -95,6 +95,28 @@ def test_reference_on_background_equals_the_where_formula():
             assert got.dtype == np.uint8 and np.array_equal(got, want), background
 
 
+def test_local_normalize_in_place_equals_the_formula():
+    """local_normalize computed in place gives the formula's uint8 image bit for bit (textured, flat and black
+    regions, two scales, with a mask)."""
+    import cv2
+
+    from refpose_cv.photometric import local_normalize
+
+    rng = np.random.default_rng(8)
+    for blur in (1.0, 3.0):
+        gray = cv2.GaussianBlur(rng.random((80, 96)).astype(np.float32), (0, 0), blur)
+        gray[:20] = 0.5
+        gray[-8:] = 0.0
+        mask = rng.random(gray.shape) < 0.7
+        for sigma in (6.0, 3.0):
+            mu = cv2.GaussianBlur(gray, (0, 0), sigma)
+            var = cv2.GaussianBlur(gray * gray, (0, 0), sigma) - mu * mu
+            want = np.clip(128.0 + 32.0 * (gray - mu) / np.sqrt(np.maximum(var, 0.0) + 0.02**2), 0, 255).astype(np.uint8)
+            assert np.array_equal(local_normalize(gray, sigma=sigma), want)
+            want[~mask] = 128
+            assert np.array_equal(local_normalize(gray, sigma=sigma, mask=mask), want)
+
+
 # -- the speed levers of this session (EstimatorConfig hypothesis_fb_check, hypothesis_k_rest, flip_size; all off)
 
 
