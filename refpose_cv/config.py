@@ -432,13 +432,17 @@ class EstimatorConfig:
     """The competing hypotheses' first ``hypothesis_iterations`` (and ``flip_refine_top``'s flips): False computes
     one DIS direction (query -> reference) per iteration and keeps every flow pixel, instead of the two directions
     and the forward-backward check (``fb_threshold_px``); RANSAC is left to reject the inconsistent ones. The
-    winner's finishing iterations keep the check."""
+    winner's finishing iterations keep the check. Not faster: refinement +7 % CPU on the bench (more outliers
+    reach PnP, whose RANSAC then runs longer; benchmarks/RESULTS.md, "Speed, tenth session")."""
     hypothesis_k_rest: int = 0
     """With > 0: every hypothesis but the first (the selector's best) warps only the first ``hypothesis_k_rest``
-    of its ``k`` candidates in the coarse stage (its P0 is the medoid of fewer maps); 0: all ``k``."""
+    of its ``k`` candidates in the coarse stage (its P0 is the medoid of fewer maps); 0: all ``k``. 2: CPU -7 %
+    on the bench; AR h8-m +0.001, h7-b -0.003, h7-m +0.001, h8-b +0.009, bench20 +0.051, but h6-syn masks
+    0.537 -> 0.474 (seed 1: 0.498 -> 0.477): fails the rule (benchmarks/RESULTS.md, "Speed, tenth session")."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
-    (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs)."""
+    (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
+    on the bench, not run on the decision sets."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
