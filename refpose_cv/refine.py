@@ -83,10 +83,12 @@ def _reference_on_background(ref_rgb, ref_mask, query_rgb, background: str) -> n
     if background == "mean":
         ring = cv2.dilate(ref_mask.astype(np.uint8), np.ones((BACKGROUND_RING_PX, BACKGROUND_RING_PX), np.uint8)).astype(bool) & ~ref_mask
         fill = query_rgb[ring].mean(axis=0) if ring.any() else query_rgb.reshape(-1, 3).mean(axis=0)
-        bg = np.broadcast_to(fill.astype(np.uint8), query_rgb.shape)
+        out = np.empty(query_rgb.shape, np.uint8)
+        out[...] = fill.astype(np.uint8)
     else:
-        bg = query_rgb
-    return np.where(ref_mask[..., None], ref_rgb, bg)
+        out = np.array(query_rgb, np.uint8, order="C")
+    # OpenCV's masked copy: np.where(ref_mask[..., None], ref_rgb, background) bit for bit, ~2x faster.
+    return cv2.copyTo(np.ascontiguousarray(ref_rgb), np.ascontiguousarray(ref_mask, bool).view(np.uint8), out)
 
 
 @dataclass(frozen=True)
@@ -146,7 +148,11 @@ def _carried_geometry(view: _View, flow: FlowEstimator, params: RefineParams) ->
     # Degraded after it is put on its background, so that its rim blends with that background as the query's does.
     r = local_normalize(to_gray(degrade_to(_reference_on_background(ref.rgb, ref.mask, view.rgb, params.background),
                                            view.upsampling)))
-    f, ok = flow.flow_checked(view.norm, r)
+    if params.fb_check:
+        f, ok = flow.flow_checked(view.norm, r)
+    else:
+        f = flow.flow(view.norm, r)
+        ok = np.ones(f.shape[:2], bool)
     # Pixels on the rim and in flat regions carry unreliable flow: keep the inner, textured ones.
     inner = cv2.erode(ref.mask.astype(np.uint8), np.ones((RIM_ERODE_PX, RIM_ERODE_PX), np.uint8)).astype(bool)
     g, valid = warp_geometry(ref.geometry, inner & _textured(r, inner), f, ok)
