@@ -15,6 +15,10 @@ CPU milliseconds are ``time.process_time`` per mask (the machine is shared: say 
 Usage::
 
     python benchmarks/box_mask_iou.py DATASET [--max-images N] [--methods box,grabcut,learned] [--json OUT]
+                                      [--model box_segmenter_v2.onnx]
+
+``--model``: the learned methods' segmenter file, as ``EstimatorConfig.box_segmenter_model`` takes it (a shipped
+file name or a path; default the shipped ``box_segmenter.onnx``).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import numpy as np
 
 from refpose_cv.bop.dataset import read_bop_dataset, targets_from_gt
 from refpose_cv.boxseg import BoxSegmenter, SegmenterParams, learned_box_mask
+from refpose_cv.config import EstimatorConfig
 from refpose_cv.diagnose import _instances
 from refpose_cv.objmask import box_object_mask
 
@@ -65,10 +70,12 @@ def targets_of(dataset_dir, max_images=None) -> list:
     return out
 
 
-def run(dataset_dir, methods, max_images=None) -> dict:
-    """{method: {"iou": [...], "ms": [...], "none": count}} over the set's targets."""
+def run(dataset_dir, methods, max_images=None, model: str = "box_segmenter.onnx") -> dict:
+    """{method: {"iou": [...], "ms": [...], "none": count}} over the set's targets; ``model``: the segmenter file
+    (``EstimatorConfig.box_segmenter_model``)."""
     items = targets_of(dataset_dir, max_images)
-    seg = BoxSegmenter() if any(m.startswith("learned") for m in methods) else None
+    path = EstimatorConfig(box_segmenter_model=model).box_segmenter_path()
+    seg = BoxSegmenter(path) if any(m.startswith("learned") for m in methods) else None
     estimators = {"grabcut": lambda rgb, b: box_object_mask(rgb, b),
                   "learned": lambda rgb, b: learned_box_mask(rgb, b, seg),
                   "learned_grabcut": lambda rgb, b: learned_box_mask(rgb, b, seg,
@@ -95,14 +102,16 @@ def main(argv=None) -> None:
     ap.add_argument("--max-images", type=int, default=None)
     ap.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated among {METHODS}")
     ap.add_argument("--json", default=None, help="also write the per-target numbers here")
+    ap.add_argument("--model", default="box_segmenter.onnx",
+                    help="the learned methods' segmenter: a shipped file name or a path (box_segmenter_model)")
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
     bad = [m for m in methods if m not in METHODS]
     if bad:
         ap.error(f"--methods: expected names among {METHODS}, got {bad}")
-    res = run(args.dataset, methods, args.max_images)
+    res = run(args.dataset, methods, args.max_images, args.model)
     n = len(res[methods[0]]["iou"])
-    print(f"{args.dataset}: {n} targets")
+    print(f"{args.dataset}: {n} targets, segmenter {args.model}")
     print(f"{'method':16s} {'mean IoU':>9s} {'median':>7s} {'CPU ms':>7s} {'none':>5s}")
     for m in methods:
         r = res[m]

@@ -51,7 +51,7 @@ def box_masker(config: EstimatorConfig):
     estimator estimates a box-only query's mask (``PoseEstimator._box_mask``)."""
     from refpose_cv.boxseg import BoxSegmenter, estimate_box_mask
 
-    segmenter = BoxSegmenter() if config.box_mask.startswith("learned") else None
+    segmenter = BoxSegmenter(config.box_segmenter_path()) if config.box_mask.startswith("learned") else None
     close = segmenter.close if segmenter is not None else (lambda: None)
     return (lambda image, bbox: estimate_box_mask(config.box_mask, image, bbox, segmenter)), close
 

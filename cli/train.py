@@ -323,7 +323,7 @@ def _export_head_run(export, out_dir: Path, onnx_name: str, summary: dict, data_
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="Run folder: seg_data.npz (+ .parts/), best.pt, box_segmenter.onnx, summary.json.")
 @click.option("--queries-per-object", type=click.IntRange(min=1), default=None,
-              help="Rendered box crops per training object [default: 60].")
+              help="Rendered queries per training object [default: 60; 96 with --hard].")
 @click.option("--objects", "max_objects", type=click.IntRange(min=2), default=None,
               help="Use the first N training objects only [default: all 74].")
 @click.option("--max-data-minutes", type=click.FloatRange(min=0.0), default=None,
@@ -335,21 +335,27 @@ def _export_head_run(export, out_dir: Path, onnx_name: str, summary: dict, data_
 @click.option("--seed", type=int, default=0, show_default=True, help="Objects, renders and training.")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               help="Torch and onnxruntime CPU threads.")
-@click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/box_segmenter.onnx.")
+@click.option("--hard", is_flag=True, help="The v2 data (V2_DATA): clutter in the object's own look and a twin, "
+              "more and larger occluders, loose boxes, two crops per render.")
+@click.option("--name", "onnx_name", default="box_segmenter.onnx", show_default=True,
+              help="File name of the ONNX output (in OUT and, with --install, in models_onnx/).")
+@click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/ (--name).")
 @fail_on_input_error
 def segmenter(out_dir, queries_per_object, max_objects, max_data_minutes, max_minutes, steps, smoke, seed, threads,
-              install):
+              hard, onnx_name, install):
     """Render box crops of the training objects with their visible masks, run the frozen encoder once, train the
-    box segmenter's decoder (box_mask="learned"), export OUT/box_segmenter.onnx."""
+    box segmenter's decoder (box_mask="learned"), export OUT/NAME (box_segmenter.onnx)."""
     try:
         from refpose_cv.training.data import object_set
-        from refpose_cv.training.seg_data import SegDataConfig, generate_seg_data
+        from refpose_cv.training.seg_data import V2_DATA, SegDataConfig, generate_seg_data
         from refpose_cv.training.seg_train import SegRecipe, export_segmenter_onnx, train_segmenter
     except ModuleNotFoundError as exc:
         raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
     import dataclasses
 
-    data_cfg = SegDataConfig(queries_per_object=4 if smoke else 60)
+    data_cfg = SegDataConfig(**(V2_DATA if hard else {}))
+    if smoke:
+        data_cfg = dataclasses.replace(data_cfg, queries_per_object=4)
     if queries_per_object is not None:
         data_cfg = dataclasses.replace(data_cfg, queries_per_object=queries_per_object)
     recipe = SegRecipe(seed=seed)
@@ -366,7 +372,7 @@ def segmenter(out_dir, queries_per_object, max_objects, max_data_minutes, max_mi
                                   on_object=lambda d, n, s: click.echo(f"crops: object {d}/{n} ({s:.1f} s)", err=True))
     summary = train_segmenter(data_path, out_dir, recipe, threads=threads, on_val=lambda s, h: click.echo(
         f"step {s}: loss {h['loss']:.4f}, val IoU {h['iou']:.3f} (box filled {h['box_iou']:.3f})", err=True))
-    onnx_path, err = export_segmenter_onnx(out_dir / "best.pt", out_dir / "box_segmenter.onnx",
+    onnx_path, err = export_segmenter_onnx(out_dir / "best.pt", out_dir / onnx_name,
                                            metadata={"hardware": summary["hardware"],
                                                      "train_seconds": f"{summary['seconds']:.0f}",
                                                      "data_seconds": f"{summary['data_seconds']:.0f}",
@@ -376,7 +382,7 @@ def segmenter(out_dir, queries_per_object, max_objects, max_data_minutes, max_mi
     if install:
         from models_onnx import model_path
 
-        shutil.copyfile(onnx_path, model_path("box_segmenter.onnx"))
+        shutil.copyfile(onnx_path, model_path(onnx_name))
     click.echo(f"box segmenter: {summary['steps']} steps in {summary['seconds']:.0f} s ({summary['hardware']}) on "
                f"{summary['n_train_queries']} crops, data {summary['data_seconds']:.0f} s, best val IoU "
                f"{summary['best_val']['iou']:.3f} (box filled {summary['best_val']['box_iou']:.3f}), "

@@ -134,6 +134,11 @@ class EstimatorConfig:
     ycbv-mini 0.396 vs 0.329 (benchmarks/RESULTS.md, "Real photographs"). "learned_grabcut" is the default since
     the seventh session, with ``encoder_output="both"`` (benchmarks/RESULTS.md, "Defaults of the seventh
     session")."""
+    box_segmenter_model: str = "box_segmenter.onnx"
+    """``box_mask="learned"`` / ``"learned_grabcut"``: the box segmenter's ONNX file, a bare file name for a
+    shipped one (``"box_segmenter.onnx"``, the first, the default; ``"box_segmenter_v2.onnx"``, trained on
+    clutter in the object's own look, larger occluders and loose boxes, tenth session, branch seg10), else a
+    path (benchmarks/RESULTS.md, "Box segmenter v2, tenth session")."""
     appearance_weight: float = 0.0
     """Weight of the gradient correlation between the query and each hypothesis' render
     (:func:`refpose_cv.appearance.pose_appearance`) added to its agreement when the hypotheses are compared
@@ -446,7 +451,8 @@ class EstimatorConfig:
         if not isinstance(self.head_model, str):
             raise InputTypeError(f"head_model: expected a file name or path ('' for the shipped head), "
                                  f"got {self.head_model!r}")
-        self._check_verifier_model()
+        self._check_model_file("verifier_model", "verifier_v2.onnx")
+        self._check_model_file("box_segmenter_model", "box_segmenter_v2.onnx")
         self._check_ranges()
         self._check_seeds()
         if self.flip_measure != "none":
@@ -455,30 +461,39 @@ class EstimatorConfig:
             raise InputError(f"flip_min_iou, flip_margin: expected [0, 1] and >= 0, got {self.flip_min_iou!r}, "
                              f"{self.flip_margin!r}")
 
-    def _check_verifier_model(self) -> None:
-        """``verifier_model``: a non-empty file name or path; a bare name must be a shipped file."""
+    def _check_model_file(self, name: str, example: str) -> None:
+        """Field ``name`` names a model file: a non-empty file name or path; a bare name must be a shipped file
+        of ``models_onnx/`` (``example``: a shipped name, for the message)."""
         from pathlib import Path
 
-        if not isinstance(self.verifier_model, str) or not self.verifier_model:
-            raise InputTypeError(f"verifier_model: expected a shipped file name (e.g. 'verifier_v2.onnx') or a path, "
-                                 f"got {self.verifier_model!r}")
-        if Path(self.verifier_model).name == self.verifier_model:
+        value = getattr(self, name)
+        if not isinstance(value, str) or not value:
+            raise InputTypeError(f"{name}: expected a shipped file name (e.g. {example!r}) or a path, got {value!r}")
+        if Path(value).name == value:
             from models_onnx import model_path
 
-            if not model_path(self.verifier_model).is_file():
-                raise InputError(f"verifier_model: no shipped verifier {self.verifier_model!r} in "
-                                 f"{model_path(self.verifier_model).parent} (expected e.g. 'verifier.onnx' or "
-                                 f"'verifier_v2.onnx', or a path)")
+            if not model_path(value).is_file():
+                raise InputError(f"{name}: no shipped file {value!r} in {model_path(value).parent} (expected e.g. "
+                                 f"{example!r}, or a path)")
+
+    def _model_file(self, name: str):
+        """The file of model field ``name``: a shipped file of ``models_onnx/`` for a bare name, else the path."""
+        from pathlib import Path
+
+        value = getattr(self, name)
+        if Path(value).name == value:
+            from models_onnx import model_path
+
+            return model_path(value)
+        return Path(value)
 
     def verifier_path(self):
         """The ``verifier_model`` file: a shipped file for a bare name, else the path (a Path)."""
-        from pathlib import Path
+        return self._model_file("verifier_model")
 
-        if Path(self.verifier_model).name == self.verifier_model:
-            from models_onnx import model_path
-
-            return model_path(self.verifier_model)
-        return Path(self.verifier_model)
+    def box_segmenter_path(self):
+        """The ``box_segmenter_model`` file: a shipped file for a bare name, else the path (a Path)."""
+        return self._model_file("box_segmenter_model")
 
     def box_snap_params(self):
         """The :class:`~refpose_cv.boxsnap.SnapParams` of ``box_mask_snap``, or None when it is off."""

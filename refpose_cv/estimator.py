@@ -711,7 +711,7 @@ class PoseEstimator(CatalogEstimator):
 
         c = self.config
         if c.box_mask.startswith("learned") and self._segmenter is None:
-            self._segmenter = BoxSegmenter()
+            self._segmenter = BoxSegmenter(c.box_segmenter_path())
         mask, snapped = snapped_box_mask(c.box_mask, image, bbox, self._segmenter, c.box_snap_params())
         return mask, untrusted_boundary(snapped) if snapped is not None and c.box_mask_snap_trust else None
 
