@@ -339,10 +339,12 @@ def _export_head_run(export, out_dir: Path, onnx_name: str, summary: dict, data_
               "more and larger occluders, loose boxes, two crops per render.")
 @click.option("--name", "onnx_name", default="box_segmenter.onnx", show_default=True,
               help="File name of the ONNX output (in OUT and, with --install, in models_onnx/).")
+@click.option("--extra-data", "extra_data", multiple=True,
+              type=click.Path(exists=True, dir_okay=False, path_type=Path), help="Also train on this seg_data.npz of the same object list (e.g. another run's; repeatable).")
 @click.option("--install", is_flag=True, help="Also copy the ONNX file to models_onnx/ (--name).")
 @fail_on_input_error
 def segmenter(out_dir, queries_per_object, max_objects, max_data_minutes, max_minutes, steps, smoke, seed, threads,
-              hard, onnx_name, install):
+              hard, onnx_name, extra_data, install):
     """Render box crops of the training objects with their visible masks, run the frozen encoder once, train the
     box segmenter's decoder (box_mask="learned"), export OUT/NAME (box_segmenter.onnx)."""
     try:
@@ -370,14 +372,15 @@ def segmenter(out_dir, queries_per_object, max_objects, max_data_minutes, max_mi
     data_path = generate_seg_data(out_dir / "seg_data.npz", data_cfg, objects=objects, seed=seed, threads=threads,
                                   max_seconds=None if max_data_minutes is None else 60.0 * max_data_minutes,
                                   on_object=lambda d, n, s: click.echo(f"crops: object {d}/{n} ({s:.1f} s)", err=True))
-    summary = train_segmenter(data_path, out_dir, recipe, threads=threads, on_val=lambda s, h: click.echo(
+    summary = train_segmenter([data_path, *extra_data], out_dir, recipe, threads=threads, on_val=lambda s, h: click.echo(
         f"step {s}: loss {h['loss']:.4f}, val IoU {h['iou']:.3f} (box filled {h['box_iou']:.3f})", err=True))
     onnx_path, err = export_segmenter_onnx(out_dir / "best.pt", out_dir / onnx_name,
                                            metadata={"hardware": summary["hardware"],
                                                      "train_seconds": f"{summary['seconds']:.0f}",
                                                      "data_seconds": f"{summary['data_seconds']:.0f}",
                                                      "data": json.dumps(dataclasses.asdict(data_cfg))})
-    summary.update(data=dataclasses.asdict(data_cfg), onnx=str(onnx_path), onnx_max_abs_diff=err)
+    summary.update(data=dataclasses.asdict(data_cfg), onnx=str(onnx_path), onnx_max_abs_diff=err,
+                   extra_data=[str(p) for p in extra_data])
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     if install:
         from models_onnx import model_path

@@ -108,3 +108,28 @@ def test_estimator_opens_the_configured_segmenter(renderer, box_mesh, tmp_path):
         query, estimated = est._full_query(img, K, bbox_from_mask(mask).astype(float), None, {})
         assert estimated and est._segmenter.model_path == v2.box_segmenter_path()
         assert est._segmenter.model_path != default_segmenter_path()
+
+
+def test_training_data_of_several_files_of_one_object_list(tmp_path):
+    """Two data files of the same object list are concatenated (their seconds summed); files of other object
+    lists raise naming ``data_path``."""
+    pytest.importorskip("torch")
+    import json
+
+    from refpose_cv.training.seg_train import _load
+
+    def write(name, n, seed=0, n_objects=3):
+        arrays = dict(crop=np.zeros((n, 16, 16, 3), np.uint8), prior=np.ones((n, 16, 16), np.uint8),
+                      target=np.zeros((n, 16, 16), np.uint8), feat8=np.zeros((n, 32, 2, 2), np.float16),
+                      feat16=np.zeros((n, 96, 1, 1), np.float16), query_object=np.arange(n) % n_objects,
+                      seconds=np.array(float(n)), config=np.array(json.dumps({"seed": seed, "n_objects": n_objects})))
+        np.savez(tmp_path / name, **arrays)
+        return tmp_path / name
+
+    a, b = write("a.npz", 4), write("b.npz", 6)
+    data = _load([a, b])
+    assert data["crop"].shape[0] == 10 and data["data_seconds"] == 10.0
+    assert np.array_equal(data["query_object"], np.r_[np.arange(4) % 3, np.arange(6) % 3])
+    assert _load(a)["crop"].shape[0] == 4
+    with pytest.raises(InputError, match="data_path"):
+        _load([a, write("c.npz", 2, n_objects=5)])

@@ -121,15 +121,31 @@ def _validate(model, data: dict, idx: np.ndarray, chunk: int = 64) -> dict:
     return {"iou": float(np.concatenate(ious).mean()), "box_iou": float(np.concatenate(box).mean())}
 
 
-def _load(path) -> dict:
-    with np.load(Path(path)) as z:
-        data = {k: z[k] for k in ("crop", "prior", "target", "feat8", "feat16", "query_object")}
-        data["data_seconds"] = float(z["seconds"])
+_KEYS = ("crop", "prior", "target", "feat8", "feat16", "query_object")
+
+
+def _load(paths) -> dict:
+    """One data file, or several rendered from the same object list concatenated (object ``i`` of each file is
+    object ``i``: their configurations' ``seed`` and ``n_objects`` must agree)."""
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    parts, lists = [], set()
+    for path in paths:
+        with np.load(Path(path)) as z:
+            parts.append({k: z[k] for k in _KEYS})
+            parts[-1]["data_seconds"] = float(z["seconds"])
+            cfg = json.loads(str(z["config"])) if "config" in z.files else {}
+        lists.add((cfg.get("seed"), cfg.get("n_objects")))
+    if len(lists) > 1:
+        raise InputError(f"data_path: {[str(p) for p in paths]} were rendered from other object lists "
+                         f"(seed, n_objects) {sorted(lists, key=str)}; pass files of one object list")
+    data = {k: np.concatenate([p[k] for p in parts]) for k in _KEYS}
+    data["data_seconds"] = sum(p["data_seconds"] for p in parts)
     return data
 
 
 def train_segmenter(data_path, out_dir, recipe: SegRecipe = SegRecipe(), *, threads: int = 1, on_val=None) -> dict:
-    """Train the decoder on ``data_path`` (:func:`~refpose_cv.training.seg_data.generate_seg_data`) until
+    """Train the decoder on ``data_path`` (:func:`~refpose_cv.training.seg_data.generate_seg_data`; or a list of
+    such files of the same object list, concatenated) until
     ``recipe.max_seconds`` or ``max_steps``; the best validation IoU's weights go to ``OUT/best.pt``.
 
     Returns the summary dict (steps, seconds, hardware, queries, validation history, best numbers).
