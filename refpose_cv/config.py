@@ -136,9 +136,10 @@ class EstimatorConfig:
     session")."""
     box_segmenter_model: str = "box_segmenter.onnx"
     """``box_mask="learned"`` / ``"learned_grabcut"``: the box segmenter's ONNX file, a bare file name for a
-    shipped one (``"box_segmenter.onnx"``, the first, the default; ``"box_segmenter_v2.onnx"``, trained on
-    clutter in the object's own look, larger occluders and loose boxes, tenth session, branch seg10), else a
-    path (benchmarks/RESULTS.md, "Box segmenter v2, tenth session")."""
+    shipped one (``"box_segmenter.onnx"``, the first, the default; ``"box_segmenter_v2.onnx"``, trained on the
+    first's data plus clutter in the object's own look, larger occluders and loose boxes, tenth session, branch
+    seg10: mask IoU up on every measured set), else a path (benchmarks/RESULTS.md, "Box segmenter v2, tenth
+    session")."""
     appearance_weight: float = 0.0
     """Weight of the gradient correlation between the query and each hypothesis' render
     (:func:`refpose_cv.appearance.pose_appearance`) added to its agreement when the hypotheses are compared

@@ -8,6 +8,10 @@ the box enlarged 1.4, 128 px). Stored per query: the crop (S, S, 3) uint8 BGR, t
 (1 inside the box), the visible mask's share of each crop pixel (S, S) uint8 (0..255), and the frozen
 encoder's ``feat8``/``feat16`` of the crop (float16; computed ONCE here, so training runs the decoder only).
 
+:data:`V2_DATA` (the box segmenter v2's hard crops, ``refpose train segmenter --hard``) adds the region errors
+of the first segmenter's masks: distractors in the object's own texture or colours and a twin of the object
+(:mod:`refpose_cv.training.look_alike`), more and larger occluders, and loosened boxes.
+
 Objects: :func:`refpose_cv.training.data.object_set` ("train") only, never a BOP set's; its pybullet everyday
 meshes include the synthetic bench's bunny and torus (``refpose_cv.training.refine_data.BENCH_EVERYDAY``).
 """
