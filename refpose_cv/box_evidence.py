@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError
-from .flips import render_on_crop
+from .flips import compared_region, render_on_crop
 from .mesh import Mesh
 from .objmask import BoxMaskParams, iterate_box_mask, silhouette_in_image
 from .render import Renderer
@@ -84,7 +84,8 @@ def _unit(f: np.ndarray) -> np.ndarray:
 
 
 def encoder_similarity(encoder, image_bgr: np.ndarray, K: np.ndarray, mesh: Mesh, renderer: Renderer,
-                       poses: Sequence[np.ndarray], bbox, *, mask: Optional[np.ndarray] = None) -> np.ndarray:
+                       poses: Sequence[np.ndarray], bbox, *, mask: Optional[np.ndarray] = None,
+                       output: Optional[str] = None, black: bool = True, within_mask: bool = False) -> np.ndarray:
     """Mean cosine similarity of encoder features between the query and each pose's render, inside its silhouette.
 
     All poses are rendered on one crop around ``bbox`` (enlarged 1.1) at the encoder's input size, on a black
@@ -96,6 +97,10 @@ def encoder_similarity(encoder, image_bgr: np.ndarray, K: np.ndarray, mesh: Mesh
     image_bgr : (H, W, 3) uint8; K : (3, 3); poses : n (4, 4) ``cam_from_obj``, mm; bbox : [x, y, w, h] px.
     mask : (H, W) bool estimate of the object's mask, or None; given, the query's pixels farther than ~2 % of
         the crop from it are set to black (as a render's background) before encoding.
+    output : the feature map compared ("feat8" or "feat16"); None: the encoder's own ``output``.
+    black : with ``mask``, black the query out away from it (False: the query as it is).
+    within_mask : with ``mask``, each cell counts by the share of it the silhouette (eroded 1 px) and the mask
+        both cover (an occluder's cells do not count).
 
     Returns
     -------
@@ -104,17 +109,19 @@ def encoder_similarity(encoder, image_bgr: np.ndarray, K: np.ndarray, mesh: Mesh
     size = int(encoder.input_size)
     r = render_on_crop(image_bgr, K, mask, mesh, renderer, list(poses), bbox, size)
     query = r.query
-    if r.mask is not None:
+    if r.mask is not None and black:
         k = 2 * max(1, size // 48) + 1
         near = cv2.dilate(r.mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
         query = np.where(near[..., None], query, 0).astype(np.uint8)
     crops = np.stack([query] + [o.rgb for o in r.renders])
-    f = _unit(encoder.encode_maps(crops, (encoder.output,))[encoder.output])
+    output = encoder.output if output is None else output
+    f = _unit(encoder.encode_maps(crops, (output,))[output])
     n, C, h, w = f.shape
     f = f.reshape(n, C, h * w)
     out = np.zeros(len(poses), np.float64)
     for i, o in enumerate(r.renders):
-        cells = cv2.resize(o.mask.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA).ravel()
+        seen = compared_region(o.mask, r.mask) if within_mask and r.mask is not None else o.mask
+        cells = cv2.resize(seen.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA).ravel()
         if cells.sum() < 1e-3:
             continue
         cos = (f[0] * f[i + 1]).sum(axis=0)

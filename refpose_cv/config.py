@@ -28,6 +28,7 @@ _LOWER_BOUNDS = {
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
     "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
     "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1, "hypothesis_keep": 0,
+    "flip_encoder_weight": 0.0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -401,6 +402,14 @@ class EstimatorConfig:
     flip_refine_iterations: int = 2
     """With ``flip_refine_top``: the iterations (hypothesis size, the hypotheses' flow) each refined flip gets
     before the comparison; at most ``refine_iterations``."""
+    # -- the encoder's dense features tell a flip from the truth (issue 9's flip target; tenth session, flip10) --
+    flip_encoder_weight: float = 0.0
+    """With ``flip_measure``: the flip check and every recheck add this weight times each rated candidate's
+    frozen-encoder similarity to the query minus its hypothesis' (stride-8 feature cells, cosine, each cell
+    counted by the share of it the candidate's silhouette and the query mask cover:
+    :func:`refpose_cv.box_evidence.encoder_similarity`, the selector's encoder session). At the truth, h8-clutter
+    masks: it rates the truth above a flipped final pose in 13 of 21 flipped targets (chroma 7) and keeps every one
+    of 60 correct finals above its flips (chroma 58; benchmarks/RESULTS.md, "Flips, tenth session"). 0: off."""
     silhouette_slide: Literal["off", "mask", "all"] = "mask"
     """Default "mask" since the eighth session. Silhouette matches on a mask moved along the contour by the flow's motion there, so that they fix the
     contour along its normal only and do not hold the pose still along it

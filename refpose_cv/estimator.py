@@ -323,12 +323,14 @@ class PoseEstimator(CatalogEstimator):
         best = states[best_i]
         if c.flip_measure != "none" and several:
             feats = self._flip_features(query, mesh, states[best_i], crop_box, estimated_mask)
-            best_i, best = self._flip_check(query, mesh, states, scores, trace, self._flip_extra(verify, feats))
+            best_i, best = self._flip_check(query, mesh, states, scores, trace,
+                                            self._flip_extra(verify, feats, (query, mesh)))
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
         if c.flip_measure != "none" and c.flip_recheck and several:
-            best = self._flip_recheck(query, mesh, best, params, rng, trace, self._flip_extra(verify, feats), feats)
+            best = self._flip_recheck(query, mesh, best, params, rng, trace,
+                                      self._flip_extra(verify, feats, (query, mesh)), feats)
         return kept[best_i], best
 
     def _pruned_first(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng,
@@ -382,7 +384,7 @@ class PoseEstimator(CatalogEstimator):
         """Box-only evidence (:mod:`refpose_cv.box_evidence`) after the hypotheses' first iterations: the mask
         estimated again from the best one's silhouette (``mask_iterate``; the hypotheses' agreement measured
         again on it) and the encoder similarity (``final_encoder_weight``). Returns (query, states, scores, params)."""
-        from .box_evidence import encoder_of, encoder_similarity, iterated_mask
+        from .box_evidence import encoder_similarity, iterated_mask
 
         c = self.config
         first = (query, states, params)
@@ -400,10 +402,7 @@ class PoseEstimator(CatalogEstimator):
                           for s in states]
         scores = [s.agreement for s in states]
         if c.final_encoder_weight > 0:
-            if self._final_encoder is None:
-                enc = encoder_of(self._selector)
-                self._final_encoder = enc if enc is not None else self._open_encoder()
-            sim = encoder_similarity(self._final_encoder, query.image, query.K, mesh, self._renderer,
+            sim = encoder_similarity(self._encoder(), query.image, query.K, mesh, self._renderer,
                                      [s.cam_from_obj for s in states], box,
                                      mask=query.mask if c.final_encoder_black else None)
             scores = [a + c.final_encoder_weight * float(e) for a, e in zip(scores, sim)]
@@ -441,12 +440,17 @@ class PoseEstimator(CatalogEstimator):
             trace.update(verifier=logits, scores_before=[float(v) for v in scores])
         return [float(a) + c.final_verifier_weight * float(v) for a, v in zip(scores, logits)]
 
-    def _open_encoder(self):
-        """An encoder of its own for ``final_encoder_weight`` when the selector holds none (closed with the estimator)."""
+    def _encoder(self):
+        """The AppearanceEncoder of ``final_encoder_weight`` and ``flip_encoder_weight``: the selector's, else one
+        of its own opened on first use (closed with the estimator)."""
+        from .box_evidence import encoder_of
         from .encoder import AppearanceEncoder
 
-        self._own_encoder = AppearanceEncoder(input_size=self.config.encoder_input_size)
-        return self._own_encoder
+        if self._final_encoder is None:
+            self._final_encoder = encoder_of(self._selector)
+            if self._final_encoder is None:
+                self._own_encoder = self._final_encoder = AppearanceEncoder(input_size=self.config.encoder_input_size)
+        return self._final_encoder
 
     def _finish(self, query: ImageQuery, state: RefineState, mesh: Mesh, params, rest: int, rng) -> RefineState:
         """The winner's last ``rest`` iterations; with ``flow_refine_last_only`` the refinement flow method
@@ -471,14 +475,17 @@ class PoseEstimator(CatalogEstimator):
         return QueryFeatures(query.image, query.K, None if estimated_mask else query.mask, box, mesh, self._renderer,
                              FeatureParams(descriptor=c.flip_feature_descriptor))
 
-    def _flip_extra(self, verify, feats=None):
+    def _flip_extra(self, verify, feats=None, seen=None):
         """A flip family (m, 4, 4) (its hypothesis first) -> what is added to each candidate's rating: with
         ``final_verifier_flips`` the verifier's weighted logits relative to the hypothesis' (which its score
         already holds), with ``feats`` (:meth:`_flip_features`) ``flip_feature_weight`` times each one's feature
-        agreement. ``verify``: the query's :class:`~refpose_cv.verifier.QueryVerifier` or None."""
+        agreement, with ``flip_encoder_weight`` that weight times each one's encoder similarity relative to the
+        hypothesis' (:meth:`_flip_encoder_score`). ``verify``: the query's
+        :class:`~refpose_cv.verifier.QueryVerifier` or None; ``seen``: (query, mesh), needed for the encoder term."""
         c = self.config
         verify = verify if c.final_verifier_flips else None
-        if verify is None and feats is None:
+        encoded = seen if c.flip_encoder_weight > 0 and seen is not None else None
+        if verify is None and feats is None and encoded is None:
             return None
 
         def extra(family):
@@ -488,9 +495,21 @@ class PoseEstimator(CatalogEstimator):
                 out += c.final_verifier_weight * (v - v[0])
             if feats is not None:
                 out += c.flip_feature_weight * feats.score(list(family))
+            if encoded is not None and len(family) > 1:
+                out += c.flip_encoder_weight * self._flip_encoder_score(*encoded, family)
             return out
 
         return extra
+
+    def _flip_encoder_score(self, query: ImageQuery, mesh: Mesh, family: np.ndarray) -> np.ndarray:
+        """(m,) float64: each pose of ``family`` (m, 4, 4) mm's stride-8 encoder similarity to the query on one
+        crop around the first, minus the first's (cells counted inside the silhouette and the query mask)."""
+        from .box_evidence import encoder_similarity
+
+        sim = encoder_similarity(self._encoder(), query.image, query.K, mesh, self._renderer, list(family),
+                                 projected_bbox(mesh, family[0], query.K), mask=query.mask, output="feat8",
+                                 black=False, within_mask=True)
+        return sim - sim[0]
 
     def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict],
                     extra=None) -> tuple:

@@ -37,7 +37,7 @@ from .render import Renderer
 from .templates import TEMPLATE_LIGHT
 
 __all__ = ["MEASURES", "FlipParams", "flip_transforms", "flip_candidates", "appearance_measure",
-           "render_on_crop", "rate_poses", "rate_aligned", "choose_flip", "best_flip", "top_flips"]
+           "render_on_crop", "compared_region", "rate_poses", "rate_aligned", "choose_flip", "best_flip", "top_flips"]
 
 #: Appearance measures :func:`appearance_measure` knows.
 MEASURES = ("chroma", "lncc", "census", "mi", "gradient")
@@ -277,7 +277,9 @@ def render_on_crop(image_bgr, K, mask, mesh, renderer, poses, bbox_xywh, size: i
     return _Rendered(crop_image(image_bgr, crop), renders, q_mask)
 
 
-def _region(render_mask: np.ndarray, q_mask: Optional[np.ndarray]) -> np.ndarray:
+def compared_region(render_mask: np.ndarray, q_mask: Optional[np.ndarray]) -> np.ndarray:
+    """The pixels (S, S) bool a render is compared on: its silhouette ``render_mask`` (S, S) bool eroded 1 px,
+    inside the query mask ``q_mask`` (S, S) bool when there is one."""
     region = cv2.erode(render_mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     return region if q_mask is None else region & q_mask
 
@@ -300,7 +302,7 @@ def rate_poses(image_bgr: np.ndarray, K: np.ndarray, mask: Optional[np.ndarray],
     r = render_on_crop(image_bgr, K, mask, mesh, renderer, poses, bbox_xywh, params.size)
     first = r.renders[0].mask
     ious = np.array([(first & o.mask).sum() / max((first | o.mask).sum(), 1) for o in r.renders], np.float64)
-    regions = [_region(o.mask, r.mask) for o in r.renders]
+    regions = [compared_region(o.mask, r.mask) for o in r.renders]
     pixels = np.array([int(g.sum()) for g in regions])
     # The query's colour ratios are the same for every pose: computed once.
     q_chroma = [_log_chroma(r.query, sigma) for sigma in _CHROMA_SIGMAS] if params.measure == "chroma" else None
