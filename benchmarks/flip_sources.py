@@ -52,6 +52,19 @@ def _gt_instance(image, rec):
     return min(inst, key=lambda g: np.linalg.norm(g.t - t))
 
 
+def iter_targets(ds, recs):
+    """(record, BOP image, mesh, declared symmetries) of each diagnosis record, meshes and scenes loaded once."""
+    meshes, syms, scenes = {}, {}, {}
+    for rec in recs:
+        o = rec["obj_id"]
+        if o not in meshes:
+            meshes[o] = load_mesh(ds.model_path(o))
+            syms[o] = get_symmetry_transformations(ds.models_info[o], 0.01)[0]
+        if rec["scene_id"] not in scenes:
+            scenes[rec["scene_id"]] = ds.load_scene(rec["scene_id"])
+        yield rec, scenes[rec["scene_id"]].images[rec["im_id"]], meshes[o], syms[o]
+
+
 def target_row(rec, image, rgb, mesh, sym, renderer, use_masks: bool, args) -> dict:
     """Family errors, IoUs and the measures' ratings of one target."""
     g = _gt_instance(image, rec)
@@ -131,17 +144,9 @@ def main() -> None:
         return
     ds = read_bop_dataset(args.dataset)
     recs = [r for r in json.load(open(f"{args.run}/diagnosis.json"))["targets"] if r["cam_from_obj"] is not None]
-    meshes, syms, rows, scenes = {}, {}, [], {}
     with Renderer() as renderer:
-        for rec in recs:
-            o = rec["obj_id"]
-            if o not in meshes:
-                meshes[o] = load_mesh(ds.model_path(o))
-                syms[o] = get_symmetry_transformations(ds.models_info[o], 0.01)[0]
-            if rec["scene_id"] not in scenes:
-                scenes[rec["scene_id"]] = ds.load_scene(rec["scene_id"])
-            image = scenes[rec["scene_id"]].images[rec["im_id"]]
-            rows.append(target_row(rec, image, image.load_rgb(), meshes[o], syms[o], renderer, args.masks, args))
+        rows = [target_row(rec, image, image.load_rgb(), mesh, sym, renderer, args.masks, args)
+                for rec, image, mesh, sym in iter_targets(ds, recs)]
     report = summarize(rows, args)
     print(json.dumps(report, indent=1))
     if args.out:

@@ -32,17 +32,15 @@ import numpy as np
 
 from refpose_cv.bop.dataset import read_bop_dataset
 from refpose_cv.box_evidence import encoder_similarity
-from refpose_cv.bop.symmetry import get_symmetry_transformations
 from refpose_cv.crop import crop_image, make_crop
 from refpose_cv.diagnose import symmetric_rotation_errors_deg
 from refpose_cv.flips import MEASURES, appearance_measure, compared_region, flip_candidates, render_on_crop
-from refpose_cv.mesh import load_mesh
 from refpose_cv.photometric import to_gray
 from refpose_cv.refine import projected_bbox
 from refpose_cv.render import Renderer
 
 from flip_scores import perturb
-from flip_sources import _gt_instance
+from flip_sources import _gt_instance, iter_targets
 
 
 def _orient_field(gray: np.ndarray, sigma: float) -> np.ndarray:
@@ -179,18 +177,10 @@ def _rows(args) -> list:
     recs = [r for r in json.load(open(f"{args.run}/diagnosis.json"))["targets"] if r["cam_from_obj"] is not None]
     good = [r for r in recs if r["final_err"] < 15][: args.correct]
     recs = [r for r in recs if r["flip"] or (15 <= r["final_err"] < 150)] + good
-    meshes, syms, scenes, rows = {}, {}, {}, []
     rng = np.random.default_rng(0)
     with Renderer() as renderer:
-        for rec in recs:
-            o = rec["obj_id"]
-            if o not in meshes:
-                meshes[o] = load_mesh(ds.model_path(o))
-                syms[o] = get_symmetry_transformations(ds.models_info[o], 0.01)[0]
-            if rec["scene_id"] not in scenes:
-                scenes[rec["scene_id"]] = ds.load_scene(rec["scene_id"])
-            image = scenes[rec["scene_id"]].images[rec["im_id"]]
-            rows.append(target_row(rec, image, meshes[o], syms[o], renderer, args.masks, encoder, rng))
+        rows = [target_row(rec, image, mesh, sym, renderer, args.masks, encoder, rng)
+                for rec, image, mesh, sym in iter_targets(ds, recs)]
     return rows
 
 
