@@ -409,13 +409,15 @@ class EstimatorConfig:
     """With ``flip_refine_top``: the iterations (hypothesis size, the hypotheses' flow) each refined flip gets
     before the comparison; at most ``refine_iterations``."""
     # -- the encoder's dense features tell a flip from the truth (issue 9's flip target; tenth session, flip10) --
-    flip_encoder_weight: float = 0.0
-    """With ``flip_measure``: the flip check and every recheck add this weight times each rated candidate's
+    flip_encoder_weight: float = 3.0
+    """Default 3 since the tenth session (0 before). With ``flip_measure``: the flip check and every recheck add this weight times each rated candidate's
     frozen-encoder similarity to the query minus its hypothesis' (stride-8 feature cells, cosine, each cell
     counted by the share of it the candidate's silhouette and the query mask cover:
     :func:`refpose_cv.box_evidence.encoder_similarity`, the selector's encoder session). At the truth, h8-clutter
     masks: it rates the truth above a flipped final pose in 13 of 21 flipped targets (chroma 7) and keeps every one
-    of 60 correct finals above its flips (chroma 58; benchmarks/RESULTS.md, "Flips, tenth session"). 0: off."""
+    of 60 correct finals above its flips (chroma 58; benchmarks/RESULTS.md, "Flips, tenth session"). AR 0 -> 3:
+    h7-b 0.709 -> 0.718, h8-b 0.585 -> 0.608, h7-m 0.750 -> 0.758, h8-m 0.675 -> 0.688, h6-syn masks 0.537 -> 0.543,
+    boxes 0.464 -> 0.464, bench20 0.622 -> 0.623, ycbv-mini unchanged; +0.05 CPU s per object. 0: off."""
     silhouette_slide: Literal["off", "mask", "all"] = "mask"
     """Default "mask" since the eighth session. Silhouette matches on a mask moved along the contour by the flow's motion there, so that they fix the
     contour along its normal only and do not hold the pose still along it

@@ -33,7 +33,8 @@ def test_the_encoder_turns_a_flip_back_where_chroma_cannot(renderer, tmp_path):
     trace 0); with ``flip_encoder_weight=3`` the recheck turns both back (< 10 degrees after M iterations) and
     keeps the truth."""
     mesh, rng = _printed("box", 3), np.random.default_rng(4)
-    off = PoseEstimator(mesh, renderer=renderer, cache_dir=tmp_path, config=EstimatorConfig(**_CFG))
+    off = PoseEstimator(mesh, renderer=renderer, cache_dir=tmp_path,
+                        config=EstimatorConfig(flip_encoder_weight=0.0, **_CFG))
     on = PoseEstimator(mesh, renderer=renderer, cache_dir=tmp_path,
                        config=EstimatorConfig(flip_encoder_weight=3.0, **_CFG))
     with off, on:
@@ -53,5 +54,6 @@ def test_the_encoder_turns_a_flip_back_where_chroma_cannot(renderer, tmp_path):
 
 
 def test_flip_encoder_weight_is_checked():
+    assert EstimatorConfig().flip_encoder_weight == 3.0  # the default since the tenth session
     with pytest.raises(InputError, match="flip_encoder_weight"):
         EstimatorConfig(flip_encoder_weight=-1.0)
