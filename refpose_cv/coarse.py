@@ -14,7 +14,7 @@ import numpy as np
 
 from .config import CoarseParams
 from .crop import ImageQuery
-from .flow import FlowEstimator, warp_geometry
+from .flow import FlowEstimator, flow_and_valid, warp_geometry
 from .geometry import make_pose, ray_rotation, rotation_about_z, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import local_normalize, to_gray
@@ -131,11 +131,7 @@ def _warp_candidate(q_norm, q_mask, cand: Candidate, tpl: RenderOutput, flow: Fl
     ``t_norm``: the template's locally normalised gray (S, S) uint8, when computed before."""
     t_norm = local_normalize(to_gray(tpl.rgb)) if t_norm is None else t_norm
     q_rot = rotate_about_center(q_norm, cand.angle)
-    if fb_check:
-        f, ok = flow.flow_checked(q_rot, t_norm)
-    else:
-        f = flow.flow(q_rot, t_norm)
-        ok = np.ones(f.shape[:2], bool)
+    f, ok = flow_and_valid(flow, q_rot, t_norm, fb_check)
     g_rot, valid_rot = warp_geometry(tpl.geometry, tpl.mask, f, ok)
     # Back to the crop's own pixel grid (nearest: 3D points are never blended).
     g = rotate_about_center(g_rot, -cand.angle, interpolation=cv2.INTER_NEAREST)

@@ -326,14 +326,13 @@ class PoseEstimator(CatalogEstimator):
         best = states[best_i]
         if c.flip_measure != "none" and several:
             feats = self._flip_features(query, mesh, states[best_i], crop_box, estimated_mask)
-            best_i, best = self._flip_check(query, mesh, states, scores, trace,
-                                            self._flip_extra(verify, feats, (query, mesh)))
+            extra = self._flip_extra(verify, feats, (query, mesh))  # the flip check's and the recheck's
+            best_i, best = self._flip_check(query, mesh, states, scores, trace, extra)
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
         if c.flip_measure != "none" and c.flip_recheck and several:
-            best = self._flip_recheck(query, mesh, best, params, rng, trace,
-                                      self._flip_extra(verify, feats, (query, mesh)), feats)
+            best = self._flip_recheck(query, mesh, best, params, rng, trace, extra, feats)
         return kept[best_i], best
 
     def _pruned_first(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng,

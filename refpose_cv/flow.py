@@ -22,7 +22,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["FLOW_METHODS", "FlowEstimator", "warp_geometry", "sample_nearest", "sample_bilinear"]
+__all__ = ["FLOW_METHODS", "FlowEstimator", "flow_and_valid", "warp_geometry", "sample_nearest", "sample_bilinear"]
 
 _PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -89,6 +89,16 @@ class FlowEstimator:
         # The length of each 2-vector written out: the same float32 values as np.linalg.norm(d, axis=2), ~10x faster
         err = np.sqrt(dx * dx + dy * dy)
         return err < self.fb_threshold_px
+
+
+def flow_and_valid(flow, a: np.ndarray, b: np.ndarray, fb_check: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Flow a -> b (H, W, 2) float32 of ``flow`` (a :class:`FlowEstimator` or a wrapper with its methods) and the
+    (H, W) bool pixels kept: with ``fb_check`` those that pass the forward-backward check, else every pixel (one
+    flow direction only)."""
+    if fb_check:
+        return flow.flow_checked(a, b)
+    f = flow.flow(a, b)
+    return f, np.ones(f.shape[:2], bool)
 
 
 def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:

@@ -18,7 +18,7 @@ from .config import RefineParams
 from .constants import BACKGROUND_RING_PX, RIM_ERODE_PX
 from .contour import boundary_trust, contour_correspondences, contour_matches, query_edges, tangential_motion
 from .crop import Crop, ImageQuery, crop_image, make_crop
-from .flow import FlowEstimator, warp_geometry
+from .flow import FlowEstimator, flow_and_valid, warp_geometry
 from .geometry import project_points, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import local_normalize, to_gray
@@ -148,11 +148,7 @@ def _carried_geometry(view: _View, flow: FlowEstimator, params: RefineParams) ->
     # Degraded after it is put on its background, so that its rim blends with that background as the query's does.
     r = local_normalize(to_gray(degrade_to(_reference_on_background(ref.rgb, ref.mask, view.rgb, params.background),
                                            view.upsampling)))
-    if params.fb_check:
-        f, ok = flow.flow_checked(view.norm, r)
-    else:
-        f = flow.flow(view.norm, r)
-        ok = np.ones(f.shape[:2], bool)
+    f, ok = flow_and_valid(flow, view.norm, r, params.fb_check)
     # Pixels on the rim and in flat regions carry unreliable flow: keep the inner, textured ones.
     inner = cv2.erode(ref.mask.astype(np.uint8), np.ones((RIM_ERODE_PX, RIM_ERODE_PX), np.uint8)).astype(bool)
     g, valid = warp_geometry(ref.geometry, inner & _textured(r, inner), f, ok)
