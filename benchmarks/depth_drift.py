@@ -19,7 +19,7 @@ refinement itself prefers. Medians per mode, start and visible fraction are prin
 Usage::
 
     python benchmarks/depth_drift.py DATASET [--max-images N] [--modes box,grabcut,gt] [--starts 1,1.05,0.95]
-        [--contour-weight W] [--background query|mean|black] [--json OUT]
+        [--contour-weight W] [--background query|mean|black|query_filled] [--json OUT]
 """
 
 from __future__ import annotations
@@ -130,7 +130,7 @@ def main() -> None:
     ap.add_argument("--modes", type=lambda s: [m for m in s.split(",") if m], default=["box", "grabcut", "gt"])
     ap.add_argument("--starts", type=lambda s: [float(v) for v in s.split(",")], default=[1.0, 1.05, 0.95])
     ap.add_argument("--contour-weight", type=float, default=None)
-    ap.add_argument("--background", choices=("query", "mean", "black"), default=None)
+    ap.add_argument("--background", choices=("query", "mean", "black", "query_filled"), default=None)
     ap.add_argument("--json", help="write the per-target rows here")
     args = ap.parse_args()
     bad = set(args.modes) - set(MODES)

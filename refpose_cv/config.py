@@ -34,6 +34,7 @@ _LOWER_BOUNDS = {
 
 # Fields that take one of a few names, and the names (checked by EstimatorConfig.__post_init__).
 _FLOW_PRESETS = ("ultrafast", "fast", "medium")
+_BACKGROUNDS = ("auto", "query", "mean", "black", "query_filled")
 _CHOICES = {
     "selector": SELECTOR_NAMES, "encoder_output": ("feat8", "feat16", "both"),
     "refiner": ("classical", "learned", "hybrid"), "mask_iterate": ("none", "grabcut", "silhouette"),
@@ -43,7 +44,8 @@ _CHOICES = {
     "hypothesis_rng": ("shared", "own"), "hypothesis_keep_score": ("agreement", "verifier"),
     "refine_pnp": ("iterative", "sqpnp"),
     "refine_pnp_weighted_kernel": ("epnp", "gauss_newton"),
-    "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
+    "reference_background": _BACKGROUNDS, "reference_background_box": _BACKGROUNDS,
+    "keypoint_descriptor": ("sift", "orb", "teblid"),
     "flip_feature_descriptor": ("sift", "orb", "teblid"), "silhouette_occlusion": ("off", "mask", "all"),
     "silhouette_slide": ("off", "mask", "all"),
 }
@@ -119,9 +121,14 @@ class EstimatorConfig:
     query's mask is known (its boundary is then reliable; 0 disables)."""
     contour_weight_box: float = 1.0
     """The same when only a box is known (the silhouette is then sought among the query's edges)."""
-    reference_background: Literal["auto", "query", "mean", "black"] = "auto"
+    reference_background: Literal["auto", "query", "mean", "black", "query_filled"] = "auto"
     """What the rendered reference is pasted on before flow (see refine._reference_on_background);
-    "auto": the query's mean colour with a mask, the query itself with a box only."""
+    "auto": the query's mean colour with a mask (given or estimated from the box by ``box_mask``), the query
+    itself with a box only and no estimated mask; "query_filled": the query with the object's region (its mask
+    united with the render's silhouette, dilated) filled by the mean colour."""
+    reference_background_box: Literal["auto", "query", "mean", "black", "query_filled"] = "auto"
+    """The same for a query without a given mask only (box only, with or without the mask of ``box_mask``);
+    "auto": as ``reference_background``. Off ("auto") by default (issue 9, eleventh session, branch bg11)."""
     # -- box_mask "learned" / "learned_grabcut": a learned mask from the box (issue 9 item 2, sixth session;
     #    refpose_cv.boxseg, models_onnx/box_segmenter.onnx). Never used when a mask is given.
     box_mask: Literal["none", "grabcut", "learned", "learned_grabcut"] = "learned_grabcut"
@@ -621,6 +628,8 @@ class EstimatorConfig:
     def refine_params(self, *, with_mask: bool) -> "RefineParams":
         """The parameters of refinement, for a query with a known mask (``with_mask``) or a box only."""
         background = self.reference_background
+        if not with_mask and self.reference_background_box != "auto":  # box only, no estimated mask
+            background = self.reference_background_box
         if background == "auto":
             background = "mean" if with_mask else "query"
         return RefineParams(size=self.crop_size, enlarge=self.refine_enlarge, reproj_px=self.pnp_reproj_px,
@@ -642,7 +651,10 @@ class EstimatorConfig:
         """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
         contour weighs ``box_mask_contour_weight``, and ``silhouette_occlusion`` / ``silhouette_slide`` apply only
         when "all"."""
-        return replace(self.refine_params(with_mask=True), contour_weight=self.box_mask_contour_weight,
+        params = self.refine_params(with_mask=True)
+        if self.reference_background_box != "auto":
+            params = replace(params, background=self.reference_background_box)
+        return replace(params, contour_weight=self.box_mask_contour_weight,
                        occlusion_aware=self.silhouette_occlusion == "all",
                        silhouette_slide=self.silhouette_slide == "all")
 
@@ -742,7 +754,7 @@ class RefineParams:
     """Translation update relative to the object's distance below which refinement stops."""
     contour_weight: float
     """Silhouette correspondences as a multiple of the flow correspondences (0 disables)."""
-    background: Literal["query", "mean", "black"]
+    background: Literal["query", "mean", "black", "query_filled"]
     """What the rendered reference is pasted on before flow (``"auto"`` resolved already)."""
     subpixel: bool = False
     """Shift each flow correspondence's image point by the rounding of its nearest-neighbour warp, so that the
