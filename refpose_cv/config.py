@@ -22,6 +22,7 @@ _LOWER_BOUNDS = {
     "n_templates": 1, "k": 1, "n_inplane": 1, "hypotheses": 1, "crop_size": 16, "max_pnp_points": 6,
     "refine_iterations": 0, "hypothesis_iterations": 0, "crop_enlarge": 1.0, "refine_enlarge": 1.0,
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
+    "reference_fill_px": 1,
     "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1, "flip_hypotheses": 1,
     "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
     "head_top_k": 1, "head_prior_weight": 0.0, "flip_feature_weight": 0.0,
@@ -129,6 +130,11 @@ class EstimatorConfig:
     reference_background_box: Literal["auto", "query", "mean", "black", "query_filled"] = "auto"
     """The same for a query without a given mask only (box only, with or without the mask of ``box_mask``);
     "auto": as ``reference_background``. Off ("auto") by default (issue 9, eleventh session, branch bg11)."""
+    reference_fill_px: int = 9
+    """Side (crop px) of the square kernel dilating the object's region (the query's mask united with the
+    render's silhouette) that "query_filled" fills with the ring's mean colour: the estimated masks lie up to
+    ~2 px inside the object's boundary on real photographs (benchmarks/RESULTS.md, "Depth of box-only
+    estimates"), and the filled region must hold the query's whole object edge."""
     # -- box_mask "learned" / "learned_grabcut": a learned mask from the box (issue 9 item 2, sixth session;
     #    refpose_cv.boxseg, models_onnx/box_segmenter.onnx). Never used when a mask is given.
     box_mask: Literal["none", "grabcut", "learned", "learned_grabcut"] = "learned_grabcut"
@@ -636,7 +642,7 @@ class EstimatorConfig:
                             max_points=self.max_pnp_points, converge_deg=self.converge_deg,
                             converge_rel=self.converge_rel,
                             contour_weight=self.contour_weight if with_mask else self.contour_weight_box,
-                            background=background, pnp_solver=self.refine_pnp,
+                            background=background, fill_px=self.reference_fill_px, pnp_solver=self.refine_pnp,
                             pnp_ransac_points=self.refine_pnp_points,
                             pnp_ransac_iterations=self.refine_ransac_iterations,
                             match_resolution=self.resolution_render, pnp_weighted=self.refine_pnp_weighted,
@@ -756,6 +762,8 @@ class RefineParams:
     """Silhouette correspondences as a multiple of the flow correspondences (0 disables)."""
     background: Literal["query", "mean", "black", "query_filled"]
     """What the rendered reference is pasted on before flow (``"auto"`` resolved already)."""
+    fill_px: int = 9
+    """Dilation (kernel side, crop px) of the region "query_filled" fills (``EstimatorConfig.reference_fill_px``)."""
     subpixel: bool = False
     """Shift each flow correspondence's image point by the rounding of its nearest-neighbour warp, so that the
     pixel and the 3D point it is paired with agree to sub-pixel precision (otherwise +-0.5 px of noise)."""

@@ -54,12 +54,6 @@ BACKGROUND_RING_PX = 15
 """Side (px) of the square kernel dilating the reference's mask to find the ring of query pixels whose mean
 colour fills the reference's background (``reference_background="mean"``)."""
 
-FILLED_REGION_PX = 9
-"""Side (px) of the square kernel dilating the object's region (the query's mask united with the render's
-silhouette) that ``reference_background="query_filled"`` fills with the ring's mean colour: the estimated masks
-lie up to ~2 px inside the object's boundary on real photographs (benchmarks/RESULTS.md, "Depth of box-only
-estimates"), and the filled region must hold the query's whole object edge."""
-
 TEMPLATE_CROP_FOCAL_PX = 1000.0
 """Focal length (px) of the virtual camera at which template silhouettes are framed into their crops."""
 

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from .config import RefineParams
-from .constants import BACKGROUND_RING_PX, FILLED_REGION_PX, RIM_ERODE_PX
+from .constants import BACKGROUND_RING_PX, RIM_ERODE_PX
 from .contour import boundary_trust, contour_correspondences, contour_matches, query_edges, tangential_motion
 from .crop import Crop, ImageQuery, crop_image, make_crop
 from .flow import FlowEstimator, flow_and_valid, warp_geometry
@@ -71,14 +71,15 @@ def _textured(gray_u8: np.ndarray, mask: np.ndarray, *, keep: float = 0.5) -> np
     return mask & (ev >= thr)
 
 
-def _reference_on_background(ref_rgb, ref_mask, query_rgb, background: str, query_mask=None) -> np.ndarray:
+def _reference_on_background(ref_rgb, ref_mask, query_rgb, background: str, query_mask=None,
+                             fill_px: int = 9) -> np.ndarray:
     """The rendered reference over a background, so that its rim shows contrast like the query's.
 
     ``"query"``: the query crop itself (same clutter at the rim, but flow near the rim then prefers
     zero motion); ``"mean"``: the query's mean colour around the object (rim contrast without
     texture to lock onto); ``"black"``: the renderer's own background; ``"query_filled"``: the query crop with
-    the object's region (``query_mask`` (S, S) bool, or None, united with ``ref_mask``, dilated by
-    ``FILLED_REGION_PX``) filled by that mean colour, so that the clutter stays and no copy of the query's own
+    the object's region (``query_mask`` (S, S) bool, or None, united with ``ref_mask``, dilated by a
+    ``fill_px`` square kernel) filled by that mean colour, so that the clutter stays and no copy of the query's own
     object lies around the render.
     """
     if background == "black":
@@ -90,7 +91,7 @@ def _reference_on_background(ref_rgb, ref_mask, query_rgb, background: str, quer
         out[...] = fill.astype(np.uint8)
         if background == "query_filled":
             region = ref_mask if query_mask is None else ref_mask | np.asarray(query_mask, bool)
-            region = cv2.dilate(region.astype(np.uint8), np.ones((FILLED_REGION_PX,) * 2, np.uint8))
+            region = cv2.dilate(region.astype(np.uint8), np.ones((fill_px, fill_px), np.uint8))
             out = cv2.copyTo(np.ascontiguousarray(query_rgb, np.uint8), 1 - region, out)
     else:
         out = np.array(query_rgb, np.uint8, order="C")
@@ -153,7 +154,8 @@ def _carried_geometry(view: _View, flow: FlowEstimator, params: RefineParams) ->
     the flow query -> reference (no random draw yet)."""
     ref = view.ref
     # Degraded after it is put on its background, so that its rim blends with that background as the query's does.
-    pasted = _reference_on_background(ref.rgb, ref.mask, view.rgb, params.background, view.mask)
+    pasted = _reference_on_background(ref.rgb, ref.mask, view.rgb, params.background, view.mask,
+                                      params.fill_px)
     r = local_normalize(to_gray(degrade_to(pasted, view.upsampling)))
     f, ok = flow_and_valid(flow, view.norm, r, params.fb_check)
     # Pixels on the rim and in flat regions carry unreliable flow: keep the inner, textured ones.

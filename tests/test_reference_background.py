@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 
 from refpose_cv.config import EstimatorConfig
-from refpose_cv.constants import BACKGROUND_RING_PX, FILLED_REGION_PX
+from refpose_cv.constants import BACKGROUND_RING_PX
 from refpose_cv.errors import InputError
 from refpose_cv.refine import _reference_on_background
+
+
+FILL = 9  # the default reference_fill_px
 
 
 def _scene(rng):
@@ -27,7 +30,7 @@ def test_query_filled_has_no_query_pixel_in_the_object_region():
     render: the ring's mean colour only (no query pixel); elsewhere the query's own pixels."""
     q, r, ref_mask, q_mask = _scene(np.random.default_rng(3))
     got = _reference_on_background(r, ref_mask, q, "query_filled", q_mask)
-    region = cv2.dilate((ref_mask | q_mask).astype(np.uint8), np.ones((FILLED_REGION_PX,) * 2, np.uint8)).astype(bool)
+    region = cv2.dilate((ref_mask | q_mask).astype(np.uint8), np.ones((FILL,) * 2, np.uint8)).astype(bool)
     ring = cv2.dilate(ref_mask.astype(np.uint8), np.ones((BACKGROUND_RING_PX,) * 2, np.uint8)).astype(bool) & ~ref_mask
     fill = q[ring].mean(axis=0).astype(np.uint8)
     assert got.dtype == np.uint8 and np.array_equal(got[ref_mask], r[ref_mask])
@@ -36,8 +39,10 @@ def test_query_filled_has_no_query_pixel_in_the_object_region():
     assert np.array_equal(got[~region], q[~region])
     # without a query mask the render's silhouette alone, dilated, is filled
     alone = _reference_on_background(r, ref_mask, q, "query_filled")
-    near = cv2.dilate(ref_mask.astype(np.uint8), np.ones((FILLED_REGION_PX,) * 2, np.uint8)).astype(bool)
+    near = cv2.dilate(ref_mask.astype(np.uint8), np.ones((FILL,) * 2, np.uint8)).astype(bool)
     assert (alone[near & ~ref_mask] == fill).all() and np.array_equal(alone[~near], q[~near])
+    wide = _reference_on_background(r, ref_mask, q, "query_filled", q_mask, fill_px=31)
+    assert (wide[band] == fill).all() and not np.array_equal(wide[~region], q[~region])  # the wider band is filled
     # "query" keeps the query's object pixels there (what query_filled removes)
     assert np.array_equal(_reference_on_background(r, ref_mask, q, "query", q_mask)[band], q[band])
 
@@ -56,5 +61,9 @@ def test_reference_background_box_acts_on_box_only_queries():
         assert b.estimated_mask_refine_params().background == value
     f = c.with_(reference_background="query_filled")
     assert f.refine_params(with_mask=True).background == f.estimated_mask_refine_params().background == "query_filled"
+    assert c.refine_params(with_mask=False).fill_px == FILL
+    assert c.with_(reference_fill_px=31).estimated_mask_refine_params().fill_px == 31
+    with pytest.raises(InputError, match="reference_fill_px"):
+        EstimatorConfig(reference_fill_px=0)
     with pytest.raises(InputError, match="reference_background_box"):
         EstimatorConfig(reference_background_box="white")
