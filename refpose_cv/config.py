@@ -22,6 +22,7 @@ _LOWER_BOUNDS = {
     "n_templates": 1, "k": 1, "n_inplane": 1, "hypotheses": 1, "crop_size": 16, "max_pnp_points": 6,
     "refine_iterations": 0, "hypothesis_iterations": 0, "crop_enlarge": 1.0, "refine_enlarge": 1.0,
     "contour_weight": 0.0, "contour_weight_box": 0.0, "hypothesis_separation_deg": 0.0, "neighbour_deg": 0.0,
+    "reference_fill_px": 1,
     "converge_deg": 0.0, "converge_rel": 0.0, "seed": 0, "candidate_limit": 1, "flip_hypotheses": 1,
     "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
     "head_top_k": 1, "head_prior_weight": 0.0, "flip_feature_weight": 0.0,
@@ -34,6 +35,7 @@ _LOWER_BOUNDS = {
 
 # Fields that take one of a few names, and the names (checked by EstimatorConfig.__post_init__).
 _FLOW_PRESETS = ("ultrafast", "fast", "medium")
+_BACKGROUNDS = ("auto", "query", "mean", "black", "query_filled")
 _CHOICES = {
     "selector": SELECTOR_NAMES, "encoder_output": ("feat8", "feat16", "both"),
     "refiner": ("classical", "learned", "hybrid"), "mask_iterate": ("none", "grabcut", "silhouette"),
@@ -43,7 +45,8 @@ _CHOICES = {
     "hypothesis_rng": ("shared", "own"), "hypothesis_keep_score": ("agreement", "verifier"),
     "refine_pnp": ("iterative", "sqpnp"),
     "refine_pnp_weighted_kernel": ("epnp", "gauss_newton"),
-    "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
+    "reference_background": _BACKGROUNDS, "reference_background_box": _BACKGROUNDS,
+    "keypoint_descriptor": ("sift", "orb", "teblid"),
     "flip_feature_descriptor": ("sift", "orb", "teblid"), "silhouette_occlusion": ("off", "mask", "all"),
     "silhouette_slide": ("off", "mask", "all"),
 }
@@ -119,9 +122,19 @@ class EstimatorConfig:
     query's mask is known (its boundary is then reliable; 0 disables)."""
     contour_weight_box: float = 1.0
     """The same when only a box is known (the silhouette is then sought among the query's edges)."""
-    reference_background: Literal["auto", "query", "mean", "black"] = "auto"
+    reference_background: Literal["auto", "query", "mean", "black", "query_filled"] = "auto"
     """What the rendered reference is pasted on before flow (see refine._reference_on_background);
-    "auto": the query's mean colour with a mask, the query itself with a box only."""
+    "auto": the query's mean colour with a mask (given or estimated from the box by ``box_mask``), the query
+    itself with a box only and no estimated mask; "query_filled": the query with the object's region (its mask
+    united with the render's silhouette, dilated) filled by the mean colour."""
+    reference_background_box: Literal["auto", "query", "mean", "black", "query_filled"] = "auto"
+    """The same for a query without a given mask only (box only, with or without the mask of ``box_mask``);
+    "auto": as ``reference_background``. Off ("auto") by default (issue 9, eleventh session, branch bg11)."""
+    reference_fill_px: int = 9
+    """Side (crop px) of the square kernel dilating the object's region (the query's mask united with the
+    render's silhouette) that "query_filled" fills with the ring's mean colour: the estimated masks lie up to
+    ~2 px inside the object's boundary on real photographs (benchmarks/RESULTS.md, "Depth of box-only
+    estimates"), and the filled region must hold the query's whole object edge."""
     # -- box_mask "learned" / "learned_grabcut": a learned mask from the box (issue 9 item 2, sixth session;
     #    refpose_cv.boxseg, models_onnx/box_segmenter.onnx). Never used when a mask is given.
     box_mask: Literal["none", "grabcut", "learned", "learned_grabcut"] = "learned_grabcut"
@@ -621,13 +634,15 @@ class EstimatorConfig:
     def refine_params(self, *, with_mask: bool) -> "RefineParams":
         """The parameters of refinement, for a query with a known mask (``with_mask``) or a box only."""
         background = self.reference_background
+        if not with_mask and self.reference_background_box != "auto":  # box only, no estimated mask
+            background = self.reference_background_box
         if background == "auto":
             background = "mean" if with_mask else "query"
         return RefineParams(size=self.crop_size, enlarge=self.refine_enlarge, reproj_px=self.pnp_reproj_px,
                             max_points=self.max_pnp_points, converge_deg=self.converge_deg,
                             converge_rel=self.converge_rel,
                             contour_weight=self.contour_weight if with_mask else self.contour_weight_box,
-                            background=background, pnp_solver=self.refine_pnp,
+                            background=background, fill_px=self.reference_fill_px, pnp_solver=self.refine_pnp,
                             pnp_ransac_points=self.refine_pnp_points,
                             pnp_ransac_iterations=self.refine_ransac_iterations,
                             match_resolution=self.resolution_render, pnp_weighted=self.refine_pnp_weighted,
@@ -642,7 +657,10 @@ class EstimatorConfig:
         """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
         contour weighs ``box_mask_contour_weight``, and ``silhouette_occlusion`` / ``silhouette_slide`` apply only
         when "all"."""
-        return replace(self.refine_params(with_mask=True), contour_weight=self.box_mask_contour_weight,
+        params = self.refine_params(with_mask=True)
+        if self.reference_background_box != "auto":
+            params = replace(params, background=self.reference_background_box)
+        return replace(params, contour_weight=self.box_mask_contour_weight,
                        occlusion_aware=self.silhouette_occlusion == "all",
                        silhouette_slide=self.silhouette_slide == "all")
 
@@ -742,8 +760,10 @@ class RefineParams:
     """Translation update relative to the object's distance below which refinement stops."""
     contour_weight: float
     """Silhouette correspondences as a multiple of the flow correspondences (0 disables)."""
-    background: Literal["query", "mean", "black"]
+    background: Literal["query", "mean", "black", "query_filled"]
     """What the rendered reference is pasted on before flow (``"auto"`` resolved already)."""
+    fill_px: int = 9
+    """Dilation (kernel side, crop px) of the region "query_filled" fills (``EstimatorConfig.reference_fill_px``)."""
     subpixel: bool = False
     """Shift each flow correspondence's image point by the rounding of its nearest-neighbour warp, so that the
     pixel and the 3D point it is paired with agree to sub-pixel precision (otherwise +-0.5 px of noise)."""

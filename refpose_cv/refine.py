@@ -71,20 +71,28 @@ def _textured(gray_u8: np.ndarray, mask: np.ndarray, *, keep: float = 0.5) -> np
     return mask & (ev >= thr)
 
 
-def _reference_on_background(ref_rgb, ref_mask, query_rgb, background: str) -> np.ndarray:
+def _reference_on_background(ref_rgb, ref_mask, query_rgb, background: str, query_mask=None,
+                             fill_px: int = 9) -> np.ndarray:
     """The rendered reference over a background, so that its rim shows contrast like the query's.
 
     ``"query"``: the query crop itself (same clutter at the rim, but flow near the rim then prefers
     zero motion); ``"mean"``: the query's mean colour around the object (rim contrast without
-    texture to lock onto); ``"black"``: the renderer's own background.
+    texture to lock onto); ``"black"``: the renderer's own background; ``"query_filled"``: the query crop with
+    the object's region (``query_mask`` (S, S) bool, or None, united with ``ref_mask``, dilated by a
+    ``fill_px`` square kernel) filled by that mean colour, so that the clutter stays and no copy of the query's own
+    object lies around the render.
     """
     if background == "black":
         return ref_rgb
-    if background == "mean":
+    if background in ("mean", "query_filled"):
         ring = cv2.dilate(ref_mask.astype(np.uint8), np.ones((BACKGROUND_RING_PX, BACKGROUND_RING_PX), np.uint8)).astype(bool) & ~ref_mask
         fill = query_rgb[ring].mean(axis=0) if ring.any() else query_rgb.reshape(-1, 3).mean(axis=0)
         out = np.empty(query_rgb.shape, np.uint8)
         out[...] = fill.astype(np.uint8)
+        if background == "query_filled":
+            region = ref_mask if query_mask is None else ref_mask | np.asarray(query_mask, bool)
+            region = cv2.dilate(region.astype(np.uint8), np.ones((fill_px, fill_px), np.uint8))
+            out = cv2.copyTo(np.ascontiguousarray(query_rgb, np.uint8), 1 - region, out)
     else:
         out = np.array(query_rgb, np.uint8, order="C")
     # OpenCV's masked copy: np.where(ref_mask[..., None], ref_rgb, background) bit for bit, ~2x faster.
@@ -146,8 +154,9 @@ def _carried_geometry(view: _View, flow: FlowEstimator, params: RefineParams) ->
     the flow query -> reference (no random draw yet)."""
     ref = view.ref
     # Degraded after it is put on its background, so that its rim blends with that background as the query's does.
-    r = local_normalize(to_gray(degrade_to(_reference_on_background(ref.rgb, ref.mask, view.rgb, params.background),
-                                           view.upsampling)))
+    pasted = _reference_on_background(ref.rgb, ref.mask, view.rgb, params.background, view.mask,
+                                      params.fill_px)
+    r = local_normalize(to_gray(degrade_to(pasted, view.upsampling)))
     f, ok = flow_and_valid(flow, view.norm, r, params.fb_check)
     # Pixels on the rim and in flat regions carry unreliable flow: keep the inner, textured ones.
     inner = cv2.erode(ref.mask.astype(np.uint8), np.ones((RIM_ERODE_PX, RIM_ERODE_PX), np.uint8)).astype(bool)
