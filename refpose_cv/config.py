@@ -45,10 +45,10 @@ _CHOICES = {
     "refine_pnp_weighted_kernel": ("epnp", "gauss_newton"),
     "reference_background": ("auto", "query", "mean", "black"), "keypoint_descriptor": ("sift", "orb", "teblid"),
     "flip_feature_descriptor": ("sift", "orb", "teblid"), "silhouette_occlusion": ("off", "mask", "all"),
-    "silhouette_slide": ("off", "mask", "all"),
+    "silhouette_slide": ("off", "mask", "all"), "depth_polish_edges": ("outline", "all"),
 }
 # Fields that must be True or False.
-_FLAGS = ("box_depth_bound", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
+_FLAGS = ("box_depth_bound", "depth_polish", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
           "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
           "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check")
 
@@ -385,6 +385,22 @@ class EstimatorConfig:
     box_depth_tolerance: float = 0.05
     """With ``box_depth_bound``: the share by which a projection may fall short of the box before it is moved, and
     is left short after (detection boxes may be a little larger than the object); in [0, 0.5)."""
+    # -- depth polish of box-only estimates from image edges (issue 9, eleventh session, branch depth11) --
+    depth_polish: bool = False
+    """With a box and no given mask: after refinement, the final pose is moved along the ray through the object's
+    centre to the depth (within ``depth_polish_range``) where its rendered outline lies on the query image's own
+    Canny edges (an oriented, truncated chamfer cost), when that cost is ``depth_polish_margin`` below the
+    unmoved pose's (:func:`refpose_cv.depth_polish.polish_depth`; one render, the estimated mask not used)."""
+    depth_polish_range: float = 0.05
+    """With ``depth_polish``: the largest relative depth change searched, in (0, 0.5)."""
+    depth_polish_margin: float = 0.04
+    """With ``depth_polish``: how far the best depth's cost (the outline's mean capped edge distance over the cap,
+    in [0, 1]) must lie below the unmoved pose's for the move to be made, >= 0."""
+    depth_polish_truncate_px: float = 2.0
+    """With ``depth_polish``: the cap of one outline point's edge distance, pixels of a 256 px crop, > 0."""
+    depth_polish_edges: Literal["outline", "all"] = "all"
+    """With ``depth_polish``: the render's edges matched to the query's: "outline" (the silhouette only) or "all"
+    (also the render's own interior Canny edges: texture, creases)."""
     # -- occlusion-aware silhouette term (issue 9, eighth session, branch occl8; refpose_cv.contour.boundary_trust)
     silhouette_occlusion: Literal["off", "mask", "all"] = "off"
     """Silhouette matches on a visible mask weighted by whether they are the object's own boundary: a match that
@@ -556,6 +572,7 @@ class EstimatorConfig:
             raise InputError(f"keypoint_ratio: expected a ratio in (0, 1], got {self.keypoint_ratio!r}")
         if not 0.0 <= self.box_depth_tolerance < 0.5:
             raise InputError(f"box_depth_tolerance: expected a share in [0, 0.5), got {self.box_depth_tolerance!r}")
+        self.depth_polish_params()  # its own checks (DepthPolishParams)
         if not 0.0 <= self.silhouette_inward_weight <= 1.0 or not self.silhouette_inward_tol_px >= 0:
             raise InputError(f"silhouette_inward_weight, silhouette_inward_tol_px: expected a weight in [0, 1] and "
                              f">= 0 pixels, got {self.silhouette_inward_weight!r}, {self.silhouette_inward_tol_px!r}")
@@ -601,6 +618,13 @@ class EstimatorConfig:
 
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
                           hypotheses=self.flip_hypotheses, size=self.flip_size)
+
+    def depth_polish_params(self):
+        """The :class:`~refpose_cv.depth_polish.DepthPolishParams` of ``depth_polish``."""
+        from .depth_polish import DepthPolishParams
+
+        return DepthPolishParams(max_change=self.depth_polish_range, margin=self.depth_polish_margin,
+                                 truncate_px=self.depth_polish_truncate_px, edges=self.depth_polish_edges)
 
     def keypoint_params(self) -> "KeypointParams":
         """The parameters of the keypoint hypotheses (the one place they are derived)."""

@@ -22,7 +22,7 @@ import numpy as np
 
 from .constants import CONTOUR_CANNY_THRESHOLDS
 
-__all__ = ["query_edges", "contour_correspondences", "contour_matches", "boundary_trust", "tangential_motion"]
+__all__ = ["query_edges", "silhouette_points", "contour_correspondences", "contour_matches", "boundary_trust", "tangential_motion"]
 
 
 def query_edges(gray_u8: np.ndarray, mask: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
@@ -42,6 +42,25 @@ def query_edges(gray_u8: np.ndarray, mask: Optional[np.ndarray] = None) -> tuple
     gy = cv2.Sobel(src, cv2.CV_32F, 0, 1, ksize=3)
     n = np.sqrt(gx * gx + gy * gy) + 1e-9
     return edges, np.stack([gx / n, gy / n], axis=-1)
+
+
+def silhouette_points(mask: np.ndarray, *, step: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Every ``step``-th pixel of a silhouette's outer contour with its outward unit normal.
+
+    mask : (S, S) bool silhouette. Returns (points (n, 2) int u, v px, inside the mask; normals (n, 2) float32,
+    from the gradient of the blurred mask); points where that gradient vanishes are left out.
+    """
+    m = mask.astype(np.uint8)
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return np.zeros((0, 2), int), np.zeros((0, 2), np.float32)
+    pts = np.concatenate([c.reshape(-1, 2) for c in contours])[::step]  # (n, 2) u, v inside the mask
+    blur = cv2.GaussianBlur(m.astype(np.float32), (0, 0), 2.0)
+    gx = cv2.Sobel(blur, cv2.CV_32F, 1, 0, ksize=3)[pts[:, 1], pts[:, 0]]
+    gy = cv2.Sobel(blur, cv2.CV_32F, 0, 1, ksize=3)[pts[:, 1], pts[:, 0]]
+    norm = np.sqrt(gx * gx + gy * gy)
+    keep = norm > 1e-6
+    return pts[keep], -np.stack([gx[keep], gy[keep]], 1) / norm[keep, None]  # outward normal
 
 
 def contour_correspondences(
@@ -90,17 +109,7 @@ def contour_matches(
     normal (> 0: the query edge lies outside the reference silhouette, < 0: inside it); the silhouette point is
     ``image_points - offsets[:, None] * normals``.
     """
-    m = ref_mask.astype(np.uint8)
-    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
-        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2))
-    pts = np.concatenate([c.reshape(-1, 2) for c in contours])[::step]  # (n, 2) u, v inside the mask
-    blur = cv2.GaussianBlur(m.astype(np.float32), (0, 0), 2.0)
-    gx = cv2.Sobel(blur, cv2.CV_32F, 1, 0, ksize=3)[pts[:, 1], pts[:, 0]]
-    gy = cv2.Sobel(blur, cv2.CV_32F, 0, 1, ksize=3)[pts[:, 1], pts[:, 0]]
-    norm = np.sqrt(gx * gx + gy * gy)
-    keep = norm > 1e-6
-    pts, normal = pts[keep], -np.stack([gx[keep], gy[keep]], 1) / norm[keep, None]  # outward normal
+    pts, normal = silhouette_points(ref_mask, step=step)
     if len(pts) == 0:
         return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2))
     offsets = np.arange(-search_px, search_px + 1)

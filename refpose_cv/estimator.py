@@ -661,7 +661,8 @@ class PoseEstimator(CatalogEstimator):
             with ``hypothesis_seeds`` also ``seed_pool`` (every seed's ``R`` (n, 3, 3), verifier ``logit``,
             selector ``score`` and ``kept`` (n,) bool; ``seeds_R`` holds the kept ones); with ``final_verifier``
             and several hypotheses also ``verifier`` (their logits), ``scores_before`` and ``verifier_query`` (the
-            :class:`~refpose_cv.verifier.QueryVerifier`: ``scored()`` gives every pose it rated, flip candidates too).
+            :class:`~refpose_cv.verifier.QueryVerifier`: ``scored()`` gives every pose it rated, flip candidates too);
+            with ``depth_polish`` and no mask also ``depth_polish`` (:meth:`~refpose_cv.depth_polish.DepthPolish.as_trace`).
 
         Returns
         -------
@@ -688,7 +689,22 @@ class PoseEstimator(CatalogEstimator):
         if trace is not None:
             trace.update(coarse=np.stack(starts), best=best_i)
         timings["refinement"] = time.perf_counter() - t0
+        if self.config.depth_polish and mask is None:  # box only: the depth from image edges, not the mask's
+            best = self._depth_polished(image, K, best, mesh, timings, trace)
         return self._result(best, starts[best_i], key, timings, t_start, K=K, bbox=bbox, mesh=mesh)
+
+    def _depth_polished(self, image: np.ndarray, K: np.ndarray, best: RefineState, mesh: Mesh, timings: dict,
+                        trace: Optional[dict]) -> RefineState:
+        """``best`` with its pose moved along the viewing ray by :func:`~refpose_cv.depth_polish.polish_depth`
+        (``depth_polish``); ``timings["depth_polish"]`` (seconds), ``trace["depth_polish"]`` what it did."""
+        from .depth_polish import polish_depth
+
+        t0 = time.perf_counter()
+        done = polish_depth(image, K, best.cam_from_obj, mesh, self._renderer, self.config.depth_polish_params())
+        timings["depth_polish"] = time.perf_counter() - t0
+        if trace is not None:
+            trace["depth_polish"] = done.as_trace()
+        return dataclasses.replace(best, cam_from_obj=done.cam_from_obj, view=None) if done.applied else best
 
     def _result(self, best: RefineState, coarse: np.ndarray, key, timings: dict, t_start: float, *, K: np.ndarray,
                 bbox: np.ndarray, mesh: Mesh) -> PoseResult:
