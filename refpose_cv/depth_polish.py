@@ -28,7 +28,6 @@ import numpy as np
 
 from .contour import query_edges, silhouette_points
 from .errors import InputError
-from .geometry import project_points
 from .mesh import Mesh
 from .refine import projected_bbox
 from .refine_views import query_image
