@@ -68,6 +68,18 @@ def synthetic_query(renderer, mesh, rng, *, size=(480, 640), K=None):
     return img, K, T, o.mask
 
 
+def centre_distance(pose, mesh):
+    """Distance (mm) of the object's centre from the camera at ``pose``."""
+    return float(np.linalg.norm(pose[:3, :3] @ mesh.center + pose[:3, 3]))
+
+
+def moved_along_ray(pose, mesh, factor):
+    """``pose`` with the object's centre moved along its viewing ray to ``factor`` times its distance."""
+    out = pose.copy()
+    out[:3, 3] += (factor - 1.0) * (pose[:3, :3] @ mesh.center + pose[:3, 3])
+    return out
+
+
 def spawn_bop_estimate(ds, out, cache, *args) -> subprocess.Popen:
     """``refpose bop estimate DS --out OUT --cache CACHE ARGS...`` of this checkout, in its own process."""
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))

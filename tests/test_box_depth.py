@@ -3,25 +3,13 @@
 import numpy as np
 import pytest
 
-from helpers import synthetic_query
+from helpers import centre_distance, moved_along_ray, synthetic_query
 from refpose_cv.box_depth import bound_depth_by_box, box_coverage
 from refpose_cv.config import EstimatorConfig
 from refpose_cv.crop import bbox_from_mask
 from refpose_cv.errors import InputError
 
 TOL = 0.05
-
-
-def _distance(pose, mesh):
-    """Distance (mm) of the object's centre from the camera at ``pose``."""
-    return float(np.linalg.norm(pose[:3, :3] @ mesh.center + pose[:3, 3]))
-
-
-def _moved(pose, mesh, factor):
-    """``pose`` with the object's centre moved along its viewing ray to ``factor`` times its distance."""
-    out = pose.copy()
-    out[:3, 3] += (factor - 1.0) * (pose[:3, :3] @ mesh.center + pose[:3, 3])
-    return out
 
 
 def _occluded(mask, rng):
@@ -50,14 +38,14 @@ def test_occluded_object_too_far_comes_back_within_the_bound(renderer, box_mesh)
         if box[3] < bbox_from_mask(mask)[3]:
             continue  # the cut took the top or bottom too: the bound is looser (next test)
         cases += 1
-        truth = _distance(T, box_mesh)
-        far = _moved(T, box_mesh, rng.uniform(1.25, 1.5))
-        assert abs(_distance(far, box_mesh) / truth - 1.0) >= 0.25
+        truth = centre_distance(T, box_mesh)
+        far = moved_along_ray(T, box_mesh, rng.uniform(1.25, 1.5))
+        assert abs(centre_distance(far, box_mesh) / truth - 1.0) >= 0.25
         bounded = bound_depth_by_box(far, box_mesh, K, box, tolerance=TOL)
-        assert abs(_distance(bounded, box_mesh) / truth - 1.0) < 0.08
+        assert abs(centre_distance(bounded, box_mesh) / truth - 1.0) < 0.08
         np.testing.assert_allclose(bounded[:3, :3], far[:3, :3])  # only the depth moves
         for factor in (1.0, 0.8):  # covering the box already: unchanged
-            start = _moved(T, box_mesh, factor)
+            start = moved_along_ray(T, box_mesh, factor)
             np.testing.assert_array_equal(bound_depth_by_box(start, box_mesh, K, box, tolerance=TOL), start)
 
 
@@ -71,9 +59,9 @@ def test_bound_is_one_sided_under_occlusion_of_both_sides(renderer, box_mesh):
     visible[:, x:x + w // 3] = False
     visible[y:y + h // 3, :] = False
     box = bbox_from_mask(visible)
-    truth = _distance(T, box_mesh)
-    bounded = bound_depth_by_box(_moved(T, box_mesh, 2.0), box_mesh, K, box, tolerance=TOL)
-    d = _distance(bounded, box_mesh)
+    truth = centre_distance(T, box_mesh)
+    bounded = bound_depth_by_box(moved_along_ray(T, box_mesh, 2.0), box_mesh, K, box, tolerance=TOL)
+    d = centre_distance(bounded, box_mesh)
     assert truth <= d < 2.0 * truth
     assert box_coverage(box_mesh.vertices, bounded, K, box) >= 1.0 - TOL - 1e-3
 

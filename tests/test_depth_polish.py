@@ -3,23 +3,11 @@
 import numpy as np
 import pytest
 
-from helpers import synthetic_query
+from helpers import centre_distance, moved_along_ray, synthetic_query
 from refpose_cv.config import EstimatorConfig
 from refpose_cv.crop import bbox_from_mask
 from refpose_cv.depth_polish import DepthPolishParams, polish_depth
 from refpose_cv.errors import InputError
-
-
-def _distance(pose, mesh):
-    """Distance (mm) of the object's centre from the camera at ``pose``."""
-    return float(np.linalg.norm(pose[:3, :3] @ mesh.center + pose[:3, 3]))
-
-
-def _moved(pose, mesh, factor):
-    """``pose`` with the object's centre moved along its viewing ray to ``factor`` times its distance."""
-    out = pose.copy()
-    out[:3, 3] += (factor - 1.0) * (pose[:3, :3] @ mesh.center + pose[:3, 3])
-    return out
 
 
 @pytest.mark.parametrize("edges", ["all", "outline"])
@@ -30,12 +18,12 @@ def test_a_wrong_depth_is_brought_back(renderer, box_mesh, edges):
     rng = np.random.default_rng(3)
     for _ in range(3):
         img, K, T, _ = synthetic_query(renderer, box_mesh, rng)
-        truth = _distance(T, box_mesh)
+        truth = centre_distance(T, box_mesh)
         for factor in (1.04, 0.96):
-            start = _moved(T, box_mesh, factor)
+            start = moved_along_ray(T, box_mesh, factor)
             done = polish_depth(img, K, start, box_mesh, renderer, DepthPolishParams(edges=edges))
             assert done.applied
-            assert abs(_distance(done.cam_from_obj, box_mesh) / truth - 1.0) < 0.01, (factor, done)
+            assert abs(centre_distance(done.cam_from_obj, box_mesh) / truth - 1.0) < 0.01, (factor, done)
             np.testing.assert_allclose(done.cam_from_obj[:3, :3], start[:3, :3])
             c0 = start[:3, :3] @ box_mesh.center + start[:3, 3]
             c1 = done.cam_from_obj[:3, :3] @ box_mesh.center + done.cam_from_obj[:3, 3]
@@ -49,7 +37,7 @@ def test_a_correct_depth_is_left_alone(renderer, box_mesh):
         img, K, T, _ = synthetic_query(renderer, box_mesh, rng)
         done = polish_depth(img, K, T, box_mesh, renderer)
         assert not done.applied or abs(done.scale - 1.0) <= 0.005, done
-        assert abs(_distance(done.cam_from_obj, box_mesh) / _distance(T, box_mesh) - 1.0) <= 0.005
+        assert abs(centre_distance(done.cam_from_obj, box_mesh) / centre_distance(T, box_mesh) - 1.0) <= 0.005
 
 
 def test_a_plain_background_and_a_big_margin_keep_the_pose(renderer, box_mesh):
@@ -57,7 +45,7 @@ def test_a_plain_background_and_a_big_margin_keep_the_pose(renderer, box_mesh):
     above any possible cost drop (costs lie in [0, 1]) never applies a move."""
     rng = np.random.default_rng(7)
     img, K, T, _ = synthetic_query(renderer, box_mesh, rng)
-    start = _moved(T, box_mesh, 1.04)
+    start = moved_along_ray(T, box_mesh, 1.04)
     grey = np.full_like(img, 128)
     done = polish_depth(grey, K, start, box_mesh, renderer)
     assert not done.applied
