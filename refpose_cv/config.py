@@ -388,14 +388,17 @@ class EstimatorConfig:
     # -- depth polish of box-only estimates from image edges (issue 9, eleventh session, branch depth11) --
     depth_polish: bool = False
     """With a box and no given mask: after refinement, the final pose is moved along the ray through the object's
-    centre to the depth (within ``depth_polish_range``) where its rendered outline lies on the query image's own
-    Canny edges (an oriented, truncated chamfer cost), when that cost is ``depth_polish_margin`` below the
-    unmoved pose's (:func:`refpose_cv.depth_polish.polish_depth`; one render, the estimated mask not used)."""
+    centre towards the depth (within ``depth_polish_range``) where its rendered outline and interior edges lie on
+    the query image's own Canny edges (an oriented, truncated chamfer cost), by ``depth_polish_weight`` of the
+    way (:func:`refpose_cv.depth_polish.polish_depth`; one render, the estimated mask not used)."""
     depth_polish_range: float = 0.05
     """With ``depth_polish``: the largest relative depth change searched, in (0, 0.5)."""
-    depth_polish_margin: float = 0.04
+    depth_polish_margin: float = 0.0
     """With ``depth_polish``: how far the best depth's cost (the outline's mean capped edge distance over the cap,
     in [0, 1]) must lie below the unmoved pose's for the move to be made, >= 0."""
+    depth_polish_weight: float = 0.5
+    """With ``depth_polish``: the share of the best depth's change that is applied, in (0, 1] (0.5: the mean of the
+    refined depth and the edges', which err about equally on the synthetic sets)."""
     depth_polish_truncate_px: float = 2.0
     """With ``depth_polish``: the cap of one outline point's edge distance, pixels of a 256 px crop, > 0."""
     depth_polish_edges: Literal["outline", "all"] = "all"
@@ -624,7 +627,8 @@ class EstimatorConfig:
         from .depth_polish import DepthPolishParams
 
         return DepthPolishParams(max_change=self.depth_polish_range, margin=self.depth_polish_margin,
-                                 truncate_px=self.depth_polish_truncate_px, edges=self.depth_polish_edges)
+                                 truncate_px=self.depth_polish_truncate_px, edges=self.depth_polish_edges,
+                                 weight=self.depth_polish_weight)
 
     def keypoint_params(self) -> "KeypointParams":
         """The parameters of the keypoint hypotheses (the one place they are derived)."""

@@ -12,8 +12,9 @@ projected again: the outline scales by about 1 / λ about ``p``'s projection wit
 grid over ``[1 - max_change, 1 + max_change]`` is scored by an oriented truncated chamfer cost: per outline point
 the distance to the nearest Canny edge of the query crop whose gradient lies within ~34° of the point's normal,
 capped at ``truncate_px`` (an occluder's or clutter's missing or wrong edges cost at most the cap), averaged
-over the outline and divided by the cap. The best λ is applied only when its cost lies at least ``margin`` below
-λ = 1's and it is an interior minimum of the grid; otherwise the pose is returned unchanged.
+over the outline and divided by the cap. The best λ is used only when its cost lies at least ``margin`` below
+λ = 1's and it is an interior minimum of the grid (otherwise the pose is returned unchanged), and then only in
+part: the depth moves by ``weight`` (λ - 1), the mean of the refined depth and the edges' when ``weight`` is 0.5.
 
 Poses are ``cam_from_obj`` (4, 4) float64 mm; ``K`` (3, 3); images uint8 BGR; crop pixels.
 """
@@ -54,19 +55,25 @@ class DepthPolishParams:
         cap) for the change to be applied, >= 0.
     truncate_px : cap of a point's edge distance, crop pixels, > 0.
     size : side of the crop the outline and the edges are measured in, pixels, >= 32.
+    weight : share of the best λ's change that is applied, in (0, 1]: the refined depth and the edges' measure
+        each err by about 1 % of the distance on the synthetic sets (the final poses of h7-b, rotation right), so
+        their mean (0.5) is the better estimate, as a Gaussian prior on λ about 1 of equal variance would give.
     edges : which edges of the render are matched: "outline" (its silhouette) or "all" (also its own interior
         Canny edges: texture, creases).
     """
 
     max_change: float = 0.05
-    margin: float = 0.04
+    margin: float = 0.0
     truncate_px: float = 2.0
+    weight: float = 0.5
     size: int = 256
     edges: Literal["outline", "all"] = "all"
 
     def __post_init__(self):
         if not 0.0 < self.max_change < 0.5:
             raise InputError(f"max_change: expected a share in (0, 0.5), got {self.max_change!r}")
+        if not 0.0 < self.weight <= 1.0:
+            raise InputError(f"weight: expected a share in (0, 1], got {self.weight!r}")
         if not self.margin >= 0.0:
             raise InputError(f"margin: expected a cost difference >= 0, got {self.margin!r}")
         if not self.truncate_px > 0.0:
@@ -82,7 +89,8 @@ class DepthPolish:
     """What :func:`polish_depth` did.
 
     cam_from_obj : (4, 4) float64 mm, the pose returned (the input's when not applied).
-    scale : λ of the best cost (1.0 when nothing could be measured); applied : whether the pose was moved.
+    scale : λ of the best cost (1.0 when nothing could be measured); applied : whether the pose was moved (by
+        ``weight`` (scale - 1) of the distance).
     cost_before, cost_best : the costs of λ = 1 and of the best λ, in [0, 1]; points : outline points used.
     """
 
@@ -194,7 +202,7 @@ def polish_depth(image_bgr: np.ndarray, K: np.ndarray, cam_from_obj: np.ndarray,
     costs = depth_costs(points_cam, centre_cam, crop.K, normals, distances, scales, params.truncate_px)
     best = int(np.argmin(costs))
     before, low = float(costs[n_steps]), float(costs[best])
-    applied = 0 < best < len(scales) - 1 and before - low >= params.margin
-    if applied:
-        pose[:3, 3] += (scales[best] - 1.0) * centre_cam
+    applied = 0 < best < len(scales) - 1 and best != n_steps and before - low >= params.margin
+    if applied:  # the refined depth and the edges' each weigh: λ = 1 + weight (λ_best - 1)
+        pose[:3, 3] += params.weight * (scales[best] - 1.0) * centre_cam
     return DepthPolish(pose, float(scales[best]), bool(applied), before, low, len(pts))

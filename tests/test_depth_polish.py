@@ -13,17 +13,22 @@ from refpose_cv.errors import InputError
 @pytest.mark.parametrize("edges", ["all", "outline"])
 def test_a_wrong_depth_is_brought_back(renderer, box_mesh, edges):
     """Known truth: the textured box over the astronaut photograph at random poses, the true pose moved to 1.04
-    and 0.96 times its distance. The polish brings the distance to within 1 % of the truth (from 4 %) in every
-    case, moves it along the ray only (the rotation and the centre's ray are kept), and says it moved it."""
+    and 0.96 times its distance. With the whole change applied (weight 1) the polish brings the distance to
+    within 1 % of the truth (from 4 %) in every case, moves it along the ray only (the rotation and the centre's
+    ray are kept), and says it moved it; with the default weight 0.5 it goes half of that way."""
     rng = np.random.default_rng(3)
     for _ in range(3):
         img, K, T, _ = synthetic_query(renderer, box_mesh, rng)
         truth = centre_distance(T, box_mesh)
         for factor in (1.04, 0.96):
             start = moved_along_ray(T, box_mesh, factor)
-            done = polish_depth(img, K, start, box_mesh, renderer, DepthPolishParams(edges=edges))
+            done = polish_depth(img, K, start, box_mesh, renderer, DepthPolishParams(edges=edges, weight=1.0))
             assert done.applied
             assert abs(centre_distance(done.cam_from_obj, box_mesh) / truth - 1.0) < 0.01, (factor, done)
+            half = polish_depth(img, K, start, box_mesh, renderer, DepthPolishParams(edges=edges))
+            assert half.scale == done.scale
+            mid = 0.5 * (centre_distance(start, box_mesh) + centre_distance(done.cam_from_obj, box_mesh))
+            assert abs(centre_distance(half.cam_from_obj, box_mesh) / mid - 1.0) < 1e-9
             np.testing.assert_allclose(done.cam_from_obj[:3, :3], start[:3, :3])
             c0 = start[:3, :3] @ box_mesh.center + start[:3, 3]
             c1 = done.cam_from_obj[:3, :3] @ box_mesh.center + done.cam_from_obj[:3, 3]
@@ -31,11 +36,11 @@ def test_a_wrong_depth_is_brought_back(renderer, box_mesh, edges):
 
 
 def test_a_correct_depth_is_left_alone(renderer, box_mesh):
-    """At the true pose the polish moves nothing, or by at most 0.5 % of the distance."""
+    """At the true pose the polish (whole change applied) moves nothing, or by at most 0.5 % of the distance."""
     rng = np.random.default_rng(5)
     for _ in range(3):
         img, K, T, _ = synthetic_query(renderer, box_mesh, rng)
-        done = polish_depth(img, K, T, box_mesh, renderer)
+        done = polish_depth(img, K, T, box_mesh, renderer, DepthPolishParams(weight=1.0))
         assert not done.applied or abs(done.scale - 1.0) <= 0.005, done
         assert abs(centre_distance(done.cam_from_obj, box_mesh) / centre_distance(T, box_mesh) - 1.0) <= 0.005
 
@@ -50,13 +55,14 @@ def test_a_plain_background_and_a_big_margin_keep_the_pose(renderer, box_mesh):
     done = polish_depth(grey, K, start, box_mesh, renderer)
     assert not done.applied
     np.testing.assert_array_equal(done.cam_from_obj, start)
-    done = polish_depth(img, K, start, box_mesh, renderer, DepthPolishParams(margin=1.0))
+    done = polish_depth(img, K, start, box_mesh, renderer, DepthPolishParams(margin=1.0, weight=1.0))
     assert not done.applied and done.scale != 1.0
     np.testing.assert_array_equal(done.cam_from_obj, start)
 
 
 @pytest.mark.parametrize("bad", [dict(max_change=0.0), dict(max_change=0.5), dict(margin=-0.1),
-                                 dict(truncate_px=0.0), dict(size=16), dict(edges="inner")])
+                                 dict(truncate_px=0.0), dict(size=16), dict(edges="inner"),
+                                 dict(weight=0.0), dict(weight=1.5)])
 def test_bad_parameters_are_refused(bad):
     with pytest.raises(InputError):
         DepthPolishParams(**bad)
@@ -64,6 +70,7 @@ def test_bad_parameters_are_refused(bad):
 
 @pytest.mark.parametrize("bad", [dict(depth_polish_range=0.7), dict(depth_polish_margin=-1.0),
                                  dict(depth_polish_truncate_px=-2.0), dict(depth_polish_edges="inner"),
+                                 dict(depth_polish_weight=0.0),
                                  dict(depth_polish=1)])
 def test_bad_config_fields_are_refused(bad):
     with pytest.raises((InputError, TypeError, ValueError)):
