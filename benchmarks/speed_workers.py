@@ -29,12 +29,15 @@ from refpose_cv.render import Renderer
 
 
 def _config(spec: str) -> EstimatorConfig:
-    """An EstimatorConfig from ``field=value,field=value`` (empty: the defaults)."""
+    """An EstimatorConfig from ``field=value,field=value`` (empty: the defaults); a flag's value is true or false,
+    in any case (anything else is refused: "depth_polish=true" once read as False)."""
     cfg = EstimatorConfig()
     for item in filter(None, spec.split(",")):
         name, value = item.split("=", 1)
         kind = type(getattr(cfg, name))
-        cfg = cfg.with_(**{name: value == "True" if kind is bool else kind(value)})
+        if kind is bool and value.lower() not in ("true", "false"):
+            raise SystemExit(f"--config {item}: expected true or false")
+        cfg = cfg.with_(**{name: value.lower() == "true" if kind is bool else kind(value)})
     return cfg
 
 
