@@ -3,8 +3,9 @@
 With a box and no mask, most of a refined pose's translation error lies along the viewing ray, and on real
 photographs it is biased too far: the estimated mask's boundary lies inside the object and the silhouette term
 of refinement pulls the render onto it (benchmarks/RESULTS.md, "Depth of box-only estimates"). This step does
-not trust that mask. It renders the object once at the final pose, takes the outline of the render, and asks
-which depth along the ray through the object's centre puts that outline on edges of the query image.
+not trust that mask. It renders the object once at the final pose, takes the outline of the render and (with
+``edges="all"``) the render's own interior edges, and asks which depth along the ray through the object's
+centre puts them on edges of the query image.
 
 A change of depth by a factor λ moves ``t`` to ``t + (λ - 1) p`` (``p`` the object's centre in the camera frame);
 each outline point X (camera frame, from the render's object coordinates) moves to ``X + (λ - 1) p`` and is
@@ -178,7 +179,7 @@ def polish_depth(image_bgr: np.ndarray, K: np.ndarray, cam_from_obj: np.ndarray,
 
     image_bgr (H, W, 3) uint8 the query image, K (3, 3) its camera, cam_from_obj (4, 4) float64 mm the refined
     pose; one render in a crop around the pose's projection. Returns a :class:`DepthPolish` (its pose a new
-    array); the pose is unchanged when the outline is too short or no λ is clearly better than 1.
+    array); the pose is unchanged when fewer than 16 edge points are seen or no interior λ ≠ 1 is ``margin`` better.
     """
     pose = np.array(cam_from_obj, dtype=np.float64)
     crop = make_crop(projected_bbox(mesh, pose, K), K, size=params.size, enlarge=CROP_ENLARGE)
