@@ -399,11 +399,13 @@ class EstimatorConfig:
     """With ``box_depth_bound``: the share by which a projection may fall short of the box before it is moved, and
     is left short after (detection boxes may be a little larger than the object); in [0, 0.5)."""
     # -- depth polish of box-only estimates from image edges (issue 9, eleventh session, branch depth11) --
-    depth_polish: bool = False
+    depth_polish: bool = True
     """With a box and no given mask: after refinement, the final pose is moved along the ray through the object's
     centre towards the depth (within ``depth_polish_range``) where its rendered outline and interior edges lie on
     the query image's own Canny edges (an oriented, truncated chamfer cost), by ``depth_polish_weight`` of the
-    way (:func:`refpose_cv.depth_polish.polish_depth`; one render, the estimated mask not used)."""
+    way (:func:`refpose_cv.depth_polish.polish_depth`; one render, the estimated mask not used). The default since
+    the eleventh session (box-only AR h7-b 0.718 -> 0.730, h8-b 0.608 -> 0.617, h6-syn 0.4636 -> 0.4643, ycbv-mini
+    unchanged; benchmarks/RESULTS.md, "Depth polish of box-only estimates"); False gives the tenth session's poses."""
     depth_polish_range: float = 0.05
     """With ``depth_polish``: the largest relative depth change searched, in (0, 0.5)."""
     depth_polish_margin: float = 0.0

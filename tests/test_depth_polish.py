@@ -83,7 +83,8 @@ def test_estimator_polishes_box_only_queries_only(renderer, box_mesh, tmp_path):
     from refpose_cv import PoseEstimator
 
     img, K, T, mask = synthetic_query(renderer, box_mesh, np.random.default_rng(8))
-    base = EstimatorConfig(n_templates=64, keypoint_hypotheses=0, refine_iterations=1, hypothesis_iterations=1)
+    base = EstimatorConfig(n_templates=64, keypoint_hypotheses=0, refine_iterations=1, hypothesis_iterations=1,
+                          depth_polish=False)
     with PoseEstimator(box_mesh, renderer=renderer, cache_dir=tmp_path, config=base.with_(depth_polish=True)) as est:
         trace: dict = {}
         est.estimate(img, K, bbox=bbox_from_mask(mask), trace=trace)
