@@ -20,25 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from cli.options import apply_settings
 from refpose_cv import PoseEstimator
 from refpose_cv.bop.dataset import read_bop_dataset
 from refpose_cv.bop.results import read_bop_results, write_bop_results
 from refpose_cv.config import EstimatorConfig
 from refpose_cv.depth_polish import polish_depth
 from refpose_cv.geometry import make_pose
-
-
-def _value(text: str):
-    """A --set value: bool, int, float or string."""
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
 
 
 def main() -> None:
@@ -48,7 +36,7 @@ def main() -> None:
     ap.add_argument("out")
     ap.add_argument("--set", action="append", default=[], help="FIELD=VALUE of EstimatorConfig")
     args = ap.parse_args()
-    cfg = EstimatorConfig().with_(depth_polish=True, **{k: _value(v) for k, v in (s.split("=", 1) for s in args.set)})
+    cfg = apply_settings(EstimatorConfig().with_(depth_polish=True), tuple(args.set))
     params = cfg.depth_polish_params()
     ds = read_bop_dataset(args.dataset)
     rows, out, log = read_bop_results(args.results, check_times=False), [], []

@@ -31,9 +31,7 @@ import numpy as np
 from .contour import query_edges, silhouette_points
 from .errors import InputError
 from .mesh import Mesh
-from .refine import projected_bbox
-from .refine_views import query_image
-from .crop import make_crop
+from .refine_views import query_image, reference_crops
 from .render import Renderer
 from .templates import TEMPLATE_LIGHT
 
@@ -182,15 +180,14 @@ def polish_depth(image_bgr: np.ndarray, K: np.ndarray, cam_from_obj: np.ndarray,
     array); the pose is unchanged when fewer than 16 edge points are seen or no interior λ ≠ 1 is ``margin`` better.
     """
     pose = np.array(cam_from_obj, dtype=np.float64)
-    crop = make_crop(projected_bbox(mesh, pose, K), K, size=params.size, enlarge=CROP_ENLARGE)
-    crop2 = make_crop(projected_bbox(mesh, pose, K), K, size=2 * params.size, enlarge=CROP_ENLARGE)
+    crop, crop2 = reference_crops(mesh, pose, K, size=params.size, enlarge=CROP_ENLARGE)
     pts, normals, obj = _render_edges(renderer, mesh, pose, crop.K, params.size, params.edges == "all")
     if len(pts) < 16:
         return DepthPolish(pose, 1.0, False, float("nan"), float("nan"), len(pts))
     gray = cv2.cvtColor(query_image(image_bgr, crop2), cv2.COLOR_BGR2GRAY)
     edges, dirs = query_edges(gray)
-    ones = np.ones(image_bgr.shape[:2], np.uint8)
-    valid = cv2.erode(query_image(np.dstack([ones] * 3), crop2)[..., 0], np.ones((5, 5), np.uint8)) > 0
+    ones = np.ones(image_bgr.shape[:2], np.uint8)  # one channel: the crop and the resize act per channel
+    valid = cv2.erode(query_image(ones, crop2), np.ones((5, 5), np.uint8)) > 0
     distances = oriented_distances(edges, dirs, valid)
     keep = valid[pts[:, 1], pts[:, 0]]
     pts, normals, obj = pts[keep], normals[keep], obj[keep]
