@@ -17,7 +17,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 from collections import defaultdict
@@ -31,7 +30,7 @@ from refpose_cv.diagnose import _instances, ray_rotation, symmetric_rotation_err
 from refpose_cv.estimator import PoseEstimator
 from refpose_cv.geometry import rotation_about_z
 from refpose_cv.selection import encoder_head, inplane_angles
-from selection_bop import parse_variant
+from selection_bop import dataset_parser, parse_variant
 
 HIT_DEG, FLIP_DEG = 15.0, 150.0
 
@@ -146,10 +145,7 @@ def summary_rows(name: str, recs: list) -> list:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("dataset")
-    p.add_argument("--cache", required=True)
-    p.add_argument("--no-masks", action="store_true")
+    p = dataset_parser(__doc__.splitlines()[0])
     p.add_argument("--objs", default="", help="comma-separated object ids (default all)")
     p.add_argument("--axis", default="", help="comma-separated OBJ:AXIS (x, y, z), also counted up to that axis")
     p.add_argument("--variant", action="append", required=True, help="NAME:field=value,... (as selection_bop.py)")

@@ -118,11 +118,17 @@ def evaluate(dataset_dir, queries: list, config: EstimatorConfig, cache_dir, hit
     return res
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def dataset_parser(description: str) -> argparse.ArgumentParser:
+    """The arguments every selection script shares: the BOP set, the template cache and ``--no-masks``."""
+    p = argparse.ArgumentParser(description=description)
     p.add_argument("dataset")
     p.add_argument("--cache", required=True)
     p.add_argument("--no-masks", action="store_true")
+    return p
+
+
+def main() -> None:
+    p = dataset_parser(__doc__.splitlines()[0])
     p.add_argument("--max-images", type=int, default=None)
     p.add_argument("--variant", action="append", required=True)
     p.add_argument("--out", default=None, help="JSON file of the results")
