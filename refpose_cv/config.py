@@ -76,8 +76,9 @@ def _check_float(name: str, value) -> None:
 class EstimatorConfig:
     """Parameters of :class:`~refpose_cv.PoseEstimator`. Paper symbols in brackets."""
 
-    n_templates: int = 128
-    """[N] templates per object (paper ablation: 64 -> 33.9, 128 -> 38.1, 256 -> 38.3 AR)."""
+    n_templates: int = 192
+    """[N] templates per object (paper ablation: 64 -> 33.9, 128 -> 38.1, 256 -> 38.3 AR). 192 since the twelfth
+    session (``benchmarks/RESULTS.md``, "Template density 192"; 128 before)."""
     k: int = 4
     """[k] templates warped and voted per hypothesis (paper: 1 -> 31.5, 2 -> 35.2, 4 -> 38.1, 8 -> 36.2)."""
     n_inplane: int = 36

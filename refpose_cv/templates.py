@@ -1,7 +1,7 @@
 """The template bank: N viewpoints of one mesh, rendered once and cached on disk.
 
-Paper (Sec. 3, templates): N pre-rendered templates; N = 128 is the best trade-off
-(64 -> 33.9 AR, 128 -> 38.1, 256 -> 38.3). Each template is a square crop of the render
+Paper (Sec. 3, templates): N pre-rendered templates; N = 128 is the paper's best trade-off
+(64 -> 33.9 AR, 128 -> 38.1, 256 -> 38.3); this project's default is N = 192 (``EstimatorConfig.n_templates``). Each template is a square crop of the render
 around the object's silhouette, framed exactly as query crops are framed around their
 detection, so that template and query are at the same scale. In-plane rotation is not in
 the bank: the selector searches it explicitly on the query side.

@@ -57,7 +57,7 @@ def test_results_repeat_with_the_same_seed(estimator, renderer, box_mesh):
 def test_template_cache_is_reused(renderer, box_mesh, tmp_path):
     est = PoseEstimator(box_mesh, renderer=renderer, cache_dir=tmp_path)
     bank = est.template_bank()
-    assert not bank.from_cache and bank.n == 128 and bank.build_seconds > 0
+    assert not bank.from_cache and bank.n == EstimatorConfig().n_templates and bank.build_seconds > 0
     assert len(list(tmp_path.glob("*.npz"))) == 1
     again = PoseEstimator(box_mesh, renderer=renderer, cache_dir=tmp_path).template_bank()
     assert again.from_cache and np.allclose(again.cam_from_obj, bank.cam_from_obj)

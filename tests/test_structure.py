@@ -56,7 +56,8 @@ def test_failed_result_is_falsy_and_has_no_pose():
 
 # -- parameters derived from the configuration ----------------------------------------------------
 def test_stage_parameters_come_from_the_config():
-    c = EstimatorConfig(contour_weight=3.0, contour_weight_box=0.5, candidate_limit=123, k=2, pnp_reproj_px=4.0)
+    c = EstimatorConfig(contour_weight=3.0, contour_weight_box=0.5, candidate_limit=123, k=2, pnp_reproj_px=4.0,
+                        n_templates=96)
     co = c.coarse_params()
     assert isinstance(co, CoarseParams)
     assert (co.candidate_limit, co.k, co.reproj_px, co.max_points) == (123, 2, 4.0, c.max_pnp_points)
@@ -66,7 +67,7 @@ def test_stage_parameters_come_from_the_config():
     assert (with_mask.background, box_only.background) == ("mean", "query")  # "auto" resolved
     assert c.with_(reference_background="black").refine_params(with_mask=True).background == "black"
     tp = c.template_params()
-    assert (tp.n_templates, tp.size, tp.enlarge, tp.distance_diameters) == (128, 256, 1.4, 3.0)
+    assert (tp.n_templates, tp.size, tp.enlarge, tp.distance_diameters) == (96, 256, 1.4, 3.0)
     assert TemplateParams() == EstimatorConfig().template_params()
     with pytest.raises(dataclasses.FrozenInstanceError):
         co.k = 3
