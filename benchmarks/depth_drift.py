@@ -19,7 +19,9 @@ refinement itself prefers. Medians per mode, start and visible fraction are prin
 Usage::
 
     python benchmarks/depth_drift.py DATASET [--max-images N] [--modes box,grabcut,gt] [--starts 1,1.05,0.95]
-        [--contour-weight W] [--background query|mean|black|query_filled] [--json OUT]
+        [--contour-weight W] [--background query|mean|black|query_filled] [--set FIELD=VALUE ...] [--json OUT]
+
+``--set`` changes the estimator's configuration (``refpose --set``), e.g. ``--set silhouette_subpixel=mask``.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cli.options import apply_settings
 from refpose_cv import PoseEstimator
 from refpose_cv.bop.dataset import read_bop_dataset, targets_from_gt
 from refpose_cv.config import EstimatorConfig
@@ -76,7 +79,7 @@ def drift_rows(args) -> list:
     by_image: dict = {}
     for t in targets:
         by_image.setdefault((t.scene_id, t.im_id), []).append(t)
-    cfg, rows, segmenter = EstimatorConfig(), [], None
+    cfg, rows, segmenter = apply_settings(EstimatorConfig(), tuple(args.set)), [], None
     if "learned_grabcut" in args.modes:
         from refpose_cv.boxseg import BoxSegmenter
 
@@ -131,6 +134,7 @@ def main() -> None:
     ap.add_argument("--starts", type=lambda s: [float(v) for v in s.split(",")], default=[1.0, 1.05, 0.95])
     ap.add_argument("--contour-weight", type=float, default=None)
     ap.add_argument("--background", choices=("query", "mean", "black", "query_filled"), default=None)
+    ap.add_argument("--set", action="append", default=[], help="FIELD=VALUE of EstimatorConfig")
     ap.add_argument("--json", help="write the per-target rows here")
     args = ap.parse_args()
     bad = set(args.modes) - set(MODES)

@@ -48,7 +48,8 @@ _CHOICES = {
     "reference_background": _BACKGROUNDS, "reference_background_box": _BACKGROUNDS,
     "keypoint_descriptor": ("sift", "orb", "teblid"),
     "flip_feature_descriptor": ("sift", "orb", "teblid"), "silhouette_occlusion": ("off", "mask", "all"),
-    "silhouette_slide": ("off", "mask", "all"), "depth_polish_edges": ("outline", "all"),
+    "silhouette_slide": ("off", "mask", "all"), "silhouette_subpixel": ("off", "mask", "all"),
+    "depth_polish_edges": ("outline", "all"),
 }
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "depth_polish", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
@@ -460,6 +461,14 @@ class EstimatorConfig:
     "mask" (benchmarks/RESULTS.md, "Occlusion-aware silhouette term"): h7-m 0.714 -> 0.750, h8-m 0.569 -> 0.675,
     h6-syn masks 0.489 -> 0.537, bench20 0.599 -> 0.622, ycbv-mini masks 0.479 -> 0.471; "all" on boxes: h7-b
     0.709 -> 0.718, h8-b 0.585 -> 0.594, h6-syn 0.464 -> 0.438."""
+    silhouette_subpixel: Literal["off", "mask", "all"] = "off"
+    """Where refinement matches the rendered silhouette to a query mask, put both boundaries where the masks,
+    blurred alike, cross 1/2 along each normal, at sub-pixel precision (:func:`refpose_cv.contour.subpixel_mask_matches`),
+    instead of at the nearest pixel of the mask's inner boundary (``m ^ erode(m)``). The pixel search finds a given
+    mask's boundary a mean 0.15 crop px inside the render's at the true pose, and refinement started there ends
+    ~0.3 % of the distance too far (h7-photo GT masks, +0.015 diameters; benchmarks/RESULTS.md, "The depth bias
+    with given masks"). "mask": with a given mask; "all": also with an estimated one (``box_mask``); "off": the
+    pixel search. Box only (no mask), the query's Canny edges are matched as before."""
     # -- box-mask boundary snapping (issue 9, ninth session, branch box9; refpose_cv.boxsnap). Box-only queries:
     #    a given mask is never changed.
     box_mask_snap: bool = False
@@ -681,7 +690,8 @@ class EstimatorConfig:
                             occlusion_inward_weight=self.silhouette_inward_weight,
                             occlusion_inward_tol_px=self.silhouette_inward_tol_px,
                             silhouette_slide=self.silhouette_slide == "all"
-                            or (with_mask and self.silhouette_slide == "mask"))
+                            or (with_mask and self.silhouette_slide == "mask"),
+                            silhouette_subpixel=with_mask and self.silhouette_subpixel != "off")
 
     def estimated_mask_refine_params(self) -> "RefineParams":
         """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
@@ -692,7 +702,8 @@ class EstimatorConfig:
             params = replace(params, background=self.reference_background_box)
         return replace(params, contour_weight=self.box_mask_contour_weight,
                        occlusion_aware=self.silhouette_occlusion == "all",
-                       silhouette_slide=self.silhouette_slide == "all")
+                       silhouette_slide=self.silhouette_slide == "all",
+                       silhouette_subpixel=self.silhouette_subpixel == "all")
 
 
 @dataclass(frozen=True)
@@ -822,6 +833,9 @@ class RefineParams:
     silhouette_slide: bool = False
     """Move each silhouette match along the contour by the flow's motion there
     (:func:`refpose_cv.contour.tangential_motion`)."""
+    silhouette_subpixel: bool = False
+    """Match the silhouette to the query mask's sub-pixel boundary (:func:`refpose_cv.contour.subpixel_mask_matches`);
+    only where the view has a mask (``EstimatorConfig.silhouette_subpixel``)."""
     fb_check: bool = True
     """Flow in both directions with the forward-backward check; False: the forward flow alone, every pixel kept
     (``EstimatorConfig.hypothesis_fb_check``)."""

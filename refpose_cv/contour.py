@@ -11,6 +11,12 @@ point still along the contour; :func:`tangential_motion` supplies that part from
 (``EstimatorConfig.silhouette_slide``). On a visible mask, :func:`boundary_trust` weighs each match by whether
 it can be the object's own boundary rather than an occluder's or the image border's
 (``EstimatorConfig.silhouette_occlusion``).
+
+With a query mask, :func:`subpixel_mask_matches` puts both boundaries where their blurred masks cross 1/2 along the
+normal, at sub-pixel precision, instead of at the nearest edge pixel (``EstimatorConfig.silhouette_subpixel``): the
+pixel search of :func:`contour_matches` on the mask's inner boundary (``m ^ erode(m)``, two pixels thick across
+diagonal steps, inward ties first) finds the query's boundary a mean 0.15 crop px inside the rendered one at the true
+pose, which holds refinement's depth ~0.3 % too far.
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ import numpy as np
 
 from .constants import CONTOUR_CANNY_THRESHOLDS
 
-__all__ = ["query_edges", "silhouette_points", "contour_correspondences", "contour_matches", "boundary_trust", "tangential_motion"]
+__all__ = ["query_edges", "silhouette_points", "contour_correspondences", "contour_matches", "subpixel_mask_matches",
+           "boundary_trust", "tangential_motion"]
 
 
 def query_edges(gray_u8: np.ndarray, mask: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
@@ -130,6 +137,87 @@ def contour_matches(
     obj = ref_geometry[pts[idx, 1], pts[idx, 0]].astype(np.float64)
     return (target.astype(np.float64), obj, offsets[first[idx]].astype(np.float64),
             normal[idx].astype(np.float64))
+
+
+def _half_crossings(level: np.ndarray, pts: np.ndarray, normals: np.ndarray, *, search_px: int,
+                    around: np.ndarray) -> np.ndarray:
+    """Where ``level`` falls through 1/2 along each normal, the crossing nearest ``around``.
+
+    level : (S, S) float32 in [0, 1], a blurred mask (0 beyond the crop); pts : (n, 2) px (u, v); normals : (n, 2)
+    unit outward normals; around : (n,) px. Returns (n,) float64 px along the normal from each point (the
+    linear interpolation between half-pixel samples, bilinear ones of ``level``), NaN where none lies within
+    ``search_px``.
+    """
+    o = np.arange(-2 * search_px, 2 * search_px + 1) * 0.5  # (L,) px
+    cand = pts[:, None, :] + o[None, :, None] * normals[:, None, :]  # (n, L, 2)
+    val = cv2.remap(level, cand[..., 0].astype(np.float32), cand[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=0.0).astype(np.float64)  # (n, L)
+    a, b = val[:, :-1], val[:, 1:]
+    # Inside to outside along the outward normal only: the same orientation on both sides.
+    down = (a >= 0.5) & (b < 0.5)
+    at = o[:-1][None, :] + 0.5 * (a - 0.5) / np.where(down, a - b, 1.0)  # (n, L - 1)
+    dist = np.where(down, np.abs(at - around[:, None]), np.inf)
+    k = np.argmin(dist, axis=1)
+    rows = np.arange(len(pts))
+    return np.where(np.isfinite(dist[rows, k]), at[rows, k], np.nan)
+
+
+def subpixel_mask_matches(
+    ref_mask: np.ndarray,
+    ref_geometry: np.ndarray,
+    query_mask: np.ndarray,
+    *,
+    search_px: int = 12,
+    step: int = 2,
+    sigma_px: float = 1.0,
+    min_cos: float = 0.8,
+    untrusted: Optional[np.ndarray] = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`contour_matches` on a query mask, with both boundaries located alike at sub-pixel precision.
+
+    Along each reference contour point's outward normal, the reference's boundary and the query's are where
+    their masks, blurred alike by ``sigma_px``, cross 1/2 (the query's crossing nearest the reference's); the
+    offset is their difference. The same rule on both sides makes it exact by construction where the two masks
+    agree (offset 0 for identical masks, ``d`` for a mask grown by ``d``), whatever the pixel grid; the blur's
+    own shift of a curved boundary (~ sigma^2 x curvature / 2) is the same on both sides and cancels.
+
+    Parameters
+    ----------
+    ref_mask : (S, S) bool reference silhouette; ref_geometry : (S, S, 3) float32 mm, its G.
+    query_mask : (S, S) bool query mask on the same crop.
+    search_px : half-length of the search along the normal, pixels.
+    step : keep every ``step``-th contour pixel.
+    sigma_px : Gaussian blur of both masks, pixels (> 0).
+    min_cos : cos between the normal and the query level's outward gradient at the match, at least.
+    untrusted : (S, S) bool, query pixels whose boundary is not to be matched, or None.
+
+    Returns
+    -------
+    As :func:`contour_matches`: (image_points (n, 2) float64 px, object_points (n, 3) float64 mm, offsets (n,)
+    float64 px, normals (n, 2) float64); the silhouette point is ``image_points - offsets[:, None] * normals``.
+    """
+    pts, normal = silhouette_points(ref_mask, step=step)
+    if len(pts) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2))
+    pf, nf = pts.astype(np.float64), normal.astype(np.float64)
+    ref_level = cv2.GaussianBlur(ref_mask.astype(np.float32), (0, 0), float(sigma_px))
+    query_level = cv2.GaussianBlur(query_mask.astype(np.float32), (0, 0), float(sigma_px))
+    own = _half_crossings(ref_level, pf, nf, search_px=search_px, around=np.full(len(pf), 0.5))
+    theirs = _half_crossings(query_level, pf, nf, search_px=search_px, around=np.where(np.isfinite(own), own, 0.5))
+    keep = np.isfinite(own) & np.isfinite(theirs)
+    offsets = np.where(keep, theirs - own, 0.0)
+    target = pf + offsets[:, None] * nf
+    s = query_mask.shape[0]
+    ui = np.clip(np.rint(target[:, 0]).astype(int), 0, s - 1)
+    vi = np.clip(np.rint(target[:, 1]).astype(int), 0, s - 1)
+    # An orientation-compatible boundary, as contour_matches asks of its edges: the query's falls outward there.
+    gx = cv2.Sobel(query_level, cv2.CV_32F, 1, 0, ksize=3)[vi, ui]
+    gy = cv2.Sobel(query_level, cv2.CV_32F, 0, 1, ksize=3)[vi, ui]
+    keep &= -(gx * nf[:, 0] + gy * nf[:, 1]) >= min_cos * (np.sqrt(gx * gx + gy * gy) + 1e-9)
+    if untrusted is not None:
+        keep &= ~untrusted[vi, ui]
+    obj = ref_geometry[pts[keep, 1], pts[keep, 0]].astype(np.float64)
+    return target[keep], obj, offsets[keep], nf[keep]
 
 
 def boundary_trust(

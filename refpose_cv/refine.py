@@ -16,7 +16,7 @@ import numpy as np
 
 from .config import RefineParams
 from .constants import BACKGROUND_RING_PX, RIM_ERODE_PX
-from .contour import boundary_trust, contour_correspondences, contour_matches, query_edges, tangential_motion
+from .contour import boundary_trust, contour_matches, query_edges, subpixel_mask_matches, tangential_motion
 from .crop import Crop, ImageQuery, crop_image, make_crop
 from .flow import FlowEstimator, flow_and_valid, warp_geometry
 from .geometry import project_points, rotation_angle_deg
@@ -196,10 +196,23 @@ def rounding_shift(flow: np.ndarray, img_pts: np.ndarray) -> np.ndarray:
     return np.rint(target) - target
 
 
-def _silhouette(view: _View) -> tuple:
+def _silhouette(view: _View, params: RefineParams) -> tuple:
     """The silhouette correspondences of a view: (image points (m, 2) px, object points (m, 3) mm)."""
+    return _view_matches(view, params)[:2]
+
+
+def _view_matches(view: _View, params: RefineParams) -> tuple:
+    """The view's silhouette matches (:func:`~refpose_cv.contour.contour_matches`' four arrays): on the query
+    mask's sub-pixel boundary (:func:`~refpose_cv.contour.subpixel_mask_matches`) with ``silhouette_subpixel``
+    and a mask, otherwise on the query edges of :func:`_view_edges`."""
+    if params.silhouette_subpixel and view.mask is not None:
+        # Both masks blurred by one camera pixel (at least one crop pixel): the query mask is the camera's
+        # sampling enlarged by the crop, a staircase of that step, which the render at crop resolution is not.
+        sigma = max(1.0, upsampling_factor(view.crop))
+        return subpixel_mask_matches(view.ref.mask, view.ref.geometry, view.mask, sigma_px=sigma,
+                                     untrusted=view.untrusted)
     e, dirs = _view_edges(view)
-    return contour_correspondences(view.ref.mask, view.ref.geometry, e, dirs)
+    return contour_matches(view.ref.mask, view.ref.geometry, e, dirs)
 
 
 def _view_edges(view: _View) -> tuple:
@@ -209,13 +222,13 @@ def _view_edges(view: _View) -> tuple:
     return (e if view.untrusted is None else e & ~view.untrusted), dirs
 
 
-def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette=None) -> tuple:
-    """The flow correspondences plus silhouette ones (``silhouette``: :func:`_silhouette` of this view, when
-    computed before), repeated to ``weight`` times their number.
+def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette: tuple) -> tuple:
+    """The flow correspondences plus silhouette ones (``silhouette``: :func:`_silhouette` of this view), repeated
+    to ``weight`` times their number.
 
     Silhouette correspondences constrain textureless objects, where flow has little to follow.
     """
-    c_img, c_obj = silhouette if silhouette is not None else _silhouette(view)
+    c_img, c_obj = silhouette
     if not len(c_img):
         return img_pts, obj_pts
     reps = max(int(np.ceil(weight * max(len(img_pts), 1) / len(c_img))), 1)
@@ -235,8 +248,7 @@ def _trusted_silhouette(view: _View, image_hw: tuple, params: RefineParams) -> t
     :func:`~refpose_cv.contour.contour_matches`). ``image_hw``: (H, W) of the query image, whose border cuts the
     mask where the crop extends past it. Weights are 1 unless ``occlusion_aware`` (and a mask); without a mask the
     matches are on the query's edges (:func:`~refpose_cv.contour.query_edges`)."""
-    e, dirs = _view_edges(view)
-    c_img, c_obj, offsets, normals = contour_matches(view.ref.mask, view.ref.geometry, e, dirs)
+    c_img, c_obj, offsets, normals = _view_matches(view, params)
     if not (params.occlusion_aware and view.mask is not None):
         return c_img, c_obj, np.ones(len(c_img)), normals, offsets
     inside = crop_image(np.ones(tuple(image_hw), np.uint8), view.crop, interpolation=cv2.INTER_NEAREST)
@@ -270,12 +282,12 @@ def _add_trusted_contour(img_pts: np.ndarray, obj_pts: np.ndarray, weight: float
     return np.vstack([img_pts, np.repeat(c_img, reps, axis=0)]), np.vstack([obj_pts, np.repeat(c_obj, reps, axis=0)])
 
 
-def _contour_weights(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette=None) -> tuple:
+def _contour_weights(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette: tuple) -> tuple:
     """:func:`_add_contour` without the copies: (image points (n, 2) px, object points (n, 3) mm, weights (n,)
     float64), the flow points of weight 1 and each silhouette point of weight equal to its copy count there
     (times its own weight when ``silhouette`` carries a third array, (m,) float64 in [0, 1]), for
     :func:`~refpose_cv.pnp_weighted.solve_pnp_weighted` (``RefineParams.pnp_weighted``)."""
-    c = silhouette if silhouette is not None else _silhouette(view)
+    c = silhouette
     ones = np.ones(len(img_pts))
     if not len(c[0]):
         return img_pts, obj_pts, ones
@@ -293,6 +305,8 @@ def _solve(view: _View, pose: np.ndarray, img_pts: np.ndarray, obj_pts: np.ndarr
     weighted matches of :func:`_own_silhouette` (repeated by :func:`_add_trusted_contour`), or None."""
     ransac = RansacParams(iterations=params.pnp_ransac_iterations, solver=params.pnp_solver,
                           max_points=params.pnp_ransac_points, weighted_kernel=params.pnp_weighted_kernel)
+    if params.contour_weight > 0 and silhouette is None:
+        silhouette = _silhouette(view, params)
     if params.pnp_weighted:
         w = np.ones(len(img_pts))
         if params.contour_weight > 0:
@@ -347,7 +361,7 @@ def first_step(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Render
     if _own_boundary(view, params):
         silhouette = _trusted_silhouette(view, query.image.shape[:2], params)
     else:
-        silhouette = _silhouette(view) if params.contour_weight > 0 else None
+        silhouette = _silhouette(view, params) if params.contour_weight > 0 else None
     return FirstStep(pose.copy(), view, _carried_geometry(view, flow, params), silhouette)
 
 
