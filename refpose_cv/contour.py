@@ -162,17 +162,9 @@ def _half_crossings(level: np.ndarray, pts: np.ndarray, normals: np.ndarray, *, 
     return np.where(np.isfinite(dist[rows, k]), at[rows, k], np.nan)
 
 
-def subpixel_mask_matches(
-    ref_mask: np.ndarray,
-    ref_geometry: np.ndarray,
-    query_mask: np.ndarray,
-    *,
-    search_px: int = 12,
-    step: int = 2,
-    sigma_px: float = 1.0,
-    min_cos: float = 0.8,
-    untrusted: Optional[np.ndarray] = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def subpixel_mask_matches(ref_mask: np.ndarray, ref_geometry: np.ndarray, query_mask: np.ndarray, *,
+                          search_px: int = 12, step: int = 2, sigma_px: float = 1.0, min_cos: float = 0.8,
+                          untrusted: Optional[np.ndarray] = None) -> tuple:
     """:func:`contour_matches` on a query mask, with both boundaries located alike at sub-pixel precision.
 
     Along each reference contour point's outward normal, the reference's boundary and the query's are where

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from refpose_cv import EstimatorConfig
-from refpose_cv.contour import boundary_trust, contour_matches, query_edges, tangential_motion
+from refpose_cv.contour import (boundary_trust, contour_matches, query_edges, silhouette_points, subpixel_mask_matches,
+                                 tangential_motion)
 from refpose_cv.crop import ImageQuery
 from refpose_cv.errors import InputError
 from refpose_cv.flow import FlowEstimator
@@ -115,3 +116,63 @@ def test_own_boundary_term_refines_nearer_the_truth(renderer, box_mesh, occluded
                           occluded_share=occluded_share, seeds=seeds)
     assert np.median(own) < 2.0
     assert np.median(plain) > np.median(own) + 2.0
+
+
+# -- sub-pixel silhouette matches on a mask (twelfth session, branch depth12): EstimatorConfig.silhouette_subpixel --
+def _sampled_disc(radius, size=128, centre=(64.3, 63.7)):
+    """A disc as a camera samples it: a pixel is in where its centre is."""
+    u, v = np.meshgrid(np.arange(size), np.arange(size))
+    return (u - centre[0]) ** 2 + (v - centre[1]) ** 2 <= radius * radius
+
+
+def test_subpixel_matches_measure_a_grown_disc_exactly():
+    """A reference disc of radius 30 matched to sampled query discs of radius 30, 30.3, 31, 35 and 25 about the same
+    centre: the sub-pixel offsets average 0, +0.3, +1, +5 and -5 px over centres anywhere in a pixel (to 0.05 px;
+    one centre's lattice alone is off by up to ~0.05), where the pixel search reads less than 0.8 for 1 (it finds a
+    grown mask's boundary short of where it is: the inward bias); identical masks match at offset 0 exactly."""
+    geometry = np.ones((128, 128, 3), np.float32)
+    centres = np.random.default_rng(0).uniform(63.5, 64.5, (8, 2))
+    for radius in (30.0, 30.3, 31.0, 35.0, 25.0):
+        means, pixel = [], []
+        for c in centres:
+            ref, query = _sampled_disc(30, centre=c), _sampled_disc(radius, centre=c)
+            target, obj, offsets, normals = subpixel_mask_matches(ref, geometry, query)
+            assert len(target) > 70 and obj.shape == (len(target), 3)
+            means.append(offsets.mean())
+            if radius == 30.0:
+                assert np.all(offsets == 0.0) and len(target) == len(silhouette_points(ref)[0])
+            e, dirs = query_edges(np.zeros((128, 128), np.uint8), query)
+            pixel.append(contour_matches(ref, geometry, e, dirs)[2].mean())
+        assert np.mean(means) == pytest.approx(radius - 30.0, abs=0.05)
+        if radius == 31.0:
+            assert np.mean(pixel) < 0.8
+    ref, query = _sampled_disc(30), _sampled_disc(31)
+    assert len(subpixel_mask_matches(ref, geometry, query, untrusted=np.ones((128, 128), bool))[0]) == 0
+
+
+def test_subpixel_matches_at_the_true_pose(renderer, box_mesh):
+    """A rendered box with its own mask (rendered at the image's resolution), viewed at its true pose: the pixel
+    search finds the mask's boundary a mean 0.09-0.2 crop px inside the render's (the bias that holds refinement's
+    depth too far); the sub-pixel matches within 0.07 px of it."""
+    from helpers import synthetic_query
+    from refpose_cv.refine import _view_at, _view_matches
+
+    for seed in range(3):
+        img, K, T, mask = synthetic_query(renderer, box_mesh, np.random.default_rng(seed))
+        means = {}
+        for mode in ("off", "mask"):
+            params = EstimatorConfig(silhouette_subpixel=mode).refine_params(with_mask=True)
+            view = _view_at(ImageQuery(img, K, mask), T, box_mesh, renderer, params)
+            means[mode] = _view_matches(view, params)[2].mean()
+        assert means["off"] < -0.08
+        assert abs(means["mask"]) < 0.07
+
+
+def test_subpixel_field():
+    with pytest.raises(InputError, match="silhouette_subpixel"):
+        EstimatorConfig(silhouette_subpixel=True)
+    c = EstimatorConfig(silhouette_subpixel="mask")
+    assert c.refine_params(with_mask=True).silhouette_subpixel and not c.refine_params(with_mask=False).silhouette_subpixel
+    assert not c.estimated_mask_refine_params().silhouette_subpixel
+    assert EstimatorConfig(silhouette_subpixel="all").estimated_mask_refine_params().silhouette_subpixel
+    assert not EstimatorConfig().refine_params(with_mask=True).silhouette_subpixel
