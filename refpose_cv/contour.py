@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from .constants import CONTOUR_CANNY_THRESHOLDS
+from .errors import InputError
 
 __all__ = ["query_edges", "silhouette_points", "contour_correspondences", "contour_matches", "subpixel_mask_matches",
            "boundary_trust", "tangential_motion"]
@@ -188,6 +189,9 @@ def subpixel_mask_matches(ref_mask: np.ndarray, ref_geometry: np.ndarray, query_
     As :func:`contour_matches`: (image_points (n, 2) float64 px, object_points (n, 3) float64 mm, offsets (n,)
     float64 px, normals (n, 2) float64); the silhouette point is ``image_points - offsets[:, None] * normals``.
     """
+    if not float(sigma_px) > 0 or ref_mask.shape != query_mask.shape:
+        raise InputError(f"sigma_px > 0 and masks of one shape expected, got {sigma_px!r}, {ref_mask.shape} and "
+                         f"{query_mask.shape}")
     pts, normal = silhouette_points(ref_mask, step=step)
     if len(pts) == 0:
         return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2))

@@ -148,6 +148,10 @@ def test_subpixel_matches_measure_a_grown_disc_exactly():
             assert np.mean(pixel) < 0.8
     ref, query = _sampled_disc(30), _sampled_disc(31)
     assert len(subpixel_mask_matches(ref, geometry, query, untrusted=np.ones((128, 128), bool))[0]) == 0
+    with pytest.raises(InputError, match="sigma_px"):
+        subpixel_mask_matches(ref, geometry, query, sigma_px=0.0)
+    with pytest.raises(InputError, match="one shape"):
+        subpixel_mask_matches(ref, geometry, query[:64])
 
 
 def test_subpixel_matches_at_the_true_pose(renderer, box_mesh):
