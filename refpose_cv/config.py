@@ -320,7 +320,8 @@ class EstimatorConfig:
     verifier_model: str = "verifier_v2.onnx"
     """``final_verifier="learned"`` (and ``hypothesis_seeds``): the verifier's ONNX file, a bare file name for a
     shipped one (``"verifier.onnx"``, the first; ``"verifier_v2.onnx"``, trained with the pipeline's own
-    hypotheses as hard negatives), else a path. Default ``"verifier_v2.onnx"`` since the sixth session (decision
+    hypotheses as hard negatives; ``"verifier_v3.onnx"``, with three times as many of them, twelfth session,
+    off), else a path. Default ``"verifier_v2.onnx"`` since the sixth session (decision
     runs, AR v1 -> v2: h6-syn masks 0.456 -> 0.470, boxes 0.457 -> 0.466, ycbv-mini masks 0.583 -> 0.583, boxes
     0.333 -> 0.396, bench20 0.604 -> 0.603; benchmarks/RESULTS.md, "Verifier v2 ...")."""
 

@@ -24,7 +24,8 @@ def _outline_keeping(renderer, mesh, K, shape, family):
 
 
 MODELS = ["head"] + (["learned"] if default_verifier_path().is_file() else []) + (
-    ["verifier_v2.onnx"] if default_verifier_path().with_name("verifier_v2.onnx").is_file() else [])
+    ["verifier_v2.onnx"] if default_verifier_path().with_name("verifier_v2.onnx").is_file() else []) + (
+    ["verifier_v3.onnx"] if default_verifier_path().with_name("verifier_v3.onnx").is_file() else [])
 
 
 @pytest.mark.parametrize("which", MODELS)

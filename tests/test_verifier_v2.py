@@ -75,8 +75,8 @@ def test_verifier_model_setting_is_checked_and_picks_the_file(tmp_path):
     assert EstimatorConfig(verifier_model="verifier.onnx").verifier_path() == default_verifier_path()
     assert EstimatorConfig(verifier_model="verifier_v2.onnx").verifier_path().name == "verifier_v2.onnx"
     assert EstimatorConfig(verifier_model=str(tmp_path / "v.onnx")).verifier_path() == tmp_path / "v.onnx"
-    with pytest.raises(InputError, match="verifier_model.*'verifier_v3.onnx'"):
-        EstimatorConfig(verifier_model="verifier_v3.onnx")
+    with pytest.raises(InputError, match="verifier_model.*'verifier_v9.onnx'"):  # v3 is shipped (twelfth session)
+        EstimatorConfig(verifier_model="verifier_v9.onnx")
     for bad in ("", 3, None):
         with pytest.raises(TypeError, match="verifier_model"):
             EstimatorConfig(verifier_model=bad)
