@@ -463,15 +463,16 @@ class EstimatorConfig:
     "mask" (benchmarks/RESULTS.md, "Occlusion-aware silhouette term"): h7-m 0.714 -> 0.750, h8-m 0.569 -> 0.675,
     h6-syn masks 0.489 -> 0.537, bench20 0.599 -> 0.622, ycbv-mini masks 0.479 -> 0.471; "all" on boxes: h7-b
     0.709 -> 0.718, h8-b 0.585 -> 0.594, h6-syn 0.464 -> 0.438."""
-    silhouette_subpixel: Literal["off", "mask", "all"] = "mask"
+    silhouette_subpixel: Literal["off", "mask", "all"] = "off"
     """Where refinement matches the rendered silhouette to a query mask, put both boundaries where the masks,
     blurred alike, cross 1/2 along each normal, at sub-pixel precision (:func:`refpose_cv.contour.subpixel_mask_matches`),
     instead of at the nearest pixel of the mask's inner boundary (``m ^ erode(m)``). The pixel search finds a given
     mask's boundary a mean 0.15 crop px inside the render's at the true pose, and refinement started there ends
     ~0.3 % of the distance too far (h7-photo GT masks, +0.015 diameters; benchmarks/RESULTS.md, "The depth bias
-    with given masks"). "mask" (the default since the twelfth session: h7-m +0.017, h8-m +0.002, bench20 +0.051,
-    h6-syn masks −0.010): with a given mask; "all": also with an estimated one (``box_mask``; fails h6-syn boxes);
-    "off": the pixel search (the eleventh session's poses). Box only (no mask), the query's Canny edges are
+    with given masks"). "mask" (passed the twelfth session's decision runs: h7-m +0.017, h8-m +0.002, bench20 +0.051,
+    h6-syn masks −0.010; not the default because a refinement test of the suite fails with it, see
+    benchmarks/RESULTS.md, "Defaults of the twelfth session"): with a given mask; "all": also with an estimated one
+    (``box_mask``; fails h6-syn boxes); "off": the pixel search. Box only (no mask), the query's Canny edges are
     matched as before."""
     # -- box-mask boundary snapping (issue 9, ninth session, branch box9; refpose_cv.boxsnap). Box-only queries:
     #    a given mask is never changed.

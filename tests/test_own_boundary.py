@@ -179,5 +179,4 @@ def test_subpixel_field():
     assert c.refine_params(with_mask=True).silhouette_subpixel and not c.refine_params(with_mask=False).silhouette_subpixel
     assert not c.estimated_mask_refine_params().silhouette_subpixel
     assert EstimatorConfig(silhouette_subpixel="all").estimated_mask_refine_params().silhouette_subpixel
-    assert EstimatorConfig().refine_params(with_mask=True).silhouette_subpixel  # the default is "mask"
-    assert not EstimatorConfig(silhouette_subpixel="off").refine_params(with_mask=True).silhouette_subpixel
+    assert not EstimatorConfig().refine_params(with_mask=True).silhouette_subpixel
