@@ -29,8 +29,8 @@ import numpy as np
 from .constants import CONTOUR_CANNY_THRESHOLDS
 from .errors import InputError
 
-__all__ = ["query_edges", "silhouette_points", "contour_correspondences", "contour_matches", "subpixel_mask_matches",
-           "boundary_trust", "tangential_motion"]
+__all__ = ["query_edges", "silhouette_points", "contour_matches", "subpixel_mask_matches", "boundary_trust",
+           "tangential_motion"]
 
 
 def query_edges(gray_u8: np.ndarray, mask: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray]:
@@ -69,25 +69,6 @@ def silhouette_points(mask: np.ndarray, *, step: int = 2) -> tuple[np.ndarray, n
     norm = np.sqrt(gx * gx + gy * gy)
     keep = norm > 1e-6
     return pts[keep], -np.stack([gx[keep], gy[keep]], 1) / norm[keep, None]  # outward normal
-
-
-def contour_correspondences(
-    ref_mask: np.ndarray,
-    ref_geometry: np.ndarray,
-    edges: np.ndarray,
-    edge_dirs: np.ndarray,
-    *,
-    search_px: int = 12,
-    step: int = 2,
-    min_cos: float = 0.8,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Match the reference silhouette to query edges along its normals.
-
-    The (image points, object points) of :func:`contour_matches` (see there for the arguments).
-    """
-    target, obj, _, _ = contour_matches(ref_mask, ref_geometry, edges, edge_dirs, search_px=search_px, step=step,
-                                     min_cos=min_cos)
-    return target, obj
 
 
 def contour_matches(
