@@ -11,6 +11,7 @@ Typical use from an OpenCV program::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import time
@@ -194,15 +195,19 @@ class PoseEstimator(CatalogEstimator):
         key = self._resolve_id(obj_id)
         bank = self._banks.get(key)
         if bank is None:
-            # The template keypoints come from the renders the bank is built from (none when it is read from the cache).
+            # The template keypoints come from the renders the bank is built from (none when it is read from the
+            # cache), extracted on OpenCV's thread count while the next templates render (the same keypoints).
             collector = None
             if self.config.keypoint_hypotheses > 0 and key not in self._keypoints:
-                collector = TemplateKeypointCollector(self.config.keypoint_params().descriptor)
-            bank = build_template_bank(self.mesh(key), self._renderer, self._selector, self.config.template_params(),
-                                       cache_dir=self._cache_dir, use_cache=self._use_cache, on_render=collector)
-            self._banks[key] = bank
-            if collector is not None and not bank.from_cache:
-                self._collected[key] = collector.result(bank, self.mesh(key))
+                collector = TemplateKeypointCollector(self.config.keypoint_params().descriptor,
+                                                      threads=max(1, cv2.getNumThreads()))
+            with collector if collector is not None else contextlib.nullcontext():
+                bank = build_template_bank(self.mesh(key), self._renderer, self._selector,
+                                           self.config.template_params(), cache_dir=self._cache_dir,
+                                           use_cache=self._use_cache, on_render=collector)
+                self._banks[key] = bank
+                if collector is not None and not bank.from_cache:
+                    self._collected[key] = collector.result(bank, self.mesh(key))
         return bank
 
     def _level_features(self, bank: TemplateBank, mesh: Mesh, s: float) -> dict:

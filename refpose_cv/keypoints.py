@@ -20,6 +20,8 @@ import json
 import logging
 import os
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
@@ -27,6 +29,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .closing import Closing
 from .config import KeypointParams
 from .constants import (KEYPOINT_BATCH, KEYPOINT_KNN, KEYPOINT_MAX_QUERY, KEYPOINT_MAX_TEMPLATE,
                         KEYPOINT_MIN_MATCHES, KEYPOINT_PLANAR_RATIO, KEYPOINT_RANSAC_ITERATIONS, KEYPOINT_SAME_POINT_DIAMETERS,
@@ -155,31 +158,67 @@ def template_keypoints(bank, mesh: Mesh, renderer: Renderer, *, descriptor: str 
     return collector.result(bank, mesh)
 
 
-class TemplateKeypointCollector:
+class TemplateKeypointCollector(Closing):
     """The template keypoints, gathered one template render at a time.
 
     Passed as ``on_render`` to :func:`~refpose_cv.templates.build_template_bank`, it extracts the keypoints from
     the renders the bank is built from, instead of rendering the N templates a second time (0.65 s per object
     idle at N = 128); :func:`template_keypoints` feeds it its own renders. ``descriptor``: one of
-    :data:`DESCRIPTORS`.
+    :data:`DESCRIPTORS`. ``threads`` > 1: the templates' extractions run in that many threads of the collector's
+    own while the caller renders the next ones (OpenCV's detectors release the GIL; each template's keypoints
+    are computed alone from its own render, so they are the serial ones whatever the scheduling); at most
+    ``2 * threads`` renders wait at a time. :meth:`result` (or :meth:`close`, or ``with``) stops the threads.
     """
 
-    def __init__(self, descriptor: str = "sift"):
+    def __init__(self, descriptor: str = "sift", *, threads: int = 1):
         _extractor(descriptor)  # checks the name
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise InputError(f"threads: expected an integer >= 1, got {threads!r}")
         self.descriptor = descriptor
         self._parts: dict = {}  # template index -> (descriptors, points) or None when it has no keypoint
         self._seconds = 0.0
+        self._threads = threads
+        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="refpose-keypoints") \
+            if threads > 1 else None
+        self._waiting: deque = deque()  # (template index, Future) in submission order
 
     def __call__(self, index: int, render) -> None:
         """Extract the keypoints of template ``index`` from its render (a RenderOutput at the bank's light)."""
+        if self._pool is None:
+            self._store(int(index), self._extract(render.rgb, render.geometry, render.mask))
+            return
+        job = self._pool.submit(self._extract, render.rgb, render.geometry, render.mask)
+        self._waiting.append((int(index), job))
+        while len(self._waiting) > 2 * self._threads:
+            self._collect_oldest()
+
+    def _extract(self, rgb: np.ndarray, geometry: np.ndarray, mask: np.ndarray) -> tuple:
+        """(descriptors or None, points, seconds) of one template (:func:`_template_features`)."""
         t0 = time.perf_counter()
-        d, p = _template_features(render.rgb, render.geometry, render.mask, self.descriptor)
-        self._parts[int(index)] = (d, p) if d is not None and len(p) else None
-        self._seconds += time.perf_counter() - t0
+        d, p = _template_features(rgb, geometry, mask, self.descriptor)
+        return d, p, time.perf_counter() - t0
+
+    def _store(self, index: int, extracted: tuple) -> None:
+        d, p, seconds = extracted
+        self._parts[index] = (d, p) if d is not None and len(p) else None
+        self._seconds += seconds
+
+    def _collect_oldest(self) -> None:
+        index, job = self._waiting.popleft()
+        self._store(index, job.result())
+
+    def close(self) -> None:
+        """Wait for the extractions under way and stop the threads. Safe to call twice."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def result(self, bank, mesh: Mesh) -> Optional[TemplateKeypoints]:
         """The :class:`TemplateKeypoints` of ``bank`` (templates in index order), or None unless every one of its
         ``bank.n`` templates was seen."""
+        while self._waiting:
+            self._collect_oldest()
+        self.close()
         if sorted(self._parts) != list(range(bank.n)):
             return None
         parts = [(i, self._parts[i]) for i in range(bank.n) if self._parts[i] is not None]
