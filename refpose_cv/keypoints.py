@@ -65,7 +65,8 @@ class TemplateKeypoints:
         object frame (the in-plane angle does not change it).
     descriptor : str, one of :data:`DESCRIPTORS`.
     diameter : float mm, the mesh's.
-    seconds : float, time spent rendering and extracting.
+    seconds : float, time spent extracting the keypoints, summed over the templates (those of a threaded
+        :class:`TemplateKeypointCollector` overlap).
     """
 
     descriptors: np.ndarray
@@ -215,7 +216,7 @@ class TemplateKeypointCollector(Closing):
 
     def result(self, bank, mesh: Mesh) -> Optional[TemplateKeypoints]:
         """The :class:`TemplateKeypoints` of ``bank`` (templates in index order), or None unless every one of its
-        ``bank.n`` templates was seen."""
+        ``bank.n`` templates was seen. Waits for the extractions under way and stops the threads."""
         while self._waiting:
             self._collect_oldest()
         self.close()
