@@ -200,11 +200,13 @@ class TemplateKeypointCollector(Closing):
         return d, p, time.perf_counter() - t0
 
     def _store(self, index: int, extracted: tuple) -> None:
+        """Keep what :meth:`_extract` gave for template ``index``."""
         d, p, seconds = extracted
         self._parts[index] = (d, p) if d is not None and len(p) else None
         self._seconds += seconds
 
     def _collect_oldest(self) -> None:
+        """Wait for the oldest extraction sent to the threads and keep it."""
         index, job = self._waiting.popleft()
         self._store(index, job.result())
 
