@@ -172,7 +172,7 @@ def refiner_option(*, default=None, help="Refiner: classical (DIS flow + PnP), l
                         show_default=default is not None, help=help)
 
 
-def templates_option(*, default=None, help="Templates per object N (default 128)."):
+def templates_option(*, default=None, help="Templates per object N (default: the estimator's, 192)."):
     return click.option("--templates", "n_templates", type=N_TEMPLATES, default=default,
                         show_default=default is not None, help=help)
 

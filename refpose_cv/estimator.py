@@ -210,6 +210,18 @@ class PoseEstimator(CatalogEstimator):
                     self._collected[key] = collector.result(bank, self.mesh(key))
         return bank
 
+    def prepare(self, obj_id=None) -> TemplateBank:
+        """Build (or read from the cache) everything an estimate of ``obj_id`` reads on first use: its template
+        bank and, with ``keypoint_hypotheses`` > 0, its template keypoints, both written to the cache
+        (``refpose templates`` pre-builds a cache this way). Returns the bank."""
+        key = self._resolve_id(obj_id)
+        bank = self.template_bank(key)
+        if self.config.keypoint_hypotheses > 0 and key not in self._keypoints:
+            self._keypoints[key] = cached_template_keypoints(
+                bank, self.mesh(key), self._renderer, descriptor=self.config.keypoint_params().descriptor,
+                cache_dir=self._cache_dir, use_cache=self._use_cache, collected=self._collected.pop(key, None))
+        return bank
+
     def _level_features(self, bank: TemplateBank, mesh: Mesh, s: float) -> dict:
         """The bank's selector features at the resolution level nearest to the crop's upsampling ``s``
         (resolution matching, :mod:`refpose_cv.resolution`); all levels are made on the first call for a mesh."""
@@ -265,8 +277,7 @@ class PoseEstimator(CatalogEstimator):
                                         kept=np.isin(np.arange(len(groups)), kept)))
         return kept
 
-    def _keypoint_starts(self, q_crop: ImageQuery, region: np.ndarray, key, bank: TemplateBank, mesh: Mesh, rng,
-                         timings: dict) -> list:
+    def _keypoint_starts(self, q_crop: ImageQuery, region: np.ndarray, key, rng, timings: dict) -> list:
         """P0 (4, 4) of the keypoint hypotheses (:mod:`refpose_cv.keypoints`) found in ``region`` (S, S) bool
         of the crop. The templates' keypoints are extracted (or read from the cache) on first use and counted
         in ``timings["templates"]``; the query's matching and PnP in ``timings["keypoints"]``."""
@@ -274,9 +285,8 @@ class PoseEstimator(CatalogEstimator):
         t0 = time.perf_counter()
         tk = self._keypoints.get(key)
         if tk is None:
-            tk = self._keypoints[key] = cached_template_keypoints(
-                bank, mesh, self._renderer, descriptor=params.descriptor, cache_dir=self._cache_dir,
-                use_cache=self._use_cache, collected=self._collected.pop(key, None))
+            self.prepare(key)
+            tk = self._keypoints[key]
             timings["templates"] = timings.get("templates", 0.0) + time.perf_counter() - t0
         t0 = time.perf_counter()
         found = keypoint_hypotheses(q_crop, region, tk, params, rng=rng)
@@ -785,8 +795,7 @@ class PoseEstimator(CatalogEstimator):
         if c.keypoint_hypotheses > 0:  # keypoint poses join the template hypotheses (refpose_cv.keypoints)
             if trace is not None:
                 trace["keypoint_from"] = len(starts)  # starts[keypoint_from:] came from keypoints
-            starts = starts + self._keypoint_starts(q_crop, _object_region(q_crop, crop, bbox), key, bank, mesh, rng,
-                                                    timings)
+            starts = starts + self._keypoint_starts(q_crop, _object_region(q_crop, crop, bbox), key, rng, timings)
         return starts
 
 

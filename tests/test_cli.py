@@ -92,6 +92,36 @@ def test_templates_command_builds_then_reuses(tmp_path):
     assert "already cached" in second.output
 
 
+def test_templates_command_prebuilds_what_the_estimator_reads(tmp_path):
+    """With its defaults, ``refpose templates`` caches the bank and the keypoints of the estimator's defaults
+    (selector, N): an estimator of that configuration then reads both from the cache and writes nothing."""
+    from refpose_cv.config import EstimatorConfig
+    from refpose_cv.estimator import PoseEstimator
+    from refpose_cv.mesh import load_mesh
+    from refpose_cv.samples import demo_dataset_dir
+
+    mesh = str(demo_dataset_dir() / "models" / "obj_000001.ply")
+    res = CliRunner().invoke(cli, ["templates", mesh, "--out", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    config = EstimatorConfig()
+    assert f" {config.n_templates} templates built" in res.output
+    written = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.npz")}
+    assert any("-kp-" in name for name in written), "the keypoints were not cached"
+    with PoseEstimator(load_mesh(mesh), config=config, cache_dir=tmp_path) as est:
+        assert est.template_bank().from_cache
+        est.prepare()
+    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.npz")} == written
+
+
+def test_templates_option_help_names_the_default_n():
+    from refpose_cv.config import EstimatorConfig
+
+    from cli.options import templates_option
+
+    param = templates_option()(lambda **kwargs: None).__click_params__[0]
+    assert f"{EstimatorConfig().n_templates})" in param.help
+
+
 def test_bop_estimate_then_eval(tmp_path, cache):
     ds = tmp_path / "ds"
     res = CliRunner().invoke(cli, ["synth", str(ds), "--procedural", "2", "--images", "2", "--objects-per-image", "2",

@@ -126,7 +126,7 @@ def test_templates_exits_non_zero_when_the_cache_file_cannot_be_written(tmp_path
     args = ["templates", mesh, "--out", str(tmp_path), "--templates", "8"]
     first = CliRunner().invoke(cli, args)
     assert first.exit_code == 0 and "built in" in first.output, first.output
-    (cached,) = tmp_path.glob("*.npz")
+    (cached,) = [p for p in tmp_path.glob("*.npz") if "-kp-" not in p.name]  # the bank (beside its keypoints)
     # A folder where the cache file must go: the folder is writable, but the file cannot replace it.
     cached.unlink()
     cached.mkdir()
@@ -219,4 +219,4 @@ def test_templates_creates_a_missing_cache_folder(tmp_path):
     cache = tmp_path / "not" / "yet"
     res = CliRunner().invoke(cli, ["templates", mesh, "--out", str(cache), "--templates", "8"])
     assert res.exit_code == 0, res.output
-    assert len(list(cache.glob("*.npz"))) == 1
+    assert len(list(cache.glob("*-kp-*.npz"))) == 1 and len(list(cache.glob("*.npz"))) == 2  # keypoints, bank
