@@ -474,6 +474,15 @@ class EstimatorConfig:
     benchmarks/RESULTS.md, "Defaults of the twelfth session"): with a given mask; "all": also with an estimated one
     (``box_mask``; fails h6-syn boxes); "off": the pixel search. Box only (no mask), the query's Canny edges are
     matched as before."""
+    refine_flow_sigma: float = 6.0
+    """Gaussian scale (crop pixels) of the local contrast normalisation (:func:`refpose_cv.photometric.local_normalize`)
+    of the two images refinement's flow is computed on, the query crop and the reference render (its agreement
+    score and query edges keep 6). The reference is shaded under ``templates.TEMPLATE_LIGHT``, the query under its
+    own light: the normalisation removes a gain and offset constant over its window, not the shading that varies
+    within it (across a face, along rounded edges), and DIS follows those shading features; at the true pose the
+    flow correspondences of the suite's synthetic box are then off by a mean 0.5-2 crop px, and refinement started
+    there drifts away. A smaller window halves that bias (benchmarks/RESULTS.md, "Refinement drift from the true pose",
+    thirteenth session). 6: as before (the default)."""
     # -- box-mask boundary snapping (issue 9, ninth session, branch box9; refpose_cv.boxsnap). Box-only queries:
     #    a given mask is never changed.
     box_mask_snap: bool = False
@@ -605,6 +614,8 @@ class EstimatorConfig:
         if not 0.0 <= self.box_depth_tolerance < 0.5:
             raise InputError(f"box_depth_tolerance: expected a share in [0, 0.5), got {self.box_depth_tolerance!r}")
         self.depth_polish_params()  # its own checks (DepthPolishParams)
+        if not self.refine_flow_sigma > 0:
+            raise InputError(f"refine_flow_sigma: expected > 0 crop pixels, got {self.refine_flow_sigma!r}")
         if not 0.0 <= self.silhouette_inward_weight <= 1.0 or not self.silhouette_inward_tol_px >= 0:
             raise InputError(f"silhouette_inward_weight, silhouette_inward_tol_px: expected a weight in [0, 1] and "
                              f">= 0 pixels, got {self.silhouette_inward_weight!r}, {self.silhouette_inward_tol_px!r}")
@@ -696,7 +707,8 @@ class EstimatorConfig:
                             occlusion_inward_tol_px=self.silhouette_inward_tol_px,
                             silhouette_slide=self.silhouette_slide == "all"
                             or (with_mask and self.silhouette_slide == "mask"),
-                            silhouette_subpixel=with_mask and self.silhouette_subpixel != "off")
+                            silhouette_subpixel=with_mask and self.silhouette_subpixel != "off",
+                            flow_sigma=float(self.refine_flow_sigma))
 
     def estimated_mask_refine_params(self) -> "RefineParams":
         """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
@@ -844,3 +856,6 @@ class RefineParams:
     fb_check: bool = True
     """Flow in both directions with the forward-backward check; False: the forward flow alone, every pixel kept
     (``EstimatorConfig.hypothesis_fb_check``)."""
+    flow_sigma: float = 6.0
+    """Scale (crop px) of the local contrast normalisation of the flow's two images
+    (``EstimatorConfig.refine_flow_sigma``)."""

@@ -10,7 +10,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["to_gray", "local_normalize"]
+__all__ = ["to_gray", "local_normalize", "NORMALIZE_SIGMA"]
+
+NORMALIZE_SIGMA = 6.0
+"""Default Gaussian scale of :func:`local_normalize`'s local statistics, pixels."""
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:
@@ -20,7 +23,7 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return image.astype(np.float32) / 255.0
 
 
-def local_normalize(gray: np.ndarray, *, sigma: float = 6.0, mask: np.ndarray | None = None) -> np.ndarray:
+def local_normalize(gray: np.ndarray, *, sigma: float = NORMALIZE_SIGMA, mask: np.ndarray | None = None) -> np.ndarray:
     """Local contrast normalisation, returned as uint8 (H, W) centred on 128.
 
     Parameters

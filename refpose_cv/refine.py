@@ -21,7 +21,7 @@ from .crop import Crop, ImageQuery, crop_image, make_crop
 from .flow import FlowEstimator, flow_and_valid, warp_geometry
 from .geometry import project_points, rotation_angle_deg
 from .mesh import Mesh
-from .photometric import local_normalize, to_gray
+from .photometric import NORMALIZE_SIGMA, local_normalize, to_gray
 from .pnp import RansacParams, correspondences_from_map, solve_pnp
 from .pnp_weighted import solve_pnp_weighted
 from .render import Renderer, RenderOutput
@@ -151,13 +151,15 @@ def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer
 
 def _carried_geometry(view: _View, flow: FlowEstimator, params: RefineParams) -> tuple:
     """(G_q (S, S, 3) float32 mm, valid (S, S) bool, flow (S, S, 2) float32 px): G_r carried onto the query by
-    the flow query -> reference (no random draw yet)."""
+    the flow query -> reference (no random draw yet), both images normalised at ``params.flow_sigma``."""
     ref = view.ref
     # Degraded after it is put on its background, so that its rim blends with that background as the query's does.
     pasted = _reference_on_background(ref.rgb, ref.mask, view.rgb, params.background, view.mask,
                                       params.fill_px)
-    r = local_normalize(to_gray(degrade_to(pasted, view.upsampling)))
-    f, ok = flow_and_valid(flow, view.norm, r, params.fb_check)
+    r = local_normalize(to_gray(degrade_to(pasted, view.upsampling)), sigma=params.flow_sigma)
+    # The view's own normalised query unless refine_flow_sigma asks for another window.
+    q = view.norm if params.flow_sigma == NORMALIZE_SIGMA else local_normalize(to_gray(view.rgb), sigma=params.flow_sigma)
+    f, ok = flow_and_valid(flow, q, r, params.fb_check)
     # Pixels on the rim and in flat regions carry unreliable flow: keep the inner, textured ones.
     inner = cv2.erode(ref.mask.astype(np.uint8), np.ones((RIM_ERODE_PX, RIM_ERODE_PX), np.uint8)).astype(bool)
     g, valid = warp_geometry(ref.geometry, inner & _textured(r, inner), f, ok)
