@@ -49,6 +49,7 @@ _CHOICES = {
     "keypoint_descriptor": ("sift", "orb", "teblid"),
     "flip_feature_descriptor": ("sift", "orb", "teblid"), "silhouette_occlusion": ("off", "mask", "all"),
     "silhouette_slide": ("off", "mask", "all"), "silhouette_subpixel": ("off", "mask", "all"),
+    "silhouette_normal": ("off", "mask"),
     "depth_polish_edges": ("outline", "all"),
 }
 # Fields that must be True or False.
@@ -474,6 +475,14 @@ class EstimatorConfig:
     benchmarks/RESULTS.md, "Defaults of the twelfth session"): with a given mask; "all": also with an estimated one
     (``box_mask``; fails h6-syn boxes); "off": the pixel search. Box only (no mask), the query's Canny edges are
     matched as before."""
+    silhouette_normal: Literal["off", "mask"] = "off"
+    """With a given mask, finish each refinement PnP (RANSAC and LM on point pairs, as before) by a
+    Levenberg-Marquardt in which each silhouette match counts along its contour normal only
+    (:func:`refpose_cv.pnp_lines.refine_point_line_lm`), the flow correspondences as point pairs (their inliers, weight 1, the silhouette's as in the PnP). A silhouette
+    match measures nothing along the contour; as a point pair moved there by the flow (``silhouette_slide``) it adds
+    the flow's bias along the contour at the silhouette's weight (five times the flow's), and refinement started at
+    the true pose drifts from it (benchmarks/RESULTS.md, "Refinement drift from the true pose", thirteenth
+    session). "off": the PnP's pose as it is."""
     refine_flow_sigma: float = 6.0
     """Gaussian scale (crop pixels) of the local contrast normalisation (:func:`refpose_cv.photometric.local_normalize`)
     of the two images refinement's flow is computed on, the query crop and the reference render (its agreement
@@ -708,7 +717,8 @@ class EstimatorConfig:
                             silhouette_slide=self.silhouette_slide == "all"
                             or (with_mask and self.silhouette_slide == "mask"),
                             silhouette_subpixel=with_mask and self.silhouette_subpixel != "off",
-                            flow_sigma=float(self.refine_flow_sigma))
+                            flow_sigma=float(self.refine_flow_sigma),
+                            silhouette_normal=with_mask and self.silhouette_normal == "mask")
 
     def estimated_mask_refine_params(self) -> "RefineParams":
         """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
@@ -720,7 +730,7 @@ class EstimatorConfig:
         return replace(params, contour_weight=self.box_mask_contour_weight,
                        occlusion_aware=self.silhouette_occlusion == "all",
                        silhouette_slide=self.silhouette_slide == "all",
-                       silhouette_subpixel=self.silhouette_subpixel == "all")
+                       silhouette_subpixel=self.silhouette_subpixel == "all", silhouette_normal=False)
 
 
 @dataclass(frozen=True)
@@ -859,3 +869,6 @@ class RefineParams:
     flow_sigma: float = 6.0
     """Scale (crop px) of the local contrast normalisation of the flow's two images
     (``EstimatorConfig.refine_flow_sigma``)."""
+    silhouette_normal: bool = False
+    """Finish each PnP with the silhouette matches along their normals only (:func:`refpose_cv.refine._normal_only`);
+    only where the view has a mask (``EstimatorConfig.silhouette_normal``)."""

@@ -19,10 +19,11 @@ from .constants import BACKGROUND_RING_PX, RIM_ERODE_PX
 from .contour import boundary_trust, contour_matches, query_edges, subpixel_mask_matches, tangential_motion
 from .crop import Crop, ImageQuery, crop_image, make_crop
 from .flow import FlowEstimator, flow_and_valid, warp_geometry
-from .geometry import project_points, rotation_angle_deg
+from .geometry import make_pose, project_points, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import NORMALIZE_SIGMA, local_normalize, to_gray
-from .pnp import RansacParams, correspondences_from_map, solve_pnp
+from .pnp import PnPResult, RansacParams, correspondences_from_map, solve_pnp
+from .pnp_lines import refine_point_line_lm
 from .pnp_weighted import solve_pnp_weighted
 from .render import Renderer, RenderOutput
 from .resolution import degrade_to, upsampling_factor
@@ -224,6 +225,12 @@ def _view_edges(view: _View) -> tuple:
     return (e if view.untrusted is None else e & ~view.untrusted), dirs
 
 
+def _copies(weight: float, n_flow: int, n_silhouette: int) -> int:
+    """How many times the silhouette's ``n_silhouette`` (> 0) matches are repeated so that they weigh ``weight``
+    times the ``n_flow`` flow correspondences (at least once)."""
+    return max(int(np.ceil(weight * max(n_flow, 1) / n_silhouette)), 1)
+
+
 def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: float, silhouette: tuple) -> tuple:
     """The flow correspondences plus silhouette ones (``silhouette``: :func:`_silhouette` of this view), repeated
     to ``weight`` times their number.
@@ -233,15 +240,17 @@ def _add_contour(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weight: 
     c_img, c_obj = silhouette
     if not len(c_img):
         return img_pts, obj_pts
-    reps = max(int(np.ceil(weight * max(len(img_pts), 1) / len(c_img))), 1)
+    reps = _copies(weight, len(img_pts), len(c_img))
     return np.vstack([img_pts] + [c_img] * reps), np.vstack([obj_pts] + [c_obj] * reps)
 
 
 # -- own-boundary silhouette term (issue 9, eighth session, branch occl8): RefineParams.occlusion_aware, .slide --
 def _own_boundary(view: _View, params: RefineParams) -> bool:
     """Whether this view's silhouette matches are those of :func:`_trusted_silhouette`, made ready by
-    :func:`_own_silhouette` (``silhouette_slide``, or ``occlusion_aware`` where a mask is known)."""
-    return params.contour_weight > 0 and (params.silhouette_slide or (params.occlusion_aware and view.mask is not None))
+    :func:`_own_silhouette` (``silhouette_slide``, or ``occlusion_aware`` or ``silhouette_normal`` where a mask is
+    known)."""
+    on_mask = (params.occlusion_aware or params.silhouette_normal) and view.mask is not None
+    return params.contour_weight > 0 and (params.silhouette_slide or on_mask)
 
 
 def _trusted_silhouette(view: _View, image_hw: tuple, params: RefineParams) -> tuple:
@@ -280,7 +289,7 @@ def _add_trusted_contour(img_pts: np.ndarray, obj_pts: np.ndarray, weight: float
     c_img, c_obj, w = silhouette
     if not len(c_img):
         return img_pts, obj_pts
-    reps = np.rint(w * max(int(np.ceil(weight * max(len(img_pts), 1) / len(c_img))), 1)).astype(int)
+    reps = np.rint(w * _copies(weight, len(img_pts), len(c_img))).astype(int)
     return np.vstack([img_pts, np.repeat(c_img, reps, axis=0)]), np.vstack([obj_pts, np.repeat(c_obj, reps, axis=0)])
 
 
@@ -293,7 +302,7 @@ def _contour_weights(view: _View, img_pts: np.ndarray, obj_pts: np.ndarray, weig
     ones = np.ones(len(img_pts))
     if not len(c[0]):
         return img_pts, obj_pts, ones
-    reps = max(int(np.ceil(weight * max(len(img_pts), 1) / len(c[0]))), 1)
+    reps = _copies(weight, len(img_pts), len(c[0]))
     c_w = np.full(len(c[0]), float(reps)) * (np.asarray(c[2], dtype=np.float64) if len(c) > 2 else 1.0)
     return np.vstack([img_pts, c[0]]), np.vstack([obj_pts, c[1]]), np.concatenate([ones, c_w])
 
@@ -320,6 +329,32 @@ def _solve(view: _View, pose: np.ndarray, img_pts: np.ndarray, obj_pts: np.ndarr
     elif params.contour_weight > 0:
         img_pts, obj_pts = _add_contour(view, img_pts, obj_pts, params.contour_weight, silhouette)
     return solve_pnp(img_pts, obj_pts, view.crop.K, reproj_px=params.reproj_px, initial=pose, rng=rng, ransac=ransac)
+
+
+def _normal_only(view: _View, result: PnPResult, flow_pts: tuple, trusted: tuple, params: RefineParams) -> PnPResult:
+    """``result`` (a successful PnP of :func:`_solve`) finished by :func:`~refpose_cv.pnp_lines.refine_point_line_lm`
+    (``silhouette_normal``): the flow correspondences ``flow_pts`` (image (n, 2) px, object (n, 3) mm) as point pairs
+    of weight 1, the silhouette matches ``trusted`` (:func:`_trusted_silhouette`) along their normals only, each of
+    its weight in :func:`_solve` (its trust, of mean 1, times the copy count); the inliers of each within
+    ``reproj_px`` at ``result``'s pose. ``result`` itself where no silhouette match is trusted."""
+    c_img, c_obj, w, normals, _ = trusted
+    img_pts, obj_pts = flow_pts
+    if not len(c_img) or not float(w.sum()) > 0:
+        return result
+    pose, K = result.cam_from_obj, view.crop.K
+    weight = w * (len(w) / float(w.sum())) * _copies(params.contour_weight, len(img_pts), len(c_img))
+    flow_in = np.linalg.norm(project_points(obj_pts, pose, K) - img_pts, axis=1) < params.reproj_px
+    along = np.sum((project_points(c_obj, pose, K) - c_img) * normals, axis=1)
+    line_in = (np.abs(along) < params.reproj_px) & (weight > 0)
+    if int(flow_in.sum() + line_in.sum()) < 6:
+        return result
+    R, t = refine_point_line_lm((obj_pts[flow_in], img_pts[flow_in], np.ones(int(flow_in.sum()))),
+                                (c_obj[line_in], c_img[line_in], normals[line_in], weight[line_in]), K,
+                                pose[:3, :3], pose[:3, 3])
+    new = make_pose(R, t)
+    if not np.all(np.isfinite(new)) or new[2, 3] <= 0:
+        return result
+    return PnPResult(new, result.inlier_ratio, result.n_points)
 
 
 def _agreement(view: _View) -> float:
@@ -418,11 +453,13 @@ def refine_classical(
         own = _own_boundary(view, params)
         carried = step.carried if step else (_carried_geometry(view, flow, params) if own else None)
         img_pts, obj_pts = _flow_correspondences(view, flow, params, rng, carried)
-        silhouette = step.silhouette if step else None
+        silhouette = trusted = step.silhouette if step else None
         if own:
-            silhouette = _own_silhouette(params, silhouette if silhouette is not None else
-                                         _trusted_silhouette(view, query.image.shape[:2], params), carried)
+            trusted = silhouette if silhouette is not None else _trusted_silhouette(view, query.image.shape[:2], params)
+            silhouette = _own_silhouette(params, trusted, carried)
         res = _solve(view, pose, img_pts, obj_pts, params, rng, silhouette)
+        if res.success and own and params.silhouette_normal and view.mask is not None:
+            res = _normal_only(view, res, (img_pts, obj_pts), trusted, params)
         if not res.success:
             stop = True
             continue
