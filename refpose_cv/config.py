@@ -478,7 +478,7 @@ class EstimatorConfig:
     silhouette_normal: Literal["off", "mask"] = "off"
     """With a given mask, finish each refinement PnP (RANSAC and LM on point pairs, as before) by a
     Levenberg-Marquardt in which each silhouette match counts along its contour normal only
-    (:func:`refpose_cv.pnp_lines.refine_point_line_lm`), the flow correspondences as point pairs (their inliers, weight 1, the silhouette's as in the PnP). A silhouette
+    (:func:`refpose_cv.pnp_weighted.refine_point_line_lm`), the flow correspondences as point pairs (their inliers, weight 1, the silhouette's as in the PnP). A silhouette
     match measures nothing along the contour; as a point pair moved there by the flow (``silhouette_slide``) it adds
     the flow's bias along the contour at the silhouette's weight (five times the flow's), and refinement started at
     the true pose drifts from it (benchmarks/RESULTS.md, "Refinement drift from the true pose", thirteenth

@@ -14,6 +14,9 @@ the same problem on the unique points with a weight each (a copy count, or any p
 
 With integer weights this is the repeated-points solve's problem, not its arithmetic: RANSAC draws other samples,
 so a pose can differ where RANSAC's choice is ambiguous; the LM's minimum is the same (tests).
+
+The LM also takes point-to-line matches (:func:`refine_point_line_lm`), which count along an image normal only:
+refinement finishes its PnP with the silhouette matches as such (``EstimatorConfig.silhouette_normal``).
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ from .geometry import make_pose
 from .errors import InputError
 from .pnp import PnPResult, RansacParams, pnp_seed
 
-__all__ = ["solve_pnp_weighted", "refine_weighted_lm", "ransac_iterations_needed", "KERNELS"]
+__all__ = ["solve_pnp_weighted", "refine_weighted_lm", "refine_point_line_lm", "ransac_iterations_needed",
+           "KERNELS"]
 
 _SAMPLE = 5  # points per RANSAC sample (EPnP), as OpenCV's PnP RANSAC
 _BATCH = {"gauss_newton": 16, "epnp": 8}  # samples solved and scored together, per kernel
@@ -193,20 +197,60 @@ def refine_weighted_lm(obj: np.ndarray, img: np.ndarray, w: np.ndarray, K: np.nd
     (R (3, 3) float64, t (3,) float64): the minimum of sum_i w_i |proj(R X_i + t) - x_i|^2 found. The rotation
     is updated on the left by ``exp([omega]x)``, so no Rodrigues singularity is met.
     """
+    return refine_point_line_lm((obj, img, w), _NO_LINES, K, R, t, max_iterations=max_iterations, eps=eps)
+
+
+_NO_LINES = (np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+
+
+def _point_line_cost(R: np.ndarray, t: np.ndarray, points: tuple, lines: tuple, K: np.ndarray) -> tuple:
+    """(point residuals (n, 2) px, line residuals along the normals (m,) px, line pixels (m, 2), the weighted cost)
+    at (R, t) (:func:`refine_point_line_lm`'s arguments)."""
+    obj, img, w = points
+    uv, _, _ = _project(R, t, obj, K)
+    r = uv - img
+    cost = float(np.sum(w * np.sum(r * r, axis=1)))
+    if not len(lines[0]):
+        return r, np.zeros(0), np.zeros((0, 2)), cost
+    uv_l, _, _ = _project(R, t, lines[0], K)
+    along = np.sum((uv_l - lines[1]) * lines[2], axis=1)
+    return r, along, uv_l, cost + float(np.sum(lines[3] * along * along))
+
+
+def _point_line_system(R: np.ndarray, t: np.ndarray, points: tuple, lines: tuple, K: np.ndarray, state: tuple):
+    """(J (2 n + m, 6), residuals (2 n + m,)) at (R, t), ``state`` the first three of :func:`_point_line_cost`'s."""
+    r, along, uv_l = state
+    _, _, p = _project(R, t, points[0], K)
+    J = np.concatenate(_jacobian(p, t, r + points[1], K))
+    res = np.concatenate([r[:, 0], r[:, 1]])
+    if not len(lines[0]):
+        return J, res
+    _, _, p_l = _project(R, t, lines[0], K)
+    lu, lv = _jacobian(p_l, t, uv_l, K)
+    return np.concatenate([J, lines[2][:, :1] * lu + lines[2][:, 1:] * lv]), np.concatenate([res, along])
+
+
+def refine_point_line_lm(points: tuple, lines: tuple, K: np.ndarray, R: np.ndarray, t: np.ndarray, *,
+                         max_iterations: int = 20, eps: float = 1e-7) -> tuple:
+    """Levenberg-Marquardt on weighted point pairs plus weighted point-to-line matches, from (R, t): minimises
+
+        sum_i w_i |proj(R X_i + t) - x_i|^2 + sum_j v_j (n_j . (proj(R Y_j + t) - y_j))^2
+
+    A point-to-line match counts along its unit image normal n_j only: a silhouette match, which says where the
+    outline lies across the contour and nothing along it (``EstimatorConfig.silhouette_normal``). Without lines
+    this is :func:`refine_weighted_lm`.
+
+    ``points``: (object points X (n, 3) float64 mm, image points x (n, 2) float64 px, weights w (n,) float64 > 0);
+    ``lines``: (object points Y (m, 3) float64 mm, image points y (m, 2) float64 px on the lines, unit image normals
+    n (m, 2) float64, weights v (m,) float64 > 0), m may be 0; ``K``, ``R``, ``t``, ``max_iterations``, ``eps`` and
+    the returned (R (3, 3), t (3,)) float64 as :func:`refine_weighted_lm`'s.
+    """
     R, t = np.array(R, dtype=np.float64), np.array(t, dtype=np.float64).reshape(3)
     lam = 1e-3
-
-    def cost(R_, t_):
-        uv, _, _ = _project(R_, t_, obj, K)
-        r = uv - img
-        return r, float(np.sum(w * np.sum(r * r, axis=1)))
-
-    r, c = cost(R, t)
-    ww = np.concatenate([w, w])
+    *state, c = _point_line_cost(R, t, points, lines, K)
+    ww = np.concatenate([points[2], points[2], lines[3]])
     for _ in range(max_iterations):
-        _, _, p = _project(R, t, obj, K)
-        J = np.concatenate(_jacobian(p, t, r + img, K))
-        res = np.concatenate([r[:, 0], r[:, 1]])
+        J, res = _point_line_system(R, t, points, lines, K, state)
         A = (J * ww[:, None]).T @ J
         b = J.T @ (ww * res)
         while True:
@@ -216,9 +260,9 @@ def refine_weighted_lm(obj: np.ndarray, img: np.ndarray, w: np.ndarray, K: np.nd
                 return R, t
             R_new = cv2.Rodrigues(step[:3].reshape(3, 1))[0] @ R
             t_new = t + step[3:]
-            r_new, c_new = cost(R_new, t_new)
+            *state_new, c_new = _point_line_cost(R_new, t_new, points, lines, K)
             if c_new <= c:
-                R, t, r, c = R_new, t_new, r_new, c_new
+                R, t, state, c = R_new, t_new, state_new, c_new
                 lam = max(lam / 10.0, 1e-12)
                 break
             lam *= 10.0

@@ -23,8 +23,7 @@ from .geometry import make_pose, project_points, rotation_angle_deg
 from .mesh import Mesh
 from .photometric import NORMALIZE_SIGMA, local_normalize, to_gray
 from .pnp import PnPResult, RansacParams, correspondences_from_map, solve_pnp
-from .pnp_lines import refine_point_line_lm
-from .pnp_weighted import solve_pnp_weighted
+from .pnp_weighted import refine_point_line_lm, solve_pnp_weighted
 from .render import Renderer, RenderOutput
 from .resolution import degrade_to, upsampling_factor
 from .scoring import render_compare_score
@@ -332,7 +331,7 @@ def _solve(view: _View, pose: np.ndarray, img_pts: np.ndarray, obj_pts: np.ndarr
 
 
 def _normal_only(view: _View, result: PnPResult, flow_pts: tuple, trusted: tuple, params: RefineParams) -> PnPResult:
-    """``result`` (a successful PnP of :func:`_solve`) finished by :func:`~refpose_cv.pnp_lines.refine_point_line_lm`
+    """``result`` (a successful PnP of :func:`_solve`) finished by :func:`~refpose_cv.pnp_weighted.refine_point_line_lm`
     (``silhouette_normal``): the flow correspondences ``flow_pts`` (image (n, 2) px, object (n, 3) mm) as point pairs
     of weight 1, the silhouette matches ``trusted`` (:func:`_trusted_silhouette`) along their normals only, each of
     its weight in :func:`_solve` (its trust, of mean 1, times the copy count); the inliers of each within

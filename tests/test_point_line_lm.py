@@ -1,5 +1,5 @@
-"""Point pairs plus point-to-line matches (thirteenth session, branch conv13): refpose_cv.pnp_lines and
-``EstimatorConfig.silhouette_normal``."""
+"""Point pairs plus point-to-line matches (thirteenth session, branch conv13):
+:func:`refpose_cv.pnp_weighted.refine_point_line_lm` and ``EstimatorConfig.silhouette_normal``."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from refpose_cv import EstimatorConfig
 from refpose_cv.errors import InputError
 from refpose_cv.geometry import make_pose, project_points, rotation_angle_deg
-from refpose_cv.pnp_lines import refine_point_line_lm
+from refpose_cv.pnp_weighted import refine_point_line_lm
 from refpose_cv.pnp_weighted import refine_weighted_lm
 
 K = np.array([[1200.0, 0.0, 128.0], [0.0, 1200.0, 128.0], [0.0, 0.0, 1.0]])
