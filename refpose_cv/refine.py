@@ -345,7 +345,7 @@ def _normal_only(view: _View, result: PnPResult, flow_pts: tuple, trusted: tuple
     flow_in = np.linalg.norm(project_points(obj_pts, pose, K) - img_pts, axis=1) < params.reproj_px
     along = np.sum((project_points(c_obj, pose, K) - c_img) * normals, axis=1)
     line_in = (np.abs(along) < params.reproj_px) & (weight > 0)
-    if int(flow_in.sum() + line_in.sum()) < 6:
+    if int(flow_in.sum() + line_in.sum()) < 6:  # fewer constraints than the pose's six degrees of freedom
         return result
     R, t = refine_point_line_lm((obj_pts[flow_in], img_pts[flow_in], np.ones(int(flow_in.sum()))),
                                 (c_obj[line_in], c_img[line_in], normals[line_in], weight[line_in]), K,
