@@ -49,6 +49,7 @@ _CHOICES = {
     "keypoint_descriptor": ("sift", "orb", "teblid"),
     "flip_feature_descriptor": ("sift", "orb", "teblid"), "silhouette_occlusion": ("off", "mask", "all"),
     "silhouette_slide": ("off", "mask", "all"), "silhouette_subpixel": ("off", "mask", "all"),
+    "silhouette_normal": ("off", "mask"),
     "depth_polish_edges": ("outline", "all"),
 }
 # Fields that must be True or False.
@@ -474,6 +475,23 @@ class EstimatorConfig:
     benchmarks/RESULTS.md, "Defaults of the twelfth session"): with a given mask; "all": also with an estimated one
     (``box_mask``; fails h6-syn boxes); "off": the pixel search. Box only (no mask), the query's Canny edges are
     matched as before."""
+    silhouette_normal: Literal["off", "mask"] = "off"
+    """With a given mask, finish each refinement PnP (RANSAC and LM on point pairs, as before) by a
+    Levenberg-Marquardt in which each silhouette match counts along its contour normal only
+    (:func:`refpose_cv.pnp_weighted.refine_point_line_lm`), the flow correspondences as point pairs (their inliers, weight 1, the silhouette's as in the PnP). A silhouette
+    match measures nothing along the contour; as a point pair moved there by the flow (``silhouette_slide``) it adds
+    the flow's bias along the contour at the silhouette's weight (five times the flow's), and refinement started at
+    the true pose drifts from it (benchmarks/RESULTS.md, "Refinement drift from the true pose", thirteenth
+    session). "off": the PnP's pose as it is."""
+    refine_flow_sigma: float = 6.0
+    """Gaussian scale (crop pixels) of the local contrast normalisation (:func:`refpose_cv.photometric.local_normalize`)
+    of the two images refinement's flow is computed on, the query crop and the reference render (its agreement
+    score and query edges keep 6). The reference is shaded under ``templates.TEMPLATE_LIGHT``, the query under its
+    own light: the normalisation removes a gain and offset constant over its window, not the shading that varies
+    within it (across a face, along rounded edges), and DIS follows those shading features; at the true pose the
+    flow correspondences of the suite's synthetic box are then off by a mean 0.5-2 crop px, and refinement started
+    there drifts away. A smaller window halves that bias (benchmarks/RESULTS.md, "Refinement drift from the true pose",
+    thirteenth session). 6: as before (the default)."""
     # -- box-mask boundary snapping (issue 9, ninth session, branch box9; refpose_cv.boxsnap). Box-only queries:
     #    a given mask is never changed.
     box_mask_snap: bool = False
@@ -605,6 +623,8 @@ class EstimatorConfig:
         if not 0.0 <= self.box_depth_tolerance < 0.5:
             raise InputError(f"box_depth_tolerance: expected a share in [0, 0.5), got {self.box_depth_tolerance!r}")
         self.depth_polish_params()  # its own checks (DepthPolishParams)
+        if not self.refine_flow_sigma > 0:
+            raise InputError(f"refine_flow_sigma: expected > 0 crop pixels, got {self.refine_flow_sigma!r}")
         if not 0.0 <= self.silhouette_inward_weight <= 1.0 or not self.silhouette_inward_tol_px >= 0:
             raise InputError(f"silhouette_inward_weight, silhouette_inward_tol_px: expected a weight in [0, 1] and "
                              f">= 0 pixels, got {self.silhouette_inward_weight!r}, {self.silhouette_inward_tol_px!r}")
@@ -696,7 +716,9 @@ class EstimatorConfig:
                             occlusion_inward_tol_px=self.silhouette_inward_tol_px,
                             silhouette_slide=self.silhouette_slide == "all"
                             or (with_mask and self.silhouette_slide == "mask"),
-                            silhouette_subpixel=with_mask and self.silhouette_subpixel != "off")
+                            silhouette_subpixel=with_mask and self.silhouette_subpixel != "off",
+                            flow_sigma=float(self.refine_flow_sigma),
+                            silhouette_normal=with_mask and self.silhouette_normal == "mask")
 
     def estimated_mask_refine_params(self) -> "RefineParams":
         """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
@@ -708,7 +730,7 @@ class EstimatorConfig:
         return replace(params, contour_weight=self.box_mask_contour_weight,
                        occlusion_aware=self.silhouette_occlusion == "all",
                        silhouette_slide=self.silhouette_slide == "all",
-                       silhouette_subpixel=self.silhouette_subpixel == "all")
+                       silhouette_subpixel=self.silhouette_subpixel == "all", silhouette_normal=False)
 
 
 @dataclass(frozen=True)
@@ -844,3 +866,9 @@ class RefineParams:
     fb_check: bool = True
     """Flow in both directions with the forward-backward check; False: the forward flow alone, every pixel kept
     (``EstimatorConfig.hypothesis_fb_check``)."""
+    flow_sigma: float = 6.0
+    """Scale (crop px) of the local contrast normalisation of the flow's two images
+    (``EstimatorConfig.refine_flow_sigma``)."""
+    silhouette_normal: bool = False
+    """Finish each PnP with the silhouette matches along their normals only (:func:`refpose_cv.refine._normal_only`);
+    only where the view has a mask (``EstimatorConfig.silhouette_normal``)."""
