@@ -464,25 +464,28 @@ class EstimatorConfig:
     "mask" (benchmarks/RESULTS.md, "Occlusion-aware silhouette term"): h7-m 0.714 -> 0.750, h8-m 0.569 -> 0.675,
     h6-syn masks 0.489 -> 0.537, bench20 0.599 -> 0.622, ycbv-mini masks 0.479 -> 0.471; "all" on boxes: h7-b
     0.709 -> 0.718, h8-b 0.585 -> 0.594, h6-syn 0.464 -> 0.438."""
-    silhouette_subpixel: Literal["off", "mask", "all"] = "off"
+    silhouette_subpixel: Literal["off", "mask", "all"] = "mask"
     """Where refinement matches the rendered silhouette to a query mask, put both boundaries where the masks,
     blurred alike, cross 1/2 along each normal, at sub-pixel precision (:func:`refpose_cv.contour.subpixel_mask_matches`),
     instead of at the nearest pixel of the mask's inner boundary (``m ^ erode(m)``). The pixel search finds a given
     mask's boundary a mean 0.15 crop px inside the render's at the true pose, and refinement started there ends
     ~0.3 % of the distance too far (h7-photo GT masks, +0.015 diameters; benchmarks/RESULTS.md, "The depth bias
-    with given masks"). "mask" (passed the twelfth session's decision runs: h7-m +0.017, h8-m +0.002, bench20 +0.051,
-    h6-syn masks −0.010; not the default because a refinement test of the suite fails with it, see
-    benchmarks/RESULTS.md, "Defaults of the twelfth session"): with a given mask; "all": also with an estimated one
+    with given masks"). "mask" (the default since the thirteenth session, with ``silhouette_normal="mask"``: together
+    they passed the decision runs, mean +0.056, benchmarks/RESULTS.md, "Defaults of the thirteenth session"; alone it
+    passed the twelfth session's, h7-m +0.017, h8-m +0.002, bench20 +0.051, h6-syn masks −0.010, but a refinement
+    test of the suite failed with it): with a given mask; "all": also with an estimated one
     (``box_mask``; fails h6-syn boxes); "off": the pixel search. Box only (no mask), the query's Canny edges are
     matched as before."""
-    silhouette_normal: Literal["off", "mask"] = "off"
+    silhouette_normal: Literal["off", "mask"] = "mask"
     """With a given mask, finish each refinement PnP (RANSAC and LM on point pairs, as before) by a
     Levenberg-Marquardt in which each silhouette match counts along its contour normal only
     (:func:`refpose_cv.pnp_weighted.refine_point_line_lm`), the flow correspondences as point pairs (their inliers, weight 1, the silhouette's as in the PnP). A silhouette
     match measures nothing along the contour; as a point pair moved there by the flow (``silhouette_slide``) it adds
     the flow's bias along the contour at the silhouette's weight (five times the flow's), and refinement started at
     the true pose drifts from it (benchmarks/RESULTS.md, "Refinement drift from the true pose", thirteenth
-    session). "off": the PnP's pose as it is."""
+    session). "mask": the default since the thirteenth session (with ``silhouette_subpixel="mask"``; h7-m +0.059,
+    h8-m +0.104, h6-syn masks +0.058, bench20 +0.029, box-only poses unchanged; "Defaults of the thirteenth
+    session"). "off": the PnP's pose as it is."""
     refine_flow_sigma: float = 6.0
     """Gaussian scale (crop pixels) of the local contrast normalisation (:func:`refpose_cv.photometric.local_normalize`)
     of the two images refinement's flow is computed on, the query crop and the reference render (its agreement

@@ -109,9 +109,13 @@ def _refined_errors(renderer, mesh, config, *, occluded_share, seeds):
 def test_own_boundary_term_refines_nearer_the_truth(renderer, box_mesh, occluded_share):
     """A rendered box, unoccluded and with 40 % of its width hidden by an occluder (cut from its visible mask),
     refined from 2-6 degrees off: the plain silhouette term holds the pose still along the contour and ends
-    about where it started; the own-boundary term (slide + occlusion weights) ends within a fraction of it."""
+    about where it started; the own-boundary term (slide + occlusion weights) ends within a fraction of it.
+    The plain term is that of point pairs (``silhouette_normal="off"``): the default finishing LM counts the
+    silhouette along its normals only, so it no longer holds the pose along the contour (there the plain
+    term's median ends 2.4 / 13.4 degrees off, the own-boundary term's 0.5 / 1.1)."""
     seeds = range(4)
-    plain = _refined_errors(renderer, box_mesh, EstimatorConfig(silhouette_slide="off"), occluded_share=occluded_share, seeds=seeds)
+    plain = _refined_errors(renderer, box_mesh, EstimatorConfig(silhouette_slide="off", silhouette_normal="off"),
+                            occluded_share=occluded_share, seeds=seeds)
     own = _refined_errors(renderer, box_mesh, EstimatorConfig(silhouette_slide="mask", silhouette_occlusion="mask"),
                           occluded_share=occluded_share, seeds=seeds)
     assert np.median(own) < 2.0
@@ -179,4 +183,5 @@ def test_subpixel_field():
     assert c.refine_params(with_mask=True).silhouette_subpixel and not c.refine_params(with_mask=False).silhouette_subpixel
     assert not c.estimated_mask_refine_params().silhouette_subpixel
     assert EstimatorConfig(silhouette_subpixel="all").estimated_mask_refine_params().silhouette_subpixel
-    assert not EstimatorConfig().refine_params(with_mask=True).silhouette_subpixel
+    assert EstimatorConfig().refine_params(with_mask=True).silhouette_subpixel  # "mask", the default
+    assert not EstimatorConfig(silhouette_subpixel="off").refine_params(with_mask=True).silhouette_subpixel

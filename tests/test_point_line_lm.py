@@ -72,7 +72,8 @@ def test_silhouette_normal_field():
     assert c.refine_params(with_mask=True).silhouette_normal and not c.refine_params(with_mask=False).silhouette_normal
     assert not c.estimated_mask_refine_params().silhouette_normal
     assert c.hypothesis_refine_params(c.refine_params(with_mask=True)).silhouette_normal
-    assert not EstimatorConfig().refine_params(with_mask=True).silhouette_normal
+    assert EstimatorConfig().refine_params(with_mask=True).silhouette_normal  # "mask", the default
+    assert not EstimatorConfig(silhouette_normal="off").refine_params(with_mask=True).silhouette_normal
 
 
 def test_refinement_finishes_on_the_lines(renderer, box_mesh):
