@@ -159,7 +159,8 @@ def _head_run_options(data_name: str, onnx_name: str, *, smoke: str, init: str, 
         click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
                      help="Torch and onnxruntime CPU threads."),
         click.option("--init", "init", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
-                     help=f"Start a fresh run from this checkpoint's weights (e.g. {init})."),
+                     help=f"Start a fresh run from this checkpoint's weights (e.g. {init}), or from an exported "
+                          f".onnx file's (e.g. models_onnx/selection_head_v2.onnx)."),
         click.option("--install", is_flag=True, help=f"Also copy the ONNX file to models_onnx/{onnx_name}."),
         click.option("--extra-data", "extra_data", multiple=True,
                      type=click.Path(exists=True, dir_okay=False, path_type=Path),
@@ -195,9 +196,12 @@ def _head_run_options(data_name: str, onnx_name: str, *, smoke: str, init: str, 
 @click.option("--render-seed", "render_seed", type=int, default=None,
               help="Seed of the renders only (other queries of the same objects, split and training unchanged) "
                    "[default: --seed; 1 with --hard].")
+@click.option("--n-templates", "n_templates", type=click.IntRange(min=1), default=None,
+              help="Templates per object of the pools the pairs come from [default: 128, the earlier heads' data; "
+                   "16 with --smoke]; 192 is the estimator's n_templates since the twelfth session.")
 @fail_on_input_error
 def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed, threads,
-         init, install, extra_data, hard, top_k, far_pairs, encoder_output, box_mask, render_seed):
+         init, install, extra_data, hard, top_k, far_pairs, encoder_output, box_mask, render_seed, n_templates):
     """Render queries, run the frozen encoder once, train the selection head, export OUT/selection_head.onnx."""
     try:
         from refpose_cv.training.head_data import HARD_QUERIES, HeadDataConfig, generate_head_data
@@ -213,6 +217,8 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
                                        queries_per_object=3, n_templates=16, top_k=8)
     if queries_per_object is not None:
         data_cfg = dataclasses.replace(data_cfg, queries_per_object=queries_per_object)
+    if n_templates is not None:
+        data_cfg = dataclasses.replace(data_cfg, n_templates=n_templates)
     if top_k is not None or far_pairs:
         data_cfg = dataclasses.replace(data_cfg, top_k=data_cfg.top_k if top_k is None else top_k, far_pairs=far_pairs)
     if render_seed is not None:

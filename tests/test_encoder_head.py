@@ -178,6 +178,33 @@ def test_head_fixes_a_wrong_training_free_first_pair(renderer, box_mesh, head_ba
     assert np.all(np.diff(base.ravel()[rest][order]) <= 1e-6)  # (up to float32 rounding of the standardisation)
 
 
+def test_training_starts_from_an_exported_head(tmp_path):
+    """Where torch and onnx are installed: ``initial_weights`` of an exported .onnx file are the exported
+    checkpoint's weights (a run can start from a shipped head), and a file without the head's parameters is
+    refused."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from models_onnx import model_path
+    from refpose_cv.training.head_train import HeadRecipe, SelectionHead, export_head_onnx, initial_weights
+
+    torch.manual_seed(5)
+    model = SelectionHead(HeadRecipe().width)
+    torch.nn.init.normal_(model.fc[-1].weight, std=0.5)
+    with torch.no_grad():
+        model.prior_scale.fill_(0.7)
+    ck = tmp_path / "best.pt"
+    torch.save({"model": model.state_dict(), "recipe": {"width": HeadRecipe().width}, "epoch": 0}, ck)
+    path, _ = export_head_onnx(ck, tmp_path / "head.onnx")
+    got = initial_weights(path)
+    assert set(got) == set(model.state_dict())
+    assert all(torch.equal(got[k], v) for k, v in model.state_dict().items())
+    fresh = SelectionHead(HeadRecipe().width)
+    fresh.load_state_dict(got)
+    assert float(fresh.prior_scale.detach()) == pytest.approx(0.7)
+    with pytest.raises(InputError, match="lacks"):
+        initial_weights(model_path("appearance_encoder.onnx"))
+
+
 def test_smoke_training_runs_resumes_and_exports(tmp_path):
     """``refpose train head --smoke`` (extra 'train'): queries rendered and resumed from their parts, a head
     trained, exported, and run by the runtime selector."""
@@ -204,8 +231,9 @@ def test_smoke_training_runs_resumes_and_exports(tmp_path):
 
 
 def test_smoke_training_on_the_run_time_order_records_it(tmp_path):
-    """``refpose train head --smoke --encoder-output both --box-mask learned_grabcut``: the run trains and
-    exports, its summary and the ONNX metadata record the data's order and box mask, and the same folder with
+    """``refpose train head --smoke --encoder-output both --box-mask learned_grabcut --n-templates 24``: the run
+    trains and exports, its summary and the ONNX metadata record the data's order, box mask and template count
+    (the option replaces the smoke data's 16), and the same folder with
     the default order is refused (its parts are of another configuration)."""
     pytest.importorskip("torch")
     pytest.importorskip("onnx")
@@ -218,10 +246,12 @@ def test_smoke_training_on_the_run_time_order_records_it(tmp_path):
 
     out = tmp_path / "run"
     args = ["train", "head", "--smoke", "--out", str(out), "--threads", "1"]
-    res = CliRunner().invoke(cli, args + ["--encoder-output", "both", "--box-mask", "learned_grabcut"])
+    res = CliRunner().invoke(cli, args + ["--encoder-output", "both", "--box-mask", "learned_grabcut",
+                                          "--n-templates", "24"])
     assert res.exit_code == 0, res.output
     summary = json.loads((out / "summary.json").read_text())
     assert summary["data"]["encoder_output"] == "both" and summary["data"]["box_mask"] == "learned_grabcut"
+    assert summary["data"]["n_templates"] == 24  # --n-templates replaces the smoke data's 16
     meta = {p.key: p.value for p in onnx.load(str(out / "selection_head.onnx")).metadata_props}
     assert json.loads(meta["data"])["encoder_output"] == "both"
     with np.load(out / "head_data.npz") as z:

@@ -32,7 +32,7 @@ from ..selection.encoder_head import HEAD_RADIUS, pair_prior
 from .train import split_objects
 from .onnx_metadata import write_metadata
 
-__all__ = ["SelectionHead", "HeadRecipe", "train_head", "export_head_onnx", "hits_at"]
+__all__ = ["SelectionHead", "HeadRecipe", "train_head", "export_head_onnx", "hits_at", "initial_weights"]
 
 log = logging.getLogger(__name__)
 
@@ -166,8 +166,25 @@ def _start(out_dir: Path, recipe: HeadRecipe, resume: bool, init=None) -> tuple:
         opt.load_state_dict(saved["opt"])
         state = {k: saved[k] for k in state}
     elif init is not None:  # a fresh run from another run's weights (the verifier from the selection head's)
-        model.load_state_dict(torch.load(init, map_location="cpu", weights_only=False)["model"])
+        model.load_state_dict(initial_weights(init))
     return model, opt, state
+
+
+def initial_weights(init) -> dict:
+    """The network weights (a state dict of float32 tensors) of ``init``: a checkpoint (.pt, its ``model``) or an
+    exported head (.onnx, :func:`export_head_onnx`: its initializers carry the parameters' names), so a run can
+    start from a shipped file when no checkpoint of it is left."""
+    init = Path(init)
+    if init.suffix != ".onnx":
+        return torch.load(init, map_location="cpu", weights_only=False)["model"]
+    import onnx
+    from onnx import numpy_helper
+
+    weights = {t.name: torch.from_numpy(numpy_helper.to_array(t).copy()) for t in onnx.load(str(init)).graph.initializer}
+    names = set(SelectionHead().state_dict())
+    if not names <= set(weights):
+        raise InputError(f"init: {init} lacks the head's parameters {sorted(names - set(weights))}")
+    return {k: v for k, v in weights.items() if k in names}
 
 
 def _mirror(x: torch.Tensor, axis: str) -> torch.Tensor:
