@@ -204,28 +204,28 @@ _NO_LINES = (np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
 
 
 def _point_line_cost(R: np.ndarray, t: np.ndarray, points: tuple, lines: tuple, K: np.ndarray) -> tuple:
-    """(point residuals (n, 2) px, line residuals along the normals (m,) px, line pixels (m, 2), the weighted cost)
-    at (R, t) (:func:`refine_point_line_lm`'s arguments)."""
+    """(point residuals (n, 2) px, their camera points (n, 3) mm, line residuals along the normals (m,) px, line
+    pixels (m, 2), line camera points (m, 3) mm, the weighted cost) at (R, t) (:func:`refine_point_line_lm`'s
+    arguments); all but the cost are the state :func:`_point_line_system` linearises at."""
     obj, img, w = points
-    uv, _, _ = _project(R, t, obj, K)
+    uv, _, p = _project(R, t, obj, K)
     r = uv - img
     cost = float(np.sum(w * np.sum(r * r, axis=1)))
     if not len(lines[0]):
-        return r, np.zeros(0), np.zeros((0, 2)), cost
-    uv_l, _, _ = _project(R, t, lines[0], K)
+        return r, p, np.zeros(0), np.zeros((0, 2)), np.zeros((0, 3)), cost
+    uv_l, _, p_l = _project(R, t, lines[0], K)
     along = np.sum((uv_l - lines[1]) * lines[2], axis=1)
-    return r, along, uv_l, cost + float(np.sum(lines[3] * along * along))
+    return r, p, along, uv_l, p_l, cost + float(np.sum(lines[3] * along * along))
 
 
-def _point_line_system(R: np.ndarray, t: np.ndarray, points: tuple, lines: tuple, K: np.ndarray, state: tuple):
-    """(J (2 n + m, 6), residuals (2 n + m,)) at (R, t), ``state`` the first three of :func:`_point_line_cost`'s."""
-    r, along, uv_l = state
-    _, _, p = _project(R, t, points[0], K)
+def _point_line_system(t: np.ndarray, points: tuple, lines: tuple, K: np.ndarray, state: tuple):
+    """(J (2 n + m, 6), residuals (2 n + m,)) at the pose of ``state``, the first five of :func:`_point_line_cost`'s
+    (its projections reused, not computed again); ``t`` (3,) is that pose's translation."""
+    r, p, along, uv_l, p_l = state
     J = np.concatenate(_jacobian(p, t, r + points[1], K))
     res = np.concatenate([r[:, 0], r[:, 1]])
     if not len(lines[0]):
         return J, res
-    _, _, p_l = _project(R, t, lines[0], K)
     lu, lv = _jacobian(p_l, t, uv_l, K)
     return np.concatenate([J, lines[2][:, :1] * lu + lines[2][:, 1:] * lv]), np.concatenate([res, along])
 
@@ -250,7 +250,7 @@ def refine_point_line_lm(points: tuple, lines: tuple, K: np.ndarray, R: np.ndarr
     *state, c = _point_line_cost(R, t, points, lines, K)
     ww = np.concatenate([points[2], points[2], lines[3]])
     for _ in range(max_iterations):
-        J, res = _point_line_system(R, t, points, lines, K, state)
+        J, res = _point_line_system(t, points, lines, K, state)
         A = (J * ww[:, None]).T @ J
         b = J.T @ (ww * res)
         while True:
