@@ -4,7 +4,10 @@
 #
 # usage: [TREE=checkout] [CACHE=dir] [OUTD=dir] [SETS_DIR=/tmp] [BENCH=dir] [SHARED=dir] [PY=python]
 #        benchmarks/decision_run.sh TAG "SETS" [--set FIELD=VALUE ...]
-# SETS, space-separated: h7-b h7-m h8-b h8-m syn-b syn-m ycb-b ycb-m b20 (b = boxes only, m = GT masks)
+# SETS, space-separated: h7-b h7-m h8-b h8-m syn-b syn-m ycb-b ycb-m b20 (b = boxes only, m = GT masks), and
+#   ycb-b5 ycb-m5: ycbv-mini's 12 targets at seeds 0-4 (`--set seed=S` last, so it overrides a given seed), one
+#   directory per seed (TAG-ycb-b5/sS) and the mean AR in the summary line: on 12 targets one seed is not enough
+#   (benchmarks/RESULTS.md, "Seed noise of ycbv-mini").
 # Make the sets first (same seeds as every session since the seventh):
 #   python benchmarks/decision_sets.py $SETS_DIR                                     # h7-photo, h8-clutter
 #   refpose synth $SETS_DIR/h6-syn --procedural 2 --pybullet 4 --images 20 --seed 7 --distractors 2
@@ -28,7 +31,7 @@ PYEOF
 fi
 cd "$TREE"
 for S in $SETS; do
-  EXTRA=(); TGT=()
+  EXTRA=(); TGT=(); SEEDS=("")
   case $S in
     h7-b) D=$SETS_DIR/h7-photo; EXTRA=(--no-masks);;
     h7-m) D=$SETS_DIR/h7-photo;;
@@ -38,13 +41,25 @@ for S in $SETS; do
     syn-m) D=$SETS_DIR/h6-syn;;
     ycb-b) D=$SHARED/data/real/ycbv-mini; EXTRA=(--no-masks);;
     ycb-m) D=$SHARED/data/real/ycbv-mini;;
+    ycb-b5) D=$SHARED/data/real/ycbv-mini; EXTRA=(--no-masks); SEEDS=(0 1 2 3 4);;
+    ycb-m5) D=$SHARED/data/real/ycbv-mini; SEEDS=(0 1 2 3 4);;
     b20) D=$BENCH/dataset; EXTRA=(--max-images 20); TGT=(--targets "$B20");;
-    *) echo "unknown set '$S' (expected h7-b h7-m h8-b h8-m syn-b syn-m ycb-b ycb-m b20)" >&2; exit 2;;
+    *) echo "unknown set '$S' (expected h7-b h7-m h8-b h8-m syn-b syn-m ycb-b ycb-m ycb-b5 ycb-m5 b20)" >&2; exit 2;;
   esac
-  O=$OUTD/$TAG-$S; mkdir -p "$O"; t0=$(date +%s)
-  "$PY" -m cli bop diagnose "$D" --out "$O" --cache "$CACHE" --no-progress "${EXTRA[@]}" "$@" > "$O/diagnose.log" 2>&1 \
-    || { echo "$TAG $S: bop diagnose failed, see $O/diagnose.log" | tee -a "$OUTD/dec-summary.txt"; continue; }
-  "$PY" -m cli bop eval "$D" "$O/results.csv" "${TGT[@]}" --out "$O/eval.json" --no-progress > "$O/eval.log" 2>&1
-  AR=$("$PY" -c "import json; print(round(json.load(open('$O/eval.json'))['AR'], 4))" 2>/dev/null || echo "n/a")
+  t0=$(date +%s); ARS=()
+  for SEED in "${SEEDS[@]}"; do
+    O=$OUTD/$TAG-$S${SEED:+/s$SEED}; mkdir -p "$O"; SEEDARG=(); [[ -n $SEED ]] && SEEDARG=(--set "seed=$SEED")
+    "$PY" -m cli bop diagnose "$D" --out "$O" --cache "$CACHE" --no-progress "${EXTRA[@]}" "$@" "${SEEDARG[@]}" \
+        > "$O/diagnose.log" 2>&1 \
+      || { echo "$TAG $S${SEED:+ seed $SEED}: bop diagnose failed, see $O/diagnose.log" | tee -a "$OUTD/dec-summary.txt"; continue 2; }
+    "$PY" -m cli bop eval "$D" "$O/results.csv" "${TGT[@]}" --out "$O/eval.json" --no-progress > "$O/eval.log" 2>&1
+    ARS+=("$("$PY" -c "import json; print(round(json.load(open('$O/eval.json'))['AR'], 4))" 2>/dev/null || echo "n/a")")
+  done
+  if [[ ${#ARS[@]} -gt 1 ]]; then
+    AR="$("$PY" -c "import sys; v = [float(a) for a in sys.argv[1:]]; print(round(sum(v) / len(v), 4))" "${ARS[@]}" \
+          2>/dev/null || echo "n/a") (seeds ${SEEDS[*]}: ${ARS[*]})"
+  else
+    AR=${ARS[0]}
+  fi
   echo "$TAG $S AR=$AR wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUTD/dec-summary.txt"
 done
