@@ -18,7 +18,8 @@ import click
 from .options import LazyGroup, fail_on_input_error, output_file_option, split_option, targets_option
 
 # subcommand name -> (module inside the cli package, attribute holding the click command)
-_LAZY_SUBCOMMANDS = {"estimate": ("bop_estimate", "estimate"), "diagnose": ("bop_diagnose", "diagnose")}
+_LAZY_SUBCOMMANDS = {"estimate": ("bop_estimate", "estimate"), "diagnose": ("bop_diagnose", "diagnose"),
+                     "symmetries": ("bop_symmetries", "symmetries")}
 
 
 @click.group("bop", cls=LazyGroup, lazy_subcommands=_LAZY_SUBCOMMANDS)

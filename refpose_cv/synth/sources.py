@@ -22,6 +22,7 @@ from ..bop.symmetry import ContinuousSymmetry
 from ..constants import SYNTH_DIAMETER_RANGE_MM
 from ..errors import InputError, InputTypeError, MeshError
 from ..mesh import Mesh, Units, load_mesh, mesh_from_arrays
+from ..mesh_symmetry import detect_symmetries
 
 __all__ = [
     "ContinuousSymmetry",
@@ -184,6 +185,7 @@ def load_mesh_objects(
     colorize: bool = True,
     rng=None,
     argname: str = "meshes",
+    symmetries: bool = True,
 ) -> list:
     """Load mesh files as :class:`SynthObject` s, recentred and optionally rescaled.
 
@@ -200,11 +202,15 @@ def load_mesh_objects(
         Give meshes without texture or colours random vertex colours (else they render grey).
     rng : numpy.random.Generator or seed
         Source of the diameters and colours.
+    symmetries : bool
+        Declare each mesh's symmetries of shape and appearance, as found by
+        :func:`~refpose_cv.mesh_symmetry.detect_symmetries` on the prepared mesh (its own fixed sample stream,
+        so ``rng`` draws the same whether or not they are looked for; ~0.3 s per mesh). False: none declared.
 
     Returns
     -------
     list of SynthObject
-        In the order of ``paths``; no symmetries are declared for meshes from files.
+        In the order of ``paths``.
 
     Raises
     ------
@@ -220,7 +226,11 @@ def load_mesh_objects(
         colors = None
         if colorize and not mesh.is_textured and mesh.vertex_colors is None:
             colors = random_vertex_colors(mesh.vertices, rng)
-        objects.append(SynthObject(mesh=prepare_mesh(mesh, diameter=diameter, vertex_colors=colors), source=path))
+        prepared = prepare_mesh(mesh, diameter=diameter, vertex_colors=colors)
+        # The detection's samples come from a stream of their own: the caller's draws stay as they were.
+        discrete, continuous = detect_symmetries(prepared, rng=0) if symmetries else ((), ())
+        objects.append(SynthObject(mesh=prepared, symmetries_discrete=discrete, symmetries_continuous=continuous,
+                                   source=path))
         _log.debug("loaded %s: %d vertices, diameter %.1f mm", path, len(mesh.vertices), objects[-1].mesh.diameter)
     return objects
 
@@ -285,11 +295,13 @@ def pybullet_objects(
     subset: Literal["objects", "random_urdfs", "all"] = "all",
     diameter_range: tuple = SYNTH_DIAMETER_RANGE_MM,
     colorize: bool = True,
+    symmetries: bool = True,
 ) -> list:
     """``n`` pybullet_data meshes as :class:`SynthObject` s, chosen and rescaled by ``rng``.
 
     The everyday objects come first (in a random order), then random_urdfs shapes; the
     meshes are read as metres and rescaled to a diameter drawn from ``diameter_range`` (mm).
+    ``symmetries``: as :func:`load_mesh_objects`.
     """
     rng = np.random.default_rng(rng)
     if n < 0:
@@ -301,4 +313,4 @@ def pybullet_objects(
     if n > len(ordered):
         raise InputError(f"n: asked for {n} pybullet meshes, the subset {subset!r} has {len(ordered)}")
     return load_mesh_objects(ordered[:n], units="m", diameter_range=diameter_range, colorize=colorize,
-                             rng=rng, argname="pybullet")
+                             rng=rng, argname="pybullet", symmetries=symmetries)

@@ -40,6 +40,7 @@ __all__ = [
     "BopWriter",
     "write_ply",
     "models_info_entry",
+    "symmetry_fields",
     "depth_to_png",
     "gt_info_entry",
 ]
@@ -102,15 +103,21 @@ def models_info_entry(obj: SynthObject) -> dict:
         info[f"min_{a}"] = float(lo[k])
     for k, a in enumerate("xyz"):
         info[f"size_{a}"] = float(hi[k] - lo[k])
-    if obj.symmetries_discrete:
-        info["symmetries_discrete"] = [np.asarray(T, dtype=np.float64).reshape(16).tolist()
-                                       for T in obj.symmetries_discrete]
-    if obj.symmetries_continuous:
-        info["symmetries_continuous"] = [
-            {"axis": [float(x) for x in s.axis], "offset": [float(x) for x in s.offset]}
-            for s in obj.symmetries_continuous
-        ]
+    info.update(symmetry_fields(obj.symmetries_discrete, obj.symmetries_continuous))
     return info
+
+
+def symmetry_fields(discrete, continuous) -> dict:
+    """The ``symmetries_discrete`` / ``symmetries_continuous`` entries of a ``models_info.json`` record, each only
+    when non-empty: ``discrete`` a sequence of (4, 4) ``obj_from_obj_sym`` (t in mm), written row-major as 16
+    numbers; ``continuous`` a sequence of :class:`~refpose_cv.bop.symmetry.ContinuousSymmetry`."""
+    out: dict = {}
+    if len(discrete):
+        out["symmetries_discrete"] = [np.asarray(T, dtype=np.float64).reshape(16).tolist() for T in discrete]
+    if len(continuous):
+        out["symmetries_continuous"] = [{"axis": [float(x) for x in s.axis], "offset": [float(x) for x in s.offset]}
+                                        for s in continuous]
+    return out
 
 
 def depth_to_png(depth_mm: np.ndarray, depth_scale: float) -> np.ndarray:

@@ -135,7 +135,7 @@ def object_set(split: Literal["train", "heldout"], *, n_procedural: int, n_urdf:
             if everyday and split == "train":
                 paths = sorted(pybullet_mesh_paths("objects")) + paths
             objects += load_mesh_objects(paths, units="m", diameter_range=SYNTH_DIAMETER_RANGE_MM, rng=pick_rng,
-                                         argname="pybullet")
+                                         argname="pybullet", symmetries=False)  # training reads no symmetries
         except InputError as exc:  # pybullet absent: procedural shapes only
             log.warning("no pybullet meshes (%s); using procedural shapes only", exc)
     return objects
