@@ -51,6 +51,7 @@ _CHOICES = {
     "silhouette_slide": ("off", "mask", "all"), "silhouette_subpixel": ("off", "mask", "all"),
     "silhouette_normal": ("off", "mask"),
     "depth_polish_edges": ("outline", "all"),
+    "refine_light": ("template", "query", "mask"),
 }
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "depth_polish", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
@@ -529,6 +530,17 @@ class EstimatorConfig:
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
     on the bench, not run on the decision sets."""
 
+    # -- the reference's light (fourteenth session, branch light14; refpose_cv.light_fit)
+    refine_light: Literal["template", "query", "mask"] = "template"
+    """The light classical refinement shades its reference under. "template": ``templates.TEMPLATE_LIGHT`` (as
+    before). "query": the query's own light, fitted at each refinement's first view (the albedo and normals
+    rendered at its pose, the query crop's gray by trimmed least squares to the renderer's Lambert + ambient
+    model, :func:`refpose_cv.light_fit.fit_light_at`; one extra render per refinement) and kept for its later
+    iterations; the template light where the fit is ill-posed. The flow follows the shading that the local
+    contrast normalisation leaves, and under a light unlike the query's its correspondences are off by 0.5-2 crop
+    px at the true pose (benchmarks/RESULTS.md, "Refinement drift from the true pose"). "mask": "query" with a
+    given mask only (box only and with an estimated mask, the template light)."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -721,7 +733,8 @@ class EstimatorConfig:
                             or (with_mask and self.silhouette_slide == "mask"),
                             silhouette_subpixel=with_mask and self.silhouette_subpixel != "off",
                             flow_sigma=float(self.refine_flow_sigma),
-                            silhouette_normal=with_mask and self.silhouette_normal == "mask")
+                            silhouette_normal=with_mask and self.silhouette_normal == "mask",
+                            query_light=self.refine_light == "query" or (with_mask and self.refine_light == "mask"))
 
     def estimated_mask_refine_params(self) -> "RefineParams":
         """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
@@ -733,7 +746,8 @@ class EstimatorConfig:
         return replace(params, contour_weight=self.box_mask_contour_weight,
                        occlusion_aware=self.silhouette_occlusion == "all",
                        silhouette_slide=self.silhouette_slide == "all",
-                       silhouette_subpixel=self.silhouette_subpixel == "all", silhouette_normal=False)
+                       silhouette_subpixel=self.silhouette_subpixel == "all", silhouette_normal=False,
+                       query_light=self.refine_light == "query")
 
 
 @dataclass(frozen=True)
@@ -875,3 +889,6 @@ class RefineParams:
     silhouette_normal: bool = False
     """Finish each PnP with the silhouette matches along their normals only (:func:`refpose_cv.refine._normal_only`);
     only where the view has a mask (``EstimatorConfig.silhouette_normal``)."""
+    query_light: bool = False
+    """Shade the reference under the query's light fitted at the first view (:func:`refpose_cv.light_fit.fit_light_at`)
+    instead of ``TEMPLATE_LIGHT`` (``EstimatorConfig.refine_light``)."""

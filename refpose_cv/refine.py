@@ -20,11 +20,12 @@ from .contour import boundary_trust, contour_matches, query_edges, subpixel_mask
 from .crop import Crop, ImageQuery, crop_image, make_crop
 from .flow import FlowEstimator, flow_and_valid, warp_geometry
 from .geometry import make_pose, project_points, rotation_angle_deg
+from .light_fit import fit_light_at
 from .mesh import Mesh
 from .photometric import NORMALIZE_SIGMA, local_normalize, to_gray
 from .pnp import PnPResult, RansacParams, correspondences_from_map, solve_pnp
 from .pnp_weighted import refine_point_line_lm, solve_pnp_weighted
-from .render import Renderer, RenderOutput
+from .render import Light, Renderer, RenderOutput
 from .resolution import degrade_to, upsampling_factor
 from .scoring import render_compare_score
 from .templates import TEMPLATE_LIGHT
@@ -43,6 +44,9 @@ class RefineState:
     view : the query crop and reference render at ``cam_from_obj`` that measured ``agreement`` (set by
         :func:`refine_classical`), with the query and parameters it was made for; a later
         :func:`refine_classical` from this state reuses it instead of rendering the same pose again.
+    light : with ``RefineParams.query_light``, the light the reference is shaded under, fitted to the query at
+        this refinement's first view (:func:`~refpose_cv.light_fit.fit_light_at`) and kept for its later
+        iterations; None before that, and with the template light.
     """
 
     cam_from_obj: np.ndarray
@@ -50,6 +54,7 @@ class RefineState:
     converged: bool = False
     agreement: float = 0.0
     view: Optional["_ViewMemo"] = field(default=None, repr=False, compare=False)
+    light: Optional[Light] = None
 
 
 def projected_bbox(mesh: Mesh, cam_from_obj: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -106,7 +111,8 @@ class _View:
     crop : the crop; rgb : (S, S, 3) uint8 query crop; norm : (S, S) uint8, its locally normalised gray;
     mask : (S, S) bool query mask or None; ref : the (sharp) render at the pose; upsampling : the factor s the
     reference's appearance is degraded by before it is compared with the query (1: compared sharp);
-    untrusted : (S, S) bool, the query's ``untrusted`` mask boundary on the crop, or None.
+    untrusted : (S, S) bool, the query's ``untrusted`` mask boundary on the crop, or None; light : the light
+    ``ref`` is shaded under.
     """
 
     crop: Crop
@@ -116,6 +122,7 @@ class _View:
     ref: RenderOutput
     upsampling: float = 1.0
     untrusted: Optional[np.ndarray] = None
+    light: Light = TEMPLATE_LIGHT
 
 
 @dataclass(frozen=True)
@@ -137,16 +144,23 @@ class _ViewMemo:
                 and np.array_equal(self.pose, pose))
 
 
-def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer, params: RefineParams) -> _View:
-    """Crop the query around the mesh projected at ``pose`` and render the reference there."""
+def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer, params: RefineParams,
+             light: Optional[Light] = None) -> _View:
+    """Crop the query around the mesh projected at ``pose`` and render the reference there, under ``light``;
+    None: ``TEMPLATE_LIGHT``, or with ``params.query_light`` the query's light fitted at this view
+    (:func:`~refpose_cv.light_fit.fit_light_at`; ``TEMPLATE_LIGHT`` where the fit is ill-posed)."""
     crop = make_crop(projected_bbox(mesh, pose, query.K), query.K, size=params.size, enlarge=params.enlarge)
     q_rgb = crop_image(query.image, crop)
     q_mask = None if query.mask is None else crop_image(query.mask, crop, interpolation=cv2.INTER_NEAREST)
-    ref = renderer.render(mesh, pose, crop.K, (params.size, params.size), light=TEMPLATE_LIGHT)
+    if light is None:
+        light = TEMPLATE_LIGHT
+        if params.query_light:
+            light = fit_light_at(renderer, mesh, pose, crop.K, q_rgb, q_mask, TEMPLATE_LIGHT).light
+    ref = renderer.render(mesh, pose, crop.K, (params.size, params.size), light=light)
     # Resolution matching: an enlarged crop holds less detail than the sharp render.
     s = upsampling_factor(crop) if params.match_resolution else 1.0
     untrusted = None if query.untrusted is None else crop_image(query.untrusted, crop, interpolation=cv2.INTER_NEAREST)
-    return _View(crop, q_rgb, local_normalize(to_gray(q_rgb)), q_mask, ref, s, untrusted)
+    return _View(crop, q_rgb, local_normalize(to_gray(q_rgb)), q_mask, ref, s, untrusted, light)
 
 
 def _carried_geometry(view: _View, flow: FlowEstimator, params: RefineParams) -> tuple:
@@ -435,14 +449,19 @@ def refine_classical(
     """
     pose = state.cam_from_obj.copy()
     done, converged, stop, agreement = state.iterations, False, False, state.agreement
+    # The light of every view: the template's, or the query's fitted at the first view and kept (state.light).
+    light = state.light if params.query_light else TEMPLATE_LIGHT
     memo = state.view if state.view is not None and state.view.matches(query, mesh, pose, params) else None
+    if memo is not None and light is not None and memo.view.light != light:
+        memo = None
     ahead = first if first is not None and memo is None and np.array_equal(first.pose, pose) else None
     for it in range(iterations + 1):
         # The state's own measuring render is the first view when it was made at this pose for this query.
         if it == 0 and (memo is not None or ahead is not None):
             view = memo.view if memo is not None else ahead.view
         else:
-            view = _view_at(query, pose, mesh, renderer, params)
+            view = _view_at(query, pose, mesh, renderer, params, light)
+        light = view.light
         step = ahead if it == 0 else None
         if it == iterations or converged or stop:
             # The last pass only measures how well the render at the final pose explains the query.
@@ -465,4 +484,4 @@ def refine_classical(
         converged = _is_converged(pose, res.cam_from_obj, params)
         pose = res.cam_from_obj
         done += 1
-    return RefineState(pose, done, converged, agreement, view=memo)
+    return RefineState(pose, done, converged, agreement, view=memo, light=light if params.query_light else None)

@@ -1,0 +1,268 @@
+"""The query's light at a pose, fitted to the renderer's shading model (``EstimatorConfig.refine_light``).
+
+Refinement renders its reference at the current pose and computes flow between it and the query. Under a light
+unlike the query's, the local contrast normalisation leaves shading features that the flow follows (at the true
+pose its correspondences are off by 0.5-2 crop px; benchmarks/RESULTS.md, "Refinement drift from the true pose").
+This module estimates, from the query crop and the object's albedo and normals rendered at a pose, the light of
+the renderer's own model (:mod:`refpose_cv.render`'s fragment shader, two-sided Lambert plus ambient)::
+
+    gray(query) ~ gray(albedo) * (ambient + diffuse * max(n . l, 0))
+
+with ``n`` the camera-frame surface normal (facing the camera) and ``l`` the unit vector towards the light. The
+fit is linear in (ambient, w = diffuse * l), solved by trimmed least squares on images blurred alike (the pose is
+only near the truth), re-linearised where the fitted light leaves a pixel in shadow. A camera gain multiplies
+ambient and diffuse alike; the local normalisation removes it, so the fitted pair is rescaled to the fallback's
+total ``ambient + diffuse`` (the brightest shading stays as bright as the template light's). Where the fit is
+ill-posed (too few pixels, a light from behind the object, a residual no better than the fallback light's) the
+fallback light is returned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from .errors import ImageError, InputError
+from .photometric import to_gray
+from .render import Light, Renderer
+
+__all__ = ["LightFit", "camera_normals", "fit_light", "fit_light_at"]
+
+ALBEDO_LIGHT = Light(direction_cam=(0.0, 0.0, 1.0), ambient=1.0, diffuse=0.0, specular=0.0)
+"""The light under which a render shows the base colour (albedo) itself."""
+
+_FIT_SIDE = 128
+""":func:`fit_light_at` fits on the crop area-downsampled by an integer factor to about this side (px): the light
+is smooth, and the fit's cost falls with the pixels."""
+_BLUR_PX = 1.5
+"""Gaussian sigma (px of the fit's images; 3 px of a 256 px crop) both sides of the fit are blurred by: the pose
+is only near the truth."""
+_MIN_PIXELS = 200
+"""Fewer fit pixels than this: ill-posed, the fallback light."""
+_MIN_FRONT = 0.05
+"""The fitted light must come from the camera's side: its unit direction towards the light has at least this
+component towards the camera (-z), or the fallback light is returned."""
+_MIN_GAIN = 1e-3
+"""The fitted ambient + diffuse (the gain of the query against the albedo) must be above this."""
+_RESIDUAL_MARGIN = 0.05
+"""The fit must lower the median absolute residual of the fallback light (with its best gain) by this share."""
+_TRIM = 2.5
+"""Trimmed least squares: pixels with residuals beyond this many robust sigmas (1.4826 x median) are dropped."""
+_ITERATIONS = 4
+"""Trimmed least-squares rounds (each re-linearises the shadowed pixels)."""
+_RIDGE = 1e-2
+"""Ridge weight (x the normal matrix's mean eigenvalue) pulling the fit towards the fallback light with its best
+gain: a few planar faces do not determine ambient and direction apart (three face normals fix three shadings, which
+a direction alone explains), and the ridge picks, among the lights that explain them, the one nearest the
+fallback."""
+_MAX_SAMPLES = 6000
+"""Pixels the fit samples at most (a regular grid over the valid ones)."""
+
+
+@dataclass(frozen=True)
+class LightFit:
+    """The result of :func:`fit_light`.
+
+    light : the fitted light, or ``fallback`` when ``fitted`` is False.
+    fitted : whether the fit was kept.
+    reason : why the fallback was returned ("" when fitted).
+    pixels : pixels the fit used.
+    residual : median absolute residual (gray, [0, 1] units) of the fitted model; nan when not computed.
+    fallback_residual : the same for the fallback light with its best gain; nan when not computed.
+    """
+
+    light: Light
+    fitted: bool
+    reason: str = ""
+    pixels: int = 0
+    residual: float = float("nan")
+    fallback_residual: float = float("nan")
+
+
+def camera_normals(geometry: np.ndarray, mask: np.ndarray, cam_from_obj: np.ndarray) -> tuple:
+    """Camera-frame unit surface normals of a render, from finite differences of its object coordinates.
+
+    Parameters
+    ----------
+    geometry : (H, W, 3) float32 mm, the render's object coordinates G.
+    mask : (H, W) bool, the render's mask.
+    cam_from_obj : (4, 4) float mm, the pose it was rendered at.
+
+    Returns
+    -------
+    normals : (H, W, 3) float32, unit, facing the camera (n . X < 0 for the camera point X); 0 where not valid.
+    valid : (H, W) bool, pixels whose four neighbours are on the mask and whose differences are no depth jump
+        (both steps under 4 times their median over the mask).
+    """
+    g = np.asarray(geometry, np.float32)
+    if g.ndim != 3 or g.shape[2] != 3 or np.shape(mask) != g.shape[:2]:
+        raise ImageError(f"geometry, mask: expected (H, W, 3) and (H, W), got {g.shape} and {np.shape(mask)}")
+    H, W = g.shape[:2]
+    normals = np.zeros((H, W, 3), np.float32)
+    valid = np.zeros((H, W), bool)
+    if H < 3 or W < 3:
+        return normals, valid
+    R = np.asarray(cam_from_obj, np.float64)[:3, :3].astype(np.float32)
+    X = g[1:-1, 1:-1] @ R.T + np.asarray(cam_from_obj, np.float64)[:3, 3].astype(np.float32)
+    # Central differences on the interior, in the object frame (rotated after the cross product); the 3x3 erosion
+    # keeps the pixels whose four neighbours lie on the object.
+    du = g[1:-1, 2:] - g[1:-1, :-2]
+    dv = g[2:, 1:-1] - g[:-2, 1:-1]
+    inner = cv2.erode(np.asarray(mask, np.uint8), np.ones((3, 3), np.uint8)).astype(bool)[1:-1, 1:-1]
+    su, sv = np.einsum("ijk,ijk->ij", du, du), np.einsum("ijk,ijk->ij", dv, dv)
+    if inner.any():
+        # A step far longer than the typical one crosses a depth jump (self-occlusion), not the surface
+        # (squared lengths: 16 x the median of the squares is 4 x the median length).
+        inner &= (su < 16.0 * np.median(su[inner]) + 1e-12) & (sv < 16.0 * np.median(sv[inner]) + 1e-12)
+    n = np.cross(du, dv) @ R.T
+    length = np.sqrt(np.einsum("ijk,ijk->ij", n, n))
+    inner &= length > 1e-9
+    # Two-sided, as the shader: the normal that faces the camera.
+    n /= np.where(np.einsum("ijk,ijk->ij", n, X) > 0, -1.0, 1.0).astype(np.float32)[..., None] * np.maximum(length, 1e-9)[..., None]
+    normals[1:-1, 1:-1][inner] = n[inner]
+    valid[1:-1, 1:-1] = inner
+    return normals, valid
+
+
+def _smooth(x: np.ndarray, weight: np.ndarray, denom: np.ndarray) -> np.ndarray:
+    """Normalised convolution: the Gaussian mean of ``x`` (H, W[, C]) float32 over the pixels of ``weight``
+    (H, W) float32 (``denom``: its own Gaussian blur, (H, W) float32, > 0)."""
+    w = weight if x.ndim == 2 else weight[..., None]
+    out = cv2.GaussianBlur(np.ascontiguousarray(x * w, np.float32), (0, 0), _BLUR_PX)
+    return out / (denom if x.ndim == 2 else denom[..., None])
+
+
+def _samples(valid: np.ndarray) -> tuple:
+    """(rows, cols) of at most :data:`_MAX_SAMPLES` valid pixels on a regular grid."""
+    vs, us = np.nonzero(valid)
+    step = max(1, int(np.ceil(len(vs) / _MAX_SAMPLES)))
+    return vs[::step], us[::step]
+
+
+def _trimmed_solve(A: np.ndarray, b: np.ndarray, keep: np.ndarray, prior: np.ndarray) -> tuple:
+    """(x, residuals, keep): least squares of ``A x ~ b`` on ``keep``, pulled towards ``prior`` (4,) by a ridge of
+    :data:`_RIDGE` times the mean eigenvalue of the normal matrix, then the pixels within :data:`_TRIM` robust
+    sigmas of the new residuals."""
+    N = A[keep].T @ A[keep]
+    lam = _RIDGE * np.trace(N) / len(N)
+    x = np.linalg.solve(N + lam * np.eye(len(N)), A[keep].T @ b[keep] + lam * prior)
+    r = b - A @ x
+    sigma = 1.4826 * np.median(np.abs(r[keep])) + 1e-6
+    return x, r, np.abs(r) < _TRIM * sigma
+
+
+def _fallback_prior(a: np.ndarray, normals: np.ndarray, smooth, q_s: np.ndarray, fallback: Light) -> tuple:
+    """(x0 (4,), residual): the fallback light as the fit's unknowns (ambient, w = diffuse x direction towards the
+    light) times its best gain g on the samples (``smooth``: the blurred image at the samples; ``q_s``: the
+    blurred query there, (n,) float64), and the median absolute residual of ``q ~ g * blur(a * shade)``."""
+    to_light = -np.asarray(fallback.direction_cam, np.float64)
+    to_light /= max(np.linalg.norm(to_light), 1e-12)
+    shade = fallback.ambient + fallback.diffuse * np.maximum(normals @ to_light.astype(np.float32), 0)
+    s = smooth(a * shade).astype(np.float64)
+    g = float(s @ q_s) / max(float(s @ s), 1e-12)
+    return g * np.concatenate([[fallback.ambient], fallback.diffuse * to_light]), float(np.median(np.abs(q_s - g * s)))
+
+
+def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarray, valid: np.ndarray, *,
+              fallback: Light) -> LightFit:
+    """Fit the renderer's light to a query (module docstring), or return ``fallback``.
+
+    Parameters
+    ----------
+    query_gray : (H, W) float32 in [0, 1], the query crop's gray.
+    albedo_gray : (H, W) float32 in [0, 1], the object's base colour rendered on that crop
+        (under :data:`ALBEDO_LIGHT`), gray.
+    normals : (H, W, 3) float32, camera-frame unit normals facing the camera (:func:`camera_normals`).
+    valid : (H, W) bool, the pixels to fit on (the render's valid normals, and the query mask where known).
+    fallback : the light returned when the fit is ill-posed, and the fit's prior (:data:`_RIDGE`); its
+        ``ambient + diffuse`` and ``specular`` are also the fitted light's.
+
+    Returns
+    -------
+    :class:`LightFit`.
+    """
+    q = np.asarray(query_gray, np.float32)
+    a = np.asarray(albedo_gray, np.float32)
+    if q.shape != a.shape or np.shape(valid) != q.shape or np.shape(normals) != q.shape + (3,):
+        raise ImageError(f"query_gray, albedo_gray, normals, valid: expected (H, W), (H, W), (H, W, 3), (H, W); "
+                         f"got {q.shape}, {a.shape}, {np.shape(normals)}, {np.shape(valid)}")
+    valid = np.asarray(valid, bool) & (a > 1e-3)
+    if int(valid.sum()) < _MIN_PIXELS:
+        return LightFit(fallback, False, "too few pixels", int(valid.sum()))
+    m = valid.astype(np.float32)
+    denom = np.maximum(cv2.GaussianBlur(m, (0, 0), _BLUR_PX), np.float32(1e-6))
+    vs, us = _samples(valid)
+
+    def smooth(x):
+        return _smooth(x, m, denom)[vs, us]
+
+    q_s = smooth(q).astype(np.float64)
+    prior, fb_residual = _fallback_prior(a, normals, smooth, q_s, fallback)
+    an, a_s = a[..., None] * normals, smooth(a)
+    x, keep = prior, np.ones(len(vs), bool)
+    for _ in range(_ITERATIONS):
+        # The shadowed pixels (n . w <= 0 at the last fit) carry the ambient term only.
+        shaded = an * (normals @ x[1:].astype(np.float32) > 0)[..., None]
+        A = np.column_stack([a_s, smooth(shaded)]).astype(np.float64)
+        x, r, keep = _trimmed_solve(A, q_s, keep if keep.sum() >= _MIN_PIXELS else np.ones(len(vs), bool), prior)
+    fit = LightFit(fallback, False, "", len(vs), float(np.median(np.abs(r))), fb_residual)
+    return _checked(x, fit)
+
+
+def _checked(x: np.ndarray, fit: LightFit) -> LightFit:
+    """The fitted (ambient, w) ``x`` (4,) as the light of ``fit`` (which holds the fallback), or ``fit`` with the
+    reason where the fit is ill-posed."""
+    fallback = fit.light
+    ambient, w = float(x[0]), np.asarray(x[1:], np.float64)
+    diffuse = float(np.linalg.norm(w))
+    if ambient + diffuse <= _MIN_GAIN or diffuse <= _MIN_GAIN:
+        return replace(fit, reason="no diffuse term")
+    to_light = w / diffuse
+    if -to_light[2] < _MIN_FRONT:
+        return replace(fit, reason="light from behind the object")
+    if not fit.residual < (1.0 - _RESIDUAL_MARGIN) * fit.fallback_residual:
+        return replace(fit, reason="residual no better than the fallback light's")
+    # The camera gain scales both terms; keep the fallback's total so that the brightest shading stays in range.
+    ambient = max(ambient, 0.0)
+    s = (fallback.ambient + fallback.diffuse) / (ambient + diffuse)
+    light = Light(direction_cam=tuple((-to_light).tolist()), ambient=ambient * s, diffuse=diffuse * s,
+                  specular=fallback.specular)
+    return replace(fit, light=light, fitted=True)
+
+
+def fit_light_at(renderer: Renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarray, query_rgb: np.ndarray,
+                 query_mask: Optional[np.ndarray], fallback: Light) -> LightFit:
+    """:func:`fit_light` on a query crop at a pose: the albedo rendered there, its normals, the fit.
+
+    Parameters
+    ----------
+    renderer, mesh : the renderer and the object (mm).
+    cam_from_obj : (4, 4) float mm, the pose.
+    K : (3, 3) float, the crop's camera.
+    query_rgb : (S, S, 3) uint8 BGR, the query crop.
+    query_mask : (S, S) bool query mask on the crop, or None (box only: the render's mask alone).
+    fallback : as in :func:`fit_light`.
+    """
+    if query_rgb.ndim != 3 or query_rgb.dtype != np.uint8:
+        raise ImageError(f"query_rgb: expected (S, S, 3) uint8, got {query_rgb.shape} {query_rgb.dtype}")
+    if query_mask is not None and np.shape(query_mask) != query_rgb.shape[:2]:
+        raise InputError(f"query_mask: expected {query_rgb.shape[:2]}, got {np.shape(query_mask)}")
+    out = renderer.render(mesh, cam_from_obj, K, query_rgb.shape[:2], light=ALBEDO_LIGHT)
+    f = max(1, query_rgb.shape[0] // _FIT_SIDE)
+    mask = out.mask if query_mask is None else out.mask & np.asarray(query_mask, bool)
+    q, a, g, inside = (_downsampled(x, f) for x in (to_gray(query_rgb), to_gray(out.rgb), out.geometry,
+                                                     out.mask.astype(np.float32)))
+    normals, valid = camera_normals(g, inside > 0.999, cam_from_obj)
+    valid &= _downsampled(mask.astype(np.float32), f) > 0.999
+    return fit_light(q, a, normals, valid, fallback=fallback)
+
+
+def _downsampled(image: np.ndarray, factor: int) -> np.ndarray:
+    """``image`` (H, W[, C]) float32 area-averaged over ``factor`` x ``factor`` blocks (itself for factor 1)."""
+    if factor == 1:
+        return image
+    h, w = image.shape[0] // factor, image.shape[1] // factor
+    return cv2.resize(np.ascontiguousarray(image[:h * factor, :w * factor]), (w, h), interpolation=cv2.INTER_AREA)
