@@ -29,10 +29,7 @@ from .errors import ImageError, InputError
 from .photometric import to_gray
 from .render import Light, Renderer
 
-__all__ = ["LightFit", "camera_normals", "fit_light", "fit_light_at"]
-
-ALBEDO_LIGHT = Light(direction_cam=(0.0, 0.0, 1.0), ambient=1.0, diffuse=0.0, specular=0.0)
-"""The light under which a render shows the base colour (albedo) itself."""
+__all__ = ["LightFit", "fit_light", "fit_light_at"]
 
 _FIT_SIDE = 128
 """:func:`fit_light_at` fits on the crop area-downsampled by an integer factor to about this side (px): the light
@@ -53,7 +50,7 @@ _TRIM = 2.5
 """Trimmed least squares: pixels with residuals beyond this many robust sigmas (1.4826 x median) are dropped."""
 _ITERATIONS = 4
 """Trimmed least-squares rounds (each re-linearises the shadowed pixels)."""
-_RIDGE = 1e-2
+_RIDGE = 1e-4
 """Ridge weight (x the normal matrix's mean eigenvalue) pulling the fit towards the fallback light with its best
 gain: a few planar faces do not determine ambient and direction apart (three face normals fix three shadings, which
 a direction alone explains), and the ridge picks, among the lights that explain them, the one nearest the
@@ -80,51 +77,6 @@ class LightFit:
     pixels: int = 0
     residual: float = float("nan")
     fallback_residual: float = float("nan")
-
-
-def camera_normals(geometry: np.ndarray, mask: np.ndarray, cam_from_obj: np.ndarray) -> tuple:
-    """Camera-frame unit surface normals of a render, from finite differences of its object coordinates.
-
-    Parameters
-    ----------
-    geometry : (H, W, 3) float32 mm, the render's object coordinates G.
-    mask : (H, W) bool, the render's mask.
-    cam_from_obj : (4, 4) float mm, the pose it was rendered at.
-
-    Returns
-    -------
-    normals : (H, W, 3) float32, unit, facing the camera (n . X < 0 for the camera point X); 0 where not valid.
-    valid : (H, W) bool, pixels whose four neighbours are on the mask and whose differences are no depth jump
-        (both steps under 4 times their median over the mask).
-    """
-    g = np.asarray(geometry, np.float32)
-    if g.ndim != 3 or g.shape[2] != 3 or np.shape(mask) != g.shape[:2]:
-        raise ImageError(f"geometry, mask: expected (H, W, 3) and (H, W), got {g.shape} and {np.shape(mask)}")
-    H, W = g.shape[:2]
-    normals = np.zeros((H, W, 3), np.float32)
-    valid = np.zeros((H, W), bool)
-    if H < 3 or W < 3:
-        return normals, valid
-    R = np.asarray(cam_from_obj, np.float64)[:3, :3].astype(np.float32)
-    X = g[1:-1, 1:-1] @ R.T + np.asarray(cam_from_obj, np.float64)[:3, 3].astype(np.float32)
-    # Central differences on the interior, in the object frame (rotated after the cross product); the 3x3 erosion
-    # keeps the pixels whose four neighbours lie on the object.
-    du = g[1:-1, 2:] - g[1:-1, :-2]
-    dv = g[2:, 1:-1] - g[:-2, 1:-1]
-    inner = cv2.erode(np.asarray(mask, np.uint8), np.ones((3, 3), np.uint8)).astype(bool)[1:-1, 1:-1]
-    su, sv = np.einsum("ijk,ijk->ij", du, du), np.einsum("ijk,ijk->ij", dv, dv)
-    if inner.any():
-        # A step far longer than the typical one crosses a depth jump (self-occlusion), not the surface
-        # (squared lengths: 16 x the median of the squares is 4 x the median length).
-        inner &= (su < 16.0 * np.median(su[inner]) + 1e-12) & (sv < 16.0 * np.median(sv[inner]) + 1e-12)
-    n = np.cross(du, dv) @ R.T
-    length = np.sqrt(np.einsum("ijk,ijk->ij", n, n))
-    inner &= length > 1e-9
-    # Two-sided, as the shader: the normal that faces the camera.
-    n /= np.where(np.einsum("ijk,ijk->ij", n, X) > 0, -1.0, 1.0).astype(np.float32)[..., None] * np.maximum(length, 1e-9)[..., None]
-    normals[1:-1, 1:-1][inner] = n[inner]
-    valid[1:-1, 1:-1] = inner
-    return normals, valid
 
 
 def _smooth(x: np.ndarray, weight: np.ndarray, denom: np.ndarray) -> np.ndarray:
@@ -173,10 +125,10 @@ def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarr
     Parameters
     ----------
     query_gray : (H, W) float32 in [0, 1], the query crop's gray.
-    albedo_gray : (H, W) float32 in [0, 1], the object's base colour rendered on that crop
-        (under :data:`ALBEDO_LIGHT`), gray.
-    normals : (H, W, 3) float32, camera-frame unit normals facing the camera (:func:`camera_normals`).
-    valid : (H, W) bool, the pixels to fit on (the render's valid normals, and the query mask where known).
+    albedo_gray : (H, W) float32 in [0, 1], the object's base colour rendered on that crop, gray.
+    normals : (H, W, 3) float32, camera-frame unit normals facing the camera, as the shader lights them
+        (:meth:`~refpose_cv.render.Renderer.render_surface`).
+    valid : (H, W) bool, the pixels to fit on (on the render, and on the query mask where known).
     fallback : the light returned when the fit is ill-posed, and the fit's prior (:data:`_RIDGE`); its
         ``ambient + diffuse`` and ``specular`` are also the fitted light's.
 
@@ -235,7 +187,8 @@ def _checked(x: np.ndarray, fit: LightFit) -> LightFit:
 
 def fit_light_at(renderer: Renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarray, query_rgb: np.ndarray,
                  query_mask: Optional[np.ndarray], fallback: Light) -> LightFit:
-    """:func:`fit_light` on a query crop at a pose: the albedo rendered there, its normals, the fit.
+    """:func:`fit_light` on a query crop at a pose: the base colour and normals rendered there
+    (:meth:`~refpose_cv.render.Renderer.render_surface`), on the crop area-downsampled to about :data:`_FIT_SIDE`.
 
     Parameters
     ----------
@@ -250,14 +203,15 @@ def fit_light_at(renderer: Renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarr
         raise ImageError(f"query_rgb: expected (S, S, 3) uint8, got {query_rgb.shape} {query_rgb.dtype}")
     if query_mask is not None and np.shape(query_mask) != query_rgb.shape[:2]:
         raise InputError(f"query_mask: expected {query_rgb.shape[:2]}, got {np.shape(query_mask)}")
-    out = renderer.render(mesh, cam_from_obj, K, query_rgb.shape[:2], light=ALBEDO_LIGHT)
+    surface = renderer.render_surface(mesh, cam_from_obj, K, query_rgb.shape[:2])
     f = max(1, query_rgb.shape[0] // _FIT_SIDE)
-    mask = out.mask if query_mask is None else out.mask & np.asarray(query_mask, bool)
-    q, a, g, inside = (_downsampled(x, f) for x in (to_gray(query_rgb), to_gray(out.rgb), out.geometry,
-                                                     out.mask.astype(np.float32)))
-    normals, valid = camera_normals(g, inside > 0.999, cam_from_obj)
-    valid &= _downsampled(mask.astype(np.float32), f) > 0.999
-    return fit_light(q, a, normals, valid, fallback=fallback)
+    mask = surface.mask if query_mask is None else surface.mask & np.asarray(query_mask, bool)
+    q, a, normals, inside = (_downsampled(x, f) for x in (to_gray(query_rgb), to_gray(surface.albedo),
+                                                           surface.normals, mask.astype(np.float32)))
+    # Area averages of unit normals, made unit again; the fit keeps the pixels wholly on the (visible) object.
+    length = np.sqrt(np.einsum("ijk,ijk->ij", normals, normals))
+    valid = (inside > 0.999) & (length > 0.5)
+    return fit_light(q, a, normals / np.maximum(length, 1e-6)[..., None], valid, fallback=fallback)
 
 
 def _downsampled(image: np.ndarray, factor: int) -> np.ndarray:

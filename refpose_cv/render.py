@@ -23,7 +23,8 @@ from .errors import ClosedError, RenderError
 from .geometry import validate_K
 from .mesh import Mesh
 
-__all__ = ["Renderer", "RenderOutput", "Light", "gl_clip_from_cv_cam", "shader_digest", "renderer_or_own"]
+__all__ = ["Renderer", "RenderOutput", "SurfaceOutput", "Light", "gl_clip_from_cv_cam", "shader_digest",
+           "renderer_or_own"]
 
 _VERTEX_SHADER = """
 #version 330
@@ -81,6 +82,27 @@ void main() {
 """
 
 
+_SURFACE_FRAGMENT_SHADER = """
+#version 330
+uniform sampler2D tex;
+uniform bool use_texture;
+in vec3 v_obj;
+in vec3 v_cam;
+in vec3 v_normal_cam;
+in vec3 v_color;
+in vec2 v_uv;
+layout(location = 0) out vec4 out_surface;
+void main() {
+    // What the shading shader lights: its (two-sided) normal and its base colour, packed as there.
+    vec3 base = use_texture ? texture(tex, v_uv).rgb : v_color;
+    vec3 n = normalize(v_normal_cam);
+    if (dot(n, normalize(-v_cam)) < 0.0) n = -n;
+    vec3 q = floor(clamp(base, 0.0, 1.0) * 255.0 + 0.5);
+    out_surface = vec4(n, q.r + 256.0 * q.g + 65536.0 * q.b);
+}
+"""
+
+
 def shader_digest() -> str:
     """Hex digest of the shaders: how a render looks besides its inputs (template cache keys include it)."""
     return hashlib.sha1((_VERTEX_SHADER + _FRAGMENT_SHADER).encode()).hexdigest()
@@ -98,6 +120,21 @@ class Light:
     ambient: float = 0.45
     diffuse: float = 0.6
     specular: float = 0.1
+
+
+@dataclass
+class SurfaceOutput:
+    """What :meth:`Renderer.render_surface` produces, all at (H, W): what the shading shader lights.
+
+    normals : float32 (H, W, 3), unit camera-frame normals as the shader interpolates them, turned to face the
+        camera (two-sided); 0 outside the mask.
+    albedo : uint8 (H, W, 3) BGR, the base colour (vertex colour or texture); black outside the mask.
+    mask : bool (H, W).
+    """
+
+    normals: np.ndarray
+    albedo: np.ndarray
+    mask: np.ndarray
 
 
 @dataclass
@@ -143,7 +180,7 @@ def gl_clip_from_cv_cam(K: np.ndarray, width: int, height: int, near: float, far
 class _GpuMesh:
     """Buffers of one mesh on one context."""
 
-    def __init__(self, ctx, prog, mesh: Mesh):
+    def __init__(self, ctx, prog, mesh: Mesh, surface_prog=None):
         v = mesh.vertices
         n = mesh.normals
         c = mesh.vertex_colors if mesh.vertex_colors is not None else np.full_like(v, 0.7)
@@ -151,9 +188,9 @@ class _GpuMesh:
         data = np.hstack([v, n, c, uv]).astype("f4")
         self.vbo = ctx.buffer(data.tobytes())
         self.ibo = ctx.buffer(mesh.faces.astype("i4").tobytes())
-        self.vao = ctx.vertex_array(
-            prog, [(self.vbo, "3f 3f 3f 2f", "in_pos", "in_normal", "in_color", "in_uv")], self.ibo
-        )
+        layout = [(self.vbo, "3f 3f 3f 2f", "in_pos", "in_normal", "in_color", "in_uv")]
+        self.vao = ctx.vertex_array(prog, layout, self.ibo)
+        self.surface_vao = None if surface_prog is None else ctx.vertex_array(surface_prog, layout, self.ibo)
         self.texture = None
         if mesh.is_textured:
             tex = np.ascontiguousarray(mesh.texture[::-1])  # GL's v axis points up
@@ -161,12 +198,12 @@ class _GpuMesh:
             self.texture.build_mipmaps()
 
     def release(self):
-        for obj in (self.vao, self.vbo, self.ibo, self.texture):
+        for obj in (self.vao, self.surface_vao, self.vbo, self.ibo, self.texture):
             if obj is not None:
                 obj.release()
 
 
-def _release_gl(ctx, prog, meshes: dict, fbos: dict, lock) -> None:
+def _release_gl(ctx, progs: tuple, meshes: dict, fbos: dict, lock) -> None:
     """Free a renderer's GL objects and its context, from whichever thread runs it (close or finaliser)."""
     with lock:
         with ctx:  # current on this thread while its objects are deleted
@@ -176,7 +213,8 @@ def _release_gl(ctx, prog, meshes: dict, fbos: dict, lock) -> None:
                 fbo.release()
                 for a in attachments:
                     a.release()
-            prog.release()
+            for prog in progs:
+                prog.release()
         meshes.clear()
         fbos.clear()
         ctx.release()  # not current on any thread now, so EGL destroys it at once
@@ -215,14 +253,15 @@ class Renderer(Closing):
                 "On Debian/Ubuntu install: apt-get install libegl1 libgl1-mesa-dri libgbm1"
             ) from exc
         self._prog = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        self._surface_prog = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_SURFACE_FRAGMENT_SHADER)
         self._meshes: dict = {}
         self._fbos: dict = {}
         self._lock = threading.RLock()
         # A new standalone context is current on the creating thread; release it there so that any
         # thread can make it current later (each call does, under the lock).
         self._ctx.__exit__(None, None, None)
-        self._finalizer = weakref.finalize(self, _release_gl, self._ctx, self._prog, self._meshes, self._fbos,
-                                           self._lock)
+        self._finalizer = weakref.finalize(self, _release_gl, self._ctx, (self._prog, self._surface_prog),
+                                           self._meshes, self._fbos, self._lock)
         self._finalizer.atexit = False
 
     # -- resources -------------------------------------------------------------------
@@ -246,7 +285,7 @@ class Renderer(Closing):
                 for old in list(self._meshes.values()):
                     old.release()
                 self._meshes.clear()
-            gm = _GpuMesh(self._ctx, self._prog, mesh)
+            gm = _GpuMesh(self._ctx, self._prog, mesh, self._surface_prog)
             self._meshes[key] = gm
         return gm
 
@@ -306,6 +345,53 @@ class Renderer(Closing):
             with self._ctx:
                 return self._render_many(mesh, cam_from_obj_list, K, size, light=light, color=color)
 
+    def render_surface(self, mesh: Mesh, cam_from_obj: np.ndarray, K: np.ndarray, size: tuple) -> SurfaceOutput:
+        """What the shading lights at one pose (:class:`SurfaceOutput`: normals, base colour, mask); arguments as
+        :meth:`render`."""
+        with self._lock:
+            if self._ctx is None:
+                raise ClosedError("renderer: used after close()")
+            with self._ctx:
+                height, width = int(size[0]), int(size[1])
+                if height <= 0 or width <= 0:
+                    raise RenderError(f"size: expected positive (height, width), got {size}")
+                pose = np.asarray(cam_from_obj, dtype=np.float64)
+                gm = self._gpu_mesh(mesh)
+                buf = self._draw(gm, gm.surface_vao, self._surface_prog, mesh, pose, validate_K(K), (height, width))
+        mask = buf[..., 3] >= 0.0
+        normals = cv2.cvtColor(buf, cv2.COLOR_RGBA2RGB)
+        return SurfaceOutput(normals=normals, albedo=_unpacked(buf[..., 3], mask), mask=mask)
+
+    def _draw(self, gm: _GpuMesh, vao, prog, mesh: Mesh, pose: np.ndarray, K: np.ndarray, size: tuple) -> np.ndarray:
+        """One draw of ``vao`` by ``prog`` (whose texture is bound here) at ``pose``; the read-back (H, W, 4)
+        float32, cleared to (0, 0, 0, -1) where nothing was drawn. The context is current (the caller's lock)."""
+        import moderngl
+
+        height, width = size
+        fbo = self._fbo(width, height)
+        fbo.use()
+        self._ctx.viewport = (0, 0, width, height)
+        self._ctx.enable_only(moderngl.DEPTH_TEST)
+        prog["use_texture"].value = gm.texture is not None
+        if gm.texture is not None:
+            gm.texture.use(0)
+            prog["tex"].value = 0
+        self._set_camera(prog, mesh, pose, K, width, height)
+        fbo.clear(0.0, 0.0, 0.0, -1.0, depth=1.0)
+        vao.render()
+        return np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32).reshape(height, width, 4)
+
+    @staticmethod
+    def _set_camera(prog, mesh: Mesh, pose: np.ndarray, K: np.ndarray, width: int, height: int) -> None:
+        """The camera uniforms of ``prog`` for ``pose`` (4, 4) mm and ``K``; near/far planes from the object's
+        bounding sphere keep depth precision high."""
+        radius = 0.5 * mesh.diameter + 1e-3
+        zc = float((pose[:3, :3] @ mesh.center + pose[:3, 3])[2])
+        near = max(1.0, zc - 2.0 * radius)
+        far = max(near + 10.0, zc + 2.0 * radius)
+        prog["clip_from_cam"].write(gl_clip_from_cv_cam(K, width, height, near, far).T.astype("f4").tobytes())
+        prog["cam_from_obj"].write(pose.T.astype("f4").tobytes())
+
     def _render_many(self, mesh, cam_from_obj_list, K, size, *, light, color) -> list:
         height, width = int(size[0]), int(size[1])
         if height <= 0 or width <= 0:
@@ -330,17 +416,11 @@ class Renderer(Closing):
         prog["ambient"].value = float(light.ambient)
         prog["diffuse"].value = float(light.diffuse)
         prog["specular"].value = float(light.specular)
-        radius = 0.5 * mesh.diameter + 1e-3
         out = []
         for i, pose in enumerate(cam_from_obj_list):
             pose = np.asarray(pose, dtype=np.float64)
             Ki = K0 if Ks is None else Ks[i]
-            # Near/far planes from the object's bounding sphere keep depth precision high.
-            zc = float((pose[:3, :3] @ mesh.center + pose[:3, 3])[2])
-            near = max(1.0, zc - 2.0 * radius)
-            far = max(near + 10.0, zc + 2.0 * radius)
-            prog["clip_from_cam"].write(gl_clip_from_cv_cam(Ki, width, height, near, far).T.astype("f4").tobytes())
-            prog["cam_from_obj"].write(pose.T.astype("f4").tobytes())
+            self._set_camera(prog, mesh, pose, Ki, width, height)
             fbo.clear(0.0, 0.0, 0.0, -1.0, depth=1.0)
             gm.vao.render()
             buf = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32).reshape(height, width, 4)
@@ -360,12 +440,16 @@ def _decoded(buf: np.ndarray, pose: np.ndarray, color: bool) -> RenderOutput:
     r2, t2 = pose[2, :3].astype(np.float32), np.float32(pose[2, 3])
     depth = geometry @ r2 + t2
     depth[~mask] = 0.0
-    rgb = None
-    if color:
-        packed = np.maximum(alpha, np.float32(0.0)).astype("<i4")  # r + 256 g + 65536 b, 0 off the object
-        # Its little-endian bytes are (r, g, b, 0): OpenCV's channel swap gives BGR (the same bytes as shifts).
-        rgb = cv2.cvtColor(packed.view(np.uint8).reshape(mask.shape + (4,)), cv2.COLOR_RGBA2BGR)
+    rgb = _unpacked(alpha, mask) if color else None
     return RenderOutput(rgb=rgb, geometry=geometry, depth=depth, mask=mask)
+
+
+def _unpacked(alpha: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 BGR of the colours packed as r + 256 g + 65536 b in ``alpha`` (H, W) float32 (-1 where
+    nothing was drawn, off ``mask`` (H, W) bool: black there)."""
+    packed = np.maximum(alpha, np.float32(0.0)).astype("<i4")  # 0 off the object
+    # Its little-endian bytes are (r, g, b, 0): OpenCV's channel swap gives BGR (the same bytes as shifts).
+    return cv2.cvtColor(packed.view(np.uint8).reshape(mask.shape + (4,)), cv2.COLOR_RGBA2BGR)
 
 
 @contextlib.contextmanager
