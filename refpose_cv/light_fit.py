@@ -141,7 +141,7 @@ def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarr
     if q.shape != a.shape or np.shape(valid) != q.shape or np.shape(normals) != q.shape + (3,):
         raise ImageError(f"query_gray, albedo_gray, normals, valid: expected (H, W), (H, W), (H, W, 3), (H, W); "
                          f"got {q.shape}, {a.shape}, {np.shape(normals)}, {np.shape(valid)}")
-    valid = np.asarray(valid, bool) & (a > 1e-3)
+    valid = np.asarray(valid, bool) & (a > 1e-3) & np.isfinite(q) & np.isfinite(normals).all(axis=2)
     if int(valid.sum()) < _MIN_PIXELS:
         return LightFit(fallback, False, "too few pixels", int(valid.sum()))
     m = valid.astype(np.float32)
@@ -154,14 +154,23 @@ def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarr
     q_s = smooth(q).astype(np.float64)
     prior, fb_residual = _fallback_prior(a, normals, smooth, q_s, fallback)
     an, a_s = a[..., None] * normals, smooth(a)
-    x, keep = prior, np.ones(len(vs), bool)
-    for _ in range(_ITERATIONS):
-        # The shadowed pixels (n . w <= 0 at the last fit) carry the ambient term only.
-        shaded = an * (normals @ x[1:].astype(np.float32) > 0)[..., None]
+    keep, shaded = np.ones(len(vs), bool), an
+    for i in range(_ITERATIONS):
         A = np.column_stack([a_s, smooth(shaded)]).astype(np.float64)
         x, r, keep = _trimmed_solve(A, q_s, keep if keep.sum() >= _MIN_PIXELS else np.ones(len(vs), bool), prior)
-    fit = LightFit(fallback, False, "", len(vs), float(np.median(np.abs(r))), fb_residual)
+        fit = LightFit(fallback, False, "", len(vs), float(np.median(np.abs(r))), fb_residual)
+        if i == 0 and _behind(x):  # judged on the linear fit: a light from behind leaves every pixel in shadow
+            return replace(fit, reason="light from behind the object")
+        # The shadowed pixels (n . w <= 0 at this fit) carry the ambient term only.
+        shaded = an * (normals @ x[1:].astype(np.float32) > 0)[..., None]
     return _checked(x, fit)
+
+
+def _behind(x: np.ndarray) -> bool:
+    """Whether the fitted (ambient, w) ``x`` (4,) has its light behind the object (or no direction at all): the
+    unit vector towards it has less than :data:`_MIN_FRONT` towards the camera (-z)."""
+    d = float(np.linalg.norm(x[1:]))
+    return not d > _MIN_GAIN or -x[3] / d < _MIN_FRONT
 
 
 def _checked(x: np.ndarray, fit: LightFit) -> LightFit:
@@ -172,9 +181,9 @@ def _checked(x: np.ndarray, fit: LightFit) -> LightFit:
     diffuse = float(np.linalg.norm(w))
     if ambient + diffuse <= _MIN_GAIN or diffuse <= _MIN_GAIN:
         return replace(fit, reason="no diffuse term")
-    to_light = w / diffuse
-    if -to_light[2] < _MIN_FRONT:
+    if _behind(x):
         return replace(fit, reason="light from behind the object")
+    to_light = w / diffuse
     if not fit.residual < (1.0 - _RESIDUAL_MARGIN) * fit.fallback_residual:
         return replace(fit, reason="residual no better than the fallback light's")
     # The camera gain scales both terms; keep the fallback's total so that the brightest shading stays in range.
