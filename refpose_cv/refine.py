@@ -137,11 +137,13 @@ class _ViewMemo:
     enlarge: float
     match_resolution: bool = False
 
-    def matches(self, query: ImageQuery, mesh: Mesh, pose: np.ndarray, params: RefineParams) -> bool:
-        """Whether ``_view_at(query, pose, mesh, ., params)`` would make this very view (same inputs)."""
+    def matches(self, query: ImageQuery, mesh: Mesh, pose: np.ndarray, params: RefineParams,
+                light: Optional[Light] = None) -> bool:
+        """Whether ``_view_at(query, pose, mesh, ., params, light)`` would make this very view (same inputs; a
+        ``light`` of None, one to be fitted, matches the view's own)."""
         return (self.query is query and self.mesh is mesh and self.size == params.size
                 and self.enlarge == params.enlarge and self.match_resolution == params.match_resolution
-                and np.array_equal(self.pose, pose))
+                and np.array_equal(self.pose, pose) and (light is None or self.view.light == light))
 
 
 def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer, params: RefineParams,
@@ -451,9 +453,7 @@ def refine_classical(
     done, converged, stop, agreement = state.iterations, False, False, state.agreement
     # The light of every view: the template's, or the query's fitted at the first view and kept (state.light).
     light = state.light if params.query_light else TEMPLATE_LIGHT
-    memo = state.view if state.view is not None and state.view.matches(query, mesh, pose, params) else None
-    if memo is not None and light is not None and memo.view.light != light:
-        memo = None
+    memo = state.view if state.view is not None and state.view.matches(query, mesh, pose, params, light) else None
     ahead = first if first is not None and memo is None and np.array_equal(first.pose, pose) else None
     for it in range(iterations + 1):
         # The state's own measuring render is the first view when it was made at this pose for this query.
@@ -461,8 +461,7 @@ def refine_classical(
             view = memo.view if memo is not None else ahead.view
         else:
             view = _view_at(query, pose, mesh, renderer, params, light)
-        light = view.light
-        step = ahead if it == 0 else None
+        light, step = view.light, (ahead if it == 0 else None)
         if it == iterations or converged or stop:
             # The last pass only measures how well the render at the final pose explains the query.
             agreement = _agreement(view)
