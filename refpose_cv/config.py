@@ -51,7 +51,7 @@ _CHOICES = {
     "silhouette_slide": ("off", "mask", "all"), "silhouette_subpixel": ("off", "mask", "all"),
     "silhouette_normal": ("off", "mask"),
     "depth_polish_edges": ("outline", "all"),
-    "refine_light": ("template", "query", "mask"),
+    "refine_light": ("template", "query", "mask"), "refine_light_scope": ("hypothesis", "query"),
 }
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "depth_polish", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
@@ -540,6 +540,11 @@ class EstimatorConfig:
     contrast normalisation leaves, and under a light unlike the query's its correspondences are off by 0.5-2 crop
     px at the true pose (benchmarks/RESULTS.md, "Refinement drift from the true pose"). "mask": "query" with a
     given mask only (box only and with an estimated mask, the template light)."""
+    refine_light_scope: Literal["hypothesis", "query"] = "hypothesis"
+    """With ``refine_light`` "query" or "mask": where the light is fitted. "hypothesis": at each refinement's first
+    view (every hypothesis and flip its own, at its own pose). "query": once per query, at the first start's pose
+    (the selector's best hypothesis), and shared by every refinement of that query, so that the hypotheses'
+    agreement scores compare renders under one light."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""

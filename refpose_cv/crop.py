@@ -8,12 +8,15 @@ change with the crop.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import cv2
 import numpy as np
 
 from .errors import DetectionError, InputTypeError
+
+if TYPE_CHECKING:  # annotation only: the renderer's light
+    from .render import Light
 
 __all__ = ["Crop", "ImageQuery", "make_crop", "bbox_from_mask", "validate_bbox", "crop_image"]
 
@@ -60,6 +63,8 @@ class ImageQuery:
         factor s (:func:`refpose_cv.resolution.upsampling_factor`); 1 for the camera image itself.
     untrusted : (H, W) bool, where an estimated mask's boundary is not to be matched by the silhouette term
         (``box_mask_snap_trust``, :func:`refpose_cv.boxsnap.untrusted_boundary`), or None (all of it trusted).
+    light : the query's light (a :class:`~refpose_cv.render.Light`) fitted once for all its refinements
+        (``refine_light_scope="query"``), or None (each refinement fits its own, or the template light).
     """
 
     image: np.ndarray
@@ -67,6 +72,7 @@ class ImageQuery:
     mask: Optional[np.ndarray] = None
     upsampling: float = 1.0
     untrusted: Optional[np.ndarray] = None
+    light: Optional["Light"] = None
 
 
 def validate_bbox(bbox, image_size: tuple, *, name: str = "bbox") -> np.ndarray:

@@ -35,7 +35,7 @@ from .parallel import ConcurrentFlow, WorkerPool
 from .plausibility import pose_implausibility
 from .mesh import Mesh
 from .pose_result import PoseResult
-from .refine import RefineState, first_step, projected_bbox, refine_classical
+from .refine import RefineState, first_step, projected_bbox, query_light_at, refine_classical
 from .render import Renderer
 from .selection import QueryCrop, inplane_angles, selector_from_config
 from .resolution import RESOLUTION_LEVELS, nearest_level, upsampling_factor
@@ -303,10 +303,13 @@ class PoseEstimator(CatalogEstimator):
         a query without a given mask (the box-only evidence of ``mask_iterate`` / ``final_encoder_weight``);
         ``crop_box`` [x, y, w, h]: the box the query crop was made around (``final_verifier``).
         """
-        c, first_query = self.config, query
+        c = self.config
         params = c.refine_params(with_mask=query.mask is not None)
         if estimated_mask:  # the mask of box_mask is an estimate: its contour weighs less than a given mask's
             params = c.estimated_mask_refine_params()
+        if params.query_light and c.refine_light_scope == "query":  # one light for every refinement of this query
+            query = dataclasses.replace(query, light=query_light_at(query, starts[0], mesh, self._renderer, params))
+        first_query = query
         several = len(starts) > 1
         first = min(c.hypothesis_iterations, c.refine_iterations) if several else c.refine_iterations
         # hypothesis_keep_score="verifier": the verifier's view made before the pruning, which ranks by it too
@@ -410,7 +413,7 @@ class PoseEstimator(CatalogEstimator):
             mask = iterated_mask(query.image, query.K, box, mesh, self._renderer, best.cam_from_obj, query.mask,
                                  c.mask_iterate)
             if mask is not None:
-                query = ImageQuery(query.image, query.K, mask)
+                query = ImageQuery(query.image, query.K, mask, light=query.light)
                 params = c.estimated_mask_refine_params()
                 extra = min(c.mask_iterate_refine, max(c.refine_iterations - max(s.iterations for s in states), 0))
                 states = [self._refine(query, s, mesh, self._flow_fast, params, extra, rng) if extra else

@@ -30,7 +30,7 @@ from .resolution import degrade_to, upsampling_factor
 from .scoring import render_compare_score
 from .templates import TEMPLATE_LIGHT
 
-__all__ = ["RefineState", "refine_classical", "projected_bbox", "FirstStep", "first_step"]
+__all__ = ["RefineState", "refine_classical", "projected_bbox", "FirstStep", "first_step", "query_light_at"]
 
 
 @dataclass(frozen=True)
@@ -146,18 +146,31 @@ class _ViewMemo:
                 and np.array_equal(self.pose, pose) and (light is None or self.view.light == light))
 
 
+def _query_crop(query: ImageQuery, pose: np.ndarray, mesh: Mesh, params: RefineParams) -> tuple:
+    """(crop, query crop (S, S, 3) uint8, its mask (S, S) bool or None) around the mesh projected at ``pose``."""
+    crop = make_crop(projected_bbox(mesh, pose, query.K), query.K, size=params.size, enlarge=params.enlarge)
+    q_mask = None if query.mask is None else crop_image(query.mask, crop, interpolation=cv2.INTER_NEAREST)
+    return crop, crop_image(query.image, crop), q_mask
+
+
+def query_light_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer, params: RefineParams) -> Light:
+    """The query's light fitted on the refinement crop at ``pose`` (4, 4) mm
+    (:func:`~refpose_cv.light_fit.fit_light_at`; ``TEMPLATE_LIGHT`` where the fit is ill-posed)."""
+    crop, q_rgb, q_mask = _query_crop(query, pose, mesh, params)
+    return fit_light_at(renderer, mesh, pose, crop.K, q_rgb, q_mask, TEMPLATE_LIGHT).light
+
+
 def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer, params: RefineParams,
              light: Optional[Light] = None) -> _View:
     """Crop the query around the mesh projected at ``pose`` and render the reference there, under ``light``;
-    None: ``TEMPLATE_LIGHT``, or with ``params.query_light`` the query's light fitted at this view
-    (:func:`~refpose_cv.light_fit.fit_light_at`; ``TEMPLATE_LIGHT`` where the fit is ill-posed)."""
-    crop = make_crop(projected_bbox(mesh, pose, query.K), query.K, size=params.size, enlarge=params.enlarge)
-    q_rgb = crop_image(query.image, crop)
-    q_mask = None if query.mask is None else crop_image(query.mask, crop, interpolation=cv2.INTER_NEAREST)
+    None: ``TEMPLATE_LIGHT``, or with ``params.query_light`` the query's own (``query.light``, else fitted at this
+    view: :func:`~refpose_cv.light_fit.fit_light_at`; ``TEMPLATE_LIGHT`` where the fit is ill-posed)."""
+    crop, q_rgb, q_mask = _query_crop(query, pose, mesh, params)
     if light is None:
         light = TEMPLATE_LIGHT
         if params.query_light:
-            light = fit_light_at(renderer, mesh, pose, crop.K, q_rgb, q_mask, TEMPLATE_LIGHT).light
+            light = query.light if query.light is not None else \
+                fit_light_at(renderer, mesh, pose, crop.K, q_rgb, q_mask, TEMPLATE_LIGHT).light
     ref = renderer.render(mesh, pose, crop.K, (params.size, params.size), light=light)
     # Resolution matching: an enlarged crop holds less detail than the sharp render.
     s = upsampling_factor(crop) if params.match_resolution else 1.0

@@ -167,3 +167,27 @@ def test_refine_light_field():
     assert q.hypothesis_refine_params(q.refine_params(with_mask=False)).query_light
     assert m.refine_params(with_mask=True).query_light and not m.refine_params(with_mask=False).query_light
     assert not m.estimated_mask_refine_params().query_light
+
+
+def test_query_scope_fits_one_light_for_every_refinement(renderer, box_mesh, monkeypatch):
+    """``refine_light_scope="query"``: the estimator fits the light once per query (at the first start) and every
+    refinement shades under it; "hypothesis": each refinement's first view fits its own."""
+    import refpose_cv.refine as refine_module
+    from refpose_cv import PoseEstimator
+
+    calls = []
+    real = refine_module.fit_light_at
+    monkeypatch.setattr(refine_module, "fit_light_at", lambda *a: calls.append(1) or real(*a))
+    img, Kq, T, mask = synthetic_query(renderer, box_mesh, np.random.default_rng(21))
+    ys, xs = np.nonzero(mask)
+    box = np.array([xs.min(), ys.min(), np.ptp(xs), np.ptp(ys)], float)
+    counts = {}
+    for scope in ("hypothesis", "query"):
+        calls.clear()
+        cfg = EstimatorConfig(refine_light="query", refine_light_scope=scope, n_templates=48, keypoint_hypotheses=0)
+        with PoseEstimator(box_mesh, config=cfg, renderer=renderer, use_cache=False) as est:
+            assert est.estimate(img, Kq, bbox=box, mask=mask)
+        counts[scope] = len(calls)
+    assert counts["query"] == 1 and counts["hypothesis"] > 1, counts
+    with pytest.raises(InputError, match="refine_light_scope"):
+        EstimatorConfig(refine_light_scope="image")
