@@ -529,6 +529,13 @@ class EstimatorConfig:
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
     on the bench, not run on the decision sets."""
 
+    # -- speed only where a mask is given (issue 9's speed target; fourteenth session, branch mfast14)
+    mask_preset: str = ""
+    """A preset of :data:`refpose_cv.presets.PRESETS` whose fields apply only to queries that come with a mask:
+    such a query is estimated (and refined) as with ``mask_config()``, the configuration with those fields set,
+    and a box-only query as with this one, bit for bit. The preset may set only the per-query speed fields of
+    :data:`refpose_cv.presets.MASK_PRESET_FIELDS`. "": off (the default)."""
+
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
         for f in fields(self):
@@ -553,6 +560,7 @@ class EstimatorConfig:
         self._check_model_file("box_segmenter_model", "box_segmenter_v2.onnx")
         self._check_ranges()
         self._check_seeds()
+        self.mask_config()  # mask_preset: a known preset of per-query fields, valid on this configuration
         if self.flip_measure != "none":
             self.flip_params()  # FlipParams checks the measure, margin and IoU
         elif not (0.0 <= self.flip_min_iou <= 1.0 and self.flip_margin >= 0):
@@ -653,6 +661,15 @@ class EstimatorConfig:
         if unknown:
             raise InputError(f"unknown configuration fields: {sorted(unknown)}")
         return replace(self, **changes)
+
+    def mask_config(self) -> "EstimatorConfig":
+        """The configuration of a query with a given mask: this one with the fields of ``mask_preset`` set (and
+        ``mask_preset`` off); this one itself when ``mask_preset`` is ""."""
+        if self.mask_preset == "":
+            return self
+        from .presets import mask_preset_config
+
+        return mask_preset_config(self.mask_preset, self)
 
     def template_params(self) -> "TemplateParams":
         """The parameters of the template bank (the one place they are derived)."""

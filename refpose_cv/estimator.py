@@ -12,6 +12,7 @@ Typical use from an OpenCV program::
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import logging
 import time
@@ -168,6 +169,16 @@ class PoseEstimator(CatalogEstimator):
             from .refine_learned import LearnedRefiner
 
             self._learned = LearnedRefiner()
+        self._models_of = self  # the estimator that holds the verifier and encoder opened on first use
+        self._masked = self._twin(config.mask_config()) if config.mask_preset else self  # queries with a mask
+
+    def _twin(self, config: EstimatorConfig) -> "PoseEstimator":
+        """This estimator under ``config`` (``mask_preset``'s per-query fields set): a view that shares its
+        renderer, selector, flows, worker threads, template banks and the models opened on first use (only this
+        estimator closes them)."""
+        twin = copy.copy(self)
+        twin.config, twin._masked = config, twin
+        return twin
 
     def close(self) -> None:
         """Free the GL context (when owned), the selector's and the learned refiner's sessions. Safe to call twice."""
@@ -432,14 +443,14 @@ class PoseEstimator(CatalogEstimator):
         ``hypothesis_seeds``), opened on first use on the selector's encoder session."""
         from .verifier import HeadVerifier, selection_encoder_of
 
-        c = self.config
-        if self._verifier is None:
+        c, owner = self.config, self._models_of
+        if owner._verifier is None:
             head = c.final_verifier == "head"
-            self._verifier = HeadVerifier(selection_encoder_of(self._selector), crop_size=c.crop_size,
-                                          enlarge=c.crop_enlarge, input_size=c.encoder_input_size,
-                                          model_path=None if head else c.verifier_path(),
-                                          argument="model_path" if head else "verifier_model")
-        return self._verifier
+            owner._verifier = HeadVerifier(selection_encoder_of(self._selector), crop_size=c.crop_size,
+                                           enlarge=c.crop_enlarge, input_size=c.encoder_input_size,
+                                           model_path=None if head else c.verifier_path(),
+                                           argument="model_path" if head else "verifier_model")
+        return owner._verifier
 
     def _query_verifier(self, query: ImageQuery, mesh: Mesh, crop_box: Optional[np.ndarray]):
         """The ``final_verifier``'s :class:`~refpose_cv.verifier.QueryVerifier` of this query (the verifier opened on
@@ -463,11 +474,13 @@ class PoseEstimator(CatalogEstimator):
         from .box_evidence import encoder_of
         from .encoder import AppearanceEncoder
 
-        if self._final_encoder is None:
-            self._final_encoder = encoder_of(self._selector)
-            if self._final_encoder is None:
-                self._own_encoder = self._final_encoder = AppearanceEncoder(input_size=self.config.encoder_input_size)
-        return self._final_encoder
+        owner = self._models_of
+        if owner._final_encoder is None:
+            owner._final_encoder = encoder_of(self._selector)
+            if owner._final_encoder is None:
+                owner._own_encoder = AppearanceEncoder(input_size=self.config.encoder_input_size)
+                owner._final_encoder = owner._own_encoder
+        return owner._final_encoder
 
     def _finish(self, query: ImageQuery, state: RefineState, mesh: Mesh, params, rest: int, rng) -> RefineState:
         """The winner's last ``rest`` iterations; with ``flow_refine_last_only`` the refinement flow method
@@ -630,6 +643,8 @@ class PoseEstimator(CatalogEstimator):
         check as :meth:`estimate`'s (a failure with the reason otherwise). Timings: ``refinement`` and ``total``.
         """
         self._check_open()
+        if mask is not None and self._masked is not self:  # mask_preset: the preset's fields for this query
+            return self._masked.refine(image_bgr, K, cam_from_obj, bbox=bbox, mask=mask, obj_id=obj_id)
         key = self._resolve_id(obj_id)
         mesh = self.mesh(key)  # loaded once per object, not timed
         t0 = time.perf_counter()
@@ -687,6 +702,8 @@ class PoseEstimator(CatalogEstimator):
         if bbox is None and mask is None:
             return self.detect(image_bgr, K, obj_id=obj_id).result
         self._check_open()
+        if mask is not None and self._masked is not self:  # mask_preset: the preset's fields for this query
+            return self._masked.estimate(image_bgr, K, bbox=bbox, mask=mask, obj_id=obj_id, trace=trace)
         t_start = time.perf_counter()
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key, mesh, bank, seconds = self._object(obj_id)

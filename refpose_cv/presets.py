@@ -5,6 +5,9 @@ time with the speed levers measured in the ninth session (``benchmarks/RESULTS.m
 "A fast preset"): only the best 2 hypotheses by agreement + verifier go on after their first refinement iteration,
 those iterations at a 160 px crop, refinement's PnP on unique weighted correspondences with at most 750 flow
 points, and no flip recheck after the finishing iterations.
+
+A preset can also apply only to queries that come with a mask (``EstimatorConfig.mask_preset``,
+:func:`mask_preset_config`): then it may set only the per-query fields of :data:`MASK_PRESET_FIELDS`.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from types import MappingProxyType
 from .config import EstimatorConfig
 from .errors import InputError, InputTypeError
 
-__all__ = ["PRESETS", "preset_config"]
+__all__ = ["MASK_PRESET_FIELDS", "PRESETS", "mask_preset_config", "preset_config"]
 
 PRESETS = MappingProxyType({
     "default": MappingProxyType({}),
@@ -24,6 +27,16 @@ PRESETS = MappingProxyType({
     }),
 })
 """Preset name -> the EstimatorConfig fields it sets (read-only)."""
+
+MASK_PRESET_FIELDS = frozenset({
+    "hypothesis_keep", "hypothesis_keep_score", "hypothesis_prune_margin", "hypothesis_refine_size",
+    "hypothesis_iterations", "hypothesis_k_rest", "hypothesis_fb_check", "refine_iterations", "refine_pnp_weighted",
+    "refine_pnp_weighted_kernel", "refine_pnp_points", "refine_ransac_iterations", "max_pnp_points", "converge_deg",
+    "converge_rel", "flip_recheck", "flip_refine_top", "flip_refine_iterations", "flip_size",
+})
+"""The fields a ``mask_preset`` may set: read by each estimate only, never by what the estimator builds once (its
+selector, flows, template banks, worker threads) or opens on first use (verifier, encoder), which the queries with
+a mask share with the others."""
 
 
 def preset_config(name: str, base: EstimatorConfig = EstimatorConfig()) -> EstimatorConfig:
@@ -43,3 +56,25 @@ def preset_config(name: str, base: EstimatorConfig = EstimatorConfig()) -> Estim
     if name not in PRESETS:
         raise InputError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}")
     return base.with_(**PRESETS[name])
+
+
+def mask_preset_config(name: str, base: EstimatorConfig) -> EstimatorConfig:
+    """The configuration of ``base``'s queries with a given mask (``mask_preset`` ``name``): ``base`` with the fields
+    of preset ``name`` set and ``mask_preset`` off.
+
+    Raises
+    ------
+    InputTypeError
+        ``name`` is not a string.
+    InputError
+        ``name`` is not a known preset, or its preset sets a field outside :data:`MASK_PRESET_FIELDS`.
+    """
+    if not isinstance(name, str):
+        raise InputTypeError(f"mask_preset: expected a preset name or '', got {type(name).__name__}")
+    if name not in PRESETS:
+        raise InputError(f"mask_preset: expected '' or one of {sorted(PRESETS)}, got {name!r}")
+    other = sorted(set(PRESETS[name]) - MASK_PRESET_FIELDS)
+    if other:
+        raise InputError(f"mask_preset: preset {name!r} sets {other}, which do not apply per query (expected only "
+                         f"fields of MASK_PRESET_FIELDS)")
+    return base.with_(**PRESETS[name], mask_preset="")
