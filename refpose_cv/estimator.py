@@ -169,15 +169,15 @@ class PoseEstimator(CatalogEstimator):
             from .refine_learned import LearnedRefiner
 
             self._learned = LearnedRefiner()
-        self._models_of = self  # the estimator that holds the verifier and encoder opened on first use
-        self._masked = self._twin(config.mask_config()) if config.mask_preset else self  # queries with a mask
+        self._models_of = None  # the estimator that holds the verifier and encoder opened on first use (None: this)
+        self._masked = self._twin(config.mask_config()) if config.mask_preset else None  # queries with a mask
 
     def _twin(self, config: EstimatorConfig) -> "PoseEstimator":
         """This estimator under ``config`` (``mask_preset``'s per-query fields set): a view that shares its
         renderer, selector, flows, worker threads, template banks and the models opened on first use (only this
         estimator closes them)."""
         twin = copy.copy(self)
-        twin.config, twin._masked = config, twin
+        twin.config, twin._masked, twin._models_of = config, None, self
         return twin
 
     def close(self) -> None:
@@ -443,7 +443,7 @@ class PoseEstimator(CatalogEstimator):
         ``hypothesis_seeds``), opened on first use on the selector's encoder session."""
         from .verifier import HeadVerifier, selection_encoder_of
 
-        c, owner = self.config, self._models_of
+        c, owner = self.config, self._models_of or self
         if owner._verifier is None:
             head = c.final_verifier == "head"
             owner._verifier = HeadVerifier(selection_encoder_of(self._selector), crop_size=c.crop_size,
@@ -474,7 +474,7 @@ class PoseEstimator(CatalogEstimator):
         from .box_evidence import encoder_of
         from .encoder import AppearanceEncoder
 
-        owner = self._models_of
+        owner = self._models_of or self
         if owner._final_encoder is None:
             owner._final_encoder = encoder_of(self._selector)
             if owner._final_encoder is None:
@@ -643,7 +643,7 @@ class PoseEstimator(CatalogEstimator):
         check as :meth:`estimate`'s (a failure with the reason otherwise). Timings: ``refinement`` and ``total``.
         """
         self._check_open()
-        if mask is not None and self._masked is not self:  # mask_preset: the preset's fields for this query
+        if mask is not None and self._masked is not None:  # mask_preset: the preset's fields for this query
             return self._masked.refine(image_bgr, K, cam_from_obj, bbox=bbox, mask=mask, obj_id=obj_id)
         key = self._resolve_id(obj_id)
         mesh = self.mesh(key)  # loaded once per object, not timed
@@ -702,7 +702,7 @@ class PoseEstimator(CatalogEstimator):
         if bbox is None and mask is None:
             return self.detect(image_bgr, K, obj_id=obj_id).result
         self._check_open()
-        if mask is not None and self._masked is not self:  # mask_preset: the preset's fields for this query
+        if mask is not None and self._masked is not None:  # mask_preset: the preset's fields for this query
             return self._masked.estimate(image_bgr, K, bbox=bbox, mask=mask, obj_id=obj_id, trace=trace)
         t_start = time.perf_counter()
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)

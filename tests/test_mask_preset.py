@@ -61,6 +61,9 @@ def _poses(config, renderer, mesh, queries, cache):
             res = est.estimate(img, K, bbox=bbox, mask=mask)
             again = est.refine(img, K, res.cam_from_obj, bbox=bbox, mask=mask)
             out += [res.cam_from_obj, again.cam_from_obj]
+        if est._masked is not None:  # the masked queries' view opened no verifier of its own
+            assert est._masked._verifier is None and est._verifier is not None
+            assert est._masked.config == config.mask_config() and est.config == config
     return out
 
 
