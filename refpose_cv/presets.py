@@ -6,6 +6,10 @@ time with the speed levers measured in the ninth session (``benchmarks/RESULTS.m
 those iterations at a 160 px crop, refinement's PnP on unique weighted correspondences with at most 750 flow
 points, and no flip recheck after the finishing iterations.
 
+``"fast_masks"`` is the subset of ``"fast"`` meant for ``mask_preset``: with a given mask, the hypotheses' first
+iterations at 160 px, refinement's PnP on unique weighted correspondences and no flip recheck (the decision runs of
+the fourteenth session: ``benchmarks/RESULTS.md``, "A fast path for queries with a mask").
+
 A preset can also apply only to queries that come with a mask (``EstimatorConfig.mask_preset``,
 :func:`mask_preset_config`): then it may set only the per-query fields of :data:`MASK_PRESET_FIELDS`.
 """
@@ -24,6 +28,9 @@ PRESETS = MappingProxyType({
     "fast": MappingProxyType({
         "hypothesis_keep": 2, "hypothesis_keep_score": "verifier", "hypothesis_refine_size": 160,
         "refine_pnp_weighted": True, "max_pnp_points": 750, "flip_recheck": False,
+    }),
+    "fast_masks": MappingProxyType({
+        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_recheck": False,
     }),
 })
 """Preset name -> the EstimatorConfig fields it sets (read-only)."""

@@ -22,7 +22,10 @@ def test_mask_config_is_the_preset_config_and_off_is_itself():
     assert base.mask_config().mask_preset == "" and base.mask_preset == "fast"
     off = EstimatorConfig()
     assert off.mask_config() is off and off.mask_preset == ""
-    assert set(PRESETS["fast"]) <= MASK_PRESET_FIELDS
+    assert set(PRESETS["fast"]) <= MASK_PRESET_FIELDS and set(PRESETS["fast_masks"]) < set(PRESETS["fast"])
+    masks = EstimatorConfig(mask_preset="fast_masks").mask_config()
+    assert masks.hypothesis_refine_size == 160 and masks.refine_pnp_weighted and not masks.flip_recheck
+    assert masks.hypothesis_keep == 0 and masks.max_pnp_points == EstimatorConfig().max_pnp_points
 
 
 @pytest.mark.parametrize("value, error, words", [
