@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .options import fail_on_input_error
+from .options import fail_on_input_error, mesh_units_option
 
 
 def _models_dir(path: Path) -> Path:
@@ -27,8 +27,7 @@ def _count(entry: dict) -> str:
 @click.option("--write", is_flag=True,
               help="Declare the symmetries found in models_info.json (atomically), for the objects that declare none.")
 @click.option("--replace", is_flag=True, help="With --write: replace declared symmetries too.")
-@click.option("--mesh-units", type=click.Choice(["mm", "cm", "m"]), default="mm", show_default=True,
-              help="Units of the mesh files.")
+@mesh_units_option()
 @fail_on_input_error
 def symmetries(dataset_dir: Path, write: bool, replace: bool, mesh_units: str) -> None:
     """Find the symmetries of DATASET_DIR's models (a BOP dataset folder or its models/ folder): the rotations

@@ -531,7 +531,7 @@ class EstimatorConfig:
     on the bench, not run on the decision sets."""
 
     # -- the reference's light (fourteenth session, branch light14; refpose_cv.light_fit)
-    refine_light: Literal["template", "query", "mask"] = "template"
+    refine_light: Literal["template", "query", "mask"] = "query"
     """The light classical refinement shades its reference under. "template": ``templates.TEMPLATE_LIGHT`` (as
     before). "query": the query's own light, fitted at each refinement's first view (the albedo and normals
     rendered at its pose, the query crop's gray by trimmed least squares to the renderer's Lambert + ambient
@@ -539,7 +539,8 @@ class EstimatorConfig:
     iterations; the template light where the fit is ill-posed. The flow follows the shading that the local
     contrast normalisation leaves, and under a light unlike the query's its correspondences are off by 0.5-2 crop
     px at the true pose (benchmarks/RESULTS.md, "Refinement drift from the true pose"). "mask": "query" with a
-    given mask only (box only and with an estimated mask, the template light)."""
+    given mask only (box only and with an estimated mask, the template light). The default since the fourteenth
+    session ("Defaults of the fourteenth session" in benchmarks/RESULTS.md)."""
     refine_light_scope: Literal["hypothesis", "query"] = "hypothesis"
     """With ``refine_light`` "query" or "mask": where the light is fitted. "hypothesis": at each refinement's first
     view (every hypothesis and flip its own, at its own pose). "query": once per query, at the first start's pose
@@ -547,11 +548,12 @@ class EstimatorConfig:
     agreement scores compare renders under one light."""
 
     # -- speed only where a mask is given (issue 9's speed target; fourteenth session, branch mfast14)
-    mask_preset: str = ""
+    mask_preset: str = "fast_masks"
     """A preset of :data:`refpose_cv.presets.PRESETS` whose fields apply only to queries that come with a mask:
     such a query is estimated (and refined) as with ``mask_config()``, the configuration with those fields set,
     and a box-only query as with this one, bit for bit. The preset may set only the per-query speed fields of
-    :data:`refpose_cv.presets.MASK_PRESET_FIELDS`. "": off (the default)."""
+    :data:`refpose_cv.presets.MASK_PRESET_FIELDS`. "": off. Default "fast_masks" since the fourteenth session
+    (the hypotheses' first iterations at 160 px, refinement's weighted PnP, no flip recheck, with a mask only)."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""

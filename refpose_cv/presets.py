@@ -17,6 +17,7 @@ A preset can also apply only to queries that come with a mask (``EstimatorConfig
 from __future__ import annotations
 
 from types import MappingProxyType
+from typing import Optional
 
 from .config import EstimatorConfig
 from .errors import InputError, InputTypeError
@@ -46,8 +47,11 @@ selector, flows, template banks, worker threads) or opens on first use (verifier
 a mask share with the others."""
 
 
-def preset_config(name: str, base: EstimatorConfig = EstimatorConfig()) -> EstimatorConfig:
-    """``base`` with the fields of preset ``name`` (one of :data:`PRESETS`) set.
+def preset_config(name: str, base: Optional[EstimatorConfig] = None) -> EstimatorConfig:
+    """``base`` (default: ``EstimatorConfig()``) with the fields of preset ``name`` (one of :data:`PRESETS`) set.
+
+    The default is made per call, not at import: a default configuration validates its ``mask_preset`` against
+    this module, which must be importable by then.
 
     Raises
     ------
@@ -58,6 +62,8 @@ def preset_config(name: str, base: EstimatorConfig = EstimatorConfig()) -> Estim
     """
     if not isinstance(name, str):
         raise InputTypeError(f"preset: expected a string, got {type(name).__name__}")
+    if base is None:
+        base = EstimatorConfig()
     if not isinstance(base, EstimatorConfig):
         raise InputTypeError(f"base: expected EstimatorConfig, got {type(base).__name__}")
     if name not in PRESETS:

@@ -135,7 +135,7 @@ def test_query_light_removes_most_of_the_flow_bias(renderer, box_mesh):
     a mean ~0.9 crop px; under the fitted light less than half of that (seeds 20-30: 0.94 -> 0.13 px, the query's
     own light 0.15)."""
     flow = FlowEstimator()
-    template = EstimatorConfig().refine_params(with_mask=True)
+    template = EstimatorConfig(refine_light="template").refine_params(with_mask=True)
     query = EstimatorConfig(refine_light="query").refine_params(with_mask=True)
     t = np.array([_bias_at_truth(renderer, box_mesh, s, template, flow) for s in range(20, 28)])
     q = np.array([_bias_at_truth(renderer, box_mesh, s, query, flow) for s in range(20, 28)])
@@ -152,7 +152,7 @@ def test_refinement_keeps_the_light_it_fitted(renderer, box_mesh):
     assert s1.light is not None and s1.light != TEMPLATE_LIGHT and s1.view.view.light == s1.light
     s2 = refine_classical(q, s1, box_mesh, renderer, flow, params, iterations=1, rng=np.random.default_rng(0))
     assert s2.light == s1.light
-    plain = EstimatorConfig().refine_params(with_mask=True)
+    plain = EstimatorConfig(refine_light="template").refine_params(with_mask=True)
     s3 = refine_classical(q, RefineState(T), box_mesh, renderer, flow, plain, iterations=1, rng=np.random.default_rng(0))
     assert s3.light is None and s3.view.view.light == TEMPLATE_LIGHT
 
@@ -160,7 +160,8 @@ def test_refinement_keeps_the_light_it_fitted(renderer, box_mesh):
 def test_refine_light_field():
     with pytest.raises(InputError, match="refine_light"):
         EstimatorConfig(refine_light="photo")
-    assert not EstimatorConfig().refine_params(with_mask=True).query_light
+    assert not EstimatorConfig(refine_light="template").refine_params(with_mask=True).query_light
+    assert EstimatorConfig().refine_light == "query"  # the default since the fourteenth session
     q, m = EstimatorConfig(refine_light="query"), EstimatorConfig(refine_light="mask")
     assert q.refine_params(with_mask=True).query_light and q.refine_params(with_mask=False).query_light
     assert q.estimated_mask_refine_params().query_light

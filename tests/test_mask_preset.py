@@ -18,10 +18,11 @@ from test_keypoints import _printed_box
 
 def test_mask_config_is_the_preset_config_and_off_is_itself():
     base = EstimatorConfig(seed=3, mask_preset="fast")
-    assert base.mask_config() == preset_config("fast", EstimatorConfig(seed=3))
+    assert base.mask_config() == preset_config("fast", EstimatorConfig(seed=3, mask_preset=""))
     assert base.mask_config().mask_preset == "" and base.mask_preset == "fast"
-    off = EstimatorConfig()
-    assert off.mask_config() is off and off.mask_preset == ""
+    off = EstimatorConfig(mask_preset="")
+    assert off.mask_config() is off
+    assert EstimatorConfig().mask_preset == "fast_masks"  # the default since the fourteenth session
     assert set(PRESETS["fast"]) <= MASK_PRESET_FIELDS and set(PRESETS["fast_masks"]) < set(PRESETS["fast"])
     masks = EstimatorConfig(mask_preset="fast_masks").mask_config()
     assert masks.hypothesis_refine_size == 160 and masks.refine_pnp_weighted and not masks.flip_recheck

@@ -19,7 +19,8 @@ def _flow_offset_at_truth(renderer, mesh, seed, sigma):
     """|mean| (crop px) of the flow correspondences' offsets from their projection at the true pose: 0 for an
     unbiased flow."""
     img, K, T, mask = synthetic_query(renderer, mesh, np.random.default_rng(seed))
-    params = EstimatorConfig(refine_flow_sigma=sigma).refine_params(with_mask=True)
+    # the reference under the template light (refine_light's default, "query", would take the shading bias away)
+    params = EstimatorConfig(refine_flow_sigma=sigma, refine_light="template").refine_params(with_mask=True)
     view = _view_at(ImageQuery(img, K, mask), T, mesh, renderer, params)
     g, valid, _ = _carried_geometry(view, FlowEstimator(), params)
     vs, us = np.nonzero(valid)

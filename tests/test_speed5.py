@@ -140,7 +140,8 @@ def test_estimate_with_the_verifier_memo_equals_one_without(renderer, printed_bo
             self.encoded += len(poses)
             return self.est._verifier.score(*self.args, self.est._renderer, poses)
 
-    cfg = EstimatorConfig(n_templates=64, keypoint_hypotheses=0)  # a smaller bank: the test stays fast
+    # a smaller bank: the test stays fast; no mask_preset, so that both queries go through est's own methods
+    cfg = EstimatorConfig(n_templates=64, keypoint_hypotheses=0, mask_preset="")
     assert cfg.final_verifier == "learned" and cfg.final_verifier_flips
     rng = np.random.default_rng(5)
     queries = [_photo_like_query(renderer, printed_box, rng)]
