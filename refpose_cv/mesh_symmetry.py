@@ -90,8 +90,7 @@ def surface_samples(mesh: Mesh, n: int, *, rng) -> tuple:
     """
     rng = np.random.default_rng(rng)
     v = mesh.vertices.astype(np.float64)
-    tri = v[mesh.faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = _face_areas(mesh)
     if not area.sum() > 0:
         raise InputError("mesh: expected a surface of positive area")
     face = rng.choice(len(area), size=n, p=area / area.sum())
@@ -103,6 +102,12 @@ def surface_samples(mesh: Mesh, n: int, *, rng) -> tuple:
     idx = mesh.faces[face]
     points = np.einsum("nk,nkd->nd", w, v[idx])
     return points, _colors(mesh, idx, w)
+
+
+def _face_areas(mesh: Mesh) -> np.ndarray:
+    """(F,) float64 mm^2, the area of each face."""
+    tri = mesh.vertices.astype(np.float64)[mesh.faces]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
 
 def _colors(mesh: Mesh, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -194,9 +199,7 @@ def _surface(mesh: Mesh, params: SymmetryParams, rng) -> _Surface:
     centroid = ref.mean(axis=0)
     # A first reach of several sample spacings (sqrt(area / m)) finds the identity's distances: the sampling's
     # own spacing, which the bars are set above; the grid then reaches twice the far bar.
-    tri = mesh.vertices.astype(np.float64)[mesh.faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
-    spacing = np.sqrt(area / len(ref))
+    spacing = np.sqrt(_face_areas(mesh).sum() / len(ref))
     own = _Surface(probe, probe_rgb, ref_rgb, centroid, 0.0, 0.0, _Grid(ref - centroid, 8.0 * spacing)) \
         .distances(np.eye(3))[0]
     limit = own.mean() + params.tolerance * float(mesh.diameter)

@@ -352,9 +352,7 @@ class Renderer(Closing):
             if self._ctx is None:
                 raise ClosedError("renderer: used after close()")
             with self._ctx:
-                height, width = int(size[0]), int(size[1])
-                if height <= 0 or width <= 0:
-                    raise RenderError(f"size: expected positive (height, width), got {size}")
+                height, width = _checked_size(size)
                 pose = np.asarray(cam_from_obj, dtype=np.float64)
                 gm = self._gpu_mesh(mesh)
                 buf = self._draw(gm, gm.surface_vao, self._surface_prog, mesh, pose, validate_K(K), (height, width))
@@ -363,15 +361,16 @@ class Renderer(Closing):
         return SurfaceOutput(normals=normals, albedo=_unpacked(buf[..., 3], mask), mask=mask)
 
     def _draw(self, gm: _GpuMesh, vao, prog, mesh: Mesh, pose: np.ndarray, K: np.ndarray, size: tuple) -> np.ndarray:
-        """One draw of ``vao`` by ``prog`` (whose texture is bound here) at ``pose``; the read-back (H, W, 4)
-        float32, cleared to (0, 0, 0, -1) where nothing was drawn. The context is current (the caller's lock)."""
+        """One draw of ``vao`` by ``prog`` (whose texture is bound here; its other uniforms, the light, are the
+        caller's) at ``pose``; the read-back (H, W, 4) float32, cleared to (0, 0, 0, -1) where nothing was drawn.
+        The context is current (the caller's lock). Every render goes through it."""
         import moderngl
 
         height, width = size
         fbo = self._fbo(width, height)
         fbo.use()
         self._ctx.viewport = (0, 0, width, height)
-        self._ctx.enable_only(moderngl.DEPTH_TEST)
+        self._ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: the clip matrix mirrors y, meshes are not always closed
         prog["use_texture"].value = gm.texture is not None
         if gm.texture is not None:
             gm.texture.use(0)
@@ -393,24 +392,11 @@ class Renderer(Closing):
         prog["cam_from_obj"].write(pose.T.astype("f4").tobytes())
 
     def _render_many(self, mesh, cam_from_obj_list, K, size, *, light, color) -> list:
-        height, width = int(size[0]), int(size[1])
-        if height <= 0 or width <= 0:
-            raise RenderError(f"size: expected positive (height, width), got {size}")
+        height, width = _checked_size(size)
         Ks = [validate_K(k) for k in K] if np.ndim(K) == 3 else None
         K0 = validate_K(K) if Ks is None else None
         gm = self._gpu_mesh(mesh)
-        fbo = self._fbo(width, height)
-        ctx = self._ctx
-        fbo.use()
-        ctx.viewport = (0, 0, width, height)
-        import moderngl
-
-        ctx.enable_only(moderngl.DEPTH_TEST)  # no culling: the clip matrix mirrors y, meshes are not always closed
         prog = self._prog
-        prog["use_texture"].value = gm.texture is not None
-        if gm.texture is not None:
-            gm.texture.use(0)
-            prog["tex"].value = 0
         d = np.asarray(light.direction_cam, dtype=np.float64)
         prog["light_dir_cam"].value = tuple((d / max(np.linalg.norm(d), 1e-9)).tolist())
         prog["ambient"].value = float(light.ambient)
@@ -419,11 +405,7 @@ class Renderer(Closing):
         out = []
         for i, pose in enumerate(cam_from_obj_list):
             pose = np.asarray(pose, dtype=np.float64)
-            Ki = K0 if Ks is None else Ks[i]
-            self._set_camera(prog, mesh, pose, Ki, width, height)
-            fbo.clear(0.0, 0.0, 0.0, -1.0, depth=1.0)
-            gm.vao.render()
-            buf = np.frombuffer(fbo.read(components=4, dtype="f4"), dtype=np.float32).reshape(height, width, 4)
+            buf = self._draw(gm, gm.vao, prog, mesh, pose, K0 if Ks is None else Ks[i], (height, width))
             out.append(_decoded(buf, pose, color))
         return out
 
@@ -442,6 +424,14 @@ def _decoded(buf: np.ndarray, pose: np.ndarray, color: bool) -> RenderOutput:
     depth[~mask] = 0.0
     rgb = _unpacked(alpha, mask) if color else None
     return RenderOutput(rgb=rgb, geometry=geometry, depth=depth, mask=mask)
+
+
+def _checked_size(size) -> tuple:
+    """(height, width) ints of a render ``size``, or a RenderError when either is not positive."""
+    height, width = int(size[0]), int(size[1])
+    if height <= 0 or width <= 0:
+        raise RenderError(f"size: expected positive (height, width), got {size}")
+    return height, width
 
 
 def _unpacked(alpha: np.ndarray, mask: np.ndarray) -> np.ndarray:
