@@ -33,6 +33,8 @@ _LOWER_BOUNDS = {
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
+LIGHT_FIT_BEHIND = ("linear", "lit_share")
+"""How the light fit judges a light behind the object (:attr:`LightFitParams.behind`)."""
 # Fields that take one of a few names, and the names (checked by EstimatorConfig.__post_init__).
 _FLOW_PRESETS = ("ultrafast", "fast", "medium")
 _BACKGROUNDS = ("auto", "query", "mean", "black", "query_filled")
@@ -52,6 +54,7 @@ _CHOICES = {
     "silhouette_normal": ("off", "mask"),
     "depth_polish_edges": ("outline", "all"),
     "refine_light": ("template", "query", "mask"), "refine_light_scope": ("hypothesis", "query"),
+    "light_fit_behind": LIGHT_FIT_BEHIND,
 }
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "depth_polish", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
@@ -546,6 +549,14 @@ class EstimatorConfig:
     view (every hypothesis and flip its own, at its own pose). "query": once per query, at the first start's pose
     (the selector's best hypothesis), and shared by every refinement of that query, so that the hypotheses'
     agreement scores compare renders under one light."""
+    light_fit_behind: Literal["linear", "lit_share"] = "linear"
+    """With ``refine_light`` "query" or "mask": how the fit tells a light from behind the object (then the
+    template light) (:attr:`LightFitParams.behind`). "linear": the first, linear fit (no shadows) has its light
+    less than ``_MIN_FRONT`` towards the camera; a light from the side then reads as "behind" (the shadowed half
+    pulls the linear fit's direction away from the camera), which rejects most fits on real photographs.
+    "lit_share": the shadowed pixels carry the ambient term from the first round (the template light's shadows),
+    and a light is behind when it leaves less than ``LightFitParams.min_lit`` of the fit's pixels lit (fifteenth
+    session, branch lit15; benchmarks/RESULTS.md, "The light fit on real photographs")."""
 
     # -- speed only where a mask is given (issue 9's speed target; fourteenth session, branch mfast14)
     mask_preset: str = "fast_masks"
@@ -758,7 +769,8 @@ class EstimatorConfig:
                             silhouette_subpixel=with_mask and self.silhouette_subpixel != "off",
                             flow_sigma=float(self.refine_flow_sigma),
                             silhouette_normal=with_mask and self.silhouette_normal == "mask",
-                            query_light=self.refine_light == "query" or (with_mask and self.refine_light == "mask"))
+                            query_light=self.refine_light == "query" or (with_mask and self.refine_light == "mask"),
+                            light_fit=LightFitParams(behind=self.light_fit_behind))
 
     def estimated_mask_refine_params(self) -> "RefineParams":
         """:meth:`refine_params` for a query whose mask is the estimate of ``box_mask`` / ``mask_iterate``: its
@@ -849,6 +861,28 @@ class KeypointParams:
 
 
 @dataclass(frozen=True)
+class LightFitParams:
+    """Parameters of the query's light fit (:func:`refpose_cv.light_fit.fit_light`); from
+    :class:`EstimatorConfig` (``light_fit_behind``).
+
+    behind : "linear" (the fit's first round is linear, and a light from behind is judged on it) or "lit_share"
+        (every round shades the pixels the last light left in shadow by the ambient term alone, the fallback's
+        shadows at first, and a light is behind when it leaves less than ``min_lit`` of the fit's pixels lit).
+    min_lit : with "lit_share", the share of the fit's pixels a light must leave lit (n . l > 0), in (0, 1].
+    """
+
+    behind: Literal["linear", "lit_share"] = "linear"
+    min_lit: float = 0.2
+
+    def __post_init__(self):
+        if self.behind not in LIGHT_FIT_BEHIND:
+            raise InputError(f"behind: expected one of {', '.join(map(repr, LIGHT_FIT_BEHIND))}, got {self.behind!r}")
+        _check_float("min_lit", self.min_lit)
+        if not 0.0 < self.min_lit <= 1.0:
+            raise InputError(f"min_lit: expected in (0, 1], got {self.min_lit!r}")
+
+
+@dataclass(frozen=True)
 class RefineParams:
     """Parameters of classical refinement (:func:`refpose_cv.refine.refine_classical`).
 
@@ -916,3 +950,5 @@ class RefineParams:
     query_light: bool = False
     """Shade the reference under the query's light fitted at the first view (:func:`refpose_cv.light_fit.fit_light_at`)
     instead of ``TEMPLATE_LIGHT`` (``EstimatorConfig.refine_light``)."""
+    light_fit: LightFitParams = LightFitParams()
+    """With ``query_light``: the light fit's parameters (``EstimatorConfig.light_fit_behind``)."""

@@ -14,7 +14,10 @@ only near the truth), re-linearised where the fitted light leaves a pixel in sha
 ambient and diffuse alike; the local normalisation removes it, so the fitted pair is rescaled to the fallback's
 total ``ambient + diffuse`` (the brightest shading stays as bright as the template light's). Where the fit is
 ill-posed (too few pixels, a light from behind the object, a residual no better than the fallback light's) the
-fallback light is returned.
+fallback light is returned. How "behind" is told is :attr:`~refpose_cv.config.LightFitParams.behind`: judged on the
+first, linear round ("linear"), a light from the side reads as behind (its shadowed half pulls the linear
+direction away from the camera); "lit_share" starts from the fallback's shadows and asks that the light leave
+enough of the fit's pixels lit.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .config import LightFitParams
 from .errors import ImageError, InputError
 from .photometric import to_gray
 from .render import Light, Renderer
@@ -119,7 +123,7 @@ def _fallback_prior(a: np.ndarray, normals: np.ndarray, smooth, q_s: np.ndarray,
 
 
 def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarray, valid: np.ndarray, *,
-              fallback: Light) -> LightFit:
+              fallback: Light, params: LightFitParams = LightFitParams()) -> LightFit:
     """Fit the renderer's light to a query (module docstring), or return ``fallback``.
 
     Parameters
@@ -131,6 +135,7 @@ def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarr
     valid : (H, W) bool, the pixels to fit on (on the render, and on the query mask where known).
     fallback : the light returned when the fit is ill-posed, and the fit's prior (:data:`_RIDGE`); its
         ``ambient + diffuse`` and ``specular`` are also the fitted light's.
+    params : how a light from behind the object is told (:class:`~refpose_cv.config.LightFitParams`).
 
     Returns
     -------
@@ -154,34 +159,49 @@ def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarr
     q_s = smooth(q).astype(np.float64)
     prior, fb_residual = _fallback_prior(a, normals, smooth, q_s, fallback)
     an, a_s = a[..., None] * normals, smooth(a)
-    keep, shaded = np.ones(len(vs), bool), an
+    linear = params.behind == "linear"
+    # "linear": the first round has no shadows; "lit_share": the fallback's shadows carry the ambient term alone.
+    keep, shaded = np.ones(len(vs), bool), an if linear else an * _lit(normals, prior)[..., None]
     for i in range(_ITERATIONS):
         A = np.column_stack([a_s, smooth(shaded)]).astype(np.float64)
         x, r, keep = _trimmed_solve(A, q_s, keep if keep.sum() >= _MIN_PIXELS else np.ones(len(vs), bool), prior)
         fit = LightFit(fallback, False, "", len(vs), float(np.median(np.abs(r))), fb_residual)
-        if i == 0 and _behind(x):  # judged on the linear fit: a light from behind leaves every pixel in shadow
+        lit = _lit(normals, x)
+        share = None if linear else float(lit[vs, us].mean())
+        # "linear": judged on the first, linear round (a light from behind leaves every pixel in shadow);
+        # "lit_share": on every round, by the share of the fit's pixels its light leaves lit.
+        if (i == 0 or not linear) and _behind(x, share, params.min_lit):
             return replace(fit, reason="light from behind the object")
         # The shadowed pixels (n . w <= 0 at this fit) carry the ambient term only.
-        shaded = an * (normals @ x[1:].astype(np.float32) > 0)[..., None]
-    return _checked(x, fit)
+        shaded = an * lit[..., None]
+    return _checked(x, fit, share, params.min_lit)
 
 
-def _behind(x: np.ndarray) -> bool:
-    """Whether the fitted (ambient, w) ``x`` (4,) has its light behind the object (or no direction at all): the
-    unit vector towards it has less than :data:`_MIN_FRONT` towards the camera (-z)."""
+def _lit(normals: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of ``normals`` (H, W, 3) float32 that the light of (ambient, w) ``x`` (4,) lights
+    (n . w > 0)."""
+    return normals @ np.asarray(x[1:], np.float32) > 0
+
+
+def _behind(x: np.ndarray, lit_share: Optional[float], min_lit: float) -> bool:
+    """Whether the fitted (ambient, w) ``x`` (4,) has its light behind the object (or no direction at all). With
+    ``lit_share`` None, the unit vector towards it has less than :data:`_MIN_FRONT` towards the camera (-z);
+    otherwise ``lit_share``, the share of the fit's pixels it lights, is below ``min_lit``."""
     d = float(np.linalg.norm(x[1:]))
-    return not d > _MIN_GAIN or -x[3] / d < _MIN_FRONT
+    if not d > _MIN_GAIN:
+        return True
+    return -x[3] / d < _MIN_FRONT if lit_share is None else lit_share < min_lit
 
 
-def _checked(x: np.ndarray, fit: LightFit) -> LightFit:
+def _checked(x: np.ndarray, fit: LightFit, lit_share: Optional[float], min_lit: float) -> LightFit:
     """The fitted (ambient, w) ``x`` (4,) as the light of ``fit`` (which holds the fallback), or ``fit`` with the
-    reason where the fit is ill-posed."""
+    reason where the fit is ill-posed (``lit_share``, ``min_lit``: as in :func:`_behind`)."""
     fallback = fit.light
     ambient, w = float(x[0]), np.asarray(x[1:], np.float64)
     diffuse = float(np.linalg.norm(w))
     if ambient + diffuse <= _MIN_GAIN or diffuse <= _MIN_GAIN:
         return replace(fit, reason="no diffuse term")
-    if _behind(x):
+    if _behind(x, lit_share, min_lit):
         return replace(fit, reason="light from behind the object")
     to_light = w / diffuse
     if not fit.residual < (1.0 - _RESIDUAL_MARGIN) * fit.fallback_residual:
@@ -195,7 +215,8 @@ def _checked(x: np.ndarray, fit: LightFit) -> LightFit:
 
 
 def fit_light_at(renderer: Renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarray, query_rgb: np.ndarray,
-                 query_mask: Optional[np.ndarray], fallback: Light) -> LightFit:
+                 query_mask: Optional[np.ndarray], fallback: Light,
+                 params: LightFitParams = LightFitParams()) -> LightFit:
     """:func:`fit_light` on a query crop at a pose: the base colour and normals rendered there
     (:meth:`~refpose_cv.render.Renderer.render_surface`), on the crop area-downsampled to about :data:`_FIT_SIDE`.
 
@@ -206,7 +227,7 @@ def fit_light_at(renderer: Renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarr
     K : (3, 3) float, the crop's camera.
     query_rgb : (S, S, 3) uint8 BGR, the query crop.
     query_mask : (S, S) bool query mask on the crop, or None (box only: the render's mask alone).
-    fallback : as in :func:`fit_light`.
+    fallback, params : as in :func:`fit_light`.
     """
     if query_rgb.ndim != 3 or query_rgb.dtype != np.uint8:
         raise ImageError(f"query_rgb: expected (S, S, 3) uint8, got {query_rgb.shape} {query_rgb.dtype}")
@@ -220,7 +241,7 @@ def fit_light_at(renderer: Renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarr
     # Area averages of unit normals, made unit again; the fit keeps the pixels wholly on the (visible) object.
     length = np.sqrt(np.einsum("ijk,ijk->ij", normals, normals))
     valid = (inside > 0.999) & (length > 0.5)
-    return fit_light(q, a, normals / np.maximum(length, 1e-6)[..., None], valid, fallback=fallback)
+    return fit_light(q, a, normals / np.maximum(length, 1e-6)[..., None], valid, fallback=fallback, params=params)
 
 
 def _downsampled(image: np.ndarray, factor: int) -> np.ndarray:

@@ -157,7 +157,7 @@ def query_light_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Re
     """The query's light fitted on the refinement crop at ``pose`` (4, 4) mm
     (:func:`~refpose_cv.light_fit.fit_light_at`; ``TEMPLATE_LIGHT`` where the fit is ill-posed)."""
     crop, q_rgb, q_mask = _query_crop(query, pose, mesh, params)
-    return fit_light_at(renderer, mesh, pose, crop.K, q_rgb, q_mask, TEMPLATE_LIGHT).light
+    return fit_light_at(renderer, mesh, pose, crop.K, q_rgb, q_mask, TEMPLATE_LIGHT, params.light_fit).light
 
 
 def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer, params: RefineParams,
@@ -170,7 +170,7 @@ def _view_at(query: ImageQuery, pose: np.ndarray, mesh: Mesh, renderer: Renderer
         light = TEMPLATE_LIGHT
         if params.query_light:
             light = query.light if query.light is not None else \
-                fit_light_at(renderer, mesh, pose, crop.K, q_rgb, q_mask, TEMPLATE_LIGHT).light
+                fit_light_at(renderer, mesh, pose, crop.K, q_rgb, q_mask, TEMPLATE_LIGHT, params.light_fit).light
     ref = renderer.render(mesh, pose, crop.K, (params.size, params.size), light=light)
     # Resolution matching: an enlarged crop holds less detail than the sharp render.
     s = upsampling_factor(crop) if params.match_resolution else 1.0

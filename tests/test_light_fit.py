@@ -8,6 +8,7 @@ import pytest
 
 from helpers import random_rotation, synthetic_query
 from refpose_cv import EstimatorConfig
+from refpose_cv.config import LightFitParams
 from refpose_cv.crop import ImageQuery, crop_image, make_crop
 from refpose_cv.errors import ImageError, InputError
 from refpose_cv.flow import FlowEstimator
@@ -192,3 +193,52 @@ def test_query_scope_fits_one_light_for_every_refinement(renderer, box_mesh, mon
     assert counts["query"] == 1 and counts["hypothesis"] > 1, counts
     with pytest.raises(InputError, match="refine_light_scope"):
         EstimatorConfig(refine_light_scope="image")
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_lit_share_recovers_a_light_from_the_side(renderer, ball, seed):
+    """``light_fit_behind`` (fifteenth session, branch lit15): the sphere lit from the side (10 % towards the
+    camera, ambient 0.3). Judged on the linear first round, the shadowed half pulls the direction away from the
+    camera and the fit falls back ("behind"); "lit_share" recovers the direction within 2 degrees (measured:
+    <= 0.3 deg) with a residual under a fifth of the fallback's."""
+    d = np.array([1.0, 0.0, 0.1]) / np.linalg.norm([1.0, 0.0, 0.1])
+    true = Light(direction_cam=tuple(d), ambient=0.3, diffuse=0.7, specular=0.05)
+    T, crop, q, mask = _lit_crop(renderer, ball, true, seed)
+    linear = fit_light_at(renderer, ball, T, crop.K, q, mask, TEMPLATE_LIGHT)
+    assert not linear.fitted and "behind" in linear.reason and linear.light == TEMPLATE_LIGHT
+    fit = fit_light_at(renderer, ball, T, crop.K, q, mask, TEMPLATE_LIGHT, LightFitParams(behind="lit_share"))
+    assert fit.fitted, fit.reason
+    assert _angle_deg(fit.light.direction_cam, d) < 2.0
+    assert fit.residual < 0.2 * fit.fallback_residual
+
+
+def test_lit_share_still_rejects_a_light_from_behind():
+    """A cap facing the camera, lit from behind: its light leaves under a fifth of the fit's pixels lit, and
+    "lit_share" falls back as "linear" does."""
+    h = w = 64
+    yy, xx = np.mgrid[:h, :w]
+    nx, ny = (xx - 32) / 50.0, (yy - 32) / 50.0
+    normals = np.dstack([nx, ny, -np.sqrt(1 - nx**2 - ny**2)]).astype(np.float32)
+    albedo = np.random.default_rng(0).uniform(0.3, 0.9, (h, w)).astype(np.float32)
+    # A light from behind and the left lights a crescent at the rim, 8 % of the cap.
+    to_light = np.array([-0.8, 0.0, 0.6])
+    rim = albedo * (0.2 + 0.8 * np.maximum(normals @ to_light, 0)).astype(np.float32)
+    out = fit_light(rim, albedo, normals, np.ones((h, w), bool), fallback=TEMPLATE_LIGHT,
+                    params=LightFitParams(behind="lit_share"))
+    assert not out.fitted and out.light == TEMPLATE_LIGHT and "behind" in out.reason
+
+
+def test_light_fit_behind_field():
+    assert EstimatorConfig().light_fit_behind == "linear"  # off by default
+    assert EstimatorConfig().refine_params(with_mask=True).light_fit == LightFitParams()
+    cfg = EstimatorConfig(light_fit_behind="lit_share")
+    for params in (cfg.refine_params(with_mask=True), cfg.refine_params(with_mask=False),
+                   cfg.estimated_mask_refine_params(), cfg.hypothesis_refine_params(cfg.refine_params(with_mask=True))):
+        assert params.light_fit.behind == "lit_share"
+    with pytest.raises(InputError, match="light_fit_behind"):
+        EstimatorConfig(light_fit_behind="front")
+    with pytest.raises(InputError, match="behind"):
+        LightFitParams(behind="linear_fit")
+    for bad in (0.0, 1.5, float("nan"), True):
+        with pytest.raises(InputError, match="min_lit"):
+            LightFitParams(min_lit=bad)
