@@ -33,7 +33,7 @@ _LOWER_BOUNDS = {
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
-LIGHT_FIT_BEHIND = ("linear", "lit_share")
+LIGHT_FIT_BEHIND = ("linear", "lit_share", "search")
 """How the light fit judges a light behind the object (:attr:`LightFitParams.behind`)."""
 # Fields that take one of a few names, and the names (checked by EstimatorConfig.__post_init__).
 _FLOW_PRESETS = ("ultrafast", "fast", "medium")
@@ -549,14 +549,16 @@ class EstimatorConfig:
     view (every hypothesis and flip its own, at its own pose). "query": once per query, at the first start's pose
     (the selector's best hypothesis), and shared by every refinement of that query, so that the hypotheses'
     agreement scores compare renders under one light."""
-    light_fit_behind: Literal["linear", "lit_share"] = "linear"
+    light_fit_behind: Literal["linear", "lit_share", "search"] = "linear"
     """With ``refine_light`` "query" or "mask": how the fit tells a light from behind the object (then the
     template light) (:attr:`LightFitParams.behind`). "linear": the first, linear fit (no shadows) has its light
     less than ``_MIN_FRONT`` towards the camera; a light from the side then reads as "behind" (the shadowed half
     pulls the linear fit's direction away from the camera), which rejects most fits on real photographs.
     "lit_share": the shadowed pixels carry the ambient term from the first round (the template light's shadows),
-    and a light is behind when it leaves less than ``LightFitParams.min_lit`` of the fit's pixels lit (fifteenth
-    session, branch lit15; benchmarks/RESULTS.md, "The light fit on real photographs")."""
+    and a light is behind when it leaves less than ``LightFitParams.min_lit`` of the fit's pixels lit. "search":
+    "lit_share", and where it ends behind, its rounds again from the shadows of the best of 16 lights all round
+    (on ycbv-mini at the GT pose the fit then holds on 10 of 12 targets, against 3 ("linear") and 5
+    ("lit_share")). Fifteenth session, branch lit15; benchmarks/RESULTS.md, "The light fit on real photographs"."""
 
     # -- speed only where a mask is given (issue 9's speed target; fourteenth session, branch mfast14)
     mask_preset: str = "fast_masks"
@@ -867,11 +869,14 @@ class LightFitParams:
 
     behind : "linear" (the fit's first round is linear, and a light from behind is judged on it) or "lit_share"
         (every round shades the pixels the last light left in shadow by the ambient term alone, the fallback's
-        shadows at first, and a light is behind when it leaves less than ``min_lit`` of the fit's pixels lit).
+        shadows at first, and a light is behind when it leaves less than ``min_lit`` of the fit's pixels lit) or
+        "search" ("lit_share", and where its rounds end behind, the rounds again from the shadows of the one of 16
+        lights all round whose first round fits best: the clamped model is not linear, and from the fallback's
+        shadows the rounds of a light from above or the side often end behind).
     min_lit : with "lit_share", the share of the fit's pixels a light must leave lit (n . l > 0), in (0, 1].
     """
 
-    behind: Literal["linear", "lit_share"] = "linear"
+    behind: Literal["linear", "lit_share", "search"] = "linear"
     min_lit: float = 0.2
 
     def __post_init__(self):

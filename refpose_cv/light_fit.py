@@ -59,6 +59,11 @@ _RIDGE = 1e-4
 gain: a few planar faces do not determine ambient and direction apart (three face normals fix three shadings, which
 a direction alone explains), and the ridge picks, among the lights that explain them, the one nearest the
 fallback."""
+_SEARCH_TO_LIGHT = np.array([[np.cos(t) * c, np.sin(t) * c, -sz] for sz, c in ((0.0, 1.0), (0.7071, 0.7071))
+                             for t in np.arange(8) * np.pi / 4])
+"""With ``LightFitParams.behind`` "search", where the rounds from the fallback's shadows end behind the object: unit
+directions towards the light (camera frame) whose shadows may start them instead, 8 round the view (perpendicular
+to it) and 8 at 45 degrees towards the camera (:func:`_searched`)."""
 _MAX_SAMPLES = 6000
 """Pixels the fit samples at most (a regular grid over the valid ones)."""
 
@@ -158,23 +163,65 @@ def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarr
 
     q_s = smooth(q).astype(np.float64)
     prior, fb_residual = _fallback_prior(a, normals, smooth, q_s, fallback)
-    an, a_s = a[..., None] * normals, smooth(a)
-    linear = params.behind == "linear"
-    # "linear": the first round has no shadows; "lit_share": the fallback's shadows carry the ambient term alone.
-    keep, shaded = np.ones(len(vs), bool), an if linear else an * _lit(normals, prior)[..., None]
-    for i in range(_ITERATIONS):
-        A = np.column_stack([a_s, smooth(shaded)]).astype(np.float64)
-        x, r, keep = _trimmed_solve(A, q_s, keep if keep.sum() >= _MIN_PIXELS else np.ones(len(vs), bool), prior)
-        fit = LightFit(fallback, False, "", len(vs), float(np.median(np.abs(r))), fb_residual)
-        lit = _lit(normals, x)
-        share = None if linear else float(lit[vs, us].mean())
-        # "linear": judged on the first, linear round (a light from behind leaves every pixel in shadow);
-        # "lit_share": on every round, by the share of the fit's pixels its light leaves lit.
-        if (i == 0 or not linear) and _behind(x, share, params.min_lit):
-            return replace(fit, reason="light from behind the object")
-        # The shadowed pixels (n . w <= 0 at this fit) carry the ambient term only.
-        shaded = an * lit[..., None]
+    data = _FitData(a_s=smooth(a), q_s=q_s, an=a[..., None] * normals, normals=normals, vs=vs, us=us, prior=prior,
+                    smooth=smooth)
+    # "linear": the first round has no shadows; otherwise it has the fallback's.
+    x, r, share = _rounds(data, None if params.behind == "linear" else _lit(normals, prior), params.min_lit)
+    if x is None and params.behind == "search":  # behind from the fallback's shadows: start from others'
+        x, r, share = _searched(data, params.min_lit)
+    fit = LightFit(fallback, False, "", len(vs), float(np.median(np.abs(r))), fb_residual)
+    if x is None:
+        return replace(fit, reason="light from behind the object")
     return _checked(x, fit, share, params.min_lit)
+
+
+def _searched(data: "_FitData", min_lit: float) -> tuple:
+    """:func:`_rounds` from the shadows of the light of :data:`_SEARCH_TO_LIGHT` whose one round (from its own
+    shadows) leaves the least median absolute residual with a light not behind; (None, residuals, None) where
+    every one is behind."""
+    best, best_residual, r = None, np.inf, None
+    for to_light in _SEARCH_TO_LIGHT.astype(np.float32):
+        start = data.normals @ to_light > 0
+        x, r, _ = _rounds(data, start, min_lit, rounds=1)
+        if x is not None and float(np.median(np.abs(r))) < best_residual:
+            best, best_residual = start, float(np.median(np.abs(r)))
+    return (None, r, None) if best is None else _rounds(data, best, min_lit)
+
+
+@dataclass(frozen=True)
+class _FitData:
+    """What :func:`fit_light`'s rounds solve with: ``a_s``, ``q_s`` (n,) float the blurred albedo and query at the
+    ``n`` samples (``vs``, ``us``: their rows and columns); ``an`` (H, W, 3) float32 albedo x normal; ``normals``
+    (H, W, 3) float32; ``prior`` (4,) the fallback's (ambient, w); ``smooth`` the blur at the samples."""
+
+    a_s: np.ndarray
+    q_s: np.ndarray
+    an: np.ndarray
+    normals: np.ndarray
+    vs: np.ndarray
+    us: np.ndarray
+    prior: np.ndarray
+    smooth: object
+
+
+def _rounds(data: _FitData, start: Optional[np.ndarray], min_lit: float, rounds: int = _ITERATIONS) -> tuple:
+    """(x (4,) or None, residuals (n,), lit share or None): ``rounds`` trimmed rounds, each shading only
+    the pixels the last round's light lit. ``start`` None: the first round is linear (no shadows) and "behind" is
+    judged on it by direction (:func:`_behind`); otherwise (H, W) bool, the pixels the first round shades, and
+    every round is judged by its lit share. x is None where a round's light is behind."""
+    keep, n = np.ones(len(data.vs), bool), len(data.vs)
+    shaded = data.an if start is None else data.an * start[..., None]
+    for i in range(rounds):
+        A = np.column_stack([data.a_s, data.smooth(shaded)]).astype(np.float64)
+        x, r, keep = _trimmed_solve(A, data.q_s, keep if keep.sum() >= _MIN_PIXELS else np.ones(n, bool), data.prior)
+        lit = _lit(data.normals, x)
+        share = None if start is None else float(lit[data.vs, data.us].mean())
+        # Linear: judged on the first round (a light from behind leaves every pixel in shadow); else every round.
+        if (i == 0 or start is not None) and _behind(x, share, min_lit):
+            return None, r, share
+        # The shadowed pixels (n . w <= 0 at this fit) carry the ambient term only.
+        shaded = data.an * lit[..., None]
+    return x, r, share
 
 
 def _lit(normals: np.ndarray, x: np.ndarray) -> np.ndarray:

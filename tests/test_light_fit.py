@@ -242,3 +242,25 @@ def test_light_fit_behind_field():
     for bad in (0.0, 1.5, float("nan"), True):
         with pytest.raises(InputError, match="min_lit"):
             LightFitParams(min_lit=bad)
+
+
+def test_search_recovers_a_light_from_above_that_lit_share_rejects():
+    """A cap facing the camera lit from above and slightly behind (the light of YCB-V's photographs, seen from
+    above the table): from the fallback's shadows the rounds end with a light that lights under a fifth of it
+    ("lit_share" falls back); "search" restarts from the shadows of a light from above and recovers the direction
+    within 10 degrees (measured: 7.9; the cap's normals span part of the hemisphere only, and the ridge picks
+    among lights that explain it nearly alike: residual 1e-4 against the fallback's 0.05)."""
+    h = w = 64
+    yy, xx = np.mgrid[:h, :w]
+    nx, ny = (xx - 32) / 40.0, (yy - 32) / 40.0
+    normals = np.dstack([nx, ny, -np.sqrt(np.clip(1 - nx**2 - ny**2, 0.05, 1))]).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=2, keepdims=True)
+    albedo = np.random.default_rng(0).uniform(0.3, 0.9, (h, w)).astype(np.float32)
+    to_light = np.array([0.0, -0.95, 0.3]) / np.linalg.norm([0.0, -0.95, 0.3])
+    query = (albedo * (0.2 + 0.8 * np.maximum(normals @ to_light, 0))).astype(np.float32)
+    valid = np.ones((h, w), bool)
+    share = fit_light(query, albedo, normals, valid, fallback=TEMPLATE_LIGHT, params=LightFitParams(behind="lit_share"))
+    assert not share.fitted and "behind" in share.reason
+    search = fit_light(query, albedo, normals, valid, fallback=TEMPLATE_LIGHT, params=LightFitParams(behind="search"))
+    assert search.fitted, search.reason
+    assert _angle_deg(search.light.direction_cam, -to_light) < 10.0 and search.residual < 0.1 * search.fallback_residual
