@@ -556,9 +556,9 @@ class EstimatorConfig:
     pulls the linear fit's direction away from the camera), which rejects most fits on real photographs.
     "lit_share": the shadowed pixels carry the ambient term from the first round (the template light's shadows),
     and a light is behind when it leaves less than ``LightFitParams.min_lit`` of the fit's pixels lit. "search":
-    "lit_share", and where it ends behind, its rounds again from the shadows of the best of 16 lights all round
-    (on ycbv-mini at the GT pose the fit then holds on 10 of 12 targets, against 3 ("linear") and 5
-    ("lit_share")). Fifteenth session, branch lit15; benchmarks/RESULTS.md, "The light fit on real photographs"."""
+    "linear" where it holds; where it ends behind, "lit_share", and where that ends behind too, its rounds again
+    from the shadows of the best of 16 lights all round (on ycbv-mini at the GT pose the fit then holds on 10 of
+    12 targets, against 3 ("linear") and 5 ("lit_share")). "lit_share" fails the rule (h7-m -0.010). Fifteenth session, branch lit15; benchmarks/RESULTS.md, "The light fit on real photographs"."""
 
     # -- speed only where a mask is given (issue 9's speed target; fourteenth session, branch mfast14)
     mask_preset: str = "fast_masks"
@@ -870,9 +870,10 @@ class LightFitParams:
     behind : "linear" (the fit's first round is linear, and a light from behind is judged on it) or "lit_share"
         (every round shades the pixels the last light left in shadow by the ambient term alone, the fallback's
         shadows at first, and a light is behind when it leaves less than ``min_lit`` of the fit's pixels lit) or
-        "search" ("lit_share", and where its rounds end behind, the rounds again from the shadows of the one of 16
-        lights all round whose first round fits best: the clamped model is not linear, and from the fallback's
-        shadows the rounds of a light from above or the side often end behind).
+        "search" ("linear", and where its light ends behind, "lit_share", and where that ends behind too, the
+        rounds again from the shadows of the one of 16 lights all round whose first round fits best: the clamped
+        model is not linear, and from the fallback's shadows the rounds of a light from above or the side often
+        end behind; where "linear" holds, its light).
     min_lit : with "lit_share", the share of the fit's pixels a light must leave lit (n . l > 0), in (0, 1].
     """
 

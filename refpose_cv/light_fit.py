@@ -61,7 +61,8 @@ a direction alone explains), and the ridge picks, among the lights that explain 
 fallback."""
 _SEARCH_TO_LIGHT = np.array([[np.cos(t) * c, np.sin(t) * c, -sz] for sz, c in ((0.0, 1.0), (0.7071, 0.7071))
                              for t in np.arange(8) * np.pi / 4])
-"""With ``LightFitParams.behind`` "search", where the rounds from the fallback's shadows end behind the object: unit
+"""With ``LightFitParams.behind`` "search", where the linear rounds and those from the fallback's shadows end behind
+the object: unit
 directions towards the light (camera frame) whose shadows may start them instead, 8 round the view (perpendicular
 to it) and 8 at 45 degrees towards the camera (:func:`_searched`)."""
 _MAX_SAMPLES = 6000
@@ -165,10 +166,14 @@ def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarr
     prior, fb_residual = _fallback_prior(a, normals, smooth, q_s, fallback)
     data = _FitData(a_s=smooth(a), q_s=q_s, an=a[..., None] * normals, normals=normals, vs=vs, us=us, prior=prior,
                     smooth=smooth)
-    # "linear": the first round has no shadows; otherwise it has the fallback's.
-    x, r, share = _rounds(data, None if params.behind == "linear" else _lit(normals, prior), params.min_lit)
-    if x is None and params.behind == "search":  # behind from the fallback's shadows: start from others'
-        x, r, share = _searched(data, params.min_lit)
+    # "linear" and "search": the first round has no shadows; "lit_share": the fallback's.
+    x, r, share = _rounds(data, _lit(normals, prior) if params.behind == "lit_share" else None, params.min_lit)
+    if params.behind == "search" and (x is None or _behind(x, None, params.min_lit)):
+        # Behind by the linear rounds: the rounds from the fallback's shadows, and where these end behind too,
+        # from the shadows of the light all round that fits best.
+        x, r, share = _rounds(data, _lit(normals, prior), params.min_lit)
+        if x is None:
+            x, r, share = _searched(data, params.min_lit)
     fit = LightFit(fallback, False, "", len(vs), float(np.median(np.abs(r))), fb_residual)
     if x is None:
         return replace(fit, reason="light from behind the object")
