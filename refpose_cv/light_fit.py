@@ -17,7 +17,8 @@ ill-posed (too few pixels, a light from behind the object, a residual no better 
 fallback light is returned. How "behind" is told is :attr:`~refpose_cv.config.LightFitParams.behind`: judged on the
 first, linear round ("linear"), a light from the side reads as behind (its shadowed half pulls the linear
 direction away from the camera); "lit_share" starts from the fallback's shadows and asks that the light leave
-enough of the fit's pixels lit.
+enough of the fit's pixels lit; "search" keeps the linear rounds' light where it holds, and where it is behind tries
+"lit_share", then restarts from the shadows of lights all round (:data:`_SEARCH_TO_LIGHT`).
 """
 
 from __future__ import annotations

@@ -235,6 +235,7 @@ def test_light_fit_behind_field():
     for params in (cfg.refine_params(with_mask=True), cfg.refine_params(with_mask=False),
                    cfg.estimated_mask_refine_params(), cfg.hypothesis_refine_params(cfg.refine_params(with_mask=True))):
         assert params.light_fit.behind == "lit_share"
+    assert EstimatorConfig(light_fit_behind="search").refine_params(with_mask=False).light_fit.behind == "search"
     with pytest.raises(InputError, match="light_fit_behind"):
         EstimatorConfig(light_fit_behind="front")
     with pytest.raises(InputError, match="behind"):
