@@ -560,7 +560,7 @@ class EstimatorConfig:
     from the shadows of the best of 16 lights all round (on ycbv-mini at the GT pose the fit then holds on 10 of
     12 targets, against 3 ("linear") and 5 ("lit_share")). Neither is a default: "lit_share" fails the rule
     (h7-m -0.010); "search" is within the noise on all nine decision sets but its mean is -0.0002 (h7-b -0.013,
-    the largest move), and it costs +8 ms per fit on real photographs. Fifteenth session, branch lit15;
+    the largest move), and it costs +7 ms per fit on real photographs. Fifteenth session, branch lit15;
     benchmarks/RESULTS.md, "The light fit on real photographs"."""
 
     # -- speed only where a mask is given (issue 9's speed target; fourteenth session, branch mfast14)
