@@ -14,7 +14,11 @@ only near the truth), re-linearised where the fitted light leaves a pixel in sha
 ambient and diffuse alike; the local normalisation removes it, so the fitted pair is rescaled to the fallback's
 total ``ambient + diffuse`` (the brightest shading stays as bright as the template light's). Where the fit is
 ill-posed (too few pixels, a light from behind the object, a residual no better than the fallback light's) the
-fallback light is returned.
+fallback light is returned. How "behind" is told is :attr:`~refpose_cv.config.LightFitParams.behind`: judged on the
+first, linear round ("linear"), a light from the side reads as behind (its shadowed half pulls the linear
+direction away from the camera); "lit_share" starts from the fallback's shadows and asks that the light leave
+enough of the fit's pixels lit; "search" keeps the linear rounds' light where it holds, and where it is behind tries
+"lit_share", then restarts from the shadows of lights all round (:data:`_SEARCH_TO_LIGHT`).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from .config import LightFitParams
 from .errors import ImageError, InputError
 from .photometric import to_gray
 from .render import Light, Renderer
@@ -55,6 +60,12 @@ _RIDGE = 1e-4
 gain: a few planar faces do not determine ambient and direction apart (three face normals fix three shadings, which
 a direction alone explains), and the ridge picks, among the lights that explain them, the one nearest the
 fallback."""
+_SEARCH_TO_LIGHT = np.array([[np.cos(t) * c, np.sin(t) * c, -sz] for sz, c in ((0.0, 1.0), (0.7071, 0.7071))
+                             for t in np.arange(8) * np.pi / 4])
+"""With ``LightFitParams.behind`` "search", where the linear rounds and those from the fallback's shadows end behind
+the object: unit
+directions towards the light (camera frame) whose shadows may start them instead, 8 round the view (perpendicular
+to it) and 8 at 45 degrees towards the camera (:func:`_searched`)."""
 _MAX_SAMPLES = 6000
 """Pixels the fit samples at most (a regular grid over the valid ones)."""
 
@@ -119,7 +130,7 @@ def _fallback_prior(a: np.ndarray, normals: np.ndarray, smooth, q_s: np.ndarray,
 
 
 def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarray, valid: np.ndarray, *,
-              fallback: Light) -> LightFit:
+              fallback: Light, params: LightFitParams = LightFitParams()) -> LightFit:
     """Fit the renderer's light to a query (module docstring), or return ``fallback``.
 
     Parameters
@@ -131,6 +142,7 @@ def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarr
     valid : (H, W) bool, the pixels to fit on (on the render, and on the query mask where known).
     fallback : the light returned when the fit is ill-posed, and the fit's prior (:data:`_RIDGE`); its
         ``ambient + diffuse`` and ``specular`` are also the fitted light's.
+    params : how a light from behind the object is told (:class:`~refpose_cv.config.LightFitParams`).
 
     Returns
     -------
@@ -153,35 +165,96 @@ def fit_light(query_gray: np.ndarray, albedo_gray: np.ndarray, normals: np.ndarr
 
     q_s = smooth(q).astype(np.float64)
     prior, fb_residual = _fallback_prior(a, normals, smooth, q_s, fallback)
-    an, a_s = a[..., None] * normals, smooth(a)
-    keep, shaded = np.ones(len(vs), bool), an
-    for i in range(_ITERATIONS):
-        A = np.column_stack([a_s, smooth(shaded)]).astype(np.float64)
-        x, r, keep = _trimmed_solve(A, q_s, keep if keep.sum() >= _MIN_PIXELS else np.ones(len(vs), bool), prior)
-        fit = LightFit(fallback, False, "", len(vs), float(np.median(np.abs(r))), fb_residual)
-        if i == 0 and _behind(x):  # judged on the linear fit: a light from behind leaves every pixel in shadow
-            return replace(fit, reason="light from behind the object")
+    data = _FitData(a_s=smooth(a), q_s=q_s, an=a[..., None] * normals, normals=normals, vs=vs, us=us, prior=prior,
+                    smooth=smooth)
+    # "linear" and "search": the first round has no shadows; "lit_share": the fallback's.
+    x, r, share = _rounds(data, _lit(normals, prior) if params.behind == "lit_share" else None, params.min_lit)
+    if params.behind == "search" and (x is None or _behind(x, None, params.min_lit)):
+        # Behind by the linear rounds: the rounds from the fallback's shadows, and where these end behind too,
+        # from the shadows of the light all round that fits best.
+        x, r, share = _rounds(data, _lit(normals, prior), params.min_lit)
+        if x is None:
+            x, r, share = _searched(data, params.min_lit)
+    fit = LightFit(fallback, False, "", len(vs), float(np.median(np.abs(r))), fb_residual)
+    if x is None:
+        return replace(fit, reason="light from behind the object")
+    return _checked(x, fit, share, params.min_lit)
+
+
+def _searched(data: "_FitData", min_lit: float) -> tuple:
+    """:func:`_rounds` from the shadows of the light of :data:`_SEARCH_TO_LIGHT` whose one round (from its own
+    shadows) leaves the least median absolute residual with a light not behind; (None, residuals, None) where
+    every one is behind."""
+    best, best_residual, r = None, np.inf, None
+    for to_light in _SEARCH_TO_LIGHT.astype(np.float32):
+        start = data.normals @ to_light > 0
+        x, r, _ = _rounds(data, start, min_lit, rounds=1)
+        if x is not None and float(np.median(np.abs(r))) < best_residual:
+            best, best_residual = start, float(np.median(np.abs(r)))
+    return (None, r, None) if best is None else _rounds(data, best, min_lit)
+
+
+@dataclass(frozen=True)
+class _FitData:
+    """What :func:`fit_light`'s rounds solve with: ``a_s``, ``q_s`` (n,) float the blurred albedo and query at the
+    ``n`` samples (``vs``, ``us``: their rows and columns); ``an`` (H, W, 3) float32 albedo x normal; ``normals``
+    (H, W, 3) float32; ``prior`` (4,) the fallback's (ambient, w); ``smooth`` the blur at the samples."""
+
+    a_s: np.ndarray
+    q_s: np.ndarray
+    an: np.ndarray
+    normals: np.ndarray
+    vs: np.ndarray
+    us: np.ndarray
+    prior: np.ndarray
+    smooth: object
+
+
+def _rounds(data: _FitData, start: Optional[np.ndarray], min_lit: float, rounds: int = _ITERATIONS) -> tuple:
+    """(x (4,) or None, residuals (n,), lit share or None): ``rounds`` trimmed rounds, each shading only
+    the pixels the last round's light lit. ``start`` None: the first round is linear (no shadows) and "behind" is
+    judged on it by direction (:func:`_behind`); otherwise (H, W) bool, the pixels the first round shades, and
+    every round is judged by its lit share. x is None where a round's light is behind."""
+    keep, n = np.ones(len(data.vs), bool), len(data.vs)
+    shaded = data.an if start is None else data.an * start[..., None]
+    for i in range(rounds):
+        A = np.column_stack([data.a_s, data.smooth(shaded)]).astype(np.float64)
+        x, r, keep = _trimmed_solve(A, data.q_s, keep if keep.sum() >= _MIN_PIXELS else np.ones(n, bool), data.prior)
+        lit = _lit(data.normals, x)
+        share = None if start is None else float(lit[data.vs, data.us].mean())
+        # Linear: judged on the first round (a light from behind leaves every pixel in shadow); else every round.
+        if (i == 0 or start is not None) and _behind(x, share, min_lit):
+            return None, r, share
         # The shadowed pixels (n . w <= 0 at this fit) carry the ambient term only.
-        shaded = an * (normals @ x[1:].astype(np.float32) > 0)[..., None]
-    return _checked(x, fit)
+        shaded = data.an * lit[..., None]
+    return x, r, share
 
 
-def _behind(x: np.ndarray) -> bool:
-    """Whether the fitted (ambient, w) ``x`` (4,) has its light behind the object (or no direction at all): the
-    unit vector towards it has less than :data:`_MIN_FRONT` towards the camera (-z)."""
+def _lit(normals: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of ``normals`` (H, W, 3) float32 that the light of (ambient, w) ``x`` (4,) lights
+    (n . w > 0)."""
+    return normals @ np.asarray(x[1:], np.float32) > 0
+
+
+def _behind(x: np.ndarray, lit_share: Optional[float], min_lit: float) -> bool:
+    """Whether the fitted (ambient, w) ``x`` (4,) has its light behind the object (or no direction at all). With
+    ``lit_share`` None, the unit vector towards it has less than :data:`_MIN_FRONT` towards the camera (-z);
+    otherwise ``lit_share``, the share of the fit's pixels it lights, is below ``min_lit``."""
     d = float(np.linalg.norm(x[1:]))
-    return not d > _MIN_GAIN or -x[3] / d < _MIN_FRONT
+    if not d > _MIN_GAIN:
+        return True
+    return -x[3] / d < _MIN_FRONT if lit_share is None else lit_share < min_lit
 
 
-def _checked(x: np.ndarray, fit: LightFit) -> LightFit:
+def _checked(x: np.ndarray, fit: LightFit, lit_share: Optional[float], min_lit: float) -> LightFit:
     """The fitted (ambient, w) ``x`` (4,) as the light of ``fit`` (which holds the fallback), or ``fit`` with the
-    reason where the fit is ill-posed."""
+    reason where the fit is ill-posed (``lit_share``, ``min_lit``: as in :func:`_behind`)."""
     fallback = fit.light
     ambient, w = float(x[0]), np.asarray(x[1:], np.float64)
     diffuse = float(np.linalg.norm(w))
     if ambient + diffuse <= _MIN_GAIN or diffuse <= _MIN_GAIN:
         return replace(fit, reason="no diffuse term")
-    if _behind(x):
+    if _behind(x, lit_share, min_lit):
         return replace(fit, reason="light from behind the object")
     to_light = w / diffuse
     if not fit.residual < (1.0 - _RESIDUAL_MARGIN) * fit.fallback_residual:
@@ -195,7 +268,8 @@ def _checked(x: np.ndarray, fit: LightFit) -> LightFit:
 
 
 def fit_light_at(renderer: Renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarray, query_rgb: np.ndarray,
-                 query_mask: Optional[np.ndarray], fallback: Light) -> LightFit:
+                 query_mask: Optional[np.ndarray], fallback: Light,
+                 params: LightFitParams = LightFitParams()) -> LightFit:
     """:func:`fit_light` on a query crop at a pose: the base colour and normals rendered there
     (:meth:`~refpose_cv.render.Renderer.render_surface`), on the crop area-downsampled to about :data:`_FIT_SIDE`.
 
@@ -206,7 +280,7 @@ def fit_light_at(renderer: Renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarr
     K : (3, 3) float, the crop's camera.
     query_rgb : (S, S, 3) uint8 BGR, the query crop.
     query_mask : (S, S) bool query mask on the crop, or None (box only: the render's mask alone).
-    fallback : as in :func:`fit_light`.
+    fallback, params : as in :func:`fit_light`.
     """
     if query_rgb.ndim != 3 or query_rgb.dtype != np.uint8:
         raise ImageError(f"query_rgb: expected (S, S, 3) uint8, got {query_rgb.shape} {query_rgb.dtype}")
@@ -220,7 +294,7 @@ def fit_light_at(renderer: Renderer, mesh, cam_from_obj: np.ndarray, K: np.ndarr
     # Area averages of unit normals, made unit again; the fit keeps the pixels wholly on the (visible) object.
     length = np.sqrt(np.einsum("ijk,ijk->ij", normals, normals))
     valid = (inside > 0.999) & (length > 0.5)
-    return fit_light(q, a, normals / np.maximum(length, 1e-6)[..., None], valid, fallback=fallback)
+    return fit_light(q, a, normals / np.maximum(length, 1e-6)[..., None], valid, fallback=fallback, params=params)
 
 
 def _downsampled(image: np.ndarray, factor: int) -> np.ndarray:
