@@ -27,7 +27,7 @@ _LOWER_BOUNDS = {
     "encoder_input_size": 16, "encoder_classical_weight": 0.0, "encoder_angle_stride": 1,
     "head_top_k": 1, "head_prior_weight": 0.0, "flip_feature_weight": 0.0,
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
-    "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
+    "refine_ransac_iterations": 1, "workers": 1, "blas_threads": 0, "hypothesis_seeds": 0,
     "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1, "hypothesis_keep": 0,
     "hypothesis_k_rest": 0, "flip_size": 16, "flip_encoder_weight": 0.0,
 }
@@ -353,6 +353,13 @@ class EstimatorConfig:
     ``hypothesis_rng="own"``, of the hypotheses' first refinement iterations (classical refiner). 1: the serial
     path. The coarse stage's result does not depend on it: its random draws are made in the serial order first,
     and each PnP seeds OpenCV's RANSAC in its own thread (:mod:`refpose_cv.parallel`)."""
+    blas_threads: int = 1
+    """Threads of numpy's BLAS (OpenBLAS) while the estimator estimates, refines or prepares an object; the count
+    before is restored after each call (:mod:`refpose_cv.blas`). 0: leave numpy's own count (one per core). The
+    pipeline's matrix products are small, so one thread does them for less CPU and less time than two, and the
+    second core stays free for the encoder's and the keypoint collector's threads; the poses are the same bit for
+    bit. With numpy's default two threads the bench's estimate took 25 % more CPU (benchmarks/RESULTS.md, "Speed,
+    fifteenth session"). Where no OpenBLAS is found (another BLAS or system) it has no effect."""
     hypothesis_rng: Literal["shared", "own"] = "shared"
     """Random stream of the hypotheses' first refinement iterations: ``"shared"``, one stream drawn hypothesis
     after hypothesis (they cannot run in parallel: each one's draws depend on how many the one before made), or

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from .appearance import pose_appearance
+from .blas import BlasThreads, limited_blas
 from .box_depth import bound_depth_by_box
 from .constants import MAX_BOX_TO_IMAGE
 from .coarse import coarse_poses, group_hypotheses, keep_seeds, pose_from_candidate, rank_candidates, seed_pose
@@ -156,6 +157,7 @@ class PoseEstimator(CatalogEstimator):
         self._flow = self._flow_dis if config.flow_method_refine == "dis" else FlowEstimator(
             preset=config.flow_preset, fb_threshold_px=fb, method=config.flow_method_refine)
         self._pool = WorkerPool(config.workers) if config.workers > 1 else None  # threads over the hypotheses
+        self._blas = BlasThreads.find() if config.blas_threads > 0 else None  # numpy's BLAS threads per call
         if self._pool is not None:  # refinement's flow checks compute their two directions at once (warping: plain)
             wrapped = {id(f): ConcurrentFlow(f, self._pool) for f in (self._flow_fast, self._flow_dis, self._flow)}
             self._flow_fast, self._flow_dis, self._flow = (wrapped[id(f)] for f in (self._flow_fast, self._flow_dis,
@@ -226,11 +228,12 @@ class PoseEstimator(CatalogEstimator):
         bank and, with ``keypoint_hypotheses`` > 0, its template keypoints, both written to the cache
         (``refpose templates`` pre-builds a cache this way). Returns the bank."""
         key = self._resolve_id(obj_id)
-        bank = self.template_bank(key)
-        if self.config.keypoint_hypotheses > 0 and key not in self._keypoints:
-            self._keypoints[key] = cached_template_keypoints(
-                bank, self.mesh(key), self._renderer, descriptor=self.config.keypoint_params().descriptor,
-                cache_dir=self._cache_dir, use_cache=self._use_cache, collected=self._collected.pop(key, None))
+        with limited_blas(self._blas, self.config.blas_threads):
+            bank = self.template_bank(key)
+            if self.config.keypoint_hypotheses > 0 and key not in self._keypoints:
+                self._keypoints[key] = cached_template_keypoints(
+                    bank, self.mesh(key), self._renderer, descriptor=self.config.keypoint_params().descriptor,
+                    cache_dir=self._cache_dir, use_cache=self._use_cache, collected=self._collected.pop(key, None))
         return bank
 
     def _level_features(self, bank: TemplateBank, mesh: Mesh, s: float) -> dict:
@@ -648,6 +651,11 @@ class PoseEstimator(CatalogEstimator):
         self._check_open()
         if mask is not None and self._masked is not None:  # mask_preset: the preset's fields for this query
             return self._masked.refine(image_bgr, K, cam_from_obj, bbox=bbox, mask=mask, obj_id=obj_id)
+        with limited_blas(self._blas, self.config.blas_threads):  # blas_threads: numpy's BLAS threads meanwhile
+            return self._refined(image_bgr, K, cam_from_obj, bbox, mask, obj_id)
+
+    def _refined(self, image_bgr: np.ndarray, K, cam_from_obj, bbox, mask, obj_id) -> PoseResult:
+        """:meth:`refine`'s work (its arguments), once the query is known to be this configuration's."""
         key = self._resolve_id(obj_id)
         mesh = self.mesh(key)  # loaded once per object, not timed
         t0 = time.perf_counter()
@@ -707,6 +715,12 @@ class PoseEstimator(CatalogEstimator):
         self._check_open()
         if mask is not None and self._masked is not None:  # mask_preset: the preset's fields for this query
             return self._masked.estimate(image_bgr, K, bbox=bbox, mask=mask, obj_id=obj_id, trace=trace)
+        with limited_blas(self._blas, self.config.blas_threads):  # blas_threads: numpy's BLAS threads meanwhile
+            return self._estimated(image_bgr, K, bbox, mask, obj_id, trace)
+
+    def _estimated(self, image_bgr: np.ndarray, K, bbox, mask, obj_id, trace: Optional[dict]) -> PoseResult:
+        """:meth:`estimate`'s work (its arguments), once the query is known to be this configuration's and to
+        have a box or a mask."""
         t_start = time.perf_counter()
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key, mesh, bank, seconds = self._object(obj_id)
