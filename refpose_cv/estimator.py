@@ -38,7 +38,7 @@ from .plausibility import pose_implausibility
 from .mesh import Mesh
 from .pose_result import PoseResult
 from .refine import RefineState, first_step, projected_bbox, query_light_at, refine_classical
-from .render import Renderer
+from .render import Renderer, RenderReuse
 from .selection import QueryCrop, inplane_angles, selector_from_config
 from .resolution import RESOLUTION_LEVELS, nearest_level, upsampling_factor
 from .templates import TemplateBank, build_template_bank, level_features
@@ -358,8 +358,11 @@ class PoseEstimator(CatalogEstimator):
         best = states[best_i]
         if c.flip_measure != "none" and several:
             feats = self._flip_features(query, mesh, states[best_i], crop_box, estimated_mask)
-            extra = self._flip_extra(verify, feats, (query, mesh))  # the flip check's and the recheck's
-            best_i, best = self._flip_check(query, mesh, states, scores, trace, extra)
+            # The flip check renders each family on one crop, then its encoder term the same poses on the same crop:
+            # those are given back, not drawn again (RenderReuse; the recheck's are drawn as before).
+            reuse = RenderReuse(self._renderer)
+            extra = self._flip_extra(verify, feats, (query, mesh, reuse))  # the flip check's and the recheck's
+            best_i, best = self._flip_check(query, mesh, states, scores, trace, extra, reuse)
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
@@ -517,7 +520,8 @@ class PoseEstimator(CatalogEstimator):
         already holds), with ``feats`` (:meth:`_flip_features`) ``flip_feature_weight`` times each one's feature
         agreement, with ``flip_encoder_weight`` that weight times each one's encoder similarity relative to the
         hypothesis' (:meth:`_flip_encoder_score`). ``verify``: the query's
-        :class:`~refpose_cv.verifier.QueryVerifier` or None; ``seen``: (query, mesh), needed for the encoder term."""
+        :class:`~refpose_cv.verifier.QueryVerifier` or None; ``seen``: (query, mesh) or (query, mesh, renderer),
+        needed for the encoder term (``renderer``: what it renders with; the estimator's by default)."""
         c = self.config
         verify = verify if c.final_verifier_flips else None
         encoded = seen if c.flip_encoder_weight > 0 and seen is not None else None
@@ -532,28 +536,32 @@ class PoseEstimator(CatalogEstimator):
             if feats is not None:
                 out += c.flip_feature_weight * feats.score(list(family))
             if encoded is not None and len(family) > 1:
-                out += c.flip_encoder_weight * self._flip_encoder_score(*encoded, family)
+                out += c.flip_encoder_weight * self._flip_encoder_score(family, *encoded)
             return out
 
         return extra
 
-    def _flip_encoder_score(self, query: ImageQuery, mesh: Mesh, family: np.ndarray) -> np.ndarray:
+    def _flip_encoder_score(self, family: np.ndarray, query: ImageQuery, mesh: Mesh, renderer=None) -> np.ndarray:
         """(m,) float64: each pose of ``family`` (m, 4, 4) mm's stride-8 encoder similarity to the query on one
-        crop around the first, minus the first's (cells counted inside the silhouette and the query mask)."""
+        crop around the first, minus the first's (cells counted inside the silhouette and the query mask), rendered
+        by ``renderer`` (default: the estimator's)."""
         from .box_evidence import encoder_similarity
 
-        sim = encoder_similarity(self._encoder(), query.image, query.K, mesh, self._renderer, list(family),
+        renderer = self._renderer if renderer is None else renderer
+        sim = encoder_similarity(self._encoder(), query.image, query.K, mesh, renderer, list(family),
                                  projected_bbox(mesh, family[0], query.K), mask=query.mask, output="feat8",
                                  black=False, within_mask=True)
         return sim - sim[0]
 
     def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict],
-                    extra=None) -> tuple:
+                    extra=None, renderer=None) -> tuple:
         """(index, RefineState) of the hypothesis, or silhouette-keeping flip of one, whose appearance explains
-        the query best (:func:`refpose_cv.flips.choose_flip`); a flip is a new start and gets all M iterations."""
+        the query best (:func:`refpose_cv.flips.choose_flip`, rendering with ``renderer``, default the
+        estimator's); a flip is a new start and gets all M iterations."""
         from .flips import choose_flip
 
-        pose, h, flip = choose_flip(query, mesh, self._renderer, [s.cam_from_obj for s in states], scores,
+        renderer = self._renderer if renderer is None else renderer
+        pose, h, flip = choose_flip(query, mesh, renderer, [s.cam_from_obj for s in states], scores,
                                     self.config.flip_params(), extra=extra)
         if trace is not None:
             trace["flip"] = (h, flip)

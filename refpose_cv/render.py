@@ -23,7 +23,7 @@ from .errors import ClosedError, RenderError
 from .geometry import validate_K
 from .mesh import Mesh
 
-__all__ = ["Renderer", "RenderOutput", "SurfaceOutput", "Light", "gl_clip_from_cv_cam", "shader_digest",
+__all__ = ["Renderer", "RenderReuse", "RenderOutput", "SurfaceOutput", "Light", "gl_clip_from_cv_cam", "shader_digest",
            "renderer_or_own"]
 
 _VERTEX_SHADER = """
@@ -440,6 +440,41 @@ def _unpacked(alpha: np.ndarray, mask: np.ndarray) -> np.ndarray:
     packed = np.maximum(alpha, np.float32(0.0)).astype("<i4")  # 0 off the object
     # Its little-endian bytes are (r, g, b, 0): OpenCV's channel swap gives BGR (the same bytes as shifts).
     return cv2.cvtColor(packed.view(np.uint8).reshape(mask.shape + (4,)), cv2.COLOR_RGBA2BGR)
+
+
+class RenderReuse:
+    """A renderer's :meth:`~Renderer.render_many` that gives back the renders of its previous call, not drawn again,
+    for the poses asked for again with the same mesh, camera, size, light and colour flag; everything else is drawn
+    by ``renderer`` (whose other methods it passes on). The flip check renders each pose's family on one crop, then
+    its encoder term the same poses on the same crop (:meth:`~refpose_cv.estimator.PoseEstimator._flip_check`).
+    The renders it keeps (one call's) are read-only: every caller gets the same arrays."""
+
+    def __init__(self, renderer):
+        self._renderer = renderer
+        self._last: dict = {}
+
+    def __getattr__(self, name):
+        return getattr(self._renderer, name)
+
+    def render_many(self, mesh, cam_from_obj_list, K, size: tuple, *, light: Light = Light(),
+                    color: bool = True) -> list:
+        """As :meth:`Renderer.render_many` (the same arguments and list of :class:`RenderOutput`)."""
+        poses = [np.asarray(p, dtype=np.float64) for p in cam_from_obj_list]
+        several = np.ndim(K) == 3
+        Ks = [np.asarray(k, dtype=np.float64) for k in K] if several else [np.asarray(K, np.float64)] * len(poses)
+        keys = [(id(mesh), p.tobytes(), k.tobytes(), tuple(int(v) for v in size), light, bool(color))
+                for p, k in zip(poses, Ks)]
+        new = [i for i, key in enumerate(keys) if key not in self._last]
+        drawn = self._renderer.render_many(mesh, [poses[i] for i in new], [Ks[i] for i in new] if several else K,
+                                           size, light=light, color=color) if new else []
+        found = dict(zip((keys[i] for i in new), drawn))
+        for out in drawn:
+            for a in (out.rgb, out.geometry, out.depth, out.mask):
+                if a is not None:
+                    a.flags.writeable = False
+        out = [found[key] if key in found else self._last[key] for key in keys]
+        self._last = dict(zip(keys, out))
+        return out
 
 
 @contextlib.contextmanager
