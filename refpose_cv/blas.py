@@ -90,7 +90,8 @@ class BlasThreads:
 
     @contextlib.contextmanager
     def limited(self, threads: int) -> Iterator[None]:
-        """``with limited(n):`` runs its block with ``n`` threads in every library and restores their counts after."""
+        """``with limited(n):`` runs its block with ``n`` threads in every library and restores their counts after.
+        The counts are the process's: blocks entered from several threads at once may restore one another's ``n``."""
         before = self.get()
         changed = any(n != threads for n in before)
         if changed:
