@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from .appearance import pose_appearance
+from .blas import BlasThreads, limited_blas
 from .box_depth import bound_depth_by_box
 from .constants import MAX_BOX_TO_IMAGE
 from .coarse import coarse_poses, group_hypotheses, keep_seeds, pose_from_candidate, rank_candidates, seed_pose
@@ -37,7 +38,7 @@ from .plausibility import pose_implausibility
 from .mesh import Mesh
 from .pose_result import PoseResult
 from .refine import RefineState, first_step, projected_bbox, query_light_at, refine_classical
-from .render import Renderer
+from .render import Renderer, RenderReuse
 from .selection import QueryCrop, inplane_angles, selector_from_config
 from .resolution import RESOLUTION_LEVELS, nearest_level, upsampling_factor
 from .templates import TemplateBank, build_template_bank, level_features
@@ -156,6 +157,7 @@ class PoseEstimator(CatalogEstimator):
         self._flow = self._flow_dis if config.flow_method_refine == "dis" else FlowEstimator(
             preset=config.flow_preset, fb_threshold_px=fb, method=config.flow_method_refine)
         self._pool = WorkerPool(config.workers) if config.workers > 1 else None  # threads over the hypotheses
+        self._blas = BlasThreads.find() if config.blas_threads > 0 else None  # numpy's BLAS threads per call
         if self._pool is not None:  # refinement's flow checks compute their two directions at once (warping: plain)
             wrapped = {id(f): ConcurrentFlow(f, self._pool) for f in (self._flow_fast, self._flow_dis, self._flow)}
             self._flow_fast, self._flow_dis, self._flow = (wrapped[id(f)] for f in (self._flow_fast, self._flow_dis,
@@ -226,11 +228,12 @@ class PoseEstimator(CatalogEstimator):
         bank and, with ``keypoint_hypotheses`` > 0, its template keypoints, both written to the cache
         (``refpose templates`` pre-builds a cache this way). Returns the bank."""
         key = self._resolve_id(obj_id)
-        bank = self.template_bank(key)
-        if self.config.keypoint_hypotheses > 0 and key not in self._keypoints:
-            self._keypoints[key] = cached_template_keypoints(
-                bank, self.mesh(key), self._renderer, descriptor=self.config.keypoint_params().descriptor,
-                cache_dir=self._cache_dir, use_cache=self._use_cache, collected=self._collected.pop(key, None))
+        with limited_blas(self._blas, self.config.blas_threads):
+            bank = self.template_bank(key)
+            if self.config.keypoint_hypotheses > 0 and key not in self._keypoints:
+                self._keypoints[key] = cached_template_keypoints(
+                    bank, self.mesh(key), self._renderer, descriptor=self.config.keypoint_params().descriptor,
+                    cache_dir=self._cache_dir, use_cache=self._use_cache, collected=self._collected.pop(key, None))
         return bank
 
     def _level_features(self, bank: TemplateBank, mesh: Mesh, s: float) -> dict:
@@ -355,8 +358,11 @@ class PoseEstimator(CatalogEstimator):
         best = states[best_i]
         if c.flip_measure != "none" and several:
             feats = self._flip_features(query, mesh, states[best_i], crop_box, estimated_mask)
-            extra = self._flip_extra(verify, feats, (query, mesh))  # the flip check's and the recheck's
-            best_i, best = self._flip_check(query, mesh, states, scores, trace, extra)
+            # The flip check renders each family on one crop, then its encoder term the same poses on the same crop:
+            # those are given back, not drawn again (RenderReuse; the recheck's are drawn as before).
+            reuse = RenderReuse(self._renderer)
+            extra = self._flip_extra(verify, feats, (query, mesh, reuse))  # the flip check's and the recheck's
+            best_i, best = self._flip_check(query, mesh, states, scores, trace, extra, reuse)
         rest = c.refine_iterations - best.iterations
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
@@ -514,7 +520,8 @@ class PoseEstimator(CatalogEstimator):
         already holds), with ``feats`` (:meth:`_flip_features`) ``flip_feature_weight`` times each one's feature
         agreement, with ``flip_encoder_weight`` that weight times each one's encoder similarity relative to the
         hypothesis' (:meth:`_flip_encoder_score`). ``verify``: the query's
-        :class:`~refpose_cv.verifier.QueryVerifier` or None; ``seen``: (query, mesh), needed for the encoder term."""
+        :class:`~refpose_cv.verifier.QueryVerifier` or None; ``seen``: (query, mesh) or (query, mesh, renderer),
+        needed for the encoder term (``renderer``: what it renders with; the estimator's by default)."""
         c = self.config
         verify = verify if c.final_verifier_flips else None
         encoded = seen if c.flip_encoder_weight > 0 and seen is not None else None
@@ -529,28 +536,32 @@ class PoseEstimator(CatalogEstimator):
             if feats is not None:
                 out += c.flip_feature_weight * feats.score(list(family))
             if encoded is not None and len(family) > 1:
-                out += c.flip_encoder_weight * self._flip_encoder_score(*encoded, family)
+                out += c.flip_encoder_weight * self._flip_encoder_score(family, *encoded)
             return out
 
         return extra
 
-    def _flip_encoder_score(self, query: ImageQuery, mesh: Mesh, family: np.ndarray) -> np.ndarray:
+    def _flip_encoder_score(self, family: np.ndarray, query: ImageQuery, mesh: Mesh, renderer=None) -> np.ndarray:
         """(m,) float64: each pose of ``family`` (m, 4, 4) mm's stride-8 encoder similarity to the query on one
-        crop around the first, minus the first's (cells counted inside the silhouette and the query mask)."""
+        crop around the first, minus the first's (cells counted inside the silhouette and the query mask), rendered
+        by ``renderer`` (default: the estimator's)."""
         from .box_evidence import encoder_similarity
 
-        sim = encoder_similarity(self._encoder(), query.image, query.K, mesh, self._renderer, list(family),
+        renderer = self._renderer if renderer is None else renderer
+        sim = encoder_similarity(self._encoder(), query.image, query.K, mesh, renderer, list(family),
                                  projected_bbox(mesh, family[0], query.K), mask=query.mask, output="feat8",
                                  black=False, within_mask=True)
         return sim - sim[0]
 
     def _flip_check(self, query: ImageQuery, mesh: Mesh, states: list, scores: list, trace: Optional[dict],
-                    extra=None) -> tuple:
+                    extra=None, renderer=None) -> tuple:
         """(index, RefineState) of the hypothesis, or silhouette-keeping flip of one, whose appearance explains
-        the query best (:func:`refpose_cv.flips.choose_flip`); a flip is a new start and gets all M iterations."""
+        the query best (:func:`refpose_cv.flips.choose_flip`, rendering with ``renderer``, default the
+        estimator's); a flip is a new start and gets all M iterations."""
         from .flips import choose_flip
 
-        pose, h, flip = choose_flip(query, mesh, self._renderer, [s.cam_from_obj for s in states], scores,
+        renderer = self._renderer if renderer is None else renderer
+        pose, h, flip = choose_flip(query, mesh, renderer, [s.cam_from_obj for s in states], scores,
                                     self.config.flip_params(), extra=extra)
         if trace is not None:
             trace["flip"] = (h, flip)
@@ -648,6 +659,11 @@ class PoseEstimator(CatalogEstimator):
         self._check_open()
         if mask is not None and self._masked is not None:  # mask_preset: the preset's fields for this query
             return self._masked.refine(image_bgr, K, cam_from_obj, bbox=bbox, mask=mask, obj_id=obj_id)
+        with limited_blas(self._blas, self.config.blas_threads):  # blas_threads: numpy's BLAS threads meanwhile
+            return self._refined(image_bgr, K, cam_from_obj, bbox, mask, obj_id)
+
+    def _refined(self, image_bgr: np.ndarray, K, cam_from_obj, bbox, mask, obj_id) -> PoseResult:
+        """:meth:`refine`'s work (its arguments), once the query is known to be this configuration's."""
         key = self._resolve_id(obj_id)
         mesh = self.mesh(key)  # loaded once per object, not timed
         t0 = time.perf_counter()
@@ -707,6 +723,12 @@ class PoseEstimator(CatalogEstimator):
         self._check_open()
         if mask is not None and self._masked is not None:  # mask_preset: the preset's fields for this query
             return self._masked.estimate(image_bgr, K, bbox=bbox, mask=mask, obj_id=obj_id, trace=trace)
+        with limited_blas(self._blas, self.config.blas_threads):  # blas_threads: numpy's BLAS threads meanwhile
+            return self._estimated(image_bgr, K, bbox, mask, obj_id, trace)
+
+    def _estimated(self, image_bgr: np.ndarray, K, bbox, mask, obj_id, trace: Optional[dict]) -> PoseResult:
+        """:meth:`estimate`'s work (its arguments), once the query is known to be this configuration's and to
+        have a box or a mask."""
         t_start = time.perf_counter()
         image, K, bbox, mask = validate_query(image_bgr, K, bbox, mask)
         key, mesh, bank, seconds = self._object(obj_id)
