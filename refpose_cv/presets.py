@@ -9,6 +9,9 @@ points, and no flip recheck after the finishing iterations.
 ``"fast_masks"`` is the subset of ``"fast"`` meant for ``mask_preset``: with a given mask, the hypotheses' first
 iterations at 160 px, refinement's PnP on unique weighted correspondences and no flip recheck (the decision runs of
 the fourteenth session: ``benchmarks/RESULTS.md``, "A fast path for queries with a mask").
+``"fast_masks_recheck"`` is ``"fast_masks"`` with the flip recheck kept, and ``"fast_masks_recheck64"`` that with the
+flip check and recheck on a 64 px crop (cheaper; the fifteenth session: ``benchmarks/RESULTS.md``, "Flips on
+symmetric shapes").
 
 A preset can also apply only to queries that come with a mask (``EstimatorConfig.mask_preset``,
 :func:`mask_preset_config`): then it may set only the per-query fields of :data:`MASK_PRESET_FIELDS`.
@@ -32,6 +35,10 @@ PRESETS = MappingProxyType({
     }),
     "fast_masks": MappingProxyType({
         "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_recheck": False,
+    }),
+    "fast_masks_recheck": MappingProxyType({"hypothesis_refine_size": 160, "refine_pnp_weighted": True}),
+    "fast_masks_recheck64": MappingProxyType({
+        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_size": 64,
     }),
 })
 """Preset name -> the EstimatorConfig fields it sets (read-only)."""
