@@ -9,7 +9,11 @@ intermediate results are compared with the ground truth, counting the object's d
 * stage: ``ok`` (final within ``hit_deg``), ``no_candidate`` (no hit in the 16 best candidates),
   ``not_chosen`` (a hit among them, but the winning hypothesis' seed is not one), ``warping`` (the
   winning seed is a hit but its P0 is not) or ``refinement`` (P0 is a hit, the refined pose is not);
-* the translation error of the winner's P0 and of the final pose, relative to the diameter.
+* the translation error of the winner's P0 and of the final pose, relative to the diameter;
+* shape_sym: the object's *shape* (colours ignored, :func:`refpose_cv.mesh_symmetry.detect_symmetries`) has a
+  symmetry that its declared ones lack (a textured object with a symmetric shape, issue 9's flip target: a flip
+  there is an appearance error), and flip_shape: the final rotation within ``hit_deg`` of such an undeclared
+  shape symmetry of the truth (the precise notion of that flip; ``flip`` counts 150-180 degrees off).
 
 A candidate's rotation ``Rz(angle) @ R_template`` is the object as seen along the crop's central ray;
 it is compared with the truth after rotating that ray onto the optical axis (an object off the image
@@ -28,7 +32,7 @@ from .bop.symmetry import get_symmetry_transformations
 from .geometry import ray_rotation
 
 __all__ = ["DiagnoseParams", "TargetDiagnosis", "symmetric_rotation_errors_deg", "ray_rotation",
-           "diagnose_trace", "diagnose_bop", "summarize", "markdown_table", "records_to_dicts",
+           "undeclared_shape_rotations", "shape_flip_fields", "diagnose_trace", "diagnose_bop", "summarize", "markdown_table", "records_to_dicts",
            "bop_estimates"]
 
 log = logging.getLogger(__name__)
@@ -44,12 +48,15 @@ class DiagnoseParams:
     flip_deg : a final rotation error at least this large is a flip (up to 180).
     ks : the k of the hit@k columns (at most 16: the trace keeps the 16 best candidates).
     sym_step : BOP's ``max_sym_disc_step`` for continuous symmetries.
+    shape_apart_deg : a shape symmetry at least this far from every declared one is undeclared (twice
+        ``hit_deg``: a pose within ``hit_deg`` of it is never within ``hit_deg`` of the truth).
     """
 
     hit_deg: float = 15.0
     flip_deg: float = 150.0
     ks: tuple = (1, 4, 16)
     sym_step: float = 0.01
+    shape_apart_deg: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -66,6 +73,8 @@ class TargetDiagnosis:
         template candidates; its seed is then its P0.
     keypoint_err : smallest error among the keypoint hypotheses' P0 (180 when there was none).
     coarse_cam_from_obj : (4, 4) mm, the winning hypothesis' P0 (also when the final pose failed).
+    shape_sym : the object's shape has a symmetry its declared ones lack (:func:`undeclared_shape_rotations`).
+    flip_shape : the final rotation is within ``hit_deg`` of the truth turned by such a symmetry.
     """
 
     scene_id: int
@@ -90,6 +99,8 @@ class TargetDiagnosis:
     from_keypoints: bool = False
     keypoint_err: float = 180.0
     coarse_cam_from_obj: Optional[np.ndarray] = None
+    shape_sym: bool = False
+    flip_shape: bool = False
 
 
 def symmetric_rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np.ndarray) -> np.ndarray:
@@ -108,6 +119,37 @@ def symmetric_rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np
     tr = np.einsum("nij,sij->ns", R_est, truths)
     cos = np.clip((tr.max(axis=1) - 1.0) / 2.0, -1.0, 1.0)
     return np.degrees(np.arccos(cos))
+
+
+def undeclared_shape_rotations(mesh, declared_R: np.ndarray, params: DiagnoseParams = DiagnoseParams()) -> np.ndarray:
+    """The rotations (U, 3, 3) float64 of ``obj_from_obj_sym`` that map ``mesh``'s shape (colours ignored) onto
+    itself and are at least ``params.shape_apart_deg`` from every declared one; (0, 3, 3) when there is none.
+
+    mesh : :class:`~refpose_cv.mesh.Mesh`, mm. declared_R : (S, 3, 3) the declared symmetries' rotations (identity
+    included), as :func:`~refpose_cv.bop.symmetry.get_symmetry_transformations` expands them. Deterministic (the
+    detection's samples are drawn from seed 0); costs about a second per mesh: cache it per object.
+    """
+    from .mesh_symmetry import SymmetryParams, detect_symmetries
+
+    discrete, continuous = detect_symmetries(mesh, SymmetryParams(shape_only=True), rng=0)
+    shape_R = get_symmetry_transformations({"symmetries_discrete": discrete, "symmetries_continuous": continuous},
+                                           params.sym_step)[0]
+    apart = symmetric_rotation_errors_deg(shape_R, np.eye(3), declared_R) >= params.shape_apart_deg
+    return shape_R[apart]
+
+
+def shape_flip_fields(final_pose: Optional[np.ndarray], gt_pose: np.ndarray, undeclared_R: np.ndarray,
+                      params: DiagnoseParams = DiagnoseParams()) -> dict:
+    """``shape_sym`` and ``flip_shape`` of :class:`TargetDiagnosis` for one estimate.
+
+    final_pose, gt_pose : (4, 4) ``cam_from_obj`` mm (final_pose None when the estimate failed).
+    undeclared_R : (U, 3, 3) the object's undeclared shape symmetries (:func:`undeclared_shape_rotations`).
+    """
+    if not len(undeclared_R):
+        return dict(shape_sym=False, flip_shape=False)
+    near = final_pose is not None and float(symmetric_rotation_errors_deg(
+        final_pose[:3, :3], gt_pose[:3, :3], undeclared_R)[0]) < params.hit_deg
+    return dict(shape_sym=True, flip_shape=bool(near))
 
 
 def _stage(final_err, first_hit, chosen_seed_err, coarse_err, hit_deg) -> str:
@@ -174,13 +216,21 @@ def _instances(image, obj_id: int, count: int, use_masks: bool) -> list:
     return out
 
 
+def _symmetries(ds, obj_id: int, mesh_of, params: DiagnoseParams, sym_cache: dict) -> tuple:
+    """(declared (S, 3, 3), undeclared shape symmetries (U, 3, 3)) of ``obj_id``, computed once per object into
+    ``sym_cache``; ``mesh_of(obj_id)`` gives its mesh (mm)."""
+    if obj_id not in sym_cache:
+        declared = get_symmetry_transformations(ds.models_info[obj_id], params.sym_step)[0]
+        sym_cache[obj_id] = (declared, undeclared_shape_rotations(mesh_of(obj_id), declared, params))
+    return sym_cache[obj_id]
+
+
 def _diagnose_image(est, ds, image, targets, use_masks, params, sym_cache) -> list:
     rgb = image.load_rgb()
     out = []
     for t in targets:
         info = ds.models_info[t.obj_id]
-        if t.obj_id not in sym_cache:
-            sym_cache[t.obj_id] = get_symmetry_transformations(info, params.sym_step)[0]
+        declared, undeclared = _symmetries(ds, t.obj_id, est.mesh, params, sym_cache)
         for g, bbox, mask in _instances(image, t.obj_id, t.inst_count, use_masks):
             trace: dict = {}
             res = est.estimate(rgb, image.K, bbox=bbox, mask=mask, obj_id=t.obj_id, trace=trace)
@@ -189,11 +239,13 @@ def _diagnose_image(est, ds, image, targets, use_masks, params, sym_cache) -> li
             if "hypotheses" not in trace:
                 log.warning("scene %d image %d obj %d: no trace (%s)", t.scene_id, t.im_id, t.obj_id, res.reason)
                 continue
-            fields = diagnose_trace(trace, res.cam_from_obj if res.success else None, g.cam_from_obj,
-                                    sym_cache[t.obj_id], info.diameter, crop_size=est.config.crop_size, params=params)
+            final = res.cam_from_obj if res.success else None
+            fields = diagnose_trace(trace, final, g.cam_from_obj, declared, info.diameter,
+                                    crop_size=est.config.crop_size, params=params)
+            fields.update(shape_flip_fields(final, g.cam_from_obj, undeclared, params))
             out.append(TargetDiagnosis(t.scene_id, t.im_id, t.obj_id, mask is not None, bool(res.success),
                                        seconds=seconds, score=float(res.score),
-                                       cam_from_obj=res.cam_from_obj if res.success else None,
+                                       cam_from_obj=final,
                                        selection_seconds=res.timings.get("selection", 0.0),
                                        coarse_cam_from_obj=trace["coarse"][int(trace["best"])].copy(), **fields))
     return out
@@ -226,7 +278,9 @@ def diagnose_bop(dataset_dir, estimator, *, split: str = "test", use_masks: bool
 
 def summarize(records: list, params: DiagnoseParams = DiagnoseParams()) -> dict:
     """Rates over ``records`` (TargetDiagnosis): n, hit@k, flip, stage shares, median translation errors,
-    share of targets whose translation refinement improved, mean seconds."""
+    share of targets whose translation refinement improved, mean seconds; and over the targets whose shape has an
+    undeclared symmetry (``shape_sym``): their count sym_n, flip rate sym_flip and flip_shape rate sym_flip_shape
+    (0 when there are none)."""
     if not records:
         return {"n": 0}
     first = np.array([r.first_hit for r in records])
@@ -246,12 +300,16 @@ def summarize(records: list, params: DiagnoseParams = DiagnoseParams()) -> dict:
     s["kp_won"] = float(np.mean([r.from_keypoints for r in records]))
     s["s_per_obj"] = float(np.mean([r.seconds for r in records]))
     s["sel_s_per_obj"] = float(np.mean([r.selection_seconds for r in records]))
+    sym = [r for r in records if r.shape_sym]
+    s["sym_n"] = len(sym)
+    s["sym_flip"] = float(np.mean([r.flip for r in sym])) if sym else 0.0
+    s["sym_flip_shape"] = float(np.mean([r.flip_shape for r in sym])) if sym else 0.0
     return s
 
 
 _COLUMNS = ("n", "hit@1", "hit@4", "hit@16", "final<15", "flip", "no_candidate", "not_chosen", "warping",
             "refinement", "t_coarse_med", "t_final_med", "t_refine_better", "kp_hit", "kp_won", "s_per_obj",
-            "sel_s_per_obj")
+            "sel_s_per_obj", "sym_n", "sym_flip", "sym_flip_shape")
 
 
 def markdown_table(records: list, params: DiagnoseParams = DiagnoseParams()) -> str:
@@ -264,7 +322,7 @@ def markdown_table(records: list, params: DiagnoseParams = DiagnoseParams()) -> 
     cols = [c for c in _COLUMNS if not c.startswith("hit@") or int(c[4:]) in params.ks]
     lines = ["| object | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
     for name, s in rows:
-        cells = [str(s[c]) if c == "n" else f"{s[c]:.2f}" for c in cols]
+        cells = [str(s[c]) if c in ("n", "sym_n") else f"{s[c]:.2f}" for c in cols]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -53,6 +53,8 @@ class SymmetryParams:
     color_tolerance : allowed mean absolute RGB difference at the moved samples, 0-255.
     orders : the n of the n-fold rotations tried about each axis.
     probe_deg : angles, degrees, that a continuous axis must all pass (none a multiple of 360/n for the orders).
+    shape_only : ignore the colours: the symmetries of the shape alone (a printed box has its box's); the samples
+        are drawn as with colours, so the shape tests are the same ones.
     """
 
     samples: int = 4000
@@ -62,6 +64,7 @@ class SymmetryParams:
     color_tolerance: float = 10.0
     orders: tuple = (2, 3, 4, 5, 6, 8)
     probe_deg: tuple = (17.0, 49.0, 103.0)
+    shape_only: bool = False
 
     def __post_init__(self):
         for name in ("samples", "reference_factor"):
@@ -77,6 +80,13 @@ class SymmetryParams:
             raise InputError(f"orders: expected integers >= 2, got {self.orders!r}")
         if not self.probe_deg or not all(np.isfinite(a) and 0 < a % 360 for a in self.probe_deg):
             raise InputError(f"probe_deg: expected angles that are not multiples of 360, got {self.probe_deg!r}")
+        if not isinstance(self.shape_only, (bool, np.bool_)):
+            raise InputError(f"shape_only: expected a bool, got {self.shape_only!r}")
+
+    @property
+    def color_bar(self) -> float:
+        """The mean RGB difference a symmetry may have: ``color_tolerance``, or infinity with ``shape_only``."""
+        return float("inf") if self.shape_only else float(self.color_tolerance)
 
 
 def surface_samples(mesh: Mesh, n: int, *, rng) -> tuple:
@@ -253,7 +263,7 @@ def _group(generators: list, surface: _Surface, params: SymmetryParams) -> list:
     frontier = list(generators)
     while frontier:
         R = frontier.pop()
-        if known(R, group) or not surface.keeps(R, params.color_tolerance):
+        if known(R, group) or not surface.keeps(R, params.color_bar):
             continue
         group.append(R)
         if len(group) > _MAX_GROUP:
@@ -272,7 +282,8 @@ def _cyclic(R: np.ndarray) -> list:
 
 
 def detect_symmetries(mesh: Mesh, params: SymmetryParams = SymmetryParams(), *, rng) -> tuple:
-    """The symmetries of ``mesh`` (shape and appearance), in BOP's form.
+    """The symmetries of ``mesh`` (shape and appearance, or the shape alone with ``params.shape_only``), in BOP's
+    form.
 
     Parameters
     ----------
@@ -294,16 +305,16 @@ def detect_symmetries(mesh: Mesh, params: SymmetryParams = SymmetryParams(), *, 
     c = surface.centroid
     for axis in axes:
         turns = rotations_about_axis(np.radians(np.asarray(params.probe_deg, dtype=np.float64)), axis)
-        if all(surface.keeps(R, params.color_tolerance) for R in turns):
+        if all(surface.keeps(R, params.color_bar) for R in turns):
             flips = [rotations_about_axis(np.array([np.pi]), p)[0] for p in _perpendicular(axis, axes)]
-            flip = next((R for R in flips if surface.keeps(R, params.color_tolerance)), None)
+            flip = next((R for R in flips if surface.keeps(R, params.color_bar)), None)
             discrete = () if flip is None else (_pose(flip, c),)
             return discrete, (ContinuousSymmetry(axis=tuple(axis.tolist()), offset=tuple(c.tolist())),)
     generators = []
     for axis in axes:  # the highest orders first, so that generators[0] is a best cyclic group
         for n in sorted(params.orders, reverse=True):
             R = rotations_about_axis(np.array([2.0 * np.pi / n]), axis)[0]
-            if surface.keeps(R, params.color_tolerance):
+            if surface.keeps(R, params.color_bar):
                 generators.append(R)
                 break  # the largest order found about this axis generates the smaller ones it contains
     generators.sort(key=lambda R: -_order(R))

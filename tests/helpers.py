@@ -15,7 +15,7 @@ import numpy as np
 from refpose_cv.geometry import make_pose
 from refpose_cv.mesh import mesh_from_arrays
 
-__all__ = ["SHARED", "ROOT", "textured_box", "random_rotation", "synthetic_query", "spawn_bop_estimate",
+__all__ = ["SHARED", "ROOT", "textured_box", "box_with_a_red_top", "random_rotation", "synthetic_query", "spawn_bop_estimate",
            "wait_for_journal"]
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,6 +40,18 @@ def textured_box(size=(80.0, 50.0, 30.0), *, seed=0):
     stripes = (np.sin(v[:, :1] / 6.0 + 1.3) * np.cos(v[:, 1:2] / 5.0 + 0.4) > 0.3) * 0.35
     c = 0.5 * blobs + 0.4 * ramp + stripes + 0.1
     return mesh_from_arrays(v, box.faces, vertex_colors=np.clip(c, 0, 1), name="box")
+
+
+def box_with_a_red_top():
+    """A (60, 80, 100) mm procedural box whose +z face is red, the rest gray (vertex colours): its shape has the
+    three half turns, its appearance only the half turn about z."""
+    from refpose_cv.synth.procedural import procedural_object
+
+    obj = procedural_object(5, shape="box", appearance="uniform")
+    v = obj.mesh.vertices * (np.array([60.0, 80.0, 100.0]) / np.ptp(obj.mesh.vertices, axis=0))
+    colors = np.full((len(v), 3), 0.6, dtype=np.float32)
+    colors[v[:, 2] > v[:, 2].max() - 1e-6] = (0.9, 0.1, 0.1)
+    return mesh_from_arrays(v, obj.mesh.faces, vertex_colors=colors)
 
 
 def random_rotation(rng):

@@ -5,10 +5,11 @@ import pytest
 
 from refpose_cv.bop.symmetry import get_symmetry_transformations, rotations_about_axis
 from refpose_cv.diagnose import (DiagnoseParams, TargetDiagnosis, diagnose_trace, markdown_table, ray_rotation,
-                                 summarize, symmetric_rotation_errors_deg)
+                                 shape_flip_fields, summarize, symmetric_rotation_errors_deg,
+                                 undeclared_shape_rotations)
 from refpose_cv.geometry import make_pose
 
-from helpers import random_rotation
+from helpers import box_with_a_red_top, random_rotation
 
 # A box-like object with a declared 180-degree symmetry about its z axis (BOP's discrete format, row-major).
 RZ180 = [-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]
@@ -119,7 +120,9 @@ def test_bop_diagnose_command(tmp_path):
     assert data["summary"]["n"] == len(data["targets"]) >= 3
     assert all(not t["masked"] and t["stage"] in ("ok", "no_candidate", "not_chosen", "warping", "refinement")
                for t in data["targets"])
-    assert "| all |" in (out / "diagnosis.md").read_text() and "hit@4" in res.output
+    assert "| all |" in (out / "diagnosis.md").read_text() and "hit@4" in res.output and "sym_flip" in res.output
+    assert all(isinstance(t["shape_sym"], bool) and isinstance(t["flip_shape"], bool) for t in data["targets"])
+    assert data["summary"]["sym_n"] == sum(t["shape_sym"] for t in data["targets"])
     res = CliRunner().invoke(cli, ["bop", "eval", str(ds), str(out / "results.csv"), "--no-progress"])
     assert res.exit_code == 0 and res.output.startswith("AR: "), res.output
     res = CliRunner().invoke(cli, ["bop", "diagnose", str(ds), "--out", str(out), "--set", "nonsense=1"])
@@ -151,3 +154,33 @@ def test_a_winning_keypoint_hypothesis_is_marked_and_is_its_own_seed():
     tr["coarse"], tr["hypotheses"] = tr["coarse"][:2], tr["hypotheses"][:2]
     d = diagnose_trace(tr, tr["coarse"][0], gt, sym, 100.0, crop_size=256)
     assert not d["from_keypoints"] and d["keypoint_err"] == 180.0
+
+
+def test_a_flip_onto_an_undeclared_shape_symmetry_is_marked():
+    """A box printed on one face (the half turn about z declared, as its appearance has it): the half turns about
+    x and y keep its shape only; a final pose on one of them is a shape flip, the truth and the declared turn not."""
+    mesh = box_with_a_red_top()
+    declared = get_symmetry_transformations(INFO)[0]
+    undeclared = undeclared_shape_rotations(mesh, declared)
+    assert len(undeclared) == 2
+    assert all(abs(np.trace(R) + 1.0) < 1e-6 and abs(R[2, 2] + 1.0) < 1e-6 for R in undeclared)  # x, y half turns
+    gt = make_pose(random_rotation(np.random.default_rng(3)), [0.0, 0.0, 500.0])
+    for turn, shape_flip in ((np.eye(3), False), (_rot([0, 0, 1], 180), False), (_rot([1, 0, 0], 180), True),
+                             (_rot([0, 1, 0], 175), True), (_rot([1, 0, 0], 90), False)):
+        final = make_pose(gt[:3, :3] @ turn, gt[:3, 3])
+        assert shape_flip_fields(final, gt, undeclared) == dict(shape_sym=True, flip_shape=shape_flip)
+    assert shape_flip_fields(None, gt, undeclared) == dict(shape_sym=True, flip_shape=False)
+    assert shape_flip_fields(gt, gt, np.zeros((0, 3, 3))) == dict(shape_sym=False, flip_shape=False)
+    # Declared as the shape has them, nothing is left undeclared.
+    assert len(undeclared_shape_rotations(mesh, np.concatenate([declared, undeclared]))) == 0
+
+
+def test_the_summary_counts_the_shape_symmetric_subset():
+    def rec(flip, shape_sym, flip_shape):
+        return TargetDiagnosis(1, 1, 1, True, True, 0, 0, 0, 0, 0, 170 if flip else 0, flip, "ok", 0.1, 0.1, 0.5,
+                               shape_sym=shape_sym, flip_shape=flip_shape)
+    recs = [rec(True, True, True), rec(False, True, False), rec(False, True, True), rec(True, False, False)]
+    s = summarize(recs)
+    assert (s["sym_n"], s["sym_flip"], s["sym_flip_shape"], s["flip"]) == (3, 1 / 3, 2 / 3, 0.5)
+    assert summarize(recs[3:])["sym_n"] == 0 and summarize(recs[3:])["sym_flip"] == 0.0
+    assert "sym_flip_shape" in markdown_table(recs).splitlines()[0]

@@ -15,6 +15,8 @@ from refpose_cv.synth.procedural import box_symmetries, procedural_object
 from refpose_cv.synth.sources import random_vertex_colors
 from refpose_cv.synth.writer import write_ply
 
+from helpers import box_with_a_red_top
+
 
 def _moved(mesh, R):
     """The mesh turned by R (3, 3) about its bounding-box centre (the origin)."""
@@ -153,3 +155,15 @@ def test_meshes_from_files_declare_their_symmetries_without_moving_the_stream(tm
     assert len(found.symmetries_continuous) == 1 and len(found.symmetries_discrete) == 1
     assert none.symmetries_continuous == () and none.symmetries_discrete == ()
     assert rng_a.random() == rng_b.random()  # the detection drew from a stream of its own
+
+
+def test_shape_only_ignores_the_colours_that_break_a_symmetry():
+    mesh = box_with_a_red_top()
+    discrete, continuous = detect_symmetries(mesh, rng=0)
+    assert continuous == () and len(discrete) == 1
+    assert np.allclose(discrete[0][:3, :3] @ [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], atol=1e-6)  # the turn about z
+    shape, shape_cont = detect_symmetries(mesh, SymmetryParams(shape_only=True), rng=0)
+    assert shape_cont == ()
+    assert _same_rotations(shape, box_symmetries(np.ptp(mesh.vertices, axis=0), rtol=1e-3))
+    with pytest.raises(InputError, match="shape_only"):
+        SymmetryParams(shape_only="yes")
