@@ -56,7 +56,8 @@ def rates(dataset_dir, run_dir, use_masks: bool, params: DiagnoseParams = Diagno
         declared, undeclared = _symmetries(ds, r["obj_id"], lambda o: load_mesh(ds.model_path(o)), params, cache)
         final = None if r["cam_from_obj"] is None else np.asarray(r["cam_from_obj"])
         err = 180.0 if final is None else float(symmetric_rotation_errors_deg(final[:3, :3], gt[:3, :3], declared)[0])
-        rows.append(dict(key=key, err=err, flip=err >= params.flip_deg, **shape_flip_fields(final, gt, undeclared, params)))
+        rows.append(dict(key=key, err=err, flip=err >= params.flip_deg,
+                         **shape_flip_fields(final, gt, undeclared, params)))
     sym = [x for x in rows if x["shape_sym"]]
     mean = (lambda xs, f: float(np.mean([x[f] for x in xs])) if xs else 0.0)
     return {"n": len(rows), "flip": mean(rows, "flip"), "sym_n": len(sym), "sym_flip": mean(sym, "flip"),

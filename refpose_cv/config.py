@@ -29,7 +29,7 @@ _LOWER_BOUNDS = {
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
     "refine_ransac_iterations": 1, "workers": 1, "hypothesis_seeds": 0,
     "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1, "hypothesis_keep": 0,
-    "hypothesis_k_rest": 0, "flip_size": 16, "flip_encoder_weight": 0.0,
+    "hypothesis_k_rest": 0, "flip_size": 16, "flip_encoder_weight": 0.0, "flip_spin": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -525,6 +525,12 @@ class EstimatorConfig:
     of its ``k`` candidates in the coarse stage (its P0 is the medoid of fewer maps); 0: all ``k``. 2: CPU -7 %
     on the bench; AR h8-m +0.001, h7-b -0.003, h7-m +0.001, h8-b +0.009, bench20 +0.051, but h6-syn masks
     0.537 -> 0.474 (seed 1: 0.498 -> 0.477): fails the rule (benchmarks/RESULTS.md, "Speed, tenth session")."""
+    flip_spin: int = 0
+    """With >= 2: the flip check's and every recheck's family of a mesh that is nearly a body of revolution (a
+    capsule, a can, a ring: :func:`refpose_cv.flips.revolution_axis`) also holds the turns about its axis by
+    k 360/flip_spin degrees and those composed with a half turn across it (:attr:`refpose_cv.flips.FlipParams.spin`):
+    a textured capsule's flips are half turns at any phase, which its principal-axis flips miss. 0: off (the
+    family as before). A per-query field (``mask_preset`` may set it)."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
@@ -708,7 +714,7 @@ class EstimatorConfig:
         from .flips import FlipParams
 
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
-                          hypotheses=self.flip_hypotheses, size=self.flip_size)
+                          hypotheses=self.flip_hypotheses, size=self.flip_size, spin=self.flip_spin)
 
     def depth_polish_params(self):
         """The :class:`~refpose_cv.depth_polish.DepthPolishParams` of ``depth_polish``."""

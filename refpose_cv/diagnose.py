@@ -32,8 +32,8 @@ from .bop.symmetry import get_symmetry_transformations
 from .geometry import ray_rotation
 
 __all__ = ["DiagnoseParams", "TargetDiagnosis", "symmetric_rotation_errors_deg", "ray_rotation",
-           "undeclared_shape_rotations", "shape_flip_fields", "diagnose_trace", "diagnose_bop", "summarize", "markdown_table", "records_to_dicts",
-           "bop_estimates"]
+           "undeclared_shape_rotations", "shape_flip_fields", "diagnose_trace", "diagnose_bop", "summarize",
+           "markdown_table", "records_to_dicts", "bop_estimates"]
 
 log = logging.getLogger(__name__)
 

@@ -36,8 +36,9 @@ from .photometric import to_gray
 from .render import Renderer
 from .templates import TEMPLATE_LIGHT
 
-__all__ = ["MEASURES", "FlipParams", "flip_transforms", "flip_candidates", "appearance_measure",
-           "render_on_crop", "compared_region", "rate_poses", "rate_aligned", "choose_flip", "best_flip", "top_flips"]
+__all__ = ["MEASURES", "FlipParams", "flip_transforms", "revolution_axis", "spin_transforms", "flip_candidates",
+           "appearance_measure", "render_on_crop", "compared_region", "rate_poses", "rate_aligned", "choose_flip",
+           "best_flip", "top_flips"]
 
 #: Appearance measures :func:`appearance_measure` knows.
 MEASURES = ("chroma", "lncc", "census", "mi", "gradient")
@@ -57,6 +58,9 @@ class FlipParams:
     min_pixels : fewer compared pixels than this: no decision (the pose is kept).
     hypotheses : how many of the best hypotheses (by agreement) are compared with their flips.
     weight : weight of appearance against the outline agreement in a candidate's rating.
+    spin : 0 (off) or n >= 2: for a mesh that is nearly a body of revolution (:func:`revolution_axis`), the family
+        also holds the turns about that axis by k 360/n degrees and the same composed with a half turn across it
+        (:func:`flip_candidates`): a textured can or capsule's flips are half turns at any phase about it.
     """
 
     measure: Measure = "chroma"
@@ -66,6 +70,7 @@ class FlipParams:
     min_pixels: int = 200
     hypotheses: int = 2
     weight: float = 1.0
+    spin: int = 0
 
     def __post_init__(self):
         if self.measure not in MEASURES:
@@ -80,10 +85,19 @@ class FlipParams:
             raise InputError(f"hypotheses: expected an int >= 1, got {self.hypotheses!r}")
         if not np.isfinite(self.weight) or self.weight < 0:
             raise InputError(f"weight: expected a finite value >= 0, got {self.weight!r}")
+        if isinstance(self.spin, bool) or not isinstance(self.spin, (int, np.integer)) \
+                or not (self.spin == 0 or 2 <= self.spin <= 36):
+            raise InputError(f"spin: expected 0 or an int in [2, 36], got {self.spin!r}")
 
 
 def _principal_axes(mesh: Mesh) -> np.ndarray:
     """(3, 3) rows: the principal axes of the mesh surface (area-weighted triangle centroids), object frame."""
+    return _principal_moments(mesh)[1]
+
+
+def _principal_moments(mesh: Mesh) -> tuple:
+    """(3,) ascending second moments, mm^2, and (3, 3) rows: the principal axes of the mesh surface
+    (area-weighted triangle centroids), object frame."""
     v, f = mesh.vertices.astype(np.float64), mesh.faces
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
@@ -92,8 +106,45 @@ def _principal_axes(mesh: Mesh) -> np.ndarray:
     mu = w @ cen
     d = cen - mu
     cov = (d * w[:, None]).T @ d
-    _, vecs = np.linalg.eigh(cov)
-    return vecs.T
+    moments, vecs = np.linalg.eigh(cov)
+    return moments, vecs.T
+
+
+_REVOLUTION_RTOL = 0.05
+"""Two principal moments this close (relative) make the third principal axis a candidate axis of revolution."""
+
+
+def revolution_axis(mesh: Mesh) -> Optional[np.ndarray]:
+    """(3,) unit axis, object frame, about which ``mesh`` is nearly a body of revolution (the principal axis whose
+    moment differs from the two others, those within ``_REVOLUTION_RTOL`` of each other), snapped to the frame's
+    axis within 10 degrees; None when no two moments are that close (or all three are). A square-section box
+    qualifies too: the turns that change its outline are then dropped by the flip check's IoU test."""
+    m, axes = _principal_moments(mesh)
+    low = m[1] - m[0] <= _REVOLUTION_RTOL * m[1]
+    high = m[2] - m[1] <= _REVOLUTION_RTOL * m[2]
+    if low == high:
+        return None
+    axis = axes[2] if low else axes[0]
+    frame = np.eye(3)[int(np.argmax(np.abs(axis)))]
+    return frame if abs(float(axis @ frame)) > np.cos(np.radians(10.0)) else axis
+
+
+def spin_transforms(mesh: Mesh, n: int) -> np.ndarray:
+    """(2 (n - 1), 4, 4) float64 ``obj_from_flipped``: the turns by k 360/n degrees (k = 1 .. n-1) about the mesh's
+    :func:`revolution_axis` through its bounding-box centre, then each composed with the half turn about the
+    principal axis most nearly perpendicular to it; (0, 4, 4) when the mesh has no such axis."""
+    from .bop.symmetry import rotations_about_axis
+
+    axis = revolution_axis(mesh)
+    if axis is None:
+        return np.zeros((0, 4, 4))
+    c = 0.5 * (np.asarray(mesh.bbox_min, np.float64) + np.asarray(mesh.bbox_max, np.float64))
+    across = min(_principal_axes(mesh), key=lambda a: abs(float(a @ axis)))
+    across = across - (across @ axis) * axis
+    spins = np.tile(np.eye(4), (n - 1, 1, 1))
+    spins[:, :3, :3] = rotations_about_axis(2.0 * np.pi * np.arange(1, n) / n, axis)
+    spins[:, :3, 3] = c - spins[:, :3, :3] @ c
+    return np.concatenate([spins, _half_turn(across / np.linalg.norm(across), c)[None] @ spins])
 
 
 def _flip_axes(mesh: Mesh) -> np.ndarray:
@@ -325,9 +376,10 @@ def _half_turn(axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return out
 
 
-def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh) -> np.ndarray:
-    """(2 (1 + n), 4, 4): the pose, its n flips (:func:`flip_transforms`), then the same turned 180 degrees about
-    the camera ray through the object's centre (``cam_from_obj @ obj_from_flipped``, mm).
+def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh, spin: int = 0) -> np.ndarray:
+    """(2 (1 + n) + m, 4, 4): the pose, its n flips (:func:`flip_transforms`), then the same turned 180 degrees
+    about the camera ray through the object's centre (``cam_from_obj @ obj_from_flipped``, mm); with ``spin`` >= 2,
+    then the pose moved by the m :func:`spin_transforms` (none unless the mesh is nearly a body of revolution).
 
     The turn about the viewing ray keeps the outline of any shape whose projection is point-symmetric (a box's
     always is, nearly, at the distances of a photograph); composed with the object's own flips it gives the
@@ -338,7 +390,8 @@ def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh) -> np.ndarray:
     c = 0.5 * (np.asarray(mesh.bbox_min, np.float64) + np.asarray(mesh.bbox_max, np.float64))
     ray_cam = pose[:3, :3] @ c + pose[:3, 3]
     ray = _half_turn(pose[:3, :3].T @ (ray_cam / max(np.linalg.norm(ray_cam), 1e-9)), c)
-    return pose[None] @ np.concatenate([own, ray[None] @ own])
+    family = pose[None] @ np.concatenate([own, ray[None] @ own])
+    return np.concatenate([family, pose[None] @ spin_transforms(mesh, spin)]) if spin else family
 
 
 def rate_aligned(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: np.ndarray, agreements,
@@ -387,7 +440,7 @@ def choose_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: Sequen
     Returns
     -------
     (pose (4, 4) float64 mm, index of its hypothesis, flip: 0 for the hypothesis itself, i >= 1 its candidate
-    ``flip_candidates(pose, mesh)[i]``)
+    ``flip_candidates(pose, mesh, params.spin)[i]``)
     """
     from .refine import projected_bbox
 
@@ -399,7 +452,7 @@ def choose_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: Sequen
     best = (-np.inf, int(order[0]), 0, np.asarray(poses[order[0]], np.float64))
     base = None
     for h in order:
-        family = flip_candidates(poses[h], mesh)
+        family = flip_candidates(poses[h], mesh, params.spin)
         scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family,
                                           projected_bbox(mesh, family[0], query.K), params, min_iou=params.min_iou)
         rated = agreements[h] + params.weight * scores
@@ -439,7 +492,7 @@ def top_flips(query: ImageQuery, mesh: Mesh, renderer: Renderer, cam_from_obj: n
 
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise InputError(f"n: expected an int >= 1, got {n!r}")
-    family = flip_candidates(cam_from_obj, mesh)
+    family = flip_candidates(cam_from_obj, mesh, params.spin)
     scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family,
                                       projected_bbox(mesh, family[0], query.K), params, min_iou=params.min_iou)
     keep = np.flatnonzero((ious >= params.min_iou) & (pixels >= params.min_pixels))

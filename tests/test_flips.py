@@ -12,7 +12,7 @@ from refpose_cv.refine import projected_bbox
 from refpose_cv.render import Light
 from refpose_cv.synth.procedural import procedural_object
 
-from helpers import random_rotation
+from helpers import box_with_a_red_top, random_rotation
 
 
 @pytest.fixture(scope="module")
@@ -153,3 +153,36 @@ def test_the_flip_set_generator_makes_only_the_shapes_asked_for():
         procedural_objects(2, np.random.default_rng(0), shapes=("box", "pyramid"))
     with pytest.raises(InputError, match="shapes"):
         procedural_objects(2, np.random.default_rng(0), shapes=())
+
+
+def test_the_spin_family_holds_the_half_turns_of_a_textured_cylinder_at_any_phase(renderer):
+    """A textured cylinder started at a half turn across its axis at a phase the principal-axis flips miss: with
+    ``spin=12`` the family holds the truth and choose_flip turns the pose back; off, the family is as before."""
+    from refpose_cv.config import EstimatorConfig
+    from refpose_cv.diagnose import symmetric_rotation_errors_deg
+    from refpose_cv.flips import revolution_axis, spin_transforms
+
+    can = procedural_object(np.random.default_rng(5), shape="cylinder", appearance="texture", diameter_range=(150, 160),
+                            texture_size=256).mesh
+    axis = revolution_axis(can)
+    assert axis is not None
+    spins = spin_transforms(can, 12)
+    assert spins.shape == (22, 4, 4)
+    assert np.allclose(spins[:11, :3, :3] @ axis, axis, atol=1e-9)  # turns about the axis
+    assert np.allclose(spins[11:, :3, :3] @ axis, -axis, atol=1e-9)  # and half turns across it
+    img, K, T, mask = _photo_like_query(renderer, can, np.random.default_rng(7))
+    start = T @ spins[11 + 3]  # the half turn across the axis composed with the turn by 120 degrees: self-inverse
+    errs = lambda fam: symmetric_rotation_errors_deg(fam[:, :3, :3], T[:3, :3], np.eye(3)[None])  # noqa: E731
+    assert errs(flip_candidates(start, can)).min() > 20.0
+    assert np.array_equal(flip_candidates(start, can, 0), flip_candidates(start, can))
+    assert errs(flip_candidates(start, can, 12)).min() < 0.01
+    pose, _, flip = choose_flip(ImageQuery(img, K, mask), can, renderer, [start], [0.5], FlipParams(spin=12))
+    assert flip > 0 and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
+    box = box_with_a_red_top()  # a (60, 80, 100) mm box: three distinct moments, no axis
+    assert revolution_axis(box) is None and spin_transforms(box, 12).shape == (0, 4, 4)
+    for bad in (1, 37, True, 2.5):
+        with pytest.raises(InputError, match="spin"):
+            FlipParams(spin=bad)
+    with pytest.raises(InputError, match="spin"):
+        EstimatorConfig(flip_spin=1)
+    assert EstimatorConfig(flip_spin=12).flip_params().spin == 12
