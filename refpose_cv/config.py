@@ -56,7 +56,7 @@ _CHOICES = {
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "depth_polish", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
           "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
-          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check")
+          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check", "flip_spin_check")
 
 
 def _check_int(name: str, value) -> None:
@@ -531,6 +531,9 @@ class EstimatorConfig:
     k 360/flip_spin degrees and those composed with a half turn across it (:attr:`refpose_cv.flips.FlipParams.spin`):
     a textured capsule's flips are half turns at any phase, which its principal-axis flips miss. 0: off (the
     family as before). A per-query field (``mask_preset`` may set it)."""
+    flip_spin_check: bool = True
+    """With ``flip_spin``: the hypotheses' flip check uses the spin family too; False: only the rechecks (on the
+    final pose's one family: cheaper). A per-query field (``mask_preset`` may set it)."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
@@ -709,12 +712,14 @@ class EstimatorConfig:
                             max_points=self.max_pnp_points, fb_check=self.warp_fb_check,
                             match_resolution=self.resolution_render)
 
-    def flip_params(self) -> "FlipParams":
-        """The parameters of the flip check (:func:`refpose_cv.flips.choose_flip`); ``flip_measure`` not "none"."""
+    def flip_params(self, check: bool = False) -> "FlipParams":
+        """The parameters of the flip rechecks (:func:`refpose_cv.flips.choose_flip`), or with ``check`` of the
+        hypotheses' flip check (no spin family unless ``flip_spin_check``); ``flip_measure`` not "none"."""
         from .flips import FlipParams
 
+        spin = self.flip_spin if self.flip_spin_check or not check else 0
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
-                          hypotheses=self.flip_hypotheses, size=self.flip_size, spin=self.flip_spin)
+                          hypotheses=self.flip_hypotheses, size=self.flip_size, spin=spin)
 
     def depth_polish_params(self):
         """The :class:`~refpose_cv.depth_polish.DepthPolishParams` of ``depth_polish``."""

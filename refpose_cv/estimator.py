@@ -551,7 +551,7 @@ class PoseEstimator(CatalogEstimator):
         from .flips import choose_flip
 
         pose, h, flip = choose_flip(query, mesh, self._renderer, [s.cam_from_obj for s in states], scores,
-                                    self.config.flip_params(), extra=extra)
+                                    self.config.flip_params(check=True), extra=extra)
         if trace is not None:
             trace["flip"] = (h, flip)
         state = states[h]

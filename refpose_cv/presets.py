@@ -11,7 +11,7 @@ iterations at 160 px, refinement's PnP on unique weighted correspondences and no
 the fourteenth session: ``benchmarks/RESULTS.md``, "A fast path for queries with a mask").
 ``"fast_masks_recheck"`` is ``"fast_masks"`` with the flip recheck kept, and ``"fast_masks_recheck64"`` that with the
 flip check and recheck on a 64 px crop (cheaper); ``"fast_masks_spin"`` is ``"fast_masks_recheck"`` with
-``flip_spin=12`` (the fifteenth session: ``benchmarks/RESULTS.md``, "Flips on
+``flip_spin=12``, and ``"fast_masks_spin6r"`` with ``flip_spin=6`` in the recheck only (the fifteenth session: ``benchmarks/RESULTS.md``, "Flips on
 symmetric shapes").
 
 A preset can also apply only to queries that come with a mask (``EstimatorConfig.mask_preset``,
@@ -39,6 +39,9 @@ PRESETS = MappingProxyType({
     }),
     "fast_masks_recheck": MappingProxyType({"hypothesis_refine_size": 160, "refine_pnp_weighted": True}),
     "fast_masks_spin": MappingProxyType({"hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12}),
+    "fast_masks_spin6r": MappingProxyType({
+        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 6, "flip_spin_check": False,
+    }),
     "fast_masks_recheck64": MappingProxyType({
         "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_size": 64,
     }),
@@ -50,6 +53,7 @@ MASK_PRESET_FIELDS = frozenset({
     "hypothesis_iterations", "hypothesis_k_rest", "hypothesis_fb_check", "refine_iterations", "refine_pnp_weighted",
     "refine_pnp_weighted_kernel", "refine_pnp_points", "refine_ransac_iterations", "max_pnp_points", "converge_deg",
     "converge_rel", "flip_recheck", "flip_refine_top", "flip_refine_iterations", "flip_size", "flip_spin",
+    "flip_spin_check",
 })
 """The fields a ``mask_preset`` may set: read by each estimate only, never by what the estimator builds once (its
 selector, flows, template banks, worker threads) or opens on first use (verifier, encoder), which the queries with

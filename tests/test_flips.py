@@ -186,3 +186,15 @@ def test_the_spin_family_holds_the_half_turns_of_a_textured_cylinder_at_any_phas
     with pytest.raises(InputError, match="spin"):
         EstimatorConfig(flip_spin=1)
     assert EstimatorConfig(flip_spin=12).flip_params().spin == 12
+
+
+def test_flip_spin_check_off_keeps_the_spin_family_to_the_rechecks():
+    from refpose_cv.config import EstimatorConfig
+
+    c = EstimatorConfig(flip_spin=6, flip_spin_check=False)
+    assert (c.flip_params().spin, c.flip_params(check=True).spin) == (6, 0)
+    assert EstimatorConfig(flip_spin=6).flip_params(check=True).spin == 6
+    masked = EstimatorConfig(mask_preset="fast_masks_spin6r").mask_config()
+    assert (masked.flip_spin, masked.flip_spin_check, masked.flip_recheck) == (6, False, True)
+    with pytest.raises(InputError, match="flip_spin_check"):
+        EstimatorConfig(flip_spin_check="no")
