@@ -530,7 +530,9 @@ class EstimatorConfig:
     capsule, a can, a ring: :func:`refpose_cv.flips.revolution_axis`) also holds the turns about its axis by
     k 360/flip_spin degrees and those composed with a half turn across it (:attr:`refpose_cv.flips.FlipParams.spin`):
     a textured capsule's flips are half turns at any phase, which its principal-axis flips miss. 0: off (the
-    family as before). A per-query field (``mask_preset`` may set it)."""
+    family as before). A per-query field (``mask_preset`` may set it). 12 with the recheck on masked queries
+    (preset ``fast_masks_spin``): AR h8-m +0.019, bench20 +0.055, h7-m +0.007, h6-syn +0.014, ycbv-mini equal, at
+    +0.28 CPU s/object on the bench (benchmarks/RESULTS.md, "Flips on symmetric shapes")."""
     flip_spin_check: bool = True
     """With ``flip_spin``: the hypotheses' flip check uses the spin family too; False: only the rechecks (on the
     final pose's one family: cheaper). A per-query field (``mask_preset`` may set it)."""
