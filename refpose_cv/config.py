@@ -29,7 +29,7 @@ _LOWER_BOUNDS = {
     "keypoint_hypotheses": 0, "keypoint_min_inliers": 6, "refine_pnp_points": 0, "mask_iterate_refine": 0,
     "refine_ransac_iterations": 1, "workers": 1, "blas_threads": 0, "hypothesis_seeds": 0,
     "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1, "hypothesis_keep": 0,
-    "hypothesis_k_rest": 0, "flip_size": 16, "flip_encoder_weight": 0.0,
+    "hypothesis_k_rest": 0, "flip_size": 16, "flip_encoder_weight": 0.0, "flip_spin": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -59,7 +59,7 @@ _CHOICES = {
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "depth_polish", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
           "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
-          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check")
+          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check", "flip_spin_check")
 
 
 def _check_int(name: str, value) -> None:
@@ -535,6 +535,17 @@ class EstimatorConfig:
     of its ``k`` candidates in the coarse stage (its P0 is the medoid of fewer maps); 0: all ``k``. 2: CPU -7 %
     on the bench; AR h8-m +0.001, h7-b -0.003, h7-m +0.001, h8-b +0.009, bench20 +0.051, but h6-syn masks
     0.537 -> 0.474 (seed 1: 0.498 -> 0.477): fails the rule (benchmarks/RESULTS.md, "Speed, tenth session")."""
+    flip_spin: int = 0
+    """With >= 2: the flip check's and every recheck's family of a mesh that is nearly a body of revolution (a
+    capsule, a can, a ring: :func:`refpose_cv.flips.revolution_axis`) also holds the turns about its axis by
+    k 360/flip_spin degrees and those composed with a half turn across it (:attr:`refpose_cv.flips.FlipParams.spin`):
+    a textured capsule's flips are half turns at any phase, which its principal-axis flips miss. 0: off (the
+    family as before). A per-query field (``mask_preset`` may set it). 12 with the recheck on masked queries
+    (preset ``fast_masks_spin``): AR h8-m +0.019, bench20 +0.055, h7-m +0.007, h6-syn +0.014, ycbv-mini equal, at
+    +0.28 CPU s/object on the bench (benchmarks/RESULTS.md, "Flips on symmetric shapes")."""
+    flip_spin_check: bool = True
+    """With ``flip_spin``: the hypotheses' flip check uses the spin family too; False: only the rechecks (on the
+    final pose's one family: cheaper). A per-query field (``mask_preset`` may set it)."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
@@ -726,12 +737,14 @@ class EstimatorConfig:
                             max_points=self.max_pnp_points, fb_check=self.warp_fb_check,
                             match_resolution=self.resolution_render)
 
-    def flip_params(self) -> "FlipParams":
-        """The parameters of the flip check (:func:`refpose_cv.flips.choose_flip`); ``flip_measure`` not "none"."""
+    def flip_params(self, check: bool = False) -> "FlipParams":
+        """The parameters of the flip rechecks (:func:`refpose_cv.flips.choose_flip`), or with ``check`` of the
+        hypotheses' flip check (no spin family unless ``flip_spin_check``); ``flip_measure`` not "none"."""
         from .flips import FlipParams
 
+        spin = self.flip_spin if self.flip_spin_check or not check else 0
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
-                          hypotheses=self.flip_hypotheses, size=self.flip_size)
+                          hypotheses=self.flip_hypotheses, size=self.flip_size, spin=spin)
 
     def depth_polish_params(self):
         """The :class:`~refpose_cv.depth_polish.DepthPolishParams` of ``depth_polish``."""

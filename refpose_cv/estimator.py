@@ -562,7 +562,7 @@ class PoseEstimator(CatalogEstimator):
 
         renderer = self._renderer if renderer is None else renderer
         pose, h, flip = choose_flip(query, mesh, renderer, [s.cam_from_obj for s in states], scores,
-                                    self.config.flip_params(), extra=extra)
+                                    self.config.flip_params(check=True), extra=extra)
         if trace is not None:
             trace["flip"] = (h, flip)
         state = states[h]
