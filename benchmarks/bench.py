@@ -140,11 +140,15 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     out["default-k2fast"] = BenchVariant("default-k2fast", "refpose", default + tuple(PRESETS["fast"].items()),
                                          "the fast preset (--preset fast): default-k2 at 160 px, weighted PnP, "
                                          "750 flow points, no flip recheck")
-    # The mask presets of the fifteenth session's flip work (branch flip15), only when named: the flip recheck kept
-    # for masked queries, and the spin family (RESULTS.md "Flips on symmetric shapes").
-    for name, preset, what in (("default-rc", "fast_masks_recheck", "the flip recheck kept"),
-                               ("default-s6r", "fast_masks_spin6r", "the recheck kept, with the spin family (6)"),
-                               ("default-spin", "fast_masks_spin", "the recheck kept, spin family (12) in both checks")):
+    # The fifteenth session's neighbours of the default, only when named: the serial path (workers=1, the same
+    # poses), and the other mask presets of its flip work (branch flip15; RESULTS.md "Flips on symmetric shapes"):
+    # the fourteenth session's (no flip recheck), the recheck without the spin family, the spin family (12) in both
+    # checks.
+    out["default-w1"] = BenchVariant("default-w1", "refpose", default + (("workers", 1),),
+                                     "the defaults on 1 thread (the serial path): the default's poses")
+    for name, preset, what in (("default-fm", "fast_masks", "no flip recheck, the fourteenth session's default"),
+                               ("default-rc", "fast_masks_recheck", "the flip recheck without the spin family"),
+                               ("default-spin", "fast_masks_spin", "the spin family (12) in both flip checks")):
         out[name] = BenchVariant(name, "refpose", default + (("mask_preset", preset),),
                                  f"the defaults with mask_preset={preset!r} (masked queries: {what})")
     # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check,

@@ -351,8 +351,9 @@ class EstimatorConfig:
     added to its verifier logit when they are ranked."""
 
     # -- speed, fourth session (helper S): threads over the hypotheses --
-    workers: int = 1
-    """Threads of the coarse stage (every hypothesis' template warps and medoid vote, then their PnPs) and, with
+    workers: int = 2
+    """Default 2 since the fifteenth session (1 before: the same poses; idle bench 0.738 -> 0.644 s/object).
+    Threads of the coarse stage (every hypothesis' template warps and medoid vote, then their PnPs) and, with
     ``hypothesis_rng="own"``, of the hypotheses' first refinement iterations (classical refiner). 1: the serial
     path. The coarse stage's result does not depend on it: its random draws are made in the serial order first,
     and each PnP seeds OpenCV's RANSAC in its own thread (:mod:`refpose_cv.parallel`)."""
@@ -582,12 +583,14 @@ class EstimatorConfig:
     benchmarks/RESULTS.md, "The light fit on real photographs"."""
 
     # -- speed only where a mask is given (issue 9's speed target; fourteenth session, branch mfast14)
-    mask_preset: str = "fast_masks"
+    mask_preset: str = "fast_masks_spin6r"
     """A preset of :data:`refpose_cv.presets.PRESETS` whose fields apply only to queries that come with a mask:
     such a query is estimated (and refined) as with ``mask_config()``, the configuration with those fields set,
     and a box-only query as with this one, bit for bit. The preset may set only the per-query speed fields of
-    :data:`refpose_cv.presets.MASK_PRESET_FIELDS`. "": off. Default "fast_masks" since the fourteenth session
-    (the hypotheses' first iterations at 160 px, refinement's weighted PnP, no flip recheck, with a mask only)."""
+    :data:`refpose_cv.presets.MASK_PRESET_FIELDS`. "": off. Default "fast_masks_spin6r" since the fifteenth session
+    (the hypotheses' first iterations at 160 px, refinement's weighted PnP, the flip recheck with the spin family of
+    ``flip_spin=6``, with a mask only; benchmarks/RESULTS.md, "Defaults of the fifteenth session"); "fast_masks"
+    (no flip recheck) from the fourteenth."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""
