@@ -119,7 +119,11 @@ def revolution_axis(mesh: Mesh) -> Optional[np.ndarray]:
     moment differs from the two others, those within ``_REVOLUTION_RTOL`` of each other), snapped to the frame's
     axis within 10 degrees; None when no two moments are that close (or all three are). A square-section box
     qualifies too: the turns that change its outline are then dropped by the flip check's IoU test."""
-    m, axes = _principal_moments(mesh)
+    return _revolution_axis(*_principal_moments(mesh))
+
+
+def _revolution_axis(m: np.ndarray, axes: np.ndarray) -> Optional[np.ndarray]:
+    """:func:`revolution_axis` from the mesh's ascending principal moments ``m`` (3,) and axes (3, 3) rows."""
     low = m[1] - m[0] <= _REVOLUTION_RTOL * m[1]
     high = m[2] - m[1] <= _REVOLUTION_RTOL * m[2]
     if low == high:
@@ -135,11 +139,12 @@ def spin_transforms(mesh: Mesh, n: int) -> np.ndarray:
     principal axis most nearly perpendicular to it; (0, 4, 4) when the mesh has no such axis."""
     from .bop.symmetry import rotations_about_axis
 
-    axis = revolution_axis(mesh)
+    moments, axes = _principal_moments(mesh)
+    axis = _revolution_axis(moments, axes)
     if axis is None:
         return np.zeros((0, 4, 4))
     c = 0.5 * (np.asarray(mesh.bbox_min, np.float64) + np.asarray(mesh.bbox_max, np.float64))
-    across = min(_principal_axes(mesh), key=lambda a: abs(float(a @ axis)))
+    across = min(axes, key=lambda a: abs(float(a @ axis)))
     across = across - (across @ axis) * axis
     spins = np.tile(np.eye(4), (n - 1, 1, 1))
     spins[:, :3, :3] = rotations_about_axis(2.0 * np.pi * np.arange(1, n) / n, axis)

@@ -63,9 +63,8 @@ fallback."""
 _SEARCH_TO_LIGHT = np.array([[np.cos(t) * c, np.sin(t) * c, -sz] for sz, c in ((0.0, 1.0), (0.7071, 0.7071))
                              for t in np.arange(8) * np.pi / 4])
 """With ``LightFitParams.behind`` "search", where the linear rounds and those from the fallback's shadows end behind
-the object: unit
-directions towards the light (camera frame) whose shadows may start them instead, 8 round the view (perpendicular
-to it) and 8 at 45 degrees towards the camera (:func:`_searched`)."""
+the object: unit directions towards the light (camera frame) whose shadows may start them instead, 8 round the view
+(perpendicular to it) and 8 at 45 degrees towards the camera (:func:`_searched`)."""
 _MAX_SAMPLES = 6000
 """Pixels the fit samples at most (a regular grid over the valid ones)."""
 
