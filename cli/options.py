@@ -18,7 +18,6 @@ from importlib import import_module
 import click
 
 from refpose_cv.errors import RefPoseError
-from refpose_cv.presets import PRESETS
 
 __all__ = [
     "LazyGroup", "setup_logging", "fail_on_input_error", "estimator_options", "make_config", "apply_settings",
@@ -212,7 +211,9 @@ def estimator_options(fn):
         templates_option(),
         cache_option(),
         mesh_units_option(),
-        click.option("--preset", type=click.Choice(list(PRESETS)), default="default",
+        click.option("--preset", type=click.Choice(["default", "fast", "fast_masks", "fast_masks_recheck",
+                                                        "fast_masks_recheck64", "fast_masks_spin",
+                                                        "fast_masks_spin6r"]), default="default",
                      show_default=True,
                      help="Speed preset: 'fast' trades some accuracy for ~20 % less CPU per object "
                           "(benchmarks/RESULTS.md, 'A fast preset'); 'fast_masks' is its subset meant for "
