@@ -216,6 +216,14 @@ class EstimatorConfig:
     session")."""
     encoder_input_size: int = 128
     """Side, in pixels, crops are resized to before encoding (a multiple of 16)."""
+    encoder_model: str = "appearance_encoder.onnx"
+    """The frozen encoder's ONNX file (:class:`~refpose_cv.encoder.AppearanceEncoder`): a shipped file of
+    ``models_onnx/`` for a bare name, else a path. Every user of the selection encoder reads it: the encoder
+    selectors (and the head and verifier on their features), ``final_encoder_weight`` and ``flip_encoder_weight``;
+    the template cache's key holds the file's digest. Not the box segmenter, trained on the default file's
+    features (it opens that one itself). Default the ImageNet MobileNetV2 trunk; "appearance_encoder_lite0.onnx"
+    is EfficientNet-Lite0's (40/112 channels; sixteenth session, branch enc16: benchmarks/RESULTS.md, "A second
+    frozen encoder"). The selection head and the verifier were trained on the default file's features."""
     encoder_outside_weight: float = 0.5
     """Weight of the query's feature cells outside its (given or estimated) mask, in [0, 1] (1: mask ignored)."""
     encoder_black_background: bool = False
@@ -613,6 +621,7 @@ class EstimatorConfig:
             raise InputTypeError(f"head_model: expected a file name or path ('' for the shipped head), "
                                  f"got {self.head_model!r}")
         self._check_model_file("verifier_model", "verifier_v2.onnx")
+        self._check_model_file("encoder_model", "appearance_encoder.onnx")
         self._check_model_file("box_segmenter_model", "box_segmenter_v2.onnx")
         self._check_ranges()
         self._check_seeds()
@@ -652,6 +661,10 @@ class EstimatorConfig:
     def verifier_path(self):
         """The ``verifier_model`` file: a shipped file for a bare name, else the path (a Path)."""
         return self._model_file("verifier_model")
+
+    def encoder_path(self):
+        """The ``encoder_model`` file: a shipped file for a bare name, else the path (a Path)."""
+        return self._model_file("encoder_model")
 
     def box_segmenter_path(self):
         """The ``box_segmenter_model`` file: a shipped file for a bare name, else the path (a Path)."""

@@ -5,6 +5,10 @@
 the input side) and ``feat16`` (96 channels at 1/16). The graph normalises its input itself, so crops are
 passed as the project keeps them (uint8 BGR). No torch here.
 
+Another file with the same interface (input ``images``, outputs ``feat8`` and ``feat16``; the channel counts
+are read from the graph) can replace it, e.g. ``appearance_encoder_lite0.onnx`` (EfficientNet-Lite0, 40 and 112
+channels; ``EstimatorConfig.encoder_model``).
+
 Typical use::
 
     with AppearanceEncoder() as enc:            # one session per estimator, closed with it
@@ -24,7 +28,7 @@ from .onnx_session import ModelNotFoundError, OnnxModel, file_digest, open_model
 
 __all__ = ["AppearanceEncoder", "EncoderNotFoundError", "default_encoder_path"]
 
-_OUTPUTS = {"feat8": (32, 8), "feat16": (96, 16)}  # name -> (channels, stride)
+_STRIDES = {"feat8": 8, "feat16": 16}  # output name -> stride; the channels are the graph's
 
 
 class EncoderNotFoundError(ModelNotFoundError):
@@ -38,13 +42,26 @@ def default_encoder_path() -> Path:
     return model_path("appearance_encoder.onnx")
 
 
+def _graph_channels(session, path: Path) -> dict:
+    """Output name -> channels of an encoder graph; raises :class:`EncoderNotFoundError` for another interface."""
+    inputs = [i.name for i in session.get_inputs()]
+    outputs = {o.name: o.shape for o in session.get_outputs()}
+    if inputs != ["images"] or any(n not in outputs for n in _STRIDES) or \
+            any(not isinstance(outputs[n][1], int) for n in _STRIDES):
+        raise EncoderNotFoundError(f"model_path: {path} is not an appearance encoder (expected input 'images' and "
+                                   f"outputs 'feat8', 'feat16' with fixed channels; got {inputs}, {outputs})")
+    return {n: int(outputs[n][1]) for n in _STRIDES}
+
+
 class AppearanceEncoder(OnnxModel):
     """Feature maps of BGR crops from the frozen ImageNet encoder.
 
     Parameters
     ----------
-    model_path : ONNX file; default the shipped ``models_onnx/appearance_encoder.onnx``.
-    output : "feat16" (96 channels, stride 16) or "feat8" (32 channels, stride 8).
+    model_path : ONNX file; default the shipped ``models_onnx/appearance_encoder.onnx``. Any graph with input
+        ``images`` (B, 3, H, W) float32 BGR 0..255 and outputs ``feat8`` (B, C8, H/8, W/8), ``feat16``
+        (B, C16, H/16, W/16) float32 (channels fixed in the graph; ``channels_of`` holds them).
+    output : "feat16" (stride 16; 96 channels in the default file) or "feat8" (stride 8; 32).
     input_size : side s, in pixels, the crops are area-resized to before encoding (a multiple of 16).
     intra_op_num_threads : onnxruntime threads (2: the project's CPU budget).
     batch : images per onnxruntime call. Small batches are faster on the CPU and bound the memory: the 36
@@ -59,7 +76,7 @@ class AppearanceEncoder(OnnxModel):
     def __init__(self, model_path=None, *, output: Literal["feat8", "feat16"] = "feat16", input_size: int = 128,
                  intra_op_num_threads: int = 2, batch: int = 4):
         path = Path(model_path) if model_path is not None else default_encoder_path()
-        if output not in _OUTPUTS:
+        if output not in _STRIDES:
             raise InputError(f"output: expected 'feat8' or 'feat16', got {output!r}")
         if isinstance(input_size, bool) or not isinstance(input_size, (int, np.integer)) or input_size < 16 \
                 or input_size % 16:
@@ -72,11 +89,16 @@ class AppearanceEncoder(OnnxModel):
             path, what="the appearance encoder", threads=intra_op_num_threads, allow_spinning=False,
             hint="export it with 'python -m refpose_cv.training.appearance_encoder' (extra 'train')",
             error=EncoderNotFoundError))
+        try:
+            self.channels_of = _graph_channels(self._live("encoder"), path)
+        except EncoderNotFoundError:
+            self.close()
+            raise
         self.model_path = path
         self.output = output
         self.input_size = int(input_size)
         self.batch = int(batch)
-        self.channels, self.stride = _OUTPUTS[output]
+        self.channels, self.stride = self.channels_of[output], _STRIDES[output]
         self.digest = file_digest(path)
 
     @property
@@ -112,11 +134,11 @@ class AppearanceEncoder(OnnxModel):
 
         Returns
         -------
-        dict name -> (B, C, input_size // stride, input_size // stride) float32.
+        dict name -> (B, C, input_size // stride, input_size // stride) float32, C = ``channels_of[name]``.
         """
         session = self._live("encoder")
         names = tuple(names)
-        if not names or any(n not in _OUTPUTS for n in names):
+        if not names or any(n not in _STRIDES for n in names):
             raise InputError(f"names: expected outputs among 'feat8', 'feat16', got {names!r}")
         x = np.asarray(crops_bgr)
         if x.ndim != 4 or x.shape[-1] != 3 or x.shape[1] != x.shape[2] or x.shape[1] < 16:
@@ -124,7 +146,7 @@ class AppearanceEncoder(OnnxModel):
         if x.dtype != np.uint8:
             raise ImageError(f"crops_bgr: expected dtype uint8, got {x.dtype}")
         s = self.input_size
-        out = {n: np.empty((len(x), _OUTPUTS[n][0], s // _OUTPUTS[n][1], s // _OUTPUTS[n][1]), np.float32)
+        out = {n: np.empty((len(x), self.channels_of[n], s // _STRIDES[n], s // _STRIDES[n]), np.float32)
                for n in names}
         for i in range(0, len(x), self.batch):
             chunk = x[i:i + self.batch]

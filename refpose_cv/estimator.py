@@ -457,6 +457,7 @@ class PoseEstimator(CatalogEstimator):
             head = c.final_verifier == "head"
             owner._verifier = HeadVerifier(selection_encoder_of(self._selector), crop_size=c.crop_size,
                                            enlarge=c.crop_enlarge, input_size=c.encoder_input_size,
+                                           encoder_model=c.encoder_path(),
                                            model_path=None if head else c.verifier_path(),
                                            argument="model_path" if head else "verifier_model")
         return owner._verifier
@@ -487,7 +488,8 @@ class PoseEstimator(CatalogEstimator):
         if owner._final_encoder is None:
             owner._final_encoder = encoder_of(self._selector)
             if owner._final_encoder is None:
-                owner._own_encoder = AppearanceEncoder(input_size=self.config.encoder_input_size)
+                owner._own_encoder = AppearanceEncoder(self.config.encoder_path(),
+                                                       input_size=self.config.encoder_input_size)
                 owner._final_encoder = owner._own_encoder
         return owner._final_encoder
 

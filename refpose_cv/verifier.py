@@ -63,7 +63,7 @@ class HeadVerifier(OnnxModel):
     Parameters
     ----------
     encoder : an open EncoderSelector on "feat16" to borrow (not closed here), or None to open one of its own
-        (closed with this verifier) with ``input_size``.
+        (closed with this verifier) with ``input_size`` on ``encoder_model`` (None: the shipped encoder).
     model_path : the network's ONNX file (inputs ``pairs``, ``prior``; output ``logit``): default the shipped
         selection head ``models_onnx/selection_head.onnx``; :func:`default_verifier_path` for the learned verifier.
     crop_size, enlarge : the query crop (and the templates'): side in pixels and enlargement of the box.
@@ -72,7 +72,7 @@ class HeadVerifier(OnnxModel):
     """
 
     def __init__(self, encoder=None, *, model_path=None, crop_size: int = 256, enlarge: float = 1.4,
-                 input_size: int = 128, threads: int = 1, argument: str = "model_path"):
+                 input_size: int = 128, threads: int = 1, argument: str = "model_path", encoder_model=None):
         if not (isinstance(crop_size, (int, np.integer)) and crop_size >= 16) or not float(enlarge) >= 1.0:
             raise InputError(f"crop_size, enlarge: expected an int >= 16 and a factor >= 1, got {crop_size!r}, "
                              f"{enlarge!r}")
@@ -85,7 +85,7 @@ class HeadVerifier(OnnxModel):
         if encoder is None:
             from .selection.encoder_selector import EncoderSelector
 
-            encoder = self._own = EncoderSelector(output=_MAP, input_size=input_size)
+            encoder = self._own = EncoderSelector(output=_MAP, input_size=input_size, encoder_model=encoder_model)
         elif selection_encoder_of(encoder) is not encoder:
             self.close()
             raise InputError("encoder: expected an EncoderSelector computing 'feat16'")

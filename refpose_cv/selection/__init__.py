@@ -62,7 +62,7 @@ def selector_from_config(config) -> TemplateSelector:
         enc = EncoderSelector(output=config.encoder_output, input_size=config.encoder_input_size,
                               outside_weight=config.encoder_outside_weight,
                               black_background=config.encoder_black_background,
-                              angle_stride=config.encoder_angle_stride)
+                              angle_stride=config.encoder_angle_stride, encoder_model=config.encoder_path())
         if config.selector == "encoder":
             return enc
         if config.selector == "encoder_head":

@@ -62,6 +62,7 @@ class EncoderSelector(Closing):
     output : the feature map compared: "feat16" (stride 16), "feat8" (stride 8) or "both" (the mean of the two
         similarities; one run of the graph gives both). None: the given encoder's output ("feat16" otherwise).
     input_size : passed to the encoder when it is opened here.
+    encoder_model : the ONNX file of the encoder opened here (None: the shipped default).
     outside_weight : weight, in [0, 1], of query feature cells outside the query's mask (when it has one);
         1 ignores the mask.
     black_background : with a query mask, set the query's pixels outside the (slightly dilated) mask to black
@@ -75,7 +76,8 @@ class EncoderSelector(Closing):
 
     def __init__(self, encoder: Optional[AppearanceEncoder] = None, *,
                  output: Optional[Literal["feat8", "feat16", "both"]] = None, input_size: int = 128,
-                 outside_weight: float = 0.5, black_background: bool = False, angle_stride: int = 1):
+                 outside_weight: float = 0.5, black_background: bool = False, angle_stride: int = 1,
+                 encoder_model=None):
         if output not in (None, "feat8", "feat16", "both"):
             raise InputError(f"output: expected 'feat8', 'feat16' or 'both', got {output!r}")
         if not 0.0 <= float(outside_weight) <= 1.0:
@@ -83,7 +85,8 @@ class EncoderSelector(Closing):
         if isinstance(angle_stride, bool) or not isinstance(angle_stride, (int, np.integer)) or angle_stride < 1:
             raise InputError(f"angle_stride: expected an integer >= 1, got {angle_stride!r}")
         single = output if output in ("feat8", "feat16") else "feat16"
-        self.encoder = encoder if encoder is not None else AppearanceEncoder(output=single, input_size=input_size)
+        self.encoder = encoder if encoder is not None else AppearanceEncoder(encoder_model, output=single,
+                                                                             input_size=input_size)
         self.maps = ("feat8", "feat16") if output == "both" else ((output or self.encoder.output),)
         self.outside_weight = float(outside_weight)
         self.black_background = bool(black_background)
