@@ -39,7 +39,7 @@ LIGHT_FIT_BEHIND = ("linear", "lit_share", "search")
 _FLOW_PRESETS = ("ultrafast", "fast", "medium")
 _BACKGROUNDS = ("auto", "query", "mean", "black", "query_filled")
 _CHOICES = {
-    "selector": SELECTOR_NAMES, "encoder_output": ("feat8", "feat16", "both"),
+    "selector": SELECTOR_NAMES, "encoder_output": ("feat8", "feat16", "both"), "encoder_model_scope": ("all", "selection"),
     "refiner": ("classical", "learned", "hybrid"), "mask_iterate": ("none", "grabcut", "silhouette"),
     "final_verifier": ("none", "head", "learned"), "box_mask": ("none", "grabcut", "learned", "learned_grabcut"),
     "flow_preset": _FLOW_PRESETS, "hypothesis_flow_preset": _FLOW_PRESETS,
@@ -224,6 +224,11 @@ class EstimatorConfig:
     features (it opens that one itself). Default the ImageNet MobileNetV2 trunk; "appearance_encoder_lite0.onnx"
     is EfficientNet-Lite0's (40/112 channels; sixteenth session, branch enc16: benchmarks/RESULTS.md, "A second
     frozen encoder"). The selection head and the verifier were trained on the default file's features."""
+    encoder_model_scope: Literal["all", "selection"] = "all"
+    """Which users read ``encoder_model``. "all": every user above (the verifier and the final and flip encoder
+    terms share the selector's session). "selection": the selectors and the head only; the verifier and
+    ``final_encoder_weight`` / ``flip_encoder_weight`` open the shipped default encoder of their own (the
+    features the verifier was trained on; one more session, their crops encoded by it)."""
     encoder_outside_weight: float = 0.5
     """Weight of the query's feature cells outside its (given or estimated) mask, in [0, 1] (1: mask ignored)."""
     encoder_black_background: bool = False
@@ -665,6 +670,15 @@ class EstimatorConfig:
     def encoder_path(self):
         """The ``encoder_model`` file: a shipped file for a bare name, else the path (a Path)."""
         return self._model_file("encoder_model")
+
+    def evidence_encoder_path(self):
+        """The encoder file of the verifier and the final and flip encoder terms: ``encoder_path()`` with
+        ``encoder_model_scope="all"``, else the shipped default encoder (a Path)."""
+        if self.encoder_model_scope == "all":
+            return self.encoder_path()
+        from .encoder import default_encoder_path
+
+        return default_encoder_path()
 
     def box_segmenter_path(self):
         """The ``box_segmenter_model`` file: a shipped file for a bare name, else the path (a Path)."""

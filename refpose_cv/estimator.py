@@ -455,9 +455,10 @@ class PoseEstimator(CatalogEstimator):
         c, owner = self.config, self._models_of or self
         if owner._verifier is None:
             head = c.final_verifier == "head"
-            owner._verifier = HeadVerifier(selection_encoder_of(self._selector), crop_size=c.crop_size,
+            shared = selection_encoder_of(self._selector) if c.encoder_model_scope == "all" else None
+            owner._verifier = HeadVerifier(shared, crop_size=c.crop_size,
                                            enlarge=c.crop_enlarge, input_size=c.encoder_input_size,
-                                           encoder_model=c.encoder_path(),
+                                           encoder_model=c.evidence_encoder_path(),
                                            model_path=None if head else c.verifier_path(),
                                            argument="model_path" if head else "verifier_model")
         return owner._verifier
@@ -479,16 +480,16 @@ class PoseEstimator(CatalogEstimator):
         return [float(a) + c.final_verifier_weight * float(v) for a, v in zip(scores, logits)]
 
     def _encoder(self):
-        """The AppearanceEncoder of ``final_encoder_weight`` and ``flip_encoder_weight``: the selector's, else one
-        of its own opened on first use (closed with the estimator)."""
+        """The AppearanceEncoder of ``final_encoder_weight`` and ``flip_encoder_weight``: the selector's (with
+        ``encoder_model_scope="all"``), else one of its own opened on first use (closed with the estimator)."""
         from .box_evidence import encoder_of
         from .encoder import AppearanceEncoder
 
         owner = self._models_of or self
         if owner._final_encoder is None:
-            owner._final_encoder = encoder_of(self._selector)
+            owner._final_encoder = encoder_of(self._selector) if self.config.encoder_model_scope == "all" else None
             if owner._final_encoder is None:
-                owner._own_encoder = AppearanceEncoder(self.config.encoder_path(),
+                owner._own_encoder = AppearanceEncoder(self.config.evidence_encoder_path(),
                                                        input_size=self.config.encoder_input_size)
                 owner._final_encoder = owner._own_encoder
         return owner._final_encoder

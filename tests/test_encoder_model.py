@@ -56,3 +56,24 @@ def test_selectors_read_the_encoder_model_and_key_the_cache_by_it(box_mesh, sele
         assert enc.model_path == model_path("appearance_encoder_lite0.onnx") and enc.channels == 112
         assert encoder_of(lite) is enc  # final_encoder_weight and the flip check's encoder term use it too
         assert cache_key(box_mesh, lite, params) != cache_key(box_mesh, default, params)
+
+
+@pytest.mark.parametrize("scope", ["all", "selection"])
+def test_the_verifier_and_final_encoder_follow_the_scope(box_mesh, renderer, tmp_path, scope):
+    """"all": the verifier and the final/flip encoder terms share the selector's (Lite0) encoder; "selection":
+    they open the shipped default one of their own."""
+    from refpose_cv.estimator import PoseEstimator
+
+    config = EstimatorConfig(encoder_model="appearance_encoder_lite0.onnx", encoder_model_scope=scope)
+    assert config.evidence_encoder_path() == (config.encoder_path() if scope == "all" else default_encoder_path())
+    with PoseEstimator(box_mesh, renderer=renderer, cache_dir=tmp_path, config=config) as est:
+        lite = est._selector.encoder.encoder
+        assert lite.channels == 112
+        final, verifier = est._encoder(), est._verifier_model().encoder.encoder
+        if scope == "all":
+            assert final is lite and verifier is lite
+        else:
+            assert final is not lite and verifier is not lite
+            assert final.model_path == verifier.model_path == default_encoder_path() and final.channels == 96
+    with pytest.raises(InputError, match="encoder_model_scope"):
+        EstimatorConfig(encoder_model_scope="verifier")

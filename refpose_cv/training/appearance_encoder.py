@@ -146,7 +146,7 @@ class XFeatTrunk(nn.Module):
     the 64-d dense local descriptors at 1/8 and their 2 x 2 mean at 1/16 (the keypoint and reliability heads and
     the fine matcher are dropped).
 
-    Input (B, 3, H, W) float32 BGR in [0, 255], H, W multiples of 32; the grey image is instance-normalised (as
+    Input (B, 3, H, W) float32 BGR in [0, 255], H, W multiples of 16; the grey image is instance-normalised (as
     XFeat does), so the input's scale does not matter.
     """
 
