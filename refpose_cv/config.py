@@ -222,8 +222,11 @@ class EstimatorConfig:
     selectors (and the head and verifier on their features), ``final_encoder_weight`` and ``flip_encoder_weight``;
     the template cache's key holds the file's digest. Not the box segmenter, trained on the default file's
     features (it opens that one itself). Default the ImageNet MobileNetV2 trunk; "appearance_encoder_lite0.onnx"
-    is EfficientNet-Lite0's (40/112 channels; sixteenth session, branch enc16: benchmarks/RESULTS.md, "A second
-    frozen encoder"). The selection head and the verifier were trained on the default file's features."""
+    is EfficientNet-Lite0's (40/112 channels), "appearance_encoder_xfeat.onnx" XFeat's. The selection head and the
+    verifier were trained on the default file's features. Lite0 ranks better (training-free hit@4 +0.03-0.07 over
+    MobileNetV2's on every decision set) but no Lite0 configuration passes the rule: with the head h8-clutter boxes
+    AR -0.019; with ``selector="encoder"`` h8-clutter boxes +0.010, h7-photo masks -0.011 (sixteenth session,
+    branch enc16: benchmarks/RESULTS.md, "A second frozen encoder")."""
     encoder_model_scope: Literal["all", "selection"] = "all"
     """Which users read ``encoder_model``. "all": every user above (the verifier and the final and flip encoder
     terms share the selector's session). "selection": the selectors and the head only; the verifier and
