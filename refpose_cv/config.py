@@ -237,6 +237,16 @@ class EstimatorConfig:
     """``encoder_head`` selector: the head's ONNX file; empty for the shipped first head
     ``models_onnx/selection_head.onnx``, a bare file name for another shipped one (default
     ``"selection_head_v2.onnx"``, fifth session), else a path."""
+    # -- a training-free colour-layout term in selection (issue 9, sixteenth session, branch chroma16)
+    selector_colour_weight: float = 0.0
+    """``encoder_head`` selector: weight of the colour-layout term (:mod:`refpose_cv.selection.colour_layout`: the
+    correlation, in [-1, 1], of the query's and each template's mean log-chroma per grid cell, each side's mean
+    removed, the query rotated by the pair's angle) added to the standardised head scores of the top
+    ``head_top_k`` pairs, so a view whose outline matches the truth's but whose printed colours sit on the other
+    side ranks lower. 0: off (the template cells are neither computed nor cached)."""
+    selector_colour_grid: int = 8
+    """With ``selector_colour_weight``: cells per side of the colour-layout grid over the crop (in the template
+    cache key)."""
     max_pnp_points: int = 1500
     """Correspondences sampled for each PnP."""
     hypothesis_separation_deg: float = 25.0
@@ -612,6 +622,10 @@ class EstimatorConfig:
         if not isinstance(self.head_model, str):
             raise InputTypeError(f"head_model: expected a file name or path ('' for the shipped head), "
                                  f"got {self.head_model!r}")
+        self.colour_layout_params()  # ColourLayoutParams checks the weight and the grid
+        if self.selector_colour_weight and self.selector != "encoder_head":
+            raise InputError(f"selector_colour_weight: the colour-layout term re-ranks the encoder_head selector's "
+                             f"pairs; expected selector='encoder_head', got {self.selector!r}")
         self._check_model_file("verifier_model", "verifier_v2.onnx")
         self._check_model_file("box_segmenter_model", "box_segmenter_v2.onnx")
         self._check_ranges()
@@ -748,6 +762,12 @@ class EstimatorConfig:
         spin = self.flip_spin if self.flip_spin_check or not check else 0
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
                           hypotheses=self.flip_hypotheses, size=self.flip_size, spin=spin)
+
+    def colour_layout_params(self):
+        """The :class:`~refpose_cv.selection.colour_layout.ColourLayoutParams` of ``selector_colour_weight``."""
+        from .selection.colour_layout import ColourLayoutParams
+
+        return ColourLayoutParams(weight=self.selector_colour_weight, grid=self.selector_colour_grid)
 
     def depth_polish_params(self):
         """The :class:`~refpose_cv.depth_polish.DepthPolishParams` of ``depth_polish``."""

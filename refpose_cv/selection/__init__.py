@@ -68,7 +68,12 @@ def selector_from_config(config) -> TemplateSelector:
         if config.selector == "encoder_head":
             from .encoder_head import EncoderHeadSelector
 
+            colour = None
+            if config.selector_colour_weight:
+                from .colour_layout import ColourLayout
+
+                colour = ColourLayout(config.colour_layout_params())
             return EncoderHeadSelector(enc, top_k=config.head_top_k, prior_weight=config.head_prior_weight,
-                                       model_path=_head_file(config.head_model))
+                                       model_path=_head_file(config.head_model), colour=colour)
         return CombinedSelector(enc, classical, classical_weight=config.encoder_classical_weight)
     return make_selector(config.selector)

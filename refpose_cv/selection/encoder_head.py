@@ -11,7 +11,9 @@ rescored here by ``models_onnx/selection_head.onnx`` (made by :mod:`refpose_cv.t
 - the template's silhouette fraction per cell and the query's mask weight per cell (context).
 
 The head's logit replaces the training-free score of those pairs (optionally plus ``prior_weight`` times the
-standardised training-free score); the other pairs keep their order below them. No torch here.
+standardised training-free score); the other pairs keep their order below them. Optionally (``colour``,
+:mod:`refpose_cv.selection.colour_layout`) a training-free colour-layout term is added to the standardised
+logits of those pairs. No torch here.
 """
 
 from __future__ import annotations
@@ -123,12 +125,14 @@ class EncoderHeadSelector(OnnxModel):
     top_k : pairs re-ranked (the rest keep the training-free order below them).
     prior_weight : weight of the standardised training-free score added to the head's logit (0: the logit alone).
     threads : onnxruntime intra-op threads.
+    colour : a :class:`~refpose_cv.selection.colour_layout.ColourLayout` whose term re-ranks the top pairs with
+        the head (its template cells are cached with the encoder's features), or None (off).
     """
 
     name = "encoder_head"
 
     def __init__(self, encoder: Optional[EncoderSelector] = None, *, model_path=None, top_k: int = 32,
-                 prior_weight: float = 0.0, threads: int = 2):
+                 prior_weight: float = 0.0, threads: int = 2, colour=None):
         if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
             raise InputError(f"top_k: expected an integer >= 1, got {top_k!r}")
         if not np.isfinite(prior_weight) or prior_weight < 0:
@@ -145,6 +149,7 @@ class EncoderHeadSelector(OnnxModel):
                              f"got maps {self.encoder.maps} and angle_stride {self.encoder.angle_stride}")
         self.model_path, self.digest = path, file_digest(path)
         self.top_k, self.prior_weight = int(top_k), float(prior_weight)
+        self.colour = colour
 
     def close(self) -> None:
         """Close the head's and the encoder's sessions. Safe to call twice."""
@@ -153,8 +158,11 @@ class EncoderHeadSelector(OnnxModel):
             self.encoder.close()
 
     def cache_params(self) -> dict:
-        """The cached template features are the encoder's (the head runs at scoring time only)."""
-        return self.encoder.cache_params()
+        """The cached template features are the encoder's (the head runs at scoring time only), with the colour
+        term's cells when it is on."""
+        if self.colour is None:
+            return self.encoder.cache_params()
+        return {**self.encoder.cache_params(), "colour": self.colour.cache_params()}
 
     @property
     def cache_name(self) -> str:
@@ -162,7 +170,8 @@ class EncoderHeadSelector(OnnxModel):
         return self.encoder.name
 
     def template_features(self, rgbs: np.ndarray, masks: np.ndarray) -> dict:
-        return self.encoder.template_features(rgbs, masks)
+        feats = self.encoder.template_features(rgbs, masks)
+        return feats if self.colour is None else {**feats, **self.colour.template_features(rgbs, masks)}
 
     def head_logits(self, inputs: np.ndarray, prior: np.ndarray) -> np.ndarray:
         """Logits (K,) float32 of :func:`pair_inputs` rows (K, 27, h, w) and their :func:`pair_prior` (K,)."""
@@ -198,4 +207,7 @@ class EncoderHeadSelector(OnnxModel):
             head[s] = self.head_logits(x, prior[s])
         if self.prior_weight:
             head = head + self.prior_weight * z_top
+        if self.colour is not None:
+            head = standardize(head) + self.colour.params.weight * self.colour.pair_scores(
+                query.image, query.mask, angles, a, n, features)
         return rerank(base, top, head)
