@@ -82,17 +82,27 @@ def cell_chroma(bgr: np.ndarray, mask: np.ndarray, grid: int, sigma: float) -> t
     (cells (g*g, 2) float32 mean (log R/G, log B/G) per cell (0 where the cell has no reliable pixel),
     fill (g*g,) float32 fraction of each cell covered by reliable pixels).
     """
+    return _cell_means(*_weighted_chroma(bgr, mask, grid, sigma), grid)
+
+
+def _weighted_chroma(bgr: np.ndarray, mask, grid: int, sigma: float) -> tuple:
+    """(log-chroma times weight (w, w, 2), weight (w, w)) float32 of a crop at a working side w = 8 g (at most S):
+    the weight is 1 on reliable pixels (inside ``mask``, or everywhere when None; neither dark nor blown out)."""
     lc, bright = _log_chroma(bgr, sigma)
+    inside = np.ones(bright.shape, bool) if mask is None else np.asarray(mask, bool)
     # Dark or blown-out pixels have no reliable colour (as in the flip check's measure).
-    ok = (np.asarray(mask, bool) & (bright > 0.06) & (bright < 0.97)).astype(np.float32)
-    return _cell_means(lc, ok, grid)
+    ok = (inside & (bright > 0.06) & (bright < 0.97)).astype(np.float32)
+    side = min(8 * grid, ok.shape[0])
+    # Block means: the cells of the working image are the cells of the crop (a query's rotations are cheap there).
+    return (cv2.resize(lc * ok[..., None], (side, side), interpolation=cv2.INTER_AREA),
+            cv2.resize(ok, (side, side), interpolation=cv2.INTER_AREA))
 
 
-def _cell_means(lc: np.ndarray, ok: np.ndarray, grid: int) -> tuple:
-    """(cells (g*g, 2), fill (g*g,)) float32 of a (S, S, 2) log-chroma image weighted by ``ok`` (S, S) float32."""
+def _cell_means(sums: np.ndarray, ok: np.ndarray, grid: int) -> tuple:
+    """(cells (g*g, 2), fill (g*g,)) float32 of a weighted log-chroma image ``sums`` (w, w, 2) and its weight
+    ``ok`` (w, w) (:func:`_weighted_chroma`)."""
     fill = cv2.resize(ok, (grid, grid), interpolation=cv2.INTER_AREA)
-    sums = cv2.resize(lc * ok[..., None], (grid, grid), interpolation=cv2.INTER_AREA)
-    cells = sums / np.maximum(fill, 1e-6)[..., None]
+    cells = cv2.resize(sums, (grid, grid), interpolation=cv2.INTER_AREA) / np.maximum(fill, 1e-6)[..., None]
     return cells.reshape(-1, 2).astype(np.float32), fill.reshape(-1).astype(np.float32)
 
 
@@ -136,16 +146,14 @@ class ColourLayout:
         if _CELLS not in features:
             raise InputError(f"features: no '{_CELLS}' entry; the template bank was built without the colour term")
         p, angles = self.params, np.asarray(angles, np.float64)
-        lc, bright = _log_chroma(image, p.sigma)
-        inside = np.ones(bright.shape, bool) if mask is None else np.asarray(mask, bool)
-        ok = (inside & (bright > 0.06) & (bright < 0.97)).astype(np.float32)
+        sums, ok = _weighted_chroma(image, mask, p.grid, p.sigma)
         t_cells, t_fill = features[_CELLS], features[_FILL]
         per_angle: dict = {}
         out = np.zeros(len(angle_idx), np.float64)
         for i, (a, n) in enumerate(zip(np.asarray(angle_idx), np.asarray(template_idx))):
             if a not in per_angle:
-                # Rotating the log-chroma and the weights (not the BGR crop) keeps the blur at the query's scale.
-                per_angle[a] = _cell_means(rotate_about_center(lc, float(angles[a])),
+                # The weighted log-chroma and the weights are rotated (not the BGR crop), at the working side.
+                per_angle[a] = _cell_means(rotate_about_center(sums, float(angles[a])),
                                            rotate_about_center(ok, float(angles[a])), p.grid)
             q_cells, q_fill = per_angle[a]
             out[i] = _pair_term(q_cells, q_fill, t_cells[n], t_fill[n], p)
