@@ -243,7 +243,9 @@ class EstimatorConfig:
     correlation, in [-1, 1], of the query's and each template's mean log-chroma per grid cell, each side's mean
     removed, the query rotated by the pair's angle) added to the standardised head scores of the top
     ``head_top_k`` pairs, so a view whose outline matches the truth's but whose printed colours sit on the other
-    side ranks lower. 0: off (the template cells are neither computed nor cached)."""
+    side ranks lower. 0: off (the template cells are neither computed nor cached). At 0.5 (sixteenth session):
+    hit@4 +0.03 on h7-photo, -0.006 on h8-clutter, AR within seed noise on every decision set but a mean of about 0
+    (h7/h8 -0.006): not the default (benchmarks/RESULTS.md, "A colour-layout term in selection")."""
     selector_colour_grid: int = 8
     """With ``selector_colour_weight``: cells per side of the colour-layout grid over the crop (in the template
     cache key)."""
