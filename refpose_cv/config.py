@@ -30,6 +30,7 @@ _LOWER_BOUNDS = {
     "refine_ransac_iterations": 1, "workers": 1, "blas_threads": 0, "hypothesis_seeds": 0,
     "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1, "hypothesis_keep": 0,
     "hypothesis_k_rest": 0, "flip_size": 16, "flip_encoder_weight": 0.0, "flip_spin": 0,
+    "flip_spin_top": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -547,6 +548,11 @@ class EstimatorConfig:
     flip_spin_check: bool = True
     """With ``flip_spin``: the hypotheses' flip check uses the spin family too; False: only the rechecks (on the
     final pose's one family: cheaper). A per-query field (``mask_preset`` may set it)."""
+    flip_spin_top: int = 0
+    """With ``flip_spin``: of each family's spin members that keep the outline, only the ``flip_spin_top`` rated
+    best by appearance alone (the colour ratios, cheap) go on to the verifier and encoder terms and can win
+    (:attr:`refpose_cv.flips.FlipParams.spin_top`); 0: all of them (as before). A per-query field (``mask_preset``
+    may set it); preset ``fast_masks_spin_cheap`` (sixteenth session, branch spin16)."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
@@ -747,7 +753,8 @@ class EstimatorConfig:
 
         spin = self.flip_spin if self.flip_spin_check or not check else 0
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
-                          hypotheses=self.flip_hypotheses, size=self.flip_size, spin=spin)
+                          hypotheses=self.flip_hypotheses, size=self.flip_size, spin=spin,
+                          spin_top=self.flip_spin_top)
 
     def depth_polish_params(self):
         """The :class:`~refpose_cv.depth_polish.DepthPolishParams` of ``depth_polish``."""

@@ -61,6 +61,9 @@ class FlipParams:
     spin : 0 (off) or n >= 2: for a mesh that is nearly a body of revolution (:func:`revolution_axis`), the family
         also holds the turns about that axis by k 360/n degrees and the same composed with a half turn across it
         (:func:`flip_candidates`): a textured can or capsule's flips are half turns at any phase about it.
+    spin_top : 0 (all) or k >= 1: of those spin members that keep the outline, only the k rated best by appearance
+        alone go on to ``extra`` (verifier, encoder) and can win (:func:`choose_flip`, :func:`top_flips`): the
+        colour ratios are cheap, ``extra`` is not.
     """
 
     measure: Measure = "chroma"
@@ -71,6 +74,7 @@ class FlipParams:
     hypotheses: int = 2
     weight: float = 1.0
     spin: int = 0
+    spin_top: int = 0
 
     def __post_init__(self):
         if self.measure not in MEASURES:
@@ -88,6 +92,8 @@ class FlipParams:
         if isinstance(self.spin, bool) or not isinstance(self.spin, (int, np.integer)) \
                 or not (self.spin == 0 or 2 <= self.spin <= 36):
             raise InputError(f"spin: expected 0 or an int in [2, 36], got {self.spin!r}")
+        if isinstance(self.spin_top, bool) or not isinstance(self.spin_top, (int, np.integer)) or self.spin_top < 0:
+            raise InputError(f"spin_top: expected an int >= 0, got {self.spin_top!r}")
 
 
 def _principal_axes(mesh: Mesh) -> np.ndarray:
@@ -399,6 +405,19 @@ def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh, spin: int = 0) -> np.n
     return np.concatenate([family, pose[None] @ spin_transforms(mesh, spin)]) if spin else family
 
 
+def _spin_pruned(unrated: np.ndarray, scores: np.ndarray, mesh: Mesh, params: FlipParams) -> np.ndarray:
+    """``unrated`` (n,) bool of a :func:`flip_candidates` family, with ``params.spin_top`` also every spin member
+    (those after the :func:`flip_transforms` family) but the ``spin_top`` rated best by appearance ``scores``
+    (n,) float64 among those still rated."""
+    if not (params.spin and params.spin_top):
+        return unrated
+    spin = np.arange(2 * (1 + len(_flip_axes(mesh))), len(unrated))
+    spin = spin[~unrated[spin]]
+    out = unrated.copy()
+    out[spin[np.argsort(-np.nan_to_num(scores[spin], nan=-np.inf), kind="stable")[params.spin_top:]]] = True
+    return out
+
+
 def rate_aligned(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: np.ndarray, agreements,
                  params: FlipParams = FlipParams(), *, extra=None) -> tuple:
     """Rate poses that were each refined on their own (a pose and its refined flips), on one crop around the first.
@@ -461,7 +480,7 @@ def choose_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: Sequen
         scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family,
                                           projected_bbox(mesh, family[0], query.K), params, min_iou=params.min_iou)
         rated = agreements[h] + params.weight * scores
-        unrated = (ious < params.min_iou) | (pixels < params.min_pixels)
+        unrated = _spin_pruned((ious < params.min_iou) | (pixels < params.min_pixels), scores, mesh, params)
         keep = np.flatnonzero(~unrated)
         if extra is not None and len(keep):
             # Only what can win is scored: the hypothesis (first) and its rated candidates.
@@ -500,7 +519,7 @@ def top_flips(query: ImageQuery, mesh: Mesh, renderer: Renderer, cam_from_obj: n
     family = flip_candidates(cam_from_obj, mesh, params.spin)
     scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family,
                                       projected_bbox(mesh, family[0], query.K), params, min_iou=params.min_iou)
-    keep = np.flatnonzero((ious >= params.min_iou) & (pixels >= params.min_pixels))
+    keep = np.flatnonzero(~_spin_pruned((ious < params.min_iou) | (pixels < params.min_pixels), scores, mesh, params))
     keep = keep[keep != 0]
     if not len(keep):
         return []

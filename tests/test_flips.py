@@ -198,3 +198,40 @@ def test_flip_spin_check_off_keeps_the_spin_family_to_the_rechecks():
     assert (masked.flip_spin, masked.flip_spin_check, masked.flip_recheck) == (6, False, True)
     with pytest.raises(InputError, match="flip_spin_check"):
         EstimatorConfig(flip_spin_check="no")
+
+
+def test_spin_top_sends_only_the_best_spin_members_by_colour_on_to_extra(renderer):
+    """With ``spin_top=2`` the textured cylinder's ``extra`` (verifier, encoder) sees the hypothesis, its outline-
+    keeping principal-axis flips and only 2 of its 22 spin members, and choose_flip still turns the pose back to
+    the truth (the colour ratios alone rank it among the best 2); ``spin_top=0`` sends every rated member on."""
+    from refpose_cv.config import EstimatorConfig
+    from refpose_cv.flips import spin_transforms
+
+    can = procedural_object(np.random.default_rng(5), shape="cylinder", appearance="texture", diameter_range=(150, 160),
+                            texture_size=256).mesh
+    img, K, T, mask = _photo_like_query(renderer, can, np.random.default_rng(7))
+    start = T @ spin_transforms(can, 12)[11 + 3]
+    n_base = len(flip_candidates(start, can))
+    seen = {}
+
+    def extra(family):
+        seen[len(seen)] = family
+        return np.zeros(len(family))
+
+    def sent(top):
+        seen.clear()
+        pose, _, flip = choose_flip(ImageQuery(img, K, mask), can, renderer, [start], [0.5],
+                                    FlipParams(spin=12, spin_top=top), extra=extra)
+        members = [m for m in seen[0][1:] if not any(np.allclose(m, f) for f in flip_candidates(start, can))]
+        return pose, flip, len(members)
+
+    pose, flip, n_spin = sent(2)
+    assert n_spin == 2 and flip >= n_base and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
+    assert sent(0)[2] > 2
+    for bad in (-1, True, 1.5):
+        with pytest.raises(InputError, match="spin_top"):
+            FlipParams(spin=12, spin_top=bad)
+        with pytest.raises(InputError, match="flip_spin_top"):
+            EstimatorConfig(flip_spin_top=bad)
+    masked = EstimatorConfig(mask_preset="fast_masks_spin_cheap").mask_config()
+    assert (masked.flip_spin, masked.flip_spin_top, masked.flip_params(check=True).spin_top) == (12, 2, 2)
