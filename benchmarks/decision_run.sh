@@ -4,7 +4,7 @@
 #
 # usage: [TREE=checkout] [CACHE=dir] [OUTD=dir] [SETS_DIR=/tmp] [BENCH=dir] [SHARED=dir] [PY=python]
 #        benchmarks/decision_run.sh TAG "SETS" [--set FIELD=VALUE ...]
-# SETS, space-separated: h7-b h7-m h8-b h8-m syn-b syn-m ycb-b ycb-m b20 (b = boxes only, m = GT masks), and
+# SETS, space-separated: h7-b h7-m h8-b h8-m syn-b syn-m ycb-b ycb-m b20 b20-b (b = boxes only, m = GT masks), and
 #   ycb-b5 ycb-m5: ycbv-mini's 12 targets at seeds 0-4 (`--set seed=S` last, so it overrides a given seed), one
 #   directory per seed (TAG-ycb-b5/sS) and the mean AR in the summary line: on 12 targets one seed is not enough
 #   (benchmarks/RESULTS.md, "Seed noise of ycbv-mini").
@@ -21,7 +21,7 @@ BENCH=${BENCH:-/work/bench_before}; SHARED=${SHARED:-$TREE/../shared}; PY=${PY:-
 export OMP_NUM_THREADS=1 PYTHONPATH=$TREE
 mkdir -p "$OUTD"
 B20=$OUTD/bench20_targets.json
-if [[ " $SETS " == *" b20 "* && ! -f $B20 ]]; then  # the targets of the bench set's first 20 images
+if [[ " $SETS " == *" b20"* && ! -f $B20 ]]; then  # the targets of the bench set's first 20 images
   "$PY" - "$BENCH/dataset/test_targets_bop19.json" "$B20" <<'PYEOF'
 import json, sys
 targets = json.load(open(sys.argv[1]))
@@ -44,7 +44,8 @@ for S in $SETS; do
     ycb-b5) D=$SHARED/data/real/ycbv-mini; EXTRA=(--no-masks); SEEDS=(0 1 2 3 4);;
     ycb-m5) D=$SHARED/data/real/ycbv-mini; SEEDS=(0 1 2 3 4);;
     b20) D=$BENCH/dataset; EXTRA=(--max-images 20); TGT=(--targets "$B20");;
-    *) echo "unknown set '$S' (expected h7-b h7-m h8-b h8-m syn-b syn-m ycb-b ycb-m ycb-b5 ycb-m5 b20)" >&2; exit 2;;
+    b20-b) D=$BENCH/dataset; EXTRA=(--max-images 20 --no-masks); TGT=(--targets "$B20");;
+    *) echo "unknown set '$S' (expected h7-b h7-m h8-b h8-m syn-b syn-m ycb-b ycb-m ycb-b5 ycb-m5 b20 b20-b)" >&2; exit 2;;
   esac
   t0=$(date +%s); ARS=()
   for SEED in "${SEEDS[@]}"; do
