@@ -213,13 +213,15 @@ def estimator_options(fn):
         mesh_units_option(),
         click.option("--preset", type=click.Choice(["default", "fast", "fast_masks", "fast_masks_recheck",
                                                         "fast_masks_recheck64", "fast_masks_spin",
-                                                        "fast_masks_spin6r", "fast_masks_spin_cheap"]), default="default",
+                                                        "fast_masks_spin6r", "fast_masks_spin_cheap",
+                                                        "fast_masks_spin_cheap64"]), default="default",
                      show_default=True,
                      help="Speed preset: 'fast' trades some accuracy for ~20 % less CPU per object "
                           "(benchmarks/RESULTS.md, 'A fast preset'); 'fast_masks' is its subset meant for "
                           "--set mask_preset=fast_masks (queries with a mask only), 'fast_masks_recheck(64)' that with "
                           "the flip recheck kept (on a 64 px crop), 'fast_masks_spin(6r)' with flip_spin=12 (6, recheck "
-                          "only), 'fast_masks_spin_cheap' that with flip_spin_top=2; --set and the "
+                          "only), 'fast_masks_spin_cheap(64)' that with flip_spin_top=2 (ranked on a 64 px crop); "
+                          "--set and the "
                           "options above apply on top."),
         click.option("--set", "settings", multiple=True, metavar="FIELD=VALUE",
                      help="Override an EstimatorConfig field (repeatable), e.g. --set box_mask=none."),

@@ -30,7 +30,7 @@ _LOWER_BOUNDS = {
     "refine_ransac_iterations": 1, "workers": 1, "blas_threads": 0, "hypothesis_seeds": 0,
     "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1, "hypothesis_keep": 0,
     "hypothesis_k_rest": 0, "flip_size": 16, "flip_encoder_weight": 0.0, "flip_spin": 0,
-    "flip_spin_top": 0,
+    "flip_spin_top": 0, "flip_spin_size": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -553,6 +553,11 @@ class EstimatorConfig:
     best by appearance alone (the colour ratios, cheap) go on to the verifier and encoder terms and can win
     (:attr:`refpose_cv.flips.FlipParams.spin_top`); 0: all of them (as before). A per-query field (``mask_preset``
     may set it); preset ``fast_masks_spin_cheap`` (sixteenth session, branch spin16)."""
+    flip_spin_size: int = 0
+    """With ``flip_spin`` and ``flip_spin_top``: the spin members are first rated (outline, colour ratios) on a crop
+    of this side, pixels, and only the ``flip_spin_top`` best are rendered on the flip crop (``flip_size``) with the
+    rest of the family (:attr:`refpose_cv.flips.FlipParams.spin_size`); 0: all on the flip crop. A per-query field
+    (``mask_preset`` may set it); preset ``fast_masks_spin_cheap64``."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
@@ -754,7 +759,7 @@ class EstimatorConfig:
         spin = self.flip_spin if self.flip_spin_check or not check else 0
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
                           hypotheses=self.flip_hypotheses, size=self.flip_size, spin=spin,
-                          spin_top=self.flip_spin_top)
+                          spin_top=self.flip_spin_top, spin_size=self.flip_spin_size)
 
     def depth_polish_params(self):
         """The :class:`~refpose_cv.depth_polish.DepthPolishParams` of ``depth_polish``."""

@@ -21,7 +21,7 @@ the object frame, so the flipped pose is ``cam_from_obj @ obj_from_flipped``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, Optional, Sequence
 
 import cv2
@@ -64,6 +64,9 @@ class FlipParams:
     spin_top : 0 (all) or k >= 1: of those spin members that keep the outline, only the k rated best by appearance
         alone go on to ``extra`` (verifier, encoder) and can win (:func:`choose_flip`, :func:`top_flips`): the
         colour ratios are cheap, ``extra`` is not.
+    spin_size : 0 or a side in [16, 1024] pixels: with ``spin_top``, the spin members are first rated (outline and
+        colour ratios) on a crop of this side, and only the ``spin_top`` best are rendered on the family's crop
+        (``size``) and rated with it; 0: every member is rendered on that crop.
     """
 
     measure: Measure = "chroma"
@@ -75,6 +78,7 @@ class FlipParams:
     weight: float = 1.0
     spin: int = 0
     spin_top: int = 0
+    spin_size: int = 0
 
     def __post_init__(self):
         if self.measure not in MEASURES:
@@ -94,6 +98,9 @@ class FlipParams:
             raise InputError(f"spin: expected 0 or an int in [2, 36], got {self.spin!r}")
         if isinstance(self.spin_top, bool) or not isinstance(self.spin_top, (int, np.integer)) or self.spin_top < 0:
             raise InputError(f"spin_top: expected an int >= 0, got {self.spin_top!r}")
+        if isinstance(self.spin_size, bool) or not isinstance(self.spin_size, (int, np.integer)) \
+                or not (self.spin_size == 0 or 16 <= self.spin_size <= 1024):
+            raise InputError(f"spin_size: expected 0 or an int in [16, 1024] pixels, got {self.spin_size!r}")
 
 
 def _principal_axes(mesh: Mesh) -> np.ndarray:
@@ -405,6 +412,35 @@ def flip_candidates(cam_from_obj: np.ndarray, mesh: Mesh, spin: int = 0) -> np.n
     return np.concatenate([family, pose[None] @ spin_transforms(mesh, spin)]) if spin else family
 
 
+def _rated_family(query: ImageQuery, mesh: Mesh, renderer: Renderer, cam_from_obj: np.ndarray,
+                  params: FlipParams) -> tuple:
+    """The flip family of ``cam_from_obj`` (4, 4) mm rendered and rated on one crop around it (:func:`rate_poses`,
+    IoU >= ``params.min_iou``): (family (m, 4, 4) ``cam_from_obj`` mm, index (m,) int of each member in
+    ``flip_candidates(cam_from_obj, mesh, params.spin)``, appearance scores (m,) float64, pixels (m,) int,
+    unrated (m,) bool: off the outline, too few pixels or a spin member past ``params.spin_top``). With
+    ``params.spin_size`` (and ``spin_top``) only the ``spin_top`` spin members rated best on a crop of that side
+    are in the family."""
+    from .refine import projected_bbox
+
+    small = params.spin and params.spin_top and params.spin_size
+    family = flip_candidates(cam_from_obj, mesh, 0 if small else params.spin)
+    index = np.arange(len(family))
+    box = projected_bbox(mesh, family[0], query.K)
+    spins = family[:1] @ spin_transforms(mesh, params.spin) if small else np.zeros((0, 4, 4))
+    if len(spins):
+        low = replace(params, size=params.spin_size,
+                      min_pixels=int(np.ceil(params.min_pixels * (params.spin_size / params.size) ** 2)))
+        app, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer,
+                                       np.concatenate([family[:1], spins]), box, low, min_iou=params.min_iou)
+        ok = np.flatnonzero((ious[1:] >= params.min_iou) & (pixels[1:] >= low.min_pixels))
+        top = ok[np.argsort(-np.nan_to_num(app[1:][ok], nan=-np.inf), kind="stable")[:params.spin_top]]
+        family, index = np.concatenate([family, spins[top]]), np.concatenate([index, len(index) + top])
+    scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family, box, params,
+                                      min_iou=params.min_iou)
+    unrated = _spin_pruned((ious < params.min_iou) | (pixels < params.min_pixels), scores, mesh, params)
+    return family, index, scores, pixels, unrated
+
+
 def _spin_pruned(unrated: np.ndarray, scores: np.ndarray, mesh: Mesh, params: FlipParams) -> np.ndarray:
     """``unrated`` (n,) bool of a :func:`flip_candidates` family, with ``params.spin_top`` also every spin member
     (those after the :func:`flip_transforms` family) but the ``spin_top`` rated best by appearance ``scores``
@@ -466,8 +502,6 @@ def choose_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: Sequen
     (pose (4, 4) float64 mm, index of its hypothesis, flip: 0 for the hypothesis itself, i >= 1 its candidate
     ``flip_candidates(pose, mesh, params.spin)[i]``)
     """
-    from .refine import projected_bbox
-
     agreements = np.asarray(agreements, np.float64)
     if len(poses) == 0 or agreements.shape != (len(poses),) or not np.all(np.isfinite(agreements)):
         raise InputError(f"agreements: expected {len(poses)} finite scores, one per pose (at least one), "
@@ -476,11 +510,8 @@ def choose_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: Sequen
     best = (-np.inf, int(order[0]), 0, np.asarray(poses[order[0]], np.float64))
     base = None
     for h in order:
-        family = flip_candidates(poses[h], mesh, params.spin)
-        scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family,
-                                          projected_bbox(mesh, family[0], query.K), params, min_iou=params.min_iou)
+        family, index, scores, pixels, unrated = _rated_family(query, mesh, renderer, poses[h], params)
         rated = agreements[h] + params.weight * scores
-        unrated = _spin_pruned((ious < params.min_iou) | (pixels < params.min_pixels), scores, mesh, params)
         keep = np.flatnonzero(~unrated)
         if extra is not None and len(keep):
             # Only what can win is scored: the hypothesis (first) and its rated candidates.
@@ -491,7 +522,7 @@ def choose_flip(query: ImageQuery, mesh: Mesh, renderer: Renderer, poses: Sequen
             base = rated[0] if pixels[0] >= params.min_pixels else np.inf
         i = int(np.argmax(rated))
         if rated[i] > best[0]:
-            best = (rated[i], int(h), i, family[i])
+            best = (rated[i], int(h), int(index[i]), family[i])
     if not best[0] > base + params.margin:
         return np.asarray(poses[order[0]], np.float64), int(order[0]), 0
     return best[3], best[1], best[2]
@@ -512,14 +543,10 @@ def top_flips(query: ImageQuery, mesh: Mesh, renderer: Renderer, cam_from_obj: n
     pixels) rated best by appearance (+ ``extra``, as in :func:`choose_flip`), best first, whether or not they
     beat the pose itself. Returns a list of at most ``n`` (4, 4) float64 ``cam_from_obj``, mm (empty when no flip
     keeps the outline)."""
-    from .refine import projected_bbox
-
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise InputError(f"n: expected an int >= 1, got {n!r}")
-    family = flip_candidates(cam_from_obj, mesh, params.spin)
-    scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family,
-                                      projected_bbox(mesh, family[0], query.K), params, min_iou=params.min_iou)
-    keep = np.flatnonzero(~_spin_pruned((ious < params.min_iou) | (pixels < params.min_pixels), scores, mesh, params))
+    family, _, scores, _, unrated = _rated_family(query, mesh, renderer, cam_from_obj, params)
+    keep = np.flatnonzero(~unrated)
     keep = keep[keep != 0]
     if not len(keep):
         return []

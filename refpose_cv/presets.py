@@ -13,7 +13,8 @@ the fourteenth session: ``benchmarks/RESULTS.md``, "A fast path for queries with
 flip check and recheck on a 64 px crop (cheaper); ``"fast_masks_spin"`` is ``"fast_masks_recheck"`` with
 ``flip_spin=12``, and ``"fast_masks_spin6r"`` with ``flip_spin=6`` in the recheck only (the fifteenth session: ``benchmarks/RESULTS.md``, "Flips on
 symmetric shapes"); ``"fast_masks_spin_cheap"`` is ``"fast_masks_spin"`` with only the 2 spin members rated best by
-colour ratios sent on to the verifier and encoder terms (``flip_spin_top=2``; the sixteenth session).
+colour ratios sent on to the verifier and encoder terms (``flip_spin_top=2``; the sixteenth session), and
+``"fast_masks_spin_cheap64"`` that with the spin members ranked on a 64 px crop first (``flip_spin_size=64``).
 
 A preset can also apply only to queries that come with a mask (``EstimatorConfig.mask_preset``,
 :func:`mask_preset_config`): then it may set only the per-query fields of :data:`MASK_PRESET_FIELDS`.
@@ -46,6 +47,10 @@ PRESETS = MappingProxyType({
     "fast_masks_spin_cheap": MappingProxyType({
         "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12, "flip_spin_top": 2,
     }),
+    "fast_masks_spin_cheap64": MappingProxyType({
+        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12, "flip_spin_top": 2,
+        "flip_spin_size": 64,
+    }),
     "fast_masks_recheck64": MappingProxyType({
         "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_size": 64,
     }),
@@ -57,7 +62,7 @@ MASK_PRESET_FIELDS = frozenset({
     "hypothesis_iterations", "hypothesis_k_rest", "hypothesis_fb_check", "refine_iterations", "refine_pnp_weighted",
     "refine_pnp_weighted_kernel", "refine_pnp_points", "refine_ransac_iterations", "max_pnp_points", "converge_deg",
     "converge_rel", "flip_recheck", "flip_refine_top", "flip_refine_iterations", "flip_size", "flip_spin",
-    "flip_spin_check", "flip_spin_top",
+    "flip_spin_check", "flip_spin_top", "flip_spin_size",
 })
 """The fields a ``mask_preset`` may set: read by each estimate only, never by what the estimator builds once (its
 selector, flows, template banks, worker threads) or opens on first use (verifier, encoder), which the queries with

@@ -203,7 +203,8 @@ def test_flip_spin_check_off_keeps_the_spin_family_to_the_rechecks():
 def test_spin_top_sends_only_the_best_spin_members_by_colour_on_to_extra(renderer):
     """With ``spin_top=2`` the textured cylinder's ``extra`` (verifier, encoder) sees the hypothesis, its outline-
     keeping principal-axis flips and only 2 of its 22 spin members, and choose_flip still turns the pose back to
-    the truth (the colour ratios alone rank it among the best 2); ``spin_top=0`` sends every rated member on."""
+    the truth (the colour ratios alone rank it among the best 2); ``spin_top=0`` sends every rated member on.
+    ``spin_size=64`` ranks the members on a 64 px crop first, with the same outcome."""
     from refpose_cv.config import EstimatorConfig
     from refpose_cv.flips import spin_transforms
 
@@ -218,16 +219,25 @@ def test_spin_top_sends_only_the_best_spin_members_by_colour_on_to_extra(rendere
         seen[len(seen)] = family
         return np.zeros(len(family))
 
-    def sent(top):
+    def sent(top, size=0):
         seen.clear()
         pose, _, flip = choose_flip(ImageQuery(img, K, mask), can, renderer, [start], [0.5],
-                                    FlipParams(spin=12, spin_top=top), extra=extra)
+                                    FlipParams(spin=12, spin_top=top, spin_size=size), extra=extra)
         members = [m for m in seen[0][1:] if not any(np.allclose(m, f) for f in flip_candidates(start, can))]
         return pose, flip, len(members)
 
     pose, flip, n_spin = sent(2)
     assert n_spin == 2 and flip >= n_base and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
     assert sent(0)[2] > 2
+    # ranked on a 64 px crop first: only the best 2 are rendered with the family; the flip indexes the full family
+    pose, flip, n_spin = sent(2, 64)
+    assert n_spin == 2 and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
+    assert np.allclose(flip_candidates(start, can, 12)[flip], pose)
+    for bad in (8, 2000, True, 64.0):
+        with pytest.raises(InputError, match="spin_size"):
+            FlipParams(spin=12, spin_top=2, spin_size=bad)
+    with pytest.raises(InputError, match="spin_size"):
+        EstimatorConfig(flip_spin=12, flip_spin_top=2, flip_spin_size=8)
     for bad in (-1, True, 1.5):
         with pytest.raises(InputError, match="spin_top"):
             FlipParams(spin=12, spin_top=bad)
