@@ -552,12 +552,17 @@ class EstimatorConfig:
     """With ``flip_spin``: of each family's spin members that keep the outline, only the ``flip_spin_top`` rated
     best by appearance alone (the colour ratios, cheap) go on to the verifier and encoder terms and can win
     (:attr:`refpose_cv.flips.FlipParams.spin_top`); 0: all of them (as before). A per-query field (``mask_preset``
-    may set it); preset ``fast_masks_spin_cheap`` (sixteenth session, branch spin16)."""
+    may set it); preset ``fast_masks_spin_cheap`` (sixteenth session, branch spin16): ``fast_masks_spin``'s poses on
+    the bench's first 30 targets at +2.5 % CPU instead of +21 %; AR h8-m -0.0002, h7-m +0.004, bench20 +0.037,
+    h6-syn +0.014, ycbv-mini equal against the default (benchmarks/RESULTS.md, "The spin family made cheap")."""
     flip_spin_size: int = 0
     """With ``flip_spin`` and ``flip_spin_top``: the spin members are first rated (outline, colour ratios) on a crop
     of this side, pixels, and only the ``flip_spin_top`` best are rendered on the flip crop (``flip_size``) with the
     rest of the family (:attr:`refpose_cv.flips.FlipParams.spin_size`); 0: all on the flip crop. A per-query field
-    (``mask_preset`` may set it); preset ``fast_masks_spin_cheap64``."""
+    (``mask_preset`` may set it); preset ``fast_masks_spin_cheap64``: 64 gives the default's CPU (-0.9 %) with AR
+    h8-m -0.0002, h7-m +0.004, bench20 +0.036, h6-syn +0.016, ycbv-mini equal; on box-only queries (with
+    ``flip_spin=12``, ``flip_spin_top=2``) h8-b -0.001, h7-b +0.010, h6-syn +0.039, bench20 +0.025, ycbv-mini equal
+    at +7 % CPU (benchmarks/RESULTS.md, "The spin family made cheap")."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
