@@ -30,6 +30,7 @@ _LOWER_BOUNDS = {
     "refine_ransac_iterations": 1, "workers": 1, "blas_threads": 0, "hypothesis_seeds": 0,
     "hypothesis_prune_margin": 0.0, "flip_refine_top": 0, "flip_refine_iterations": 1, "hypothesis_keep": 0,
     "hypothesis_k_rest": 0, "flip_size": 16, "flip_encoder_weight": 0.0, "flip_spin": 0,
+    "flip_spin_top": 0, "flip_spin_size": 0,
 }
 """Smallest accepted value per numeric field (a crop under 16 px or PnP on under 6 points cannot work)."""
 
@@ -575,6 +576,21 @@ class EstimatorConfig:
     flip_spin_check: bool = True
     """With ``flip_spin``: the hypotheses' flip check uses the spin family too; False: only the rechecks (on the
     final pose's one family: cheaper). A per-query field (``mask_preset`` may set it)."""
+    flip_spin_top: int = 0
+    """With ``flip_spin``: of each family's spin members that keep the outline, only the ``flip_spin_top`` rated
+    best by appearance alone (the colour ratios, cheap) go on to the verifier and encoder terms and can win
+    (:attr:`refpose_cv.flips.FlipParams.spin_top`); 0: all of them (as before). A per-query field (``mask_preset``
+    may set it); preset ``fast_masks_spin_cheap`` (sixteenth session, branch spin16): ``fast_masks_spin``'s poses on
+    the bench's first 30 targets at +2.5 % CPU instead of +21 %; AR h8-m -0.0002, h7-m +0.004, bench20 +0.037,
+    h6-syn +0.014, ycbv-mini equal against the default (benchmarks/RESULTS.md, "The spin family made cheap")."""
+    flip_spin_size: int = 0
+    """With ``flip_spin`` and ``flip_spin_top``: the spin members are first rated (outline, colour ratios) on a crop
+    of this side, pixels, and only the ``flip_spin_top`` best are rendered on the flip crop (``flip_size``) with the
+    rest of the family (:attr:`refpose_cv.flips.FlipParams.spin_size`); 0: all on the flip crop. A per-query field
+    (``mask_preset`` may set it); preset ``fast_masks_spin_cheap64``: 64 gives the default's CPU (-0.9 %) with AR
+    h8-m -0.0002, h7-m +0.004, bench20 +0.036, h6-syn +0.016, ycbv-mini equal; on box-only queries (with
+    ``flip_spin=12``, ``flip_spin_top=2``) h8-b -0.001, h7-b +0.010, h6-syn +0.039, bench20 +0.025, ycbv-mini equal
+    at +7 % CPU (benchmarks/RESULTS.md, "The spin family made cheap")."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
@@ -793,7 +809,8 @@ class EstimatorConfig:
 
         spin = self.flip_spin if self.flip_spin_check or not check else 0
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
-                          hypotheses=self.flip_hypotheses, size=self.flip_size, spin=spin)
+                          hypotheses=self.flip_hypotheses, size=self.flip_size, spin=spin,
+                          spin_top=self.flip_spin_top, spin_size=self.flip_spin_size)
 
     def colour_layout_params(self):
         """The :class:`~refpose_cv.selection.colour_layout.ColourLayoutParams` of ``selector_colour_weight``."""
