@@ -148,7 +148,9 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
                                      "the defaults on 1 thread (the serial path): the default's poses")
     for name, preset, what in (("default-fm", "fast_masks", "no flip recheck, the fourteenth session's default"),
                                ("default-rc", "fast_masks_recheck", "the flip recheck without the spin family"),
-                               ("default-spin", "fast_masks_spin", "the spin family (12) in both flip checks")):
+                               ("default-spin", "fast_masks_spin", "the spin family (12) in both flip checks"),
+                               ("default-s6r", "fast_masks_spin6r",
+                                "the spin family (6) in the recheck only, the fifteenth session's default")):
         out[name] = BenchVariant(name, "refpose", default + (("mask_preset", preset),),
                                  f"the defaults with mask_preset={preset!r} (masked queries: {what})")
     # The classical variants are the pipeline of 3b3cee2: classical selector, no keypoints, no flip check,

@@ -565,8 +565,10 @@ class EstimatorConfig:
     of its ``k`` candidates in the coarse stage (its P0 is the medoid of fewer maps); 0: all ``k``. 2: CPU -7 %
     on the bench; AR h8-m +0.001, h7-b -0.003, h7-m +0.001, h8-b +0.009, bench20 +0.051, but h6-syn masks
     0.537 -> 0.474 (seed 1: 0.498 -> 0.477): fails the rule (benchmarks/RESULTS.md, "Speed, tenth session")."""
-    flip_spin: int = 0
-    """With >= 2: the flip check's and every recheck's family of a mesh that is nearly a body of revolution (a
+    flip_spin: int = 12
+    """Default 12, with ``flip_spin_top=2`` and ``flip_spin_size=64``, since the sixteenth session (box-only queries:
+    AR h8-b -0.001, h7-b +0.010, h6-syn +0.039, bench20 +0.025, ycbv-mini equal, at +7 % CPU; masked queries get
+    the same from ``mask_preset``; benchmarks/RESULTS.md, "Defaults of the sixteenth session"). With >= 2: the flip check's and every recheck's family of a mesh that is nearly a body of revolution (a
     capsule, a can, a ring: :func:`refpose_cv.flips.revolution_axis`) also holds the turns about its axis by
     k 360/flip_spin degrees and those composed with a half turn across it (:attr:`refpose_cv.flips.FlipParams.spin`):
     a textured capsule's flips are half turns at any phase, which its principal-axis flips miss. 0: off (the
@@ -576,14 +578,14 @@ class EstimatorConfig:
     flip_spin_check: bool = True
     """With ``flip_spin``: the hypotheses' flip check uses the spin family too; False: only the rechecks (on the
     final pose's one family: cheaper). A per-query field (``mask_preset`` may set it)."""
-    flip_spin_top: int = 0
+    flip_spin_top: int = 2
     """With ``flip_spin``: of each family's spin members that keep the outline, only the ``flip_spin_top`` rated
     best by appearance alone (the colour ratios, cheap) go on to the verifier and encoder terms and can win
     (:attr:`refpose_cv.flips.FlipParams.spin_top`); 0: all of them (as before). A per-query field (``mask_preset``
     may set it); preset ``fast_masks_spin_cheap`` (sixteenth session, branch spin16): ``fast_masks_spin``'s poses on
     the bench's first 30 targets at +2.5 % CPU instead of +21 %; AR h8-m -0.0002, h7-m +0.004, bench20 +0.037,
     h6-syn +0.014, ycbv-mini equal against the default (benchmarks/RESULTS.md, "The spin family made cheap")."""
-    flip_spin_size: int = 0
+    flip_spin_size: int = 64
     """With ``flip_spin`` and ``flip_spin_top``: the spin members are first rated (outline, colour ratios) on a crop
     of this side, pixels, and only the ``flip_spin_top`` best are rendered on the flip crop (``flip_size``) with the
     rest of the family (:attr:`refpose_cv.flips.FlipParams.spin_size`); 0: all on the flip crop. A per-query field
@@ -627,14 +629,15 @@ class EstimatorConfig:
     benchmarks/RESULTS.md, "The light fit on real photographs"."""
 
     # -- speed only where a mask is given (issue 9's speed target; fourteenth session, branch mfast14)
-    mask_preset: str = "fast_masks_spin6r"
+    mask_preset: str = "fast_masks_spin_cheap64"
     """A preset of :data:`refpose_cv.presets.PRESETS` whose fields apply only to queries that come with a mask:
     such a query is estimated (and refined) as with ``mask_config()``, the configuration with those fields set,
     and a box-only query as with this one, bit for bit. The preset may set only the per-query speed fields of
-    :data:`refpose_cv.presets.MASK_PRESET_FIELDS`. "": off. Default "fast_masks_spin6r" since the fifteenth session
-    (the hypotheses' first iterations at 160 px, refinement's weighted PnP, the flip recheck with the spin family of
-    ``flip_spin=6``, with a mask only; benchmarks/RESULTS.md, "Defaults of the fifteenth session"); "fast_masks"
-    (no flip recheck) from the fourteenth."""
+    :data:`refpose_cv.presets.MASK_PRESET_FIELDS`. "": off. Default "fast_masks_spin_cheap64" since the sixteenth
+    session (the hypotheses' first iterations at 160 px, refinement's weighted PnP, the spin family of
+    ``flip_spin=12`` in the flip check and recheck, its members ranked on a 64 px crop and the best two rated in
+    full; benchmarks/RESULTS.md, "Defaults of the sixteenth session"); "fast_masks_spin6r" (the spin family of 6 in
+    the recheck only) from the fifteenth, "fast_masks" (no flip recheck) from the fourteenth."""
 
     def __post_init__(self):
         """Check every field: type (integers are integers, not bools or 8.7), finiteness, range, choices."""

@@ -158,14 +158,14 @@ def test_available_variants():
     v = available_variants(include_onnx=False)
     assert {"default-h4-m5", "classical-h4-m5", "classical-h1-m5", "classical-h4-m0", "classical-h1-m0", "line2d",
             "default-w2", "default-own-w2", "default-r50", "default-pw", "default-k2", "default-k2fast",
-            "default-w1", "default-fm", "default-rc", "default-spin"} == set(v)
+            "default-w1", "default-fm", "default-rc", "default-spin", "default-s6r"} == set(v)
     assert v["classical-h1-m0"].config().hypotheses == 1 and v["classical-h1-m0"].config().refine_iterations == 0
     assert v["line2d"].config(n_templates=16).n_templates == 16
     assert v["default-w2"].config().workers == 2 and v["default-w2"].config().hypothesis_rng == "shared"
     assert v["default-own-w2"].config().hypothesis_rng == "own"
     assert v["default-w1"].config().workers == 1 and "default-w1" not in DEFAULT_VARIANTS
-    assert [v[n].config().mask_preset for n in ("default-fm", "default-rc", "default-spin")] == [
-        "fast_masks", "fast_masks_recheck", "fast_masks_spin"]
+    assert [v[n].config().mask_preset for n in ("default-fm", "default-rc", "default-spin", "default-s6r")] == [
+        "fast_masks", "fast_masks_recheck", "fast_masks_spin", "fast_masks_spin6r"]
     assert v["default-r50"].config().refine_ransac_iterations == 50 and "default-r50" not in DEFAULT_VARIANTS
     assert v["default-pw"].config().refine_pnp_weighted and "default-pw" not in DEFAULT_VARIANTS
     k2, fast = v["default-k2"].config(), v["default-k2fast"].config()

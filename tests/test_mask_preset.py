@@ -22,7 +22,7 @@ def test_mask_config_is_the_preset_config_and_off_is_itself():
     assert base.mask_config().mask_preset == "" and base.mask_preset == "fast"
     off = EstimatorConfig(mask_preset="")
     assert off.mask_config() is off
-    assert EstimatorConfig().mask_preset == "fast_masks_spin6r"  # the default since the fifteenth session
+    assert EstimatorConfig().mask_preset == "fast_masks_spin_cheap64"  # the default since the sixteenth session
     assert set(PRESETS["fast"]) <= MASK_PRESET_FIELDS and set(PRESETS["fast_masks"]) < set(PRESETS["fast"])
     masks = EstimatorConfig(mask_preset="fast_masks").mask_config()
     assert masks.hypothesis_refine_size == 160 and masks.refine_pnp_weighted and not masks.flip_recheck
