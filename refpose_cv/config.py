@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from .constants import MAX_CROP_SIZE
 from .errors import InputError, InputTypeError
 from .flow import FLOW_METHODS
+
+if TYPE_CHECKING:  # the return annotation of flip_params only (flips pulls in cv2 and the renderer)
+    from .flips import FlipParams
 
 __all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams", "KeypointParams",
            "SELECTOR_NAMES"]
