@@ -422,32 +422,32 @@ def _rated_family(query: ImageQuery, mesh: Mesh, renderer: Renderer, cam_from_ob
     are in the family."""
     from .refine import projected_bbox
 
-    small = params.spin and params.spin_top and params.spin_size
-    family = flip_candidates(cam_from_obj, mesh, 0 if small else params.spin)
-    index = np.arange(len(family))
-    box = projected_bbox(mesh, family[0], query.K)
-    spins = family[:1] @ spin_transforms(mesh, params.spin) if small else np.zeros((0, 4, 4))
-    if len(spins):
+    base = flip_candidates(cam_from_obj, mesh)  # the pose and its outline-keeping flips; the spin members follow
+    spins = base[:1] @ spin_transforms(mesh, params.spin) if params.spin else np.zeros((0, 4, 4))
+    index = np.arange(len(base) + len(spins))
+    box = projected_bbox(mesh, base[0], query.K)
+    if len(spins) and params.spin_top and params.spin_size:
         low = replace(params, size=params.spin_size,
                       min_pixels=int(np.ceil(params.min_pixels * (params.spin_size / params.size) ** 2)))
         app, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer,
-                                       np.concatenate([family[:1], spins]), box, low, min_iou=params.min_iou)
+                                       np.concatenate([base[:1], spins]), box, low, min_iou=params.min_iou)
         ok = np.flatnonzero((ious[1:] >= params.min_iou) & (pixels[1:] >= low.min_pixels))
         top = ok[np.argsort(-np.nan_to_num(app[1:][ok], nan=-np.inf), kind="stable")[:params.spin_top]]
-        family, index = np.concatenate([family, spins[top]]), np.concatenate([index, len(index) + top])
+        spins, index = spins[top], np.concatenate([index[:len(base)], len(base) + top])
+    family = np.concatenate([base, spins])
     scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family, box, params,
                                       min_iou=params.min_iou)
-    unrated = _spin_pruned((ious < params.min_iou) | (pixels < params.min_pixels), scores, mesh, params)
-    return family, index, scores, pixels, unrated
+    unrated = (ious < params.min_iou) | (pixels < params.min_pixels)
+    return family, index, scores, pixels, _spin_pruned(unrated, scores, len(base), params)
 
 
-def _spin_pruned(unrated: np.ndarray, scores: np.ndarray, mesh: Mesh, params: FlipParams) -> np.ndarray:
-    """``unrated`` (n,) bool of a :func:`flip_candidates` family, with ``params.spin_top`` also every spin member
-    (those after the :func:`flip_transforms` family) but the ``spin_top`` rated best by appearance ``scores``
-    (n,) float64 among those still rated."""
+def _spin_pruned(unrated: np.ndarray, scores: np.ndarray, n_base: int, params: FlipParams) -> np.ndarray:
+    """``unrated`` (n,) bool of a flip family, with ``params.spin_top`` also every spin member (those after its
+    ``n_base`` first members, the :func:`flip_transforms` family) but the ``spin_top`` rated best by appearance
+    ``scores`` (n,) float64 among those still rated."""
     if not (params.spin and params.spin_top):
         return unrated
-    spin = np.arange(2 * (1 + len(_flip_axes(mesh))), len(unrated))
+    spin = np.arange(n_base, len(unrated))
     spin = spin[~unrated[spin]]
     out = unrated.copy()
     out[spin[np.argsort(-np.nan_to_num(scores[spin], nan=-np.inf), kind="stable")[params.spin_top:]]] = True
