@@ -358,8 +358,8 @@ class PoseEstimator(CatalogEstimator):
         best = states[best_i]
         if c.flip_measure != "none" and several:
             feats = self._flip_features(query, mesh, states[best_i], crop_box, estimated_mask)
-            # The flip check renders each family on one crop, then its encoder term the same poses on the same crop:
-            # those are given back, not drawn again (RenderReuse; the recheck's are drawn as before).
+            # The flip check (and the recheck) renders each family on one crop, then its encoder term the same poses
+            # on the same crop: those are given back, not drawn again (RenderReuse).
             reuse = RenderReuse(self._renderer)
             extra = self._flip_extra(verify, feats, (query, mesh, reuse))  # the flip check's and the recheck's
             best_i, best = self._flip_check(query, mesh, states, scores, trace, extra, reuse)
@@ -367,7 +367,7 @@ class PoseEstimator(CatalogEstimator):
         if rest > 0 and not best.converged:
             best = self._finish(query, best, mesh, params, rest, rng)
         if c.flip_measure != "none" and c.flip_recheck and several:
-            best = self._flip_recheck(query, mesh, best, params, rng, trace, extra, feats)
+            best = self._flip_recheck(query, mesh, best, params, rng, trace, extra, feats, renderer=reuse)
         return kept[best_i], best
 
     def _pruned_first(self, query: ImageQuery, mesh: Mesh, starts: list, params, iterations: int, rng,
@@ -572,16 +572,19 @@ class PoseEstimator(CatalogEstimator):
         return h, state if flip == 0 else RefineState(pose, 0, False, state.agreement)
 
     def _flip_recheck(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
-                      trace: Optional[dict], extra=None, feats=None) -> RefineState:
+                      trace: Optional[dict], extra=None, feats=None, *, renderer=None) -> RefineState:
         """The refined pose, or its flip refined M iterations when that one's appearance explains the query better:
-        the refined pose is aligned better than the hypotheses were, so appearance is surer of it."""
+        the refined pose is aligned better than the hypotheses were, so appearance is surer of it. ``renderer``:
+        what the family is rendered with (default: the estimator's), the one ``extra``'s encoder term renders with
+        (a :class:`~refpose_cv.render.RenderReuse`, which then gives the family's renders back)."""
         from .flips import choose_flip
 
         if self.config.flip_recheck_refine:
             return self._flip_recheck_refined(query, mesh, state, params, rng, trace, extra, feats)
         if self.config.flip_refine_top > 0:
             return self._flip_recheck_top(query, mesh, state, params, rng, trace, extra)
-        pose, _, flip = choose_flip(query, mesh, self._renderer, [state.cam_from_obj], [state.agreement],
+        renderer = self._renderer if renderer is None else renderer
+        pose, _, flip = choose_flip(query, mesh, renderer, [state.cam_from_obj], [state.agreement],
                                     self.config.flip_params(), extra=extra)
         if trace is not None:
             trace["flip_recheck"] = flip

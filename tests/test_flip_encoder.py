@@ -57,3 +57,34 @@ def test_flip_encoder_weight_is_checked():
     assert EstimatorConfig().flip_encoder_weight == 3.0  # the default since the tenth session
     with pytest.raises(InputError, match="flip_encoder_weight"):
         EstimatorConfig(flip_encoder_weight=-1.0)
+
+
+def test_the_recheck_renders_through_the_encoder_terms_reuse(renderer, tmp_path):
+    """The recheck given the RenderReuse its encoder term renders with (as ``_refine_hypotheses`` gives it) draws
+    the family once, not again for the encoder, and returns the same pose as drawing everything twice."""
+    from refpose_cv.render import RenderReuse
+
+    from test_speed4 import _CountingRenderer
+
+    mesh, rng = _printed("box", 3), np.random.default_rng(4)
+    img, K, T, mask = _photo_like_query(renderer, mesh, rng)
+    query = ImageQuery(img, K, mask)
+    flipped = T @ flip_transforms(mesh)[0]
+    with PoseEstimator(mesh, renderer=renderer, cache_dir=tmp_path,
+                       config=EstimatorConfig(flip_encoder_weight=3.0, refine_iterations=1, **_CFG)) as est:
+        params = est.config.refine_params(with_mask=True)
+        start = _measured(est, query, mesh, renderer, flipped, params)
+        out, drawn = [], []
+        for shared in (False, True):
+            counting = _CountingRenderer(renderer)
+            reuse = RenderReuse(counting)
+            extra = est._flip_extra(None, None, (query, mesh, reuse))
+            est._renderer = counting  # what the recheck draws with when it is not given the reuse
+            try:
+                out.append(est._flip_recheck(query, mesh, start, params, np.random.default_rng(1), None, extra,
+                                             renderer=reuse if shared else None).cam_from_obj)
+            finally:
+                est._renderer = renderer
+            drawn.append(len(counting.poses))
+    assert np.array_equal(out[0], out[1])
+    assert drawn[1] < drawn[0]  # the encoder term's renders of the family were given back
