@@ -83,6 +83,10 @@ class BenchVariant:
     params: tuple = ()
     """(field, value) pairs of the configuration (EstimatorConfig or Line2DConfig) that differ from the defaults."""
     description: str = ""
+    env: tuple = ()
+    """(name, value) string pairs set in the environment of the variant's worker process before it starts: for
+    settings a library reads once per process (``LP_NUM_THREADS``, Mesa's llvmpipe rasteriser threads, read at the
+    first GL context), which no configuration field reaches."""
 
     def config(self, **overrides):
         """The estimator configuration, with ``overrides`` (e.g. ``n_templates``) applied last."""
@@ -146,6 +150,12 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     # checks.
     out["default-w1"] = BenchVariant("default-w1", "refpose", default + (("workers", 1),),
                                      "the defaults on 1 thread (the serial path): the default's poses")
+    # The seventeenth session's open question, only when named (RESULTS.md "Speed, seventeenth session"): llvmpipe
+    # drawing on the calling thread instead of its one rasteriser thread per core; the renders, so the poses, are the
+    # same bit for bit, only an idle bench can tell the wall-clock difference.
+    out["default-lp0"] = BenchVariant("default-lp0", "refpose", default,
+                                      "the defaults with LP_NUM_THREADS=0 (llvmpipe draws on the calling thread): "
+                                      "the default's poses", env=(("LP_NUM_THREADS", "0"),))
     for name, preset, what in (("default-fm", "fast_masks", "no flip recheck, the fourteenth session's default"),
                                ("default-rc", "fast_masks_recheck", "the flip recheck without the spin family"),
                                ("default-spin", "fast_masks_spin", "the spin family (12) in both flip checks"),
@@ -308,10 +318,10 @@ def _run_variant_process(variant: BenchVariant, dataset_dir: Path, folder: Path,
     shutil.rmtree(cache, ignore_errors=True)  # every variant builds its templates, and is timed doing it
     spec = {"name": variant.name, "kind": variant.kind, "params": [list(p) for p in variant.params],
             "overrides": overrides, "dataset": str(dataset_dir), "csv": str(folder / "results.csv"),
-            "cache_dir": str(cache), "max_images": max_images}
+            "cache_dir": str(cache), "max_images": max_images, "env": dict(variant.env)}
     spec_path = folder / "spec.json"
     spec_path.write_text(json.dumps(spec, indent=2))
-    env = dict(os.environ)
+    env = {**os.environ, **dict(variant.env)}
     root = str(Path(__file__).resolve().parents[1])  # so the worker imports this very checkout
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     log_path = folder / "worker.log"
