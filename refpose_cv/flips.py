@@ -201,7 +201,8 @@ def _log_chroma(bgr: np.ndarray, sigma: float) -> tuple:
     """(log(R/G), log(B/G)) (H, W, 2) float32 of a blurred uint8 BGR image, and its brightness (H, W) in [0, 1]."""
     x = cv2.GaussianBlur(bgr.astype(np.float32), (0, 0), sigma) + 4.0
     lc = np.stack([np.log(x[..., 2] / x[..., 1]), np.log(x[..., 0] / x[..., 1])], axis=-1)
-    return lc, x.mean(axis=-1) / 255.0
+    # x.mean(axis=-1) bit for bit (NumPy sums the three channels in order, float32, then divides by 3), ~10x faster.
+    return lc, ((x[..., 0] + x[..., 1]) + x[..., 2]) / np.float32(3.0) / 255.0
 
 
 #: Spread of log-chromaticity (natural-log units) below which a colour layout counts as flat: a one-colour
@@ -233,7 +234,10 @@ def _chroma(q_bgr, r_bgr, region, query_chroma: Optional[list] = None) -> float:
         ok = region & (bq > 0.06) & (bq < 0.97) & (br > 0.06) & (br < 0.97)
         if ok.sum() < 50:
             return 0.0
-        scores.append(_floored_correlation(lq[ok], lr[ok], CHROMA_FLOOR))
+        # lq[ok], lr[ok] (the same values in the same order), gathered ~9x faster than by a 2-D boolean index.
+        flat = ok.ravel()
+        scores.append(_floored_correlation(np.compress(flat, lq.reshape(-1, 2), axis=0),
+                                           np.compress(flat, lr.reshape(-1, 2), axis=0), CHROMA_FLOOR))
     return float(np.mean(scores))
 
 

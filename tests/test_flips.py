@@ -245,3 +245,20 @@ def test_spin_top_sends_only_the_best_spin_members_by_colour_on_to_extra(rendere
             EstimatorConfig(flip_spin_top=bad)
     masked = EstimatorConfig(mask_preset="fast_masks_spin_cheap").mask_config()
     assert (masked.flip_spin, masked.flip_spin_top, masked.flip_params(check=True).spin_top) == (12, 2, 2)
+
+
+def test_log_chroma_brightness_is_the_channel_mean_bit_for_bit():
+    """The brightness of ``_log_chroma`` sums the channels itself: the same float32 values as NumPy's mean."""
+    import cv2
+
+    from refpose_cv.flips import _CHROMA_SIGMAS, _log_chroma
+
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        bgr = rng.integers(0, 256, (96, 80, 3), dtype=np.uint8)
+        for sigma in _CHROMA_SIGMAS:
+            x = cv2.GaussianBlur(bgr.astype(np.float32), (0, 0), sigma) + 4.0
+            lc, bright = _log_chroma(bgr, sigma)
+            want = x.mean(axis=-1) / 255.0
+            assert bright.dtype == want.dtype == np.float32 and np.array_equal(bright, want)
+            assert lc.shape == (96, 80, 2) and lc.dtype == np.float32
