@@ -12,7 +12,7 @@ import contextlib
 import hashlib
 import threading
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterator, Optional, Sequence
 
 import cv2
@@ -143,14 +143,27 @@ class RenderOutput:
 
     rgb : uint8 (H, W, 3) BGR (OpenCV order), black background.
     geometry : float32 (H, W, 3), object coordinates in mm (0 outside the mask).
-    depth : float32 (H, W), z in the camera frame in mm (0 outside the mask).
+    depth : float32 (H, W), z in the camera frame in mm (0 outside the mask); a property, computed from
+        ``geometry`` and ``z_row`` on first use (the estimator never reads it) and kept.
     mask : bool (H, W).
+    z_row : (4,) float32, the third row of the render's ``cam_from_obj`` (mm): z = z_row[:3] . G + z_row[3].
     """
 
     rgb: np.ndarray
     geometry: np.ndarray
-    depth: np.ndarray
     mask: np.ndarray
+    z_row: np.ndarray
+    _depth: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
+
+    @property
+    def depth(self) -> np.ndarray:
+        if self._depth is None:
+            # Cheaper to recompute from G than to read back; read-only when G is (RenderReuse's shared renders).
+            depth = self.geometry @ self.z_row[:3] + self.z_row[3]
+            depth[~self.mask] = 0.0
+            depth.flags.writeable = self.geometry.flags.writeable
+            self._depth = depth
+        return self._depth
 
 
 def gl_clip_from_cv_cam(K: np.ndarray, width: int, height: int, near: float, far: float) -> np.ndarray:
@@ -418,12 +431,9 @@ def _decoded(buf: np.ndarray, pose: np.ndarray, color: bool) -> RenderOutput:
     # The clear value already holds G = 0 away from the object: a contiguous copy, no masking pass (OpenCV's
     # channel copy: the same values as NumPy's strided one, ~10x faster).
     geometry = cv2.cvtColor(buf, cv2.COLOR_RGBA2RGB)
-    # Depth is z of the camera-frame point: cheaper to recompute than to read back.
-    r2, t2 = pose[2, :3].astype(np.float32), np.float32(pose[2, 3])
-    depth = geometry @ r2 + t2
-    depth[~mask] = 0.0
     rgb = _unpacked(alpha, mask) if color else None
-    return RenderOutput(rgb=rgb, geometry=geometry, depth=depth, mask=mask)
+    # Depth, z of the camera-frame point, is computed from G when first asked for (RenderOutput.depth).
+    return RenderOutput(rgb=rgb, geometry=geometry, mask=mask, z_row=pose[2].astype(np.float32))
 
 
 def _checked_size(size) -> tuple:
@@ -469,7 +479,7 @@ class RenderReuse:
                                            size, light=light, color=color) if new else []
         found = dict(zip((keys[i] for i in new), drawn))
         for out in drawn:
-            for a in (out.rgb, out.geometry, out.depth, out.mask):
+            for a in (out.rgb, out.geometry, out.mask):  # and the depth, when asked for (RenderOutput.depth)
                 if a is not None:
                     a.flags.writeable = False
         out = [found[key] if key in found else self._last[key] for key in keys]

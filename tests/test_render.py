@@ -37,9 +37,13 @@ def test_render_agrees_with_projectPoints(renderer, box_mesh, seed):
     cx, cy = m["m10"] / m["m00"], m["m01"] / m["m00"]
     assert abs(us.mean() - cx) < 0.5 and abs(vs.mean() - cy) < 0.5
     assert abs(len(us) - m["m00"]) / m["m00"] < 0.02
-    # Depth is the camera-frame z of G.
+    # Depth is the camera-frame z of G, computed on first use, in float32 as before it was lazy, 0 off the mask.
+    assert out._depth is None
     z = (out.geometry[vs, us] @ T[2, :3] + T[2, 3])
     assert np.allclose(out.depth[vs, us], z, atol=1e-2)
+    want = out.geometry @ T[2, :3].astype(np.float32) + np.float32(T[2, 3])
+    want[~out.mask] = 0.0
+    assert out.depth.dtype == np.float32 and np.array_equal(out.depth, want) and out.depth is out.depth
 
 
 def test_render_many_matches_single(renderer, box_mesh):

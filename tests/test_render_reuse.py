@@ -31,6 +31,8 @@ def test_poses_asked_again_are_given_back_not_drawn(renderer, box_mesh):
             assert np.array_equal(getattr(a, name), getattr(b, name)), name
     with pytest.raises(ValueError):  # every caller gets the same arrays: they are read-only
         again[0].rgb[0, 0] = 1
+    with pytest.raises(ValueError):  # the depth too, computed when first asked for
+        again[0].depth[0, 0] = 1
     reuse.render_many(box_mesh, [p[3]], K, (96, 96))  # another size
     reuse.render_many(box_mesh, [p[3]], K, (96, 96), light=Light(ambient=0.2))  # another light
     reuse.render_many(box_mesh, [p[3]], [K * [[1.1], [1.1], [1]]], (96, 96), light=Light(ambient=0.2))  # camera
