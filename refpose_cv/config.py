@@ -490,6 +490,13 @@ class EstimatorConfig:
     flip_refine_iterations: int = 2
     """With ``flip_refine_top``: the iterations (hypothesis size, the hypotheses' flow) each refined flip gets
     before the comparison; at most ``refine_iterations``."""
+    flip_refine_min_iou: float = 0.0
+    """With ``flip_refine_top``: only flips whose silhouette's IoU with the final pose's is at least this (and at
+    least ``flip_min_iou``) are refined and compared; 0: ``flip_min_iou`` alone. A flip onto a symmetry of the
+    shape keeps the outline exactly, so refining it only aligns its print with the query before the comparison
+    (unrefined, a flip a few degrees off loses to the refined pose on any fine print: seventeenth session,
+    branch flip17); a flip whose outline merely resembles the pose's is another start that the refiner may carry
+    anywhere (the ninth session's new flips)."""
     # -- the encoder's dense features tell a flip from the truth (issue 9's flip target; tenth session, flip10) --
     flip_encoder_weight: float = 3.0
     """Default 3 since the tenth session (0 before). With ``flip_measure``: the flip check and every recheck add this weight times each rated candidate's
@@ -672,6 +679,8 @@ class EstimatorConfig:
         self._check_ranges()
         self._check_seeds()
         self.mask_config()  # mask_preset: a known preset of per-query fields, valid on this configuration
+        if not 0.0 <= self.flip_refine_min_iou <= 1.0:
+            raise InputError(f"flip_refine_min_iou: expected a value in [0, 1], got {self.flip_refine_min_iou!r}")
         if self.flip_measure != "none":
             self.flip_params()  # FlipParams checks the measure, margin and IoU
         elif not (0.0 <= self.flip_min_iou <= 1.0 and self.flip_margin >= 0):

@@ -623,7 +623,8 @@ class PoseEstimator(CatalogEstimator):
         from .flips import rate_aligned, top_flips
 
         c, fp = self.config, self.config.flip_params()
-        flips = top_flips(query, mesh, self._renderer, state.cam_from_obj, fp, c.flip_refine_top, extra=extra)
+        clean = dataclasses.replace(fp, min_iou=max(fp.min_iou, c.flip_refine_min_iou))  # which flips are refined
+        flips = top_flips(query, mesh, self._renderer, state.cam_from_obj, clean, c.flip_refine_top, extra=extra)
         k = min(c.flip_refine_iterations, c.refine_iterations)
         others = [self._refine(query, RefineState(f), mesh, self._flow_fast, c.hypothesis_refine_params(params), k,
                                rng) for f in flips]

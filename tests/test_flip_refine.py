@@ -88,3 +88,34 @@ def test_off_path_is_the_default(renderer, printed_box, tmp_path):
             assert res.success
             poses.append(res.cam_from_obj)
     np.testing.assert_array_equal(poses[0], poses[1])
+
+
+def test_flip_refine_min_iou_refines_only_the_flips_that_keep_the_outline_that_well(renderer, printed_box, tmp_path):
+    """Started at a flip of the truth, the recheck turns it back when the flip that reaches the truth is let through
+    (``flip_refine_min_iou`` at or under its silhouette IoU with the pose's) and refines no flip at all when the
+    bar is over every flip's IoU: the pose is kept as it came. Bad values are refused."""
+    from refpose_cv.flips import FlipParams, flip_candidates, rate_poses
+    from refpose_cv.refine import projected_bbox
+
+    img, K, T, mask = _photo_like_query(renderer, printed_box, np.random.default_rng(8))
+    query = ImageQuery(img, K, mask)
+    start = T @ flip_transforms(printed_box)[0]
+    family = flip_candidates(start, printed_box)
+    _, ious, _ = rate_poses(img, K, mask, printed_box, renderer, family, projected_bbox(printed_box, start, K),
+                            FlipParams(), min_iou=0.0)
+    right = int(np.argmin([rotation_angle_deg(p[:3, :3], T[:3, :3]) for p in family]))
+    assert right > 0 and ious[1:].max() < 1.0
+    for bar, turned in ((float(ious[right]) - 1e-6, True), (0.5 * (float(ious[1:].max()) + 1.0), False)):
+        config = EstimatorConfig(flip_refine_top=2, flip_refine_min_iou=bar, **_CFG)
+        with PoseEstimator(printed_box, renderer=renderer, cache_dir=tmp_path, config=config) as est:
+            params = config.refine_params(with_mask=True)
+            state = _measured(est, query, printed_box, renderer, start, params)
+            trace = {}
+            out = est._flip_recheck(query, printed_box, state, params, np.random.default_rng(1), trace)
+        if turned:
+            assert trace["flip_recheck"] >= 1 and rotation_angle_deg(out.cam_from_obj[:3, :3], T[:3, :3]) < 10.0
+        else:
+            assert trace["flip_recheck"] == 0 and out is state
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(InputError, match="flip_refine_min_iou"):
+            EstimatorConfig(flip_refine_min_iou=bad)
