@@ -22,6 +22,7 @@ Usage::
 
     python benchmarks/flip_terms.py DATASET --run RUN [--no-masks] [--set F=V ...] [--out rows.json]
     python benchmarks/flip_terms.py DATASET --target SCENE/IM/OBJ ... [--no-masks] [--set F=V ...]
+    python benchmarks/flip_terms.py - --rows rows.json       # the table again from a saved --out file
 """
 
 from __future__ import annotations
@@ -163,7 +164,7 @@ def run_target(est, ds, key, use_masks: bool, final=None) -> list:
 def _fmt(m) -> str:
     if m is None:
         return "none"
-    return (f"h{m['h']}#{m['i']}{'s' if m['spin'] else ''} {m['err']:5.1f}d iou {m['iou']:.3f} {m['status']:7s} "
+    return (f"h{m['h']}#{m['i']}{'s' if m['spin'] else ''} {m['err']:5.1f}d iou {m.get('iou', float('nan')):.3f} {m['status']:7s} "
             + " ".join(f"{t}={m[t]:+.3f}" for t in TERMS) + f" tot={m['total']:+.3f}")
 
 
@@ -192,8 +193,10 @@ def _summary(rows) -> None:
         lost = [c for c in calls if c["winner"]["err"] >= 15.0]
         status = Counter(c["right"]["status"] if c["right"] else "absent" for c in lost)
         culprit = Counter(c["culprit"] for c in lost if c["culprit"] and c["right"]["status"] == "rated")
+        truth = sum(c["truth"]["total"] > c["winner"]["total"] + c["margin"] for c in lost)
         print(f"{name}: {len(calls)} calls, winner wrong in {len(lost)}; right member there: {dict(status)}; "
-              f"culprit term where it was rated: {dict(culprit)}")
+              f"culprit term where it was rated: {dict(culprit)}; the exact truth rated over the winner by the "
+              f"margin: {truth}")
 
 
 def main() -> None:
@@ -209,7 +212,14 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], dest="settings")
     p.add_argument("--max", type=int, default=0, help="at most this many targets")
     p.add_argument("--out")
+    p.add_argument("--rows", help="print the table of a saved --out file instead (DATASET is ignored)")
     args = p.parse_args()
+    if args.rows:
+        rows = json.load(open(args.rows))
+        print_rows(rows)
+        print("---")
+        _summary(rows)
+        return
     ds = read_bop_dataset(args.dataset)
     jobs = [(tuple(int(v) for v in t.split("/")), None) for t in args.target]
     if args.run:

@@ -63,7 +63,8 @@ _CHOICES = {
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "depth_polish", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
           "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
-          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check", "flip_spin_check")
+          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check", "flip_spin_check",
+          "flip_spin_noise")
 
 
 def _check_int(name: str, value) -> None:
@@ -603,6 +604,12 @@ class EstimatorConfig:
     h8-m -0.0002, h7-m +0.004, bench20 +0.036, h6-syn +0.016, ycbv-mini equal; on box-only queries (with
     ``flip_spin=12``, ``flip_spin_top=2``) h8-b -0.001, h7-b +0.010, h6-syn +0.039, bench20 +0.025, ycbv-mini equal
     at +7 % CPU (benchmarks/RESULTS.md, "The spin family made cheap")."""
+    flip_spin_noise: bool = False
+    """With ``flip_spin``: each spin member's appearance is lowered by the spread (standard deviation) of the
+    appearance over its family's outline-keeping spin members (:attr:`refpose_cv.flips.FlipParams.spin_noise`): the
+    members that can win are the best of about 22 draws by appearance, so one picked by noise stands about that
+    spread above a typical member and must win by that much more (seventeenth session, branch flip17: the demo's
+    torus). False: no penalty. A per-query field (``mask_preset`` may set it)."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
@@ -825,7 +832,7 @@ class EstimatorConfig:
         spin = self.flip_spin if self.flip_spin_check or not check else 0
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
                           hypotheses=self.flip_hypotheses, size=self.flip_size, spin=spin,
-                          spin_top=self.flip_spin_top, spin_size=self.flip_spin_size)
+                          spin_top=self.flip_spin_top, spin_size=self.flip_spin_size, spin_noise=self.flip_spin_noise)
 
     def colour_layout_params(self):
         """The :class:`~refpose_cv.selection.colour_layout.ColourLayoutParams` of ``selector_colour_weight``."""

@@ -67,6 +67,11 @@ class FlipParams:
     spin_size : 0 or a side in [16, 1024] pixels: with ``spin_top``, the spin members are first rated (outline and
         colour ratios) on a crop of this side, and only the ``spin_top`` best are rendered on the family's crop
         (``size``) and rated with it; 0: every member is rendered on that crop.
+    spin_noise : with ``spin``, each spin member's appearance is lowered by the standard deviation of the
+        appearance over its family's spin members that keep the outline (with ``spin_size``, their ratings on that
+        crop): the members that go on are the best of up to 2 (n - 1) draws by appearance, so a member picked by
+        noise alone stands about that spread above a typical one; a print that fixes the spin raises the right
+        member by more. False: no such penalty.
     """
 
     measure: Measure = "chroma"
@@ -79,6 +84,7 @@ class FlipParams:
     spin: int = 0
     spin_top: int = 0
     spin_size: int = 0
+    spin_noise: bool = False
 
     def __post_init__(self):
         if self.measure not in MEASURES:
@@ -101,6 +107,8 @@ class FlipParams:
         if isinstance(self.spin_size, bool) or not isinstance(self.spin_size, (int, np.integer)) \
                 or not (self.spin_size == 0 or 16 <= self.spin_size <= 1024):
             raise InputError(f"spin_size: expected 0 or an int in [16, 1024] pixels, got {self.spin_size!r}")
+        if not isinstance(self.spin_noise, (bool, np.bool_)):
+            raise InputError(f"spin_noise: expected True or False, got {self.spin_noise!r}")
 
 
 def _principal_axes(mesh: Mesh) -> np.ndarray:
@@ -426,6 +434,7 @@ def _rated_family(query: ImageQuery, mesh: Mesh, renderer: Renderer, cam_from_ob
     spins = base[:1] @ spin_transforms(mesh, params.spin) if params.spin else np.zeros((0, 4, 4))
     index = np.arange(len(base) + len(spins))
     box = projected_bbox(mesh, base[0], query.K)
+    spread = None  # with spin_noise: the spread of the spin members' appearance, from the draws they were picked from
     if len(spins) and params.spin_top and params.spin_size:
         low = replace(params, size=params.spin_size,
                       min_pixels=int(np.ceil(params.min_pixels * (params.spin_size / params.size) ** 2)))
@@ -434,11 +443,21 @@ def _rated_family(query: ImageQuery, mesh: Mesh, renderer: Renderer, cam_from_ob
         ok = np.flatnonzero((ious[1:] >= params.min_iou) & (pixels[1:] >= low.min_pixels))
         top = ok[np.argsort(-np.nan_to_num(app[1:][ok], nan=-np.inf), kind="stable")[:params.spin_top]]
         spins, index = spins[top], np.concatenate([index[:len(base)], len(base) + top])
+        spread = _spread(app[1:][ok])
     family = np.concatenate([base, spins])
     scores, ious, pixels = rate_poses(query.image, query.K, query.mask, mesh, renderer, family, box, params,
                                       min_iou=params.min_iou)
     unrated = (ious < params.min_iou) | (pixels < params.min_pixels)
+    if params.spin_noise and len(spins):
+        spread = _spread(scores[len(base):][~unrated[len(base):]]) if spread is None else spread
+        scores = np.concatenate([scores[:len(base)], scores[len(base):] - spread])
     return family, index, scores, pixels, _spin_pruned(unrated, scores, len(base), params)
+
+
+def _spread(values: np.ndarray) -> float:
+    """Standard deviation of the finite ``values`` (n,) float64 (appearance ratings); 0 with fewer than two."""
+    values = values[np.isfinite(values)]
+    return float(values.std()) if len(values) >= 2 else 0.0
 
 
 def _spin_pruned(unrated: np.ndarray, scores: np.ndarray, n_base: int, params: FlipParams) -> np.ndarray:

@@ -72,7 +72,7 @@ MASK_PRESET_FIELDS = frozenset({
     "hypothesis_iterations", "hypothesis_k_rest", "hypothesis_fb_check", "refine_iterations", "refine_pnp_weighted",
     "refine_pnp_weighted_kernel", "refine_pnp_points", "refine_ransac_iterations", "max_pnp_points", "converge_deg",
     "converge_rel", "flip_recheck", "flip_refine_top", "flip_refine_iterations", "flip_size", "flip_spin",
-    "flip_spin_check", "flip_spin_top", "flip_spin_size",
+    "flip_spin_check", "flip_spin_top", "flip_spin_size", "flip_spin_noise",
 })
 """The fields a ``mask_preset`` may set: read by each estimate only, never by what the estimator builds once (its
 selector, flows, template banks, worker threads) or opens on first use (verifier, encoder), which the queries with

@@ -1,5 +1,7 @@
 """Flip-aware final score: a textured box whose outline is symmetric, rendered under other lighting."""
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -245,3 +247,37 @@ def test_spin_top_sends_only_the_best_spin_members_by_colour_on_to_extra(rendere
             EstimatorConfig(flip_spin_top=bad)
     masked = EstimatorConfig(mask_preset="fast_masks_spin_cheap").mask_config()
     assert (masked.flip_spin, masked.flip_spin_top, masked.flip_params(check=True).spin_top) == (12, 2, 2)
+
+
+def test_spin_noise_lowers_the_spin_members_by_their_spread_and_keeps_a_print_that_fixes_the_spin(renderer):
+    """``spin_noise``: the textured cylinder's spin members are rated lower by the spread of their family's spin
+    ratings (the 64 px ranking's with ``spin_size``), the principal-axis members are untouched, and a print that
+    fixes the spin still wins: choose_flip turns the pose back to the truth. The same against a pose that is the
+    truth: it is kept. Non-bool values are refused."""
+    from refpose_cv.config import EstimatorConfig
+    from refpose_cv.flips import _rated_family, spin_transforms
+
+    can = procedural_object(np.random.default_rng(5), shape="cylinder", appearance="texture", diameter_range=(150, 160),
+                            texture_size=256).mesh
+    img, K, T, mask = _photo_like_query(renderer, can, np.random.default_rng(7))
+    query = ImageQuery(img, K, mask)
+    start = T @ spin_transforms(can, 12)[11 + 3]
+    n_base = len(flip_candidates(start, can))
+    for size in (0, 64):
+        plain = FlipParams(spin=12, spin_top=2, spin_size=size)
+        fam0, _, s0, _, u0 = _rated_family(query, can, renderer, start, plain)
+        fam1, _, s1, _, u1 = _rated_family(query, can, renderer, start, replace(plain, spin_noise=True))
+        assert np.array_equal(fam0, fam1) and np.array_equal(u0, u1)
+        np.testing.assert_array_equal(s0[:n_base], s1[:n_base])
+        drop = (s0 - s1)[n_base:][np.isfinite(s0[n_base:])]
+        assert len(drop) and np.all(drop > 0.01) and np.allclose(drop, drop[0])  # one spread, subtracted from each
+        params = replace(plain, spin_noise=True)
+        pose, _, flip = choose_flip(query, can, renderer, [start], [0.5], params)
+        assert flip >= n_base and rotation_angle_deg(pose[:3, :3], T[:3, :3]) < 1.0
+        assert choose_flip(query, can, renderer, [T], [0.5], params)[2] == 0
+    for bad in (1, "yes", None):
+        with pytest.raises(InputError, match="spin_noise"):
+            FlipParams(spin=12, spin_noise=bad)
+        with pytest.raises(InputError, match="flip_spin_noise"):
+            EstimatorConfig(flip_spin_noise=bad)
+    assert EstimatorConfig(flip_spin_noise=True).flip_params(check=True).spin_noise
