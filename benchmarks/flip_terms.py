@@ -114,8 +114,14 @@ def _breakdown(rec: _Recorder, query, mesh, poses, agreements, params, chosen) -
     if best_right is not None and winner["err"] >= 15.0:
         delta = {t: winner[t] - best_right[t] for t in TERMS}
         out["delta"] = delta
-        out["culprit"] = max(delta, key=delta.get)
+        out["culprit"] = _culprit(delta)
     return out
+
+
+def _culprit(delta: dict) -> str:
+    """The term that favours the winner over the right member most; "margin" when the right member is rated at or
+    above the winner (the winner is then the hypothesis, which a candidate must beat by ``FlipParams.margin``)."""
+    return max(delta, key=delta.get) if sum(delta.values()) > 0 else "margin"
 
 
 def _instrumented(rec: _Recorder):
@@ -216,6 +222,8 @@ def main() -> None:
     args = p.parse_args()
     if args.rows:
         rows = json.load(open(args.rows))
+        for c in (c for r in rows for c in r["calls"] if c.get("delta")):
+            c["culprit"] = _culprit(c["delta"])
         print_rows(rows)
         print("---")
         _summary(rows)
