@@ -497,7 +497,10 @@ class EstimatorConfig:
     shape keeps the outline exactly, so refining it only aligns its print with the query before the comparison
     (unrefined, a flip a few degrees off loses to the refined pose on any fine print: seventeenth session,
     branch flip17); a flip whose outline merely resembles the pose's is another start that the refiner may carry
-    anywhere (the ninth session's new flips)."""
+    anywhere (the ninth session's new flips). With ``flip_refine_top=1``, 0.95: AR within the noise on every
+    decision set, mean +0.0017 (h7-m +0.007, h8-m -0.009, ycb-m5 +0.014), the subset's flips down on five sets and
+    up on bench20, +0.7-1.0 % CPU with masks, +2.6 % box-only (benchmarks/RESULTS.md, "Flips on textured objects
+    with a symmetric shape")."""
     # -- the encoder's dense features tell a flip from the truth (issue 9's flip target; tenth session, flip10) --
     flip_encoder_weight: float = 3.0
     """Default 3 since the tenth session (0 before). With ``flip_measure``: the flip check and every recheck add this weight times each rated candidate's
@@ -608,8 +611,10 @@ class EstimatorConfig:
     """With ``flip_spin``: each spin member's appearance is lowered by the spread (standard deviation) of the
     appearance over its family's outline-keeping spin members (:attr:`refpose_cv.flips.FlipParams.spin_noise`): the
     members that can win are the best of about 22 draws by appearance, so one picked by noise stands about that
-    spread above a typical member and must win by that much more (seventeenth session, branch flip17: the demo's
-    torus). False: no penalty. A per-query field (``mask_preset`` may set it)."""
+    spread above a typical member and must win by that much more. False: no penalty. A per-query field
+    (``mask_preset`` may set it). Seventeenth session (branch flip17): mends the demo's torus (AR 0.820 -> 0.872)
+    but loses the rings' spin fixes (b20-b -0.025, syn-m -0.007; mean -0.005 over seven sets): fails the rule
+    (benchmarks/RESULTS.md, "Flips on textured objects with a symmetric shape")."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
