@@ -63,7 +63,8 @@ _CHOICES = {
 # Fields that must be True or False.
 _FLAGS = ("box_depth_bound", "depth_polish", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
           "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
-          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check", "flip_spin_check")
+          "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check", "flip_spin_check",
+          "flip_spin_noise")
 
 
 def _check_int(name: str, value) -> None:
@@ -490,6 +491,16 @@ class EstimatorConfig:
     flip_refine_iterations: int = 2
     """With ``flip_refine_top``: the iterations (hypothesis size, the hypotheses' flow) each refined flip gets
     before the comparison; at most ``refine_iterations``."""
+    flip_refine_min_iou: float = 0.0
+    """With ``flip_refine_top``: only flips whose silhouette's IoU with the final pose's is at least this (and at
+    least ``flip_min_iou``) are refined and compared; 0: ``flip_min_iou`` alone. A flip onto a symmetry of the
+    shape keeps the outline exactly, so refining it only aligns its print with the query before the comparison
+    (unrefined, a flip a few degrees off loses to the refined pose on any fine print: seventeenth session,
+    branch flip17); a flip whose outline merely resembles the pose's is another start that the refiner may carry
+    anywhere (the ninth session's new flips). With ``flip_refine_top=1``, 0.95: AR within the noise on every
+    decision set, mean +0.0017 (h7-m +0.007, h8-m -0.009, ycb-m5 +0.014), the subset's flips down on five sets and
+    up on bench20, +0.7-1.0 % CPU with masks, +2.6 % box-only (benchmarks/RESULTS.md, "Flips on textured objects
+    with a symmetric shape")."""
     # -- the encoder's dense features tell a flip from the truth (issue 9's flip target; tenth session, flip10) --
     flip_encoder_weight: float = 3.0
     """Default 3 since the tenth session (0 before). With ``flip_measure``: the flip check and every recheck add this weight times each rated candidate's
@@ -596,6 +607,14 @@ class EstimatorConfig:
     h8-m -0.0002, h7-m +0.004, bench20 +0.036, h6-syn +0.016, ycbv-mini equal; on box-only queries (with
     ``flip_spin=12``, ``flip_spin_top=2``) h8-b -0.001, h7-b +0.010, h6-syn +0.039, bench20 +0.025, ycbv-mini equal
     at +7 % CPU (benchmarks/RESULTS.md, "The spin family made cheap")."""
+    flip_spin_noise: bool = False
+    """With ``flip_spin``: each spin member's appearance is lowered by the spread (standard deviation) of the
+    appearance over its family's outline-keeping spin members (:attr:`refpose_cv.flips.FlipParams.spin_noise`): the
+    members that can win are the best of about 22 draws by appearance, so one picked by noise stands about that
+    spread above a typical member and must win by that much more. False: no penalty. A per-query field
+    (``mask_preset`` may set it). Seventeenth session (branch flip17): mends the demo's torus (AR 0.820 -> 0.872)
+    but loses the rings' spin fixes (b20-b -0.025, syn-m -0.007; mean -0.005 over seven sets): fails the rule
+    (benchmarks/RESULTS.md, "Flips on textured objects with a symmetric shape")."""
     flip_size: int = 128
     """Side, pixels, of the crop the flip check and recheck render each pose and flip on and compare appearance
     (:attr:`refpose_cv.flips.FlipParams.size`); smaller is cheaper (renders, colour blurs). 96 or 64: CPU -3 %
@@ -672,6 +691,8 @@ class EstimatorConfig:
         self._check_ranges()
         self._check_seeds()
         self.mask_config()  # mask_preset: a known preset of per-query fields, valid on this configuration
+        if not 0.0 <= self.flip_refine_min_iou <= 1.0:
+            raise InputError(f"flip_refine_min_iou: expected a value in [0, 1], got {self.flip_refine_min_iou!r}")
         if self.flip_measure != "none":
             self.flip_params()  # FlipParams checks the measure, margin and IoU
         elif not (0.0 <= self.flip_min_iou <= 1.0 and self.flip_margin >= 0):
@@ -816,7 +837,7 @@ class EstimatorConfig:
         spin = self.flip_spin if self.flip_spin_check or not check else 0
         return FlipParams(measure=self.flip_measure, margin=self.flip_margin, min_iou=self.flip_min_iou,
                           hypotheses=self.flip_hypotheses, size=self.flip_size, spin=spin,
-                          spin_top=self.flip_spin_top, spin_size=self.flip_spin_size)
+                          spin_top=self.flip_spin_top, spin_size=self.flip_spin_size, spin_noise=self.flip_spin_noise)
 
     def colour_layout_params(self):
         """The :class:`~refpose_cv.selection.colour_layout.ColourLayoutParams` of ``selector_colour_weight``."""
