@@ -156,6 +156,10 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     out["default-lp0"] = BenchVariant("default-lp0", "refpose", default,
                                       "the defaults with LP_NUM_THREADS=0 (llvmpipe draws on the calling thread): "
                                       "the default's poses", env=(("LP_NUM_THREADS", "0"),))
+    # The sixteenth session's default, only when named: no flip refined before the recheck compares it
+    # (RESULTS.md "Defaults of the seventeenth session").
+    out["default-r0"] = BenchVariant("default-r0", "refpose", default + (("flip_refine_top", 0),),
+                                     "the defaults with flip_refine_top=0, the sixteenth session's default")
     for name, preset, what in (("default-fm", "fast_masks", "no flip recheck, the fourteenth session's default"),
                                ("default-rc", "fast_masks_recheck", "the flip recheck without the spin family"),
                                ("default-spin", "fast_masks_spin", "the spin family (12) in both flip checks"),

@@ -481,17 +481,18 @@ class EstimatorConfig:
     silhouette_inward_tol_px: float = 2.0
     """With ``silhouette_occlusion``: inward offsets up to this many crop pixels count as the object's own."""
     # -- flips refined before they are compared (issue 9's flip target; ninth session, branch flip9) --
-    flip_refine_top: int = 0
+    flip_refine_top: int = 1
     """With ``flip_recheck``: the recheck refines the final pose's this many best outline-keeping flips (rated by
     appearance + verifier, :func:`refpose_cv.flips.top_flips`) ``flip_refine_iterations`` iterations each before
     it compares them with the pose (agreement + appearance + verifier, all of them on one crop): a flip tens of
     degrees off rates poorly only because it is misaligned. The best refined flip replaces the pose when rated more
     than ``flip_margin`` above it, and gets the rest of its M iterations. 0: off (the flips are compared as they
-    are, and a winner is refined M iterations)."""
+    are, and a winner is refined M iterations). Default 1 (with ``flip_refine_min_iou=0.95``) since the seventeenth
+    session (benchmarks/RESULTS.md, "Defaults of the seventeenth session")."""
     flip_refine_iterations: int = 2
     """With ``flip_refine_top``: the iterations (hypothesis size, the hypotheses' flow) each refined flip gets
     before the comparison; at most ``refine_iterations``."""
-    flip_refine_min_iou: float = 0.0
+    flip_refine_min_iou: float = 0.95
     """With ``flip_refine_top``: only flips whose silhouette's IoU with the final pose's is at least this (and at
     least ``flip_min_iou``) are refined and compared; 0: ``flip_min_iou`` alone. A flip onto a symmetry of the
     shape keeps the outline exactly, so refining it only aligns its print with the query before the comparison

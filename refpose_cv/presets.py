@@ -19,7 +19,9 @@ colour ratios sent on to the verifier and encoder terms (``flip_spin_top=2``; th
 Every preset sets the spin family's fields (``flip_spin``, ``flip_spin_top``, ``flip_spin_size``) itself, so that
 it means what it meant when it was measured: since the sixteenth session the default configuration has
 ``flip_spin=12, flip_spin_top=2, flip_spin_size=64`` (box-only queries too), and ``"fast"`` keeps the spin family
-off (it was measured without it).
+off (it was measured without it). Likewise every preset but ``"default"`` and ``"fast_masks_spin_cheap64"`` sets
+``flip_refine_top=0``: since the seventeenth session the default refines the best outline-keeping flip before the
+recheck compares it (``flip_refine_top=1``, ``flip_refine_min_iou=0.95``), and those presets were measured without.
 
 A preset can also apply only to queries that come with a mask (``EstimatorConfig.mask_preset``,
 :func:`mask_preset_config`): then it may set only the per-query fields of :data:`MASK_PRESET_FIELDS`.
@@ -39,30 +41,30 @@ PRESETS = MappingProxyType({
     "default": MappingProxyType({}),
     "fast": MappingProxyType({
         "hypothesis_keep": 2, "hypothesis_keep_score": "verifier", "hypothesis_refine_size": 160,
-        "refine_pnp_weighted": True, "max_pnp_points": 750, "flip_recheck": False, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0,
+        "refine_pnp_weighted": True, "max_pnp_points": 750, "flip_recheck": False, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0,
     }),
     "fast_masks": MappingProxyType({
-        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_recheck": False, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0,
+        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_recheck": False, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0,
     }),
-    "fast_masks_recheck": MappingProxyType({"hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0}),
+    "fast_masks_recheck": MappingProxyType({"hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0}),
     "fast_masks_spin": MappingProxyType({
         "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12, "flip_spin_top": 0,
-        "flip_spin_size": 0,
+        "flip_spin_size": 0, "flip_refine_top": 0,
     }),
     "fast_masks_spin6r": MappingProxyType({
         "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 6, "flip_spin_check": False,
-        "flip_spin_top": 0, "flip_spin_size": 0,
+        "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0,
     }),
     "fast_masks_spin_cheap": MappingProxyType({
         "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12, "flip_spin_top": 2,
-        "flip_spin_size": 0,
+        "flip_spin_size": 0, "flip_refine_top": 0,
     }),
     "fast_masks_spin_cheap64": MappingProxyType({
         "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12, "flip_spin_top": 2,
         "flip_spin_size": 64,
     }),
     "fast_masks_recheck64": MappingProxyType({
-        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_size": 64, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0,
+        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_size": 64, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0,
     }),
 })
 """Preset name -> the EstimatorConfig fields it sets (read-only)."""

@@ -78,11 +78,14 @@ def test_top_flips_are_ranked_and_checked(renderer, printed_box):
         EstimatorConfig(flip_refine_iterations=0)
 
 
-def test_off_path_is_the_default(renderer, printed_box, tmp_path):
-    """flip_refine_top=0 (the default) never reads flip_refine_iterations: the estimate is the default's bit for bit."""
+def test_off_path_never_reads_the_refine_fields(renderer, printed_box, tmp_path):
+    """flip_refine_top=0 never reads flip_refine_iterations or flip_refine_min_iou: the estimates are equal bit for
+    bit. The default refines the best flip that keeps the outline at IoU 0.95 (seventeenth session)."""
+    assert (EstimatorConfig().flip_refine_top, EstimatorConfig().flip_refine_min_iou) == (1, 0.95)
     img, K, T, mask = _photo_like_query(renderer, printed_box, np.random.default_rng(7))
     poses = []
-    for config in (EstimatorConfig(**_CFG), EstimatorConfig(flip_refine_iterations=4, **_CFG)):
+    off = dict(_CFG, flip_refine_top=0)
+    for config in (EstimatorConfig(**off), EstimatorConfig(flip_refine_iterations=4, flip_refine_min_iou=0.5, **off)):
         with PoseEstimator(printed_box, renderer=renderer, cache_dir=tmp_path, config=config) as est:
             res = est.estimate(img, K, mask=mask)
             assert res.success
