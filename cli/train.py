@@ -199,9 +199,14 @@ def _head_run_options(data_name: str, onnx_name: str, *, smoke: str, init: str, 
 @click.option("--n-templates", "n_templates", type=click.IntRange(min=1), default=None,
               help="Templates per object of the pools the pairs come from [default: 128, the earlier heads' data; "
                    "16 with --smoke]; 192 is the estimator's n_templates since the twelfth session.")
+@click.option("--encoder-model", "encoder_model", default="appearance_encoder.onnx", show_default=True,
+              help="The frozen encoder of the pools and the head's inputs (as EstimatorConfig.encoder_model): a "
+                   "shipped file name of models_onnx/ (e.g. appearance_encoder_lite0.onnx) or a path. The exported "
+                   "head records it; run it with the same encoder_model.")
 @fail_on_input_error
 def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max_minutes, smoke, resume, seed, threads,
-         init, install, extra_data, hard, top_k, far_pairs, encoder_output, box_mask, render_seed, n_templates):
+         init, install, extra_data, hard, top_k, far_pairs, encoder_output, box_mask, render_seed, n_templates,
+         encoder_model):
     """Render queries, run the frozen encoder once, train the selection head, export OUT/selection_head.onnx."""
     try:
         from refpose_cv.training.head_data import HARD_QUERIES, HeadDataConfig, generate_head_data
@@ -210,7 +215,9 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
         raise click.ClickException(f"{exc.name} is missing: pip install 'refpose-cv[train]'") from exc
     import dataclasses
 
-    data_cfg = HeadDataConfig(seed=seed, encoder_output=encoder_output, box_mask=box_mask,
+    from refpose_cv.selection.encoder_head import encoder_metadata
+
+    data_cfg = HeadDataConfig(seed=seed, encoder_output=encoder_output, box_mask=box_mask, encoder_model=encoder_model,
                               **(HARD_QUERIES if hard else {}))
     if smoke:
         data_cfg = dataclasses.replace(data_cfg, n_objects_procedural=2, n_objects_urdf=0, everyday=False,
@@ -233,7 +240,7 @@ def head(out_dir, queries_per_object, epochs, max_data_minutes, max_objects, max
                              f"({h['val']['base_hit@4']:.3f})", err=True))
     summary.update(init=None if init is None else str(init), extra_data=[str(p) for p in extra_data])
     onnx_path, err = _export_head_run(export_head_onnx, out_dir, "selection_head.onnx", summary, data_cfg, t_data,
-                                      metadata={}, install=install)
+                                      metadata=encoder_metadata(data_cfg.encoder_model), install=install)
     click.echo(f"selection head: {summary['epochs']} epochs in {summary['seconds']:.0f} s ({summary['hardware']}) on "
                f"{summary['n_train_queries']} queries, data {t_data:.0f} s, best val {json.dumps(summary['best_val'])}, "
                f"|onnx - torch| {err:.1e} -> {onnx_path}")

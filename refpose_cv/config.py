@@ -15,7 +15,7 @@ from .flow import FLOW_METHODS
 if TYPE_CHECKING:  # the return annotation of flip_params only (flips pulls in cv2 and the renderer)
     from .flips import FlipParams
 
-__all__ = ["EstimatorConfig", "TemplateParams", "CoarseParams", "RefineParams", "KeypointParams",
+__all__ = ["EstimatorConfig", "check_model_file", "model_file", "TemplateParams", "CoarseParams", "RefineParams", "KeypointParams",
            "SELECTOR_NAMES"]
 
 SELECTOR_NAMES = ("classical", "onnx", "encoder", "combined", "encoder_head")
@@ -64,6 +64,32 @@ _CHOICES = {
 _FLAGS = ("box_depth_bound", "depth_polish", "flow_refine_last_only", "warp_fb_check", "final_encoder_black",
           "mask_iterate_rank_only", "resolution_select", "resolution_render", "flip_recheck_refine",
           "refine_pnp_weighted", "box_mask_snap", "box_mask_snap_trust", "hypothesis_fb_check", "flip_spin_check")
+
+
+def check_model_file(name: str, value, example: str) -> None:
+    """``value`` (of field ``name``) names a model file: a non-empty file name or path; a bare name must be a
+    shipped file of ``models_onnx/`` (``example``: a shipped name, for the message)."""
+    from pathlib import Path
+
+    if not isinstance(value, str) or not value:
+        raise InputTypeError(f"{name}: expected a shipped file name (e.g. {example!r}) or a path, got {value!r}")
+    if Path(value).name == value:
+        from models_onnx import model_path
+
+        if not model_path(value).is_file():
+            raise InputError(f"{name}: no shipped file {value!r} in {model_path(value).parent} (expected e.g. "
+                             f"{example!r}, or a path)")
+
+
+def model_file(value: str):
+    """The file a model field names: a shipped file of ``models_onnx/`` for a bare name, else the path (a Path)."""
+    from pathlib import Path
+
+    if Path(value).name == value:
+        from models_onnx import model_path
+
+        return model_path(value)
+    return Path(value)
 
 
 def _check_int(name: str, value) -> None:
@@ -679,30 +705,12 @@ class EstimatorConfig:
                              f"{self.flip_margin!r}")
 
     def _check_model_file(self, name: str, example: str) -> None:
-        """Field ``name`` names a model file: a non-empty file name or path; a bare name must be a shipped file
-        of ``models_onnx/`` (``example``: a shipped name, for the message)."""
-        from pathlib import Path
-
-        value = getattr(self, name)
-        if not isinstance(value, str) or not value:
-            raise InputTypeError(f"{name}: expected a shipped file name (e.g. {example!r}) or a path, got {value!r}")
-        if Path(value).name == value:
-            from models_onnx import model_path
-
-            if not model_path(value).is_file():
-                raise InputError(f"{name}: no shipped file {value!r} in {model_path(value).parent} (expected e.g. "
-                                 f"{example!r}, or a path)")
+        """Field ``name`` names a model file (:func:`check_model_file`)."""
+        check_model_file(name, getattr(self, name), example)
 
     def _model_file(self, name: str):
-        """The file of model field ``name``: a shipped file of ``models_onnx/`` for a bare name, else the path."""
-        from pathlib import Path
-
-        value = getattr(self, name)
-        if Path(value).name == value:
-            from models_onnx import model_path
-
-            return model_path(value)
-        return Path(value)
+        """The file of model field ``name`` (:func:`model_file`)."""
+        return model_file(getattr(self, name))
 
     def verifier_path(self):
         """The ``verifier_model`` file: a shipped file for a bare name, else the path (a Path)."""

@@ -18,6 +18,7 @@ logits of those pairs. No torch here.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Optional
 
@@ -28,8 +29,10 @@ from ..errors import InputError
 from ..onnx_session import ModelNotFoundError, OnnxModel, file_digest, open_model
 from .encoder_selector import EncoderSelector, standardize
 
+log = logging.getLogger(__name__)
+
 __all__ = ["EncoderHeadSelector", "HeadNotFoundError", "pair_inputs", "pair_prior", "top_pairs", "rerank",
-           "default_head_path", "HEAD_RADIUS"]
+           "default_head_path", "HEAD_RADIUS", "encoder_metadata"]
 
 HEAD_RADIUS = 2
 """Window radius r of the correlation volume, in stride-16 cells (5 x 5 window: 25 channels)."""
@@ -113,6 +116,33 @@ def rerank(base: np.ndarray, top: np.ndarray, head_scores: np.ndarray) -> np.nda
     return out
 
 
+def encoder_metadata(encoder_model: str) -> dict:
+    """What an exported head records of the encoder it was trained on: ``encoder_model`` (the file name) and
+    ``encoder_digest`` (:func:`~refpose_cv.onnx_session.file_digest` of the file; a shipped name or a path, as
+    ``EstimatorConfig.encoder_model``)."""
+    from ..config import model_file
+
+    path = model_file(encoder_model)
+    return {"encoder_model": path.name, "encoder_digest": file_digest(path)}
+
+
+def _warn_other_encoder(meta: dict, encoder, head_path: Path) -> None:
+    """Log a warning when the head at ``head_path`` (its ONNX metadata ``meta``) was trained on another encoder
+    than ``encoder`` (an :class:`~refpose_cv.encoder.AppearanceEncoder`): its logits on other features are not
+    what it learned, and poses get worse (sixteenth session: head v2 on EfficientNet-Lite0's features lost AR).
+    A head without ``encoder_digest`` (v1-v5) was trained on the shipped MobileNetV2 encoder."""
+    trained = meta.get("encoder_digest")
+    if trained is None:
+        from ..encoder import default_encoder_path
+
+        trained = file_digest(default_encoder_path())
+    if trained != encoder.digest:
+        log.warning("selection head %s was trained on encoder %s (digest %s), not on %s (digest %s): its scores "
+                    "are off on these features; set encoder_model to the head's encoder or train a head on this one",
+                    head_path.name, meta.get("encoder_model", "appearance_encoder.onnx"), trained,
+                    encoder.model_path.name, encoder.digest)
+
+
 class EncoderHeadSelector(OnnxModel):
     """The encoder selector's ``top_k`` pairs re-ranked by the learned selection head.
 
@@ -148,6 +178,7 @@ class EncoderHeadSelector(OnnxModel):
             raise InputError(f"encoder: the head needs an EncoderSelector on 'feat16' or 'both' with angle_stride 1, "
                              f"got maps {self.encoder.maps} and angle_stride {self.encoder.angle_stride}")
         self.model_path, self.digest = path, file_digest(path)
+        _warn_other_encoder(self._live("head").get_modelmeta().custom_metadata_map, self.encoder.encoder, path)
         self.top_k, self.prior_weight = int(top_k), float(prior_weight)
         self.colour = colour
 

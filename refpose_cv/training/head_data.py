@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 
 from ..atomic import write_npz_atomic
-from ..config import TemplateParams
+from ..config import TemplateParams, check_model_file, model_file
 from ..crop import bbox_from_mask, crop_image, make_crop
 from ..diagnose import ray_rotation
 from ..encoder import AppearanceEncoder
@@ -140,6 +140,12 @@ class HeadDataConfig:
     """The mask estimate of the queries that keep only their box: "grabcut" (default: the earlier heads' data,
     :func:`~refpose_cv.objmask.box_object_mask`) or "learned_grabcut" (the estimator's ``box_mask`` since the
     seventh session: the box segmenter's probability seeding GrabCut, :func:`~refpose_cv.boxseg.learned_box_mask`)."""
+    # -- the encoder (seventeenth session, branch head17: selection head v6 on EfficientNet-Lite0's features)
+    encoder_model: str = "appearance_encoder.onnx"
+    """The frozen encoder whose features rank the pools and make the head's inputs, as
+    ``EstimatorConfig.encoder_model``: a shipped file name of ``models_onnx/`` or a path. The default (MobileNetV2)
+    is every earlier head's; "appearance_encoder_lite0.onnx" is EfficientNet-Lite0's (selection head v6). The box
+    segmenter of ``box_mask="learned_grabcut"`` keeps its own (MobileNetV2) encoder, as at run time."""
 
     def __post_init__(self):
         for name, low in (("top_k", 1), ("far_pairs", 0)):
@@ -149,6 +155,7 @@ class HeadDataConfig:
         for name, allowed in (("encoder_output", ("feat16", "both")), ("box_mask", ("grabcut", "learned_grabcut"))):
             if getattr(self, name) not in allowed:
                 raise InputError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
+        check_model_file("encoder_model", self.encoder_model, "appearance_encoder_lite0.onnx")
 
 
 HARD_QUERIES = dict(size_fraction=(0.08, 0.4), distractors=(1, 5), distractors_per_query=True, mesh_distractors=6,
@@ -275,8 +282,10 @@ def _distractor_pool(obj, others, rng, config: HeadDataConfig, photos) -> list:
 
 def data_selector(config: HeadDataConfig, threads: int = 1) -> EncoderSelector:
     """The training-free selector whose order gives the kept pairs: ``config.encoder_output``'s maps, the
-    estimator's other encoder settings (input size 128, outside weight 0.5, no black background)."""
-    return EncoderSelector(AppearanceEncoder(intra_op_num_threads=threads), output=config.encoder_output)
+    estimator's other encoder settings (input size 128, outside weight 0.5, no black background), on
+    ``config.encoder_model``'s encoder."""
+    return EncoderSelector(AppearanceEncoder(model_file(config.encoder_model), intra_op_num_threads=threads),
+                           output=config.encoder_output)
 
 
 def _box_masker(config: HeadDataConfig, stack: contextlib.ExitStack, threads: int):
