@@ -323,3 +323,55 @@ def test_head_on_the_pool_of_both_maps(renderer, box_mesh):
                                   np.argsort(-explicit, kind="stable"))
     with pytest.raises(InputError, match="feat16"):
         selector_from_config(EstimatorConfig(selector="encoder_head", encoder_output="feat8"))
+
+
+def test_a_head_run_on_another_encoder_than_its_own_warns(caplog):
+    """A head without encoder metadata (v1-v5) was trained on the shipped MobileNetV2 encoder: on it no warning,
+    on EfficientNet-Lite0's features a warning that names both encoders."""
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="refpose_cv.selection.encoder_head"):
+        with selector_from_config(EstimatorConfig()):
+            pass
+        assert not caplog.records
+        with selector_from_config(EstimatorConfig(encoder_model="appearance_encoder_lite0.onnx")):
+            pass
+    assert len(caplog.records) == 1
+    assert "appearance_encoder.onnx" in caplog.text and "appearance_encoder_lite0.onnx" in caplog.text
+
+
+def test_smoke_training_on_another_encoder_records_it(tmp_path, caplog):
+    """``refpose train head --smoke --encoder-model appearance_encoder_lite0.onnx``: the data, summary and ONNX
+    metadata record the encoder (name and digest); the head runs silently on it and warns on the default one;
+    an unknown encoder name is refused before any rendering."""
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    import json
+    import logging
+
+    import onnx
+    from click.testing import CliRunner
+
+    from cli.main import cli
+    from models_onnx import model_path
+    from refpose_cv.encoder import AppearanceEncoder
+    from refpose_cv.onnx_session import file_digest
+
+    out, lite = tmp_path / "run", model_path("appearance_encoder_lite0.onnx")
+    args = ["train", "head", "--smoke", "--out", str(out), "--threads", "1"]
+    res = CliRunner().invoke(cli, args + ["--encoder-model", "appearance_encoder_lite0.onnx"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "summary.json").read_text())["data"]["encoder_model"] == "appearance_encoder_lite0.onnx"
+    meta = {p.key: p.value for p in onnx.load(str(out / "selection_head.onnx")).metadata_props}
+    assert meta["encoder_model"] == lite.name and meta["encoder_digest"] == file_digest(lite)
+    with caplog.at_level(logging.WARNING, logger="refpose_cv.selection.encoder_head"):
+        with EncoderHeadSelector(EncoderSelector(AppearanceEncoder(lite)), model_path=out / "selection_head.onnx"):
+            pass
+        assert not caplog.records
+        with EncoderHeadSelector(model_path=out / "selection_head.onnx"):
+            pass
+    assert len(caplog.records) == 1 and "appearance_encoder_lite0.onnx" in caplog.text
+    res = CliRunner().invoke(cli, ["train", "head", "--smoke", "--out", str(tmp_path / "bad"), "--encoder-model",
+                                 "nope.onnx"])
+    assert res.exit_code != 0 and "encoder_model" in res.output and "nope.onnx" in res.output
+    assert not (tmp_path / "bad" / "head_data.npz.parts").exists()

@@ -234,3 +234,34 @@ def test_data_order_and_box_mask_options_are_checked_and_stamped(tmp_path):
     with pytest.raises(InputError, match="another configuration"):
         generate_head_data(tmp_path / "e.npz", HeadDataConfig(queries_per_object=1), objects=objs,
                            make_queries=_fake_queries)
+
+
+def test_data_encoder_model_opens_that_encoder_and_is_checked_and_stamped(tmp_path):
+    """encoder_model: the data selector runs the named encoder (the default: the shipped MobileNetV2 one, as every
+    earlier head's data); a bad name is refused clearly; a parts folder of one encoder refuses the other's."""
+    from models_onnx import model_path
+    from refpose_cv.encoder import default_encoder_path
+    from refpose_cv.training.head_data import data_selector
+
+    with data_selector(HeadDataConfig()) as default, \
+            data_selector(HeadDataConfig(encoder_model="appearance_encoder_lite0.onnx")) as lite:
+        assert default.encoder.model_path == default_encoder_path() and default.encoder.channels == 96
+        assert lite.encoder.model_path == model_path("appearance_encoder_lite0.onnx") and lite.encoder.channels == 112
+    with pytest.raises(InputError, match="encoder_model.*'appearance_encoder_v9.onnx'"):
+        HeadDataConfig(encoder_model="appearance_encoder_v9.onnx")
+    for bad in ("", None):
+        with pytest.raises(InputTypeError, match="encoder_model"):
+            HeadDataConfig(encoder_model=bad)
+    from refpose_cv.training.verifier_data import VerifierDataConfig
+
+    with pytest.raises(InputError, match="encoder_model: the verifier's data runs the shipped encoder"):
+        VerifierDataConfig(encoder_model="appearance_encoder_lite0.onnx")  # its queries do not read the field
+    objs = [SimpleNamespace(source=f"o{i}") for i in range(2)]
+    path = generate_head_data(tmp_path / "d.npz", HeadDataConfig(queries_per_object=1), objects=objs,
+                              make_queries=_fake_queries)
+    with np.load(path) as z:
+        assert json.loads(str(z["config"]))["encoder_model"] == "appearance_encoder.onnx"
+    with pytest.raises(InputError, match="another configuration"):
+        generate_head_data(tmp_path / "d.npz", HeadDataConfig(queries_per_object=1,
+                                                              encoder_model="appearance_encoder_lite0.onnx"),
+                           objects=objs, make_queries=_fake_queries)

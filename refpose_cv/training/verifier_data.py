@@ -68,6 +68,12 @@ class VerifierDataConfig(HeadDataConfig):
     """"pipeline": fraction of the queries rendered photo-like (:data:`~refpose_cv.training.head_data.HARD_QUERIES`,
     the second head's data); the others as the first head's."""
 
+    def __post_init__(self):
+        super().__post_init__()
+        if self.encoder_model != HeadDataConfig.encoder_model:
+            raise InputError(f"encoder_model: the verifier's data runs the shipped encoder "
+                             f"({HeadDataConfig.encoder_model!r}) only, got {self.encoder_model!r}")
+
 
 def _turned(cam_from_obj: np.ndarray, diameter: float, rng, lo_deg: float, hi_deg: float, trans_rel: float) -> np.ndarray:
     """(4, 4) the pose turned by a uniform angle in [lo, hi] degrees about a random camera-frame axis through the
