@@ -15,7 +15,9 @@ from test_flip_features import _printed
 from test_flip_refine import _measured
 from test_flips import _photo_like_query
 
-_CFG = dict(n_templates=16, selector="classical", keypoint_hypotheses=0, final_verifier="none")
+_CFG = dict(n_templates=16, selector="classical", keypoint_hypotheses=0, final_verifier="none", flip_refine_top=0)
+"""The recheck that compares the flips as they are (``flip_refine_top=0``, the default before the seventeenth
+session): the encoder term is what turns a flip back there."""
 
 
 def _rechecked(est, query, mesh, renderer, pose):
