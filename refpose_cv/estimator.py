@@ -581,9 +581,9 @@ class PoseEstimator(CatalogEstimator):
 
         if self.config.flip_recheck_refine:
             return self._flip_recheck_refined(query, mesh, state, params, rng, trace, extra, feats)
-        if self.config.flip_refine_top > 0:
-            return self._flip_recheck_top(query, mesh, state, params, rng, trace, extra)
         renderer = self._renderer if renderer is None else renderer
+        if self.config.flip_refine_top > 0:
+            return self._flip_recheck_top(query, mesh, state, params, rng, trace, extra, renderer=renderer)
         pose, _, flip = choose_flip(query, mesh, renderer, [state.cam_from_obj], [state.agreement],
                                     self.config.flip_params(), extra=extra)
         if trace is not None:
@@ -618,23 +618,26 @@ class PoseEstimator(CatalogEstimator):
         return other if won else state
 
     def _flip_recheck_top(self, query: ImageQuery, mesh: Mesh, state: RefineState, params, rng,
-                          trace: Optional[dict], extra=None) -> RefineState:
+                          trace: Optional[dict], extra=None, *, renderer=None) -> RefineState:
         """``flip_refine_top``: the final pose's best outline-keeping flips (:func:`refpose_cv.flips.top_flips`),
         each refined ``flip_refine_iterations`` iterations as a hypothesis is, then rated with the pose on one crop
         (agreement + appearance + ``extra``); the best replaces the pose when rated more than ``flip_margin``
-        above it and is finished to M iterations. The trace's ``flip_recheck``: 0 (kept) or the winner's rank + 1."""
+        above it and is finished to M iterations. The trace's ``flip_recheck``: 0 (kept) or the winner's rank + 1.
+        ``renderer``: what the flips and the rated poses are drawn with (default: the estimator's), as in
+        :meth:`_flip_recheck`; refinement draws with the estimator's own."""
         from .flips import rate_aligned, top_flips
 
         c, fp = self.config, self.config.flip_params()
         clean = dataclasses.replace(fp, min_iou=max(fp.min_iou, c.flip_refine_min_iou))  # which flips are refined
-        flips = top_flips(query, mesh, self._renderer, state.cam_from_obj, clean, c.flip_refine_top, extra=extra)
+        renderer = self._renderer if renderer is None else renderer
+        flips = top_flips(query, mesh, renderer, state.cam_from_obj, clean, c.flip_refine_top, extra=extra)
         k = min(c.flip_refine_iterations, c.refine_iterations)
         others = [self._refine(query, RefineState(f), mesh, self._flow_fast, c.hypothesis_refine_params(params), k,
                                rng) for f in flips]
         won = 0
         if others:
             poses = np.stack([state.cam_from_obj] + [o.cam_from_obj for o in others])
-            rated, pixels = rate_aligned(query, mesh, self._renderer, poses,
+            rated, pixels = rate_aligned(query, mesh, renderer, poses,
                                          [state.agreement] + [o.agreement for o in others], fp, extra=extra)
             rated[pixels < fp.min_pixels] = -np.inf
             i = int(np.argmax(rated[1:])) + 1
