@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import os
 import threading
 import weakref
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ import cv2
 import numpy as np
 
 from .closing import Closing
-from .errors import ClosedError, RenderError
+from .errors import ClosedError, InputError, RenderError
 from .geometry import validate_K
 from .mesh import Mesh
 
@@ -240,6 +241,14 @@ class Renderer(Closing):
     ----------
     backend : str
         moderngl back-end, ``"egl"`` (default, no display) or ``None`` for the platform default.
+    raster_threads : int >= 0 or None
+        Threads Mesa's software rasteriser (llvmpipe) draws with: 0 (default) draws on the calling thread; None
+        leaves llvmpipe's own choice (one per core). It is the process's ``LP_NUM_THREADS``, set here when the
+        environment does not set it already (the environment wins), and llvmpipe reads it once, when the
+        process's first GL context is made: a later renderer shares the first one's threads. The renders are the
+        same bit for bit with any count (the rasteriser draws each tile alone); the pipeline's renders are small
+        (64-256 px crops), where handing each one to threads and waiting for them costs more than it gains
+        (benchmarks/RESULTS.md, "Speed, seventeenth session"). Other GL drivers ignore it.
 
     Threads: a renderer may be used from any thread, one call at a time. Each call takes the
     renderer's lock and makes its GL context current on the calling thread for the duration of the
@@ -252,9 +261,10 @@ class Renderer(Closing):
     the process's memory goes anyway).
     """
 
-    def __init__(self, *, backend: Optional[str] = "egl"):
+    def __init__(self, *, backend: Optional[str] = "egl", raster_threads: Optional[int] = 0):
         import moderngl
 
+        _set_raster_threads(raster_threads)
         try:
             kwargs = {"standalone": True}
             if backend:
@@ -421,6 +431,16 @@ class Renderer(Closing):
             buf = self._draw(gm, gm.vao, prog, mesh, pose, K0 if Ks is None else Ks[i], (height, width))
             out.append(_decoded(buf, pose, color))
         return out
+
+
+def _set_raster_threads(raster_threads: Optional[int]) -> None:
+    """``LP_NUM_THREADS`` of the process set to ``raster_threads`` (int >= 0) unless already set; None: nothing.
+    Mesa's llvmpipe reads it when the process's first GL context is made (see :class:`Renderer`)."""
+    if raster_threads is None:
+        return
+    if isinstance(raster_threads, bool) or not isinstance(raster_threads, (int, np.integer)) or raster_threads < 0:
+        raise InputError(f"raster_threads: expected an integer >= 0 or None, got {raster_threads!r}")
+    os.environ.setdefault("LP_NUM_THREADS", str(int(raster_threads)))
 
 
 def _decoded(buf: np.ndarray, pose: np.ndarray, color: bool) -> RenderOutput:

@@ -105,3 +105,54 @@ def test_a_dropped_estimator_frees_its_renderer(box_mesh, tmp_path):
     del est
     gc.collect()
     assert not fin.alive
+
+
+_RASTER_PROBE = """
+import os, sys
+import numpy as np
+from refpose_cv.geometry import make_pose
+from refpose_cv.render import Renderer
+from helpers import textured_box
+threads = None if sys.argv[2] == "none" else int(sys.argv[2])
+with Renderer(raster_threads=threads) as r:
+    mesh, K = textured_box(), np.array([[500.0, 0, 64.0], [0, 500.0, 64.0], [0, 0, 1]])
+    poses = [make_pose(np.eye(3), [0, 0, 400.0]), make_pose(np.diag([1.0, -1, -1]), [10, -5, 380.0])]
+    out = r.render_many(mesh, poses, K, (128, 128))
+names = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
+np.savez(sys.argv[1], rgb=np.stack([o.rgb for o in out]), geometry=np.stack([o.geometry for o in out]),
+         llvmpipe=sum(n.startswith("llvmpipe") for n in names))
+"""
+
+
+def test_raster_threads_draws_on_the_calling_thread_with_the_same_renders(tmp_path):
+    # Each in a new process: llvmpipe reads LP_NUM_THREADS once, at the process's first context.
+    import os
+    import subprocess
+    import sys
+
+    from helpers import ROOT
+
+    def probe(name, threads, env_threads):
+        env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
+        env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests")])
+        if env_threads is not None:
+            env["LP_NUM_THREADS"] = env_threads
+        subprocess.run([sys.executable, "-c", _RASTER_PROBE, str(tmp_path / name), threads], env=env, check=True,
+                       timeout=120, capture_output=True)
+        return np.load(tmp_path / f"{name}.npz")
+
+    own, pool, told = probe("own", "0", None), probe("pool", "none", "2"), probe("told", "0", "2")
+    if int(pool["llvmpipe"]) == 0:
+        pytest.skip("not Mesa's llvmpipe (no rasteriser threads with LP_NUM_THREADS=2)")
+    assert int(own["llvmpipe"]) == 0  # the default draws on the calling thread
+    assert int(pool["llvmpipe"]) == 2 and int(told["llvmpipe"]) == 2  # None, and the environment, win
+    for key in ("rgb", "geometry"):
+        assert np.array_equal(own[key], pool[key])
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "2"])
+def test_raster_threads_refuses_what_is_not_a_count(bad):
+    from refpose_cv.errors import InputError
+
+    with pytest.raises(InputError, match="raster_threads"):
+        Renderer(raster_threads=bad)
