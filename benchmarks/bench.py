@@ -150,12 +150,13 @@ def available_variants(*, include_onnx: Optional[bool] = None) -> dict:
     # checks.
     out["default-w1"] = BenchVariant("default-w1", "refpose", default + (("workers", 1),),
                                      "the defaults on 1 thread (the serial path): the default's poses")
-    # The seventeenth session's open question, only when named (RESULTS.md "Speed, seventeenth session"): llvmpipe
-    # drawing on the calling thread instead of its one rasteriser thread per core; the renders, so the poses, are the
-    # same bit for bit, only an idle bench can tell the wall-clock difference.
-    out["default-lp0"] = BenchVariant("default-lp0", "refpose", default,
-                                      "the defaults with LP_NUM_THREADS=0 (llvmpipe draws on the calling thread): "
-                                      "the default's poses", env=(("LP_NUM_THREADS", "0"),))
+    # The renderer before the seventeenth session's default, only when named (RESULTS.md "Defaults of the seventeenth
+    # session"): llvmpipe with two rasteriser threads (one per core here) instead of drawing on the calling thread
+    # (Renderer(raster_threads=0)); the renders, so the poses, are the same bit for bit.
+    out["default-lp2"] = BenchVariant("default-lp2", "refpose", default,
+                                      "the defaults with LP_NUM_THREADS=2 (llvmpipe's two rasteriser threads, the "
+                                      "renderer before the seventeenth session): the default's poses",
+                                      env=(("LP_NUM_THREADS", "2"),))
     # The sixteenth session's default, only when named: no flip refined before the recheck compares it
     # (RESULTS.md "Defaults of the seventeenth session").
     out["default-r0"] = BenchVariant("default-r0", "refpose", default + (("flip_refine_top", 0),),

@@ -158,7 +158,7 @@ def test_available_variants():
     v = available_variants(include_onnx=False)
     assert {"default-h4-m5", "classical-h4-m5", "classical-h1-m5", "classical-h4-m0", "classical-h1-m0", "line2d",
             "default-w2", "default-own-w2", "default-r50", "default-pw", "default-k2", "default-k2fast",
-            "default-w1", "default-fm", "default-rc", "default-spin", "default-s6r", "default-lp0", "default-r0"} == set(v)
+            "default-w1", "default-fm", "default-rc", "default-spin", "default-s6r", "default-lp2", "default-r0"} == set(v)
     assert v["classical-h1-m0"].config().hypotheses == 1 and v["classical-h1-m0"].config().refine_iterations == 0
     assert v["line2d"].config(n_templates=16).n_templates == 16
     assert v["default-w2"].config().workers == 2 and v["default-w2"].config().hypothesis_rng == "shared"
@@ -174,9 +174,9 @@ def test_available_variants():
             fast.flip_recheck) == (2, 160, True, 750, False)
     assert "default-k2" not in DEFAULT_VARIANTS and "default-k2fast" not in DEFAULT_VARIANTS
     assert "onnx-h4-m5" in available_variants(include_onnx=True)
-    lp0 = v["default-lp0"]
-    assert lp0.env == (("LP_NUM_THREADS", "0"),) and lp0.params == v["default-h4-m5"].params
-    assert "default-lp0" not in DEFAULT_VARIANTS and v["default-h4-m5"].env == ()
+    lp2 = v["default-lp2"]
+    assert lp2.env == (("LP_NUM_THREADS", "2"),) and lp2.params == v["default-h4-m5"].params
+    assert "default-lp2" not in DEFAULT_VARIANTS and v["default-h4-m5"].env == ()
     assert v["default-r0"].config().flip_refine_top == 0 and v["default-h4-m5"].config().flip_refine_top == 1
     assert "default-r0" not in DEFAULT_VARIANTS
 
@@ -192,10 +192,10 @@ def test_a_variants_environment_reaches_its_worker(tmp_path, monkeypatch):
         return bench.subprocess.CompletedProcess(cmd, 0)
 
     monkeypatch.setattr(bench.subprocess, "run", run)
-    monkeypatch.setenv("LP_NUM_THREADS", "2")
-    variant = bench.available_variants(include_onnx=False)["default-lp0"]
+    monkeypatch.setenv("LP_NUM_THREADS", "0")
+    variant = bench.available_variants(include_onnx=False)["default-lp2"]
     out = bench._run_variant_process(variant, tmp_path, tmp_path / "out", max_images=1, overrides={})
-    assert seen["LP_NUM_THREADS"] == "0" and out == {"env": {"LP_NUM_THREADS": "0"}}
+    assert seen["LP_NUM_THREADS"] == "2" and out == {"env": {"LP_NUM_THREADS": "2"}}
 
 
 def test_bench_quick_writes_the_table(tmp_path):
