@@ -135,7 +135,9 @@ def _warn_other_encoder(meta: dict, encoder, head_path: Path) -> None:
     if trained is None:
         from ..encoder import default_encoder_path
 
-        trained = file_digest(default_encoder_path())
+        default = default_encoder_path()  # hashed again only when the encoder is another file
+        same = Path(encoder.model_path).resolve() == default.resolve()
+        trained = encoder.digest if same else file_digest(default)
     if trained != encoder.digest:
         log.warning("selection head %s was trained on encoder %s (digest %s), not on %s (digest %s): its scores "
                     "are off on these features; set encoder_model to the head's encoder or train a head on this one",
