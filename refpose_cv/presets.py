@@ -37,34 +37,39 @@ from .errors import InputError, InputTypeError
 
 __all__ = ["MASK_PRESET_FIELDS", "PRESETS", "mask_preset_config", "preset_config"]
 
+_LATER_FLIPS_OFF = {"flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0}
+"""The flip fields whose defaults came after most presets were measured (the sixteenth session's spin family, the
+seventeenth's refined flips), off: a preset starts from these and sets what it was measured with."""
+
 PRESETS = MappingProxyType({
     "default": MappingProxyType({}),
     "fast": MappingProxyType({
-        "hypothesis_keep": 2, "hypothesis_keep_score": "verifier", "hypothesis_refine_size": 160,
-        "refine_pnp_weighted": True, "max_pnp_points": 750, "flip_recheck": False, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0,
+        **_LATER_FLIPS_OFF, "hypothesis_keep": 2, "hypothesis_keep_score": "verifier", "hypothesis_refine_size": 160,
+        "refine_pnp_weighted": True, "max_pnp_points": 750, "flip_recheck": False,
     }),
     "fast_masks": MappingProxyType({
-        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_recheck": False, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0,
+        **_LATER_FLIPS_OFF, "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_recheck": False,
     }),
-    "fast_masks_recheck": MappingProxyType({"hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0}),
+    "fast_masks_recheck": MappingProxyType({
+        **_LATER_FLIPS_OFF, "hypothesis_refine_size": 160, "refine_pnp_weighted": True,
+    }),
     "fast_masks_spin": MappingProxyType({
-        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12, "flip_spin_top": 0,
-        "flip_spin_size": 0, "flip_refine_top": 0,
+        **_LATER_FLIPS_OFF, "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12,
     }),
     "fast_masks_spin6r": MappingProxyType({
-        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 6, "flip_spin_check": False,
-        "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0,
+        **_LATER_FLIPS_OFF, "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 6,
+        "flip_spin_check": False,
     }),
     "fast_masks_spin_cheap": MappingProxyType({
-        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12, "flip_spin_top": 2,
-        "flip_spin_size": 0, "flip_refine_top": 0,
+        **_LATER_FLIPS_OFF, "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12,
+        "flip_spin_top": 2,
     }),
     "fast_masks_spin_cheap64": MappingProxyType({
         "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_spin": 12, "flip_spin_top": 2,
         "flip_spin_size": 64,
     }),
     "fast_masks_recheck64": MappingProxyType({
-        "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_size": 64, "flip_spin": 0, "flip_spin_top": 0, "flip_spin_size": 0, "flip_refine_top": 0,
+        **_LATER_FLIPS_OFF, "hypothesis_refine_size": 160, "refine_pnp_weighted": True, "flip_size": 64,
     }),
 })
 """Preset name -> the EstimatorConfig fields it sets (read-only)."""
